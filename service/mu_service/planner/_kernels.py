@@ -1,0 +1,298 @@
+"""numba kernels of the planning core: sparse LDL^T (double and log domain),
+log-domain substitution, the harmonic residual and greedy ascent.
+
+The factorization is the up-looking LDL^T of T. A. Davis's LDL package
+(ACM TOMS 31(4), 2005), specialised to the μ-planner's M-matrix: every
+off-diagonal of ``A`` and of ``L`` is <= 0, so the recurrences for the
+off-diagonals only *add* terms of one sign.  The log-domain variant stores
+``log|L_ij|`` and accumulates with log-add-exp, which keeps full relative
+accuracy however small the entries get; the diagonal ``D`` stays O(1) on these
+matrices (it is bounded below by each cell's leak to the boundary) and is kept
+in double precision.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+NEG_INF = -np.inf
+
+# moves in the planner's fixed order: N, E, S, W, NE, SE, SW, NW
+_DR = np.array([-1, 0, 1, 0, -1, 1, 1, -1], dtype=np.int64)
+_DC = np.array([0, 1, 0, -1, 1, 1, -1, -1], dtype=np.int64)
+
+
+@njit(cache=True, nogil=True)
+def _lae(a: float, b: float) -> float:
+    """log(exp(a) + exp(b)) without overflow or underflow."""
+    if a < b:
+        a, b = b, a
+    if b == NEG_INF:
+        return a
+    d = b - a
+    if d < -40.0:
+        return a
+    return a + math.log1p(math.exp(d))
+
+
+@njit(cache=True, nogil=True)
+def ldl_symbolic(n, Ap, Ai, parent, lnz, flag):
+    """Elimination tree and column counts of L (Davis's ldl_symbolic)."""
+    for k in range(n):
+        parent[k] = -1
+        flag[k] = k
+        lnz[k] = 0
+        for p in range(Ap[k], Ap[k + 1]):
+            i = Ai[p]
+            if i < k:
+                while flag[i] != k:
+                    if parent[i] == -1:
+                        parent[i] = k
+                    lnz[i] += 1
+                    flag[i] = k
+                    i = parent[i]
+
+
+@njit(cache=True, nogil=True)
+def ldl_numeric_double(k0, k1, Ap, Ai, Ax, Lp, parent, lnz, Li, Lx, D, Y, pattern, flag):
+    """Rows k0..k1-1 of L and D in double precision (resumable)."""
+    n = len(Lp) - 1
+    for k in range(k0, k1):
+        Y[k] = 0.0
+        top = n
+        flag[k] = k
+        lnz[k] = 0
+        for p in range(Ap[k], Ap[k + 1]):
+            i = Ai[p]
+            if i <= k:
+                Y[i] += Ax[p]
+                ln = 0
+                while flag[i] != k:
+                    pattern[ln] = i
+                    ln += 1
+                    flag[i] = k
+                    i = parent[i]
+                while ln > 0:
+                    top -= 1
+                    ln -= 1
+                    pattern[top] = pattern[ln]
+        dk = Y[k]
+        Y[k] = 0.0
+        while top < n:
+            i = pattern[top]
+            top += 1
+            yi = Y[i]
+            Y[i] = 0.0
+            p2 = Lp[i] + lnz[i]
+            for p in range(Lp[i], p2):
+                Y[Li[p]] -= Lx[p] * yi
+            lki = yi / D[i]
+            dk -= lki * yi
+            Li[p2] = k
+            Lx[p2] = lki
+            lnz[i] += 1
+        D[k] = dk
+        if not dk > 0.0:
+            return k
+    return -1
+
+
+@njit(cache=True, nogil=True)
+def ldl_numeric_log(k0, k1, Ap, Ai, Ax, Lp, parent, lnz, Li, Lx, D, logD, Y, pattern, flag):
+    """Rows k0..k1-1 of log|L| and D, subtraction-free on the off-diagonals.
+
+    ``Y`` must hold -inf on entry (it is left so).  Off-diagonals of ``A`` must
+    be negative; ``Lx`` receives ``log|L_ij|``.
+    """
+    n = len(Lp) - 1
+    for k in range(k0, k1):
+        top = n
+        flag[k] = k
+        lnz[k] = 0
+        dk = 0.0
+        for p in range(Ap[k], Ap[k + 1]):
+            i = Ai[p]
+            if i == k:
+                dk += Ax[p]
+            elif i < k:
+                Y[i] = _lae(Y[i], math.log(-Ax[p]))
+                ln = 0
+                while flag[i] != k:
+                    pattern[ln] = i
+                    ln += 1
+                    flag[i] = k
+                    i = parent[i]
+                while ln > 0:
+                    top -= 1
+                    ln -= 1
+                    pattern[top] = pattern[ln]
+        while top < n:
+            i = pattern[top]
+            top += 1
+            yi = Y[i]
+            Y[i] = NEG_INF
+            p2 = Lp[i] + lnz[i]
+            if yi != NEG_INF:
+                for p in range(Lp[i], p2):
+                    r = Li[p]
+                    Y[r] = _lae(Y[r], Lx[p] + yi)
+            lki = yi - logD[i]
+            dk -= math.exp(lki + yi)
+            Li[p2] = k
+            Lx[p2] = lki
+            lnz[i] += 1
+        D[k] = dk
+        if not dk > 0.0:
+            return k
+        logD[k] = math.log(dk)
+    return -1
+
+
+@njit(cache=True, nogil=True)
+def log_abs(x, out):
+    for i in range(len(x)):
+        v = x[i]
+        out[i] = math.log(-v) if v < 0.0 else NEG_INF
+
+
+@njit(cache=True, nogil=True)
+def forward_log(Lp, Li, Lx, parent, g, y, touched):
+    """Sparse forward solve ``L y = e_g`` in the log domain.
+
+    ``y`` must be -inf on entry.  Fills ``touched`` with the etree path from
+    ``g`` (the support of y) and returns its length.
+    """
+    y[g] = 0.0
+    m = 0
+    j = g
+    while j != -1:
+        touched[m] = j
+        m += 1
+        yj = y[j]
+        if yj != NEG_INF:
+            for p in range(Lp[j], Lp[j + 1]):
+                r = Li[p]
+                y[r] = _lae(y[r], Lx[p] + yj)
+        j = parent[j]
+    return m
+
+
+@njit(cache=True, nogil=True)
+def backward_log(Lp, Li, Lx, x):
+    """In-place back solve ``L^T x = z`` in the log domain (x holds log z)."""
+    n = len(Lp) - 1
+    for j in range(n - 1, -1, -1):
+        p0 = Lp[j]
+        p1 = Lp[j + 1]
+        m = x[j]
+        for p in range(p0, p1):
+            t = Lx[p] + x[Li[p]]
+            if t > m:
+                m = t
+        if m == NEG_INF:
+            continue
+        s = 0.0
+        for p in range(p0, p1):
+            s += math.exp(Lx[p] + x[Li[p]] - m)
+        if x[j] != NEG_INF:
+            s += math.exp(x[j] - m)
+        x[j] = m + math.log(s)
+
+
+@njit(cache=True, nogil=True)
+def solve_double(Lp, Li, Lx, D, b):
+    """Plain double-precision solve ``L D L^T x = b`` in place (for comparison)."""
+    n = len(Lp) - 1
+    for j in range(n):
+        bj = b[j]
+        if bj != 0.0:
+            for p in range(Lp[j], Lp[j + 1]):
+                b[Li[p]] -= Lx[p] * bj
+    for j in range(n):
+        b[j] /= D[j]
+    for j in range(n - 1, -1, -1):
+        s = b[j]
+        for p in range(Lp[j], Lp[j + 1]):
+            s -= Lx[p] * b[Li[p]]
+        b[j] = s
+
+
+@njit(cache=True, nogil=True)
+def harmonic_residual(logu, free, goalmask):
+    """max |logsumexp(neighbours) - log 8 - log u_i| over free non-goal cells.
+
+    Blocked and outside cells count as -inf.  A free cell at -inf with a finite
+    neighbour, or a finite cell with only -inf neighbours, gives +inf.
+    """
+    h, w = logu.shape
+    worst = 0.0
+    log8 = math.log(8.0)
+    for r in range(h):
+        for c in range(w):
+            if not free[r, c] or goalmask[r, c]:
+                continue
+            m = NEG_INF
+            for k in range(8):
+                rr = r + _DR[k]
+                cc = c + _DC[k]
+                if 0 <= rr < h and 0 <= cc < w and free[rr, cc]:
+                    v = logu[rr, cc]
+                    if v > m:
+                        m = v
+            li = logu[r, c]
+            if m == NEG_INF and li == NEG_INF:
+                continue
+            if m == NEG_INF or li == NEG_INF:
+                return np.inf
+            s = 0.0
+            for k in range(8):
+                rr = r + _DR[k]
+                cc = c + _DC[k]
+                if 0 <= rr < h and 0 <= cc < w and free[rr, cc]:
+                    s += math.exp(logu[rr, cc] - m)
+            res = abs(m + math.log(s) - log8 - li)
+            if res > worst:
+                worst = res
+    return worst
+
+
+@njit(cache=True, nogil=True)
+def ascend(logu, free, goalmask, r, c, maxsteps, out):
+    """Greedy ascent from (r, c): step to the free neighbour of highest log u.
+
+    Exact ties keep the first neighbour in the order N, E, S, W, NE, SE, SW, NW.
+    Stops at a goal cell.  Returns the number of cells written to ``out``
+    (shape (maxsteps, 2)); a negative count -m means the ascent stalled (no
+    strictly higher neighbour) after m cells.
+    """
+    h, w = logu.shape
+    m = 0
+    out[m, 0] = r
+    out[m, 1] = c
+    m += 1
+    while not goalmask[r, c]:
+        if m >= maxsteps:
+            return -m
+        best = logu[r, c]
+        br = -1
+        bc = -1
+        for k in range(8):
+            rr = r + _DR[k]
+            cc = c + _DC[k]
+            if 0 <= rr < h and 0 <= cc < w and free[rr, cc]:
+                v = logu[rr, cc]
+                if v > best:
+                    best = v
+                    br = rr
+                    bc = cc
+        if br < 0:
+            return -m
+        r = br
+        c = bc
+        out[m, 0] = r
+        out[m, 1] = c
+        m += 1
+    return m

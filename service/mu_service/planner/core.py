@@ -1,0 +1,213 @@
+"""The μ-planner: one factorization per map, an exact field per goal, greedy ascent."""
+
+from __future__ import annotations
+
+import numbers
+import threading
+import time
+from typing import Any, Callable, Iterable, Sequence
+
+import numpy as np
+
+from . import _kernels as K
+from .errors import (
+    GoalOccupied,
+    GoalOutsideMap,
+    InvalidRequest,
+    NoValidPath,
+    StartOccupied,
+    StartOutsideMap,
+)
+from .factor import Factorization
+from .field import Field
+from .metrics import obstacle_distance
+from .operator import build_operator
+from .ordering import nested_dissection
+from .path import Plan, ascend, make_plan
+
+Cell = tuple[int, int]
+
+
+def _as_cell(value: Any, what: str) -> Cell:
+    """Validate a (row, col) pair of integers; raise InvalidRequest naming it."""
+    try:
+        r, c = value
+    except (TypeError, ValueError):
+        raise InvalidRequest(f"{what} must be a (row, col) pair, got {value!r}") from None
+    for v in (r, c):
+        if isinstance(v, bool) or not isinstance(v, numbers.Integral):
+            if isinstance(v, float) and float(v).is_integer():
+                continue
+            raise InvalidRequest(f"{what} must hold integer cells, got {value!r}")
+    return int(r), int(c)
+
+
+class Planner:
+    """μ-planner over one occupancy grid.
+
+    ``Planner(grid)`` builds the operator ``A = I - P`` over the free cells and
+    factorizes it once; :meth:`field` and :meth:`plan` then serve any goal.
+    ``grid`` is a :class:`~mu_service.planner.grid.GridMap` (or any object with a
+    boolean ``occupied`` array, or the array itself; True = blocked).
+
+    K1 < K2 are the paper's obstacle and goal measures.  The path does not
+    depend on them (``log_mu`` is their affine normalisation), but they are kept
+    for :meth:`Field.mu` and for reporting.
+    """
+
+    def __init__(
+        self,
+        grid: Any,
+        *,
+        k1: float = -1.0,
+        k2: float = 1.0,
+        mode: str = "auto",
+        progress: Callable[[float], None] | None = None,
+    ) -> None:
+        if not (np.isfinite(k1) and np.isfinite(k2)) or not k2 > k1:
+            raise InvalidRequest(f"need finite K1 < K2, got K1={k1!r}, K2={k2!r}")
+        occ = getattr(grid, "occupied", grid)
+        occ = np.asarray(occ)
+        if occ.ndim != 2 or occ.size == 0:
+            raise InvalidRequest(f"occupancy grid must be a non-empty 2-D array, got shape {occ.shape}")
+        self.grid = grid
+        self.k1 = float(k1)
+        self.k2 = float(k2)
+        self.occupied = np.ascontiguousarray(occ, dtype=bool)
+        self.free = ~self.occupied
+        self.shape = self.occupied.shape
+        t0 = time.perf_counter()
+        A, self.index = build_operator(self.free)
+        self.n_free = A.shape[0]
+        self.rows, self.cols = np.nonzero(self.free)
+        if self.n_free:
+            perm = nested_dissection(self.free)
+            self.factor: Factorization | None = Factorization(A, perm, mode=mode, progress=progress)
+        else:
+            self.factor = None
+        self.factor_seconds = time.perf_counter() - t0
+        self._distance: np.ndarray | None = None
+        self._lock = threading.Lock()
+
+    # ------------------------------------------------------------------ info
+    @property
+    def factor_kind(self) -> str:
+        return self.factor.kind if self.factor is not None else "empty"
+
+    @property
+    def nbytes(self) -> int:
+        f = self.factor.nbytes if self.factor is not None else 0
+        return int(f + self.index.nbytes + self.rows.nbytes + self.cols.nbytes + self.occupied.nbytes * 2)
+
+    @property
+    def distance(self) -> np.ndarray:
+        """Obstacle distance of every cell (cells; border counts as boundary)."""
+        if self._distance is None:
+            with self._lock:
+                if self._distance is None:
+                    self._distance = obstacle_distance(self.occupied)
+        return self._distance
+
+    # ------------------------------------------------------------ validation
+    def _check(self, cell: Any, outside: type, occupied: type, what: str) -> Cell:
+        r, c = _as_cell(cell, what)
+        h, w = self.shape
+        if not (0 <= r < h and 0 <= c < w):
+            raise outside(f"{what} {(r, c)} is outside the {h}x{w} map")
+        if self.occupied[r, c]:
+            raise occupied(f"{what} {(r, c)} is an occupied cell")
+        return r, c
+
+    def _goals(self, goal: Any) -> list[Cell]:
+        g = np.asarray(goal, dtype=object) if not isinstance(goal, np.ndarray) else goal
+        if g.ndim == 1:
+            cells = [goal]
+        elif g.ndim == 2 and g.shape[1] == 2 and g.shape[0] >= 1:
+            cells = list(goal)
+        else:
+            raise InvalidRequest(f"goal must be a (row, col) pair or a list of them, got {goal!r}")
+        out = [self._check(c, GoalOutsideMap, GoalOccupied, "goal") for c in cells]
+        return sorted(set(out))
+
+    # ----------------------------------------------------------------- field
+    def field(self, goal: Cell | Sequence[Cell]) -> Field:
+        """The exact log-μ field of a goal cell or goal set (see :class:`Field`)."""
+        goals = self._goals(goal)
+        t0 = time.perf_counter()
+        assert self.factor is not None  # a valid goal means a free cell exists
+        h, w = self.shape
+        gmask = np.zeros(self.shape, dtype=bool)
+        for r, c in goals:
+            gmask[r, c] = True
+        # Only goal cells with a non-goal neighbour carry flux; the rest of a goal
+        # region is at u = 1 by harmonicity, so it is left out of the dense system.
+        src = []
+        for r, c in goals:
+            edge = False
+            for dr in (-1, 0, 1):
+                for dc in (-1, 0, 1):
+                    rr, cc = r + dr, c + dc
+                    if (dr or dc) and not (0 <= rr < h and 0 <= cc < w and gmask[rr, cc]):
+                        edge = True
+            if edge:
+                src.append(int(self.index[r, c]))
+        if not src:  # cannot happen on a finite grid, kept for safety
+            src = [int(self.index[r, c]) for r, c in goals]
+        logx = self.factor.solve_log_sources(src)
+        log_mu = np.full(self.shape, -np.inf)
+        log_mu[self.rows, self.cols] = logx
+        # goal cells are exactly u = 1; disconnected goal-region interiors too
+        log_mu[gmask] = 0.0
+        residual = float(K.harmonic_residual(log_mu, self.free, gmask))
+        log_mu.setflags(write=False)
+        gmask.setflags(write=False)
+        return Field(
+            log_mu=log_mu,
+            goals=tuple(goals),
+            residual=residual,
+            seconds=time.perf_counter() - t0,
+            method=f"{self.factor.kind}-factor/log-substitution",
+            goal_mask=gmask,
+        )
+
+    def field_double(self, goal: Cell) -> np.ndarray:
+        """Plain double-precision μ-normalised field ``u`` (for comparison only)."""
+        (g,) = self._goals(goal)
+        assert self.factor is not None
+        b = np.zeros(self.n_free)
+        b[self.index[g]] = 1.0
+        with np.errstate(all="ignore"):
+            x = self.factor.solve_double(b)
+            x = x / x[self.index[g]]
+        u = np.zeros(self.shape)
+        u[self.rows, self.cols] = x
+        return u
+
+    # ------------------------------------------------------------------ plan
+    def plan(self, start: Cell, goal: Cell | Sequence[Cell], *, field: Field | None = None) -> Plan:
+        """Greedy ascent from ``start`` on the field of ``goal`` (eq. 30).
+
+        Raises StartOutsideMap, StartOccupied, GoalOutsideMap, GoalOccupied or
+        NoValidPath (start not connected to the goal).
+        """
+        s = self._check(start, StartOutsideMap, StartOccupied, "start")
+        if field is None:
+            field = self.field(goal)
+        else:
+            goals = self._goals(goal)
+            if tuple(goals) != field.goals:
+                raise InvalidRequest(f"field is for goals {field.goals}, not {tuple(goals)}")
+        if not np.isfinite(field.log_mu[s]):
+            raise NoValidPath(f"start {s} is not connected to the goal {self._goal_text(field)}")
+        cells = ascend(field, self.free, s)
+        if cells is None:  # pragma: no cover - excluded by the maximum principle
+            raise NoValidPath(f"greedy ascent from {s} stalled (field residual {field.residual:.3g})")
+        return make_plan(cells, field, self.distance)
+
+    @staticmethod
+    def _goal_text(field: Field) -> str:
+        g = field.goals
+        return str(g[0]) if len(g) == 1 else f"set of {len(g)} cells"
+
+
+__all__ = ["Planner", "Cell"]

@@ -1,0 +1,116 @@
+"""The μ-planner automaton and its operator (paper eqs. 19 and 25-27).
+
+States are the free cells of the 8-connected occupancy grid.  Every free cell has
+one event to each of its 8 neighbours, each with probability 1/8.  An event that
+leads to a blocked cell or out of the grid (the border) ends in a state of fixed
+measure K1; an event that leads to the goal ends in the goal, of fixed measure K2.
+So, for a free non-goal cell ``i`` (eq. 25-27)::
+
+    mu_i = sum_{j free, non-goal neighbour} mu_j / 8 + chi_i,
+    chi_i = (K1 * #(blocked or outside neighbours) + K2 * #(goal neighbours)) / 8,
+
+and ``mu = (I - Pi)^-1 chi`` (eq. 19).  Writing ``u = (mu - K1)/(K2 - K1)`` turns
+this into the Dirichlet problem ``u = 0`` on blocked cells and the border,
+``u = 1`` on the goal, and ``u_i = mean of its 8 neighbours`` elsewhere: ``u`` is
+the probability that the walk reaches the goal before it hits an obstacle, which
+does not depend on K1 < K2.
+
+The solver works on ``A = I - P`` over *all* free cells (goal included), with
+``P_ij = 1/8`` between free 8-neighbours.  ``A`` is a symmetric, irreducibly
+diagonally dominant M-matrix on every component that touches a blocked cell or
+the border, and ``x = A^-1 e_g`` is harmonic everywhere but at ``g``, so
+``u = x / x_g``.  One factorization of ``A`` serves every goal.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import scipy.sparse as sp
+
+#: The 8 moves (dr, dc) in the planner's fixed order: orthogonal first
+#: (N, E, S, W), then diagonal (NE, SE, SW, NW).  Greedy ascent breaks exact
+#: ties by this order.
+NEIGHBOURS: tuple[tuple[int, int], ...] = (
+    (-1, 0), (0, 1), (1, 0), (0, -1),
+    (-1, 1), (1, 1), (1, -1), (-1, -1),
+)
+
+
+def free_index(free: np.ndarray) -> np.ndarray:
+    """(H, W) int64 array: the unknown index of each free cell, -1 elsewhere (row-major)."""
+    free = np.asarray(free, dtype=bool)
+    idx = np.full(free.shape, -1, dtype=np.int64)
+    idx[free] = np.arange(int(free.sum()), dtype=np.int64)
+    return idx
+
+
+def neighbour_pairs(free: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Flat-index pairs (a, b) of free 8-neighbours, each unordered pair once."""
+    free = np.asarray(free, dtype=bool)
+    h, w = free.shape
+    lin = np.arange(h * w, dtype=np.int64).reshape(h, w)
+    src, dst = [], []
+    for dr, dc in ((0, 1), (1, -1), (1, 0), (1, 1)):
+        r0, r1 = max(0, -dr), h - max(0, dr)
+        c0, c1 = max(0, -dc), w - max(0, dc)
+        a = free[r0:r1, c0:c1] & free[r0 + dr:r1 + dr, c0 + dc:c1 + dc]
+        src.append(lin[r0:r1, c0:c1][a])
+        dst.append(lin[r0 + dr:r1 + dr, c0 + dc:c1 + dc][a])
+    return np.concatenate(src), np.concatenate(dst)
+
+
+def build_operator(free: np.ndarray) -> tuple[sp.csr_matrix, np.ndarray]:
+    """``A = I - P`` over the free cells (row-major order) and the index map.
+
+    Returns ``(A, idx)`` with ``idx`` from :func:`free_index`.
+    """
+    idx = free_index(free)
+    n = int((idx >= 0).sum())
+    a, b = neighbour_pairs(free)
+    ia = idx.ravel()[a]
+    ib = idx.ravel()[b]
+    rows = np.concatenate([ia, ib, np.arange(n)])
+    cols = np.concatenate([ib, ia, np.arange(n)])
+    vals = np.concatenate([np.full(2 * len(ia), -0.125), np.ones(n)])
+    A = sp.csr_matrix((vals, (rows, cols)), shape=(n, n))
+    A.sort_indices()
+    return A, idx
+
+
+def paper_system(
+    free: np.ndarray, goal: tuple[int, int], k1: float = -1.0, k2: float = 1.0
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The paper's system (eqs. 25-27) built densely, for reference checks.
+
+    Returns ``(Pi, chi, idx)`` over the free cells (row-major).  The goal state
+    has no events and ``chi_goal = K2``; free cells have events of weight 1/8 to
+    free non-goal neighbours and ``chi`` collects the K1/K2 neighbours.
+    Intended for small grids only (dense ``n x n``).
+    """
+    free = np.asarray(free, dtype=bool)
+    h, w = free.shape
+    idx = free_index(free)
+    n = int(free.sum())
+    Pi = np.zeros((n, n))
+    chi = np.zeros(n)
+    gr, gc = goal
+    for r in range(h):
+        for c in range(w):
+            i = idx[r, c]
+            if i < 0:
+                continue
+            if (r, c) == (gr, gc):
+                chi[i] = k2
+                continue
+            for dr, dc in NEIGHBOURS:
+                rr, cc = r + dr, c + dc
+                if not (0 <= rr < h and 0 <= cc < w) or not free[rr, cc]:
+                    chi[i] += k1 / 8.0
+                elif (rr, cc) == (gr, gc):
+                    chi[i] += k2 / 8.0
+                else:
+                    Pi[i, idx[rr, cc]] += 1.0 / 8.0
+    return Pi, chi, idx
+
+
+__all__ = ["NEIGHBOURS", "free_index", "neighbour_pairs", "build_operator", "paper_system"]
