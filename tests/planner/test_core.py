@@ -1,0 +1,317 @@
+"""The μ-planner core: exactness, paths, invariants and typed errors."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from mu_service.planner import (
+    GoalOccupied,
+    GoalOutsideMap,
+    InvalidRequest,
+    NoValidPath,
+    Planner,
+    StartOccupied,
+    StartOutsideMap,
+)
+from mu_service.planner.generate import maze, random_obstacles
+from mu_service.planner.operator import NEIGHBOURS, paper_system
+
+
+def grid(text: str) -> np.ndarray:
+    rows = [r.strip() for r in text.strip().splitlines()]
+    return np.array([[ch == "#" for ch in r] for r in rows], dtype=bool)
+
+
+def dense_mu(occ: np.ndarray, goal, k1=-1.0, k2=1.0) -> np.ndarray:
+    """Independent dense solve of eq. 19, mu = (I - Pi)^-1 chi, as an (H, W) grid."""
+    Pi, chi, idx = paper_system(~occ, goal, k1, k2)
+    mu = np.linalg.solve(np.eye(len(chi)) - Pi, chi)
+    out = np.full(occ.shape, np.nan)
+    out[~occ] = mu
+    return out
+
+
+def dense_ascent(mu: np.ndarray, occ: np.ndarray, start, goal):
+    """Greedy ascent on a dense mu grid with the documented tie rule."""
+    h, w = occ.shape
+    path = [tuple(start)]
+    r, c = start
+    while (r, c) != tuple(goal):
+        best, nxt = mu[r, c], None
+        for dr, dc in NEIGHBOURS:
+            rr, cc = r + dr, c + dc
+            if 0 <= rr < h and 0 <= cc < w and not occ[rr, cc] and mu[rr, cc] > best:
+                best, nxt = mu[rr, cc], (rr, cc)
+        assert nxt is not None, "dense ascent stalled"
+        r, c = nxt
+        path.append(nxt)
+    return path
+
+
+def check_invariants(p: Planner, plan, goal_cells) -> None:
+    cells = plan.cells
+    assert cells[-1] in set(map(tuple, goal_cells))
+    for (r0, c0), (r1, c1) in zip(cells, cells[1:]):
+        assert max(abs(r1 - r0), abs(c1 - c0)) == 1, "step is not 8-connected"
+    for r, c in cells:
+        assert not p.occupied[r, c], f"path crosses occupied cell {(r, c)}"
+    lm = np.array(plan.log_mu)
+    assert np.all(np.diff(lm) > 0), "mu does not strictly increase along the path"
+    assert plan.n_steps == len(cells) - 1
+
+
+# ----------------------------------------------------------------- exact paths
+
+def test_straight_corridor_path_is_exact():
+    occ = grid("""
+        #######
+        #.....#
+        #######
+    """)
+    p = Planner(occ)
+    plan = p.plan((1, 1), (1, 5))
+    assert plan.cells == [(1, 1), (1, 2), (1, 3), (1, 4), (1, 5)]
+    assert plan.n_steps == 4 and plan.length == 4.0
+    assert plan.d_min == 1.0 and plan.d_avg == 1.0
+
+
+def test_open_room_goes_straight_along_symmetry_axis():
+    occ = np.zeros((5, 9), dtype=bool)
+    p = Planner(occ)
+    plan = p.plan((2, 0), (2, 8))
+    assert plan.cells == [(2, c) for c in range(9)]
+
+
+def test_detour_around_wall_matches_dense_reference():
+    occ = grid("""
+        .........
+        ....#....
+        ....#....
+        ....#....
+        .........
+    """)
+    start, goal = (2, 1), (2, 7)
+    p = Planner(occ)
+    plan = p.plan(start, goal)
+    expected = dense_ascent(dense_mu(occ, goal), occ, start, goal)
+    assert plan.cells == expected
+    # around the wall's end, never through it
+    assert all(c != 4 or r in (0, 4) for r, c in plan.cells)
+    check_invariants(p, plan, [goal])
+
+
+def test_diagonal_move_lengths():
+    occ = np.zeros((4, 4), dtype=bool)
+    p = Planner(occ)
+    plan = p.plan((0, 0), (3, 3))
+    assert plan.cells == [(0, 0), (1, 1), (2, 2), (3, 3)]
+    assert plan.length == pytest.approx(3 * np.sqrt(2))
+    # border counts as boundary: corner cells are at distance 1
+    assert plan.d_min == 1.0
+
+
+# ------------------------------------------------------------ dense reference
+
+@pytest.mark.parametrize("seed", range(6))
+def test_field_matches_dense_solve_of_eq19(seed):
+    rng = np.random.default_rng(seed)
+    h, w = rng.integers(5, 14, size=2)
+    occ = random_obstacles(int(h), int(w), 0.25, seed=seed)
+    free = np.argwhere(~occ)
+    goal = tuple(free[rng.integers(len(free))])
+    p = Planner(occ)
+    f = p.field(goal)
+    u_ref = (dense_mu(occ, goal) + 1.0) / 2.0  # K1=-1, K2=1
+    u = np.exp(f.log_mu)
+    np.testing.assert_allclose(u[~occ], u_ref[~occ], rtol=0, atol=1e-12)
+    assert np.all(f.log_mu[occ] == -np.inf)
+    assert f.log_mu[goal] == 0.0
+
+
+@pytest.mark.parametrize("k1,k2", [(-1.0, 1.0), (0.0, 1.0), (-7.5, -2.0), (3.0, 100.0)])
+def test_any_k2_above_k1_gives_the_same_path(k1, k2):
+    occ = random_obstacles(12, 15, 0.2, seed=42)
+    free = [tuple(x) for x in np.argwhere(~occ)]
+    start, goal = free[0], free[-1]
+    p = Planner(occ, k1=k1, k2=k2)
+    mu = dense_mu(occ, goal, k1, k2)
+    if not np.isfinite(p.field(goal).log_mu[start]):
+        pytest.skip("start not connected")  # pragma: no cover - seed chosen connected
+    assert p.plan(start, goal).cells == dense_ascent(mu, occ, start, goal)
+    assert p.plan(start, goal).cells == Planner(occ).plan(start, goal).cells
+    # the field's mu() recovers the paper's measure
+    np.testing.assert_allclose(p.field(goal).mu(k1, k2)[~occ], mu[~occ], atol=1e-10 * (abs(k1) + abs(k2)))
+
+
+def test_invalid_k_rejected():
+    with pytest.raises(InvalidRequest, match="K1 < K2"):
+        Planner(np.zeros((3, 3), bool), k1=1.0, k2=1.0)
+
+
+def test_goal_set_matches_dense_solve():
+    occ = random_obstacles(10, 12, 0.2, seed=3)
+    free = [tuple(x) for x in np.argwhere(~occ)]
+    goals = [free[5], free[6], free[-3]]
+    p = Planner(occ)
+    f = p.field(goals)
+    # dense: all goal cells fixed at u=1
+    n = occ.size
+    Aeq = np.eye(n)
+    b = np.zeros(n)
+    h, w = occ.shape
+    for r in range(h):
+        for c in range(w):
+            i = r * w + c
+            if occ[r, c]:
+                continue
+            if (r, c) in goals:
+                b[i] = 1.0
+                continue
+            for dr, dc in NEIGHBOURS:
+                rr, cc = r + dr, c + dc
+                if 0 <= rr < h and 0 <= cc < w and not occ[rr, cc]:
+                    Aeq[i, rr * w + cc] -= 1 / 8
+    u_ref = np.linalg.solve(Aeq, b).reshape(h, w)
+    np.testing.assert_allclose(np.exp(f.log_mu)[~occ], u_ref[~occ], atol=1e-12)
+    plan = p.plan(free[0], goals, field=f)
+    check_invariants(p, plan, goals)
+
+
+def test_goal_region_interior_cells():
+    occ = np.zeros((12, 12), dtype=bool)
+    dock = [(r, c) for r in range(4, 8) for c in range(4, 8)]
+    p = Planner(occ)
+    f = p.field(dock)
+    assert all(f.log_mu[g] == 0.0 for g in dock)
+    assert f.residual < 1e-12
+    plan = p.plan((0, 0), dock, field=f)
+    assert plan.cells[-1] == (4, 4)
+
+
+def test_log_and_double_factors_agree():
+    occ = maze(12, (1, 3), seed=5)
+    g = tuple(np.argwhere(~occ)[0])
+    a = Planner(occ, mode="double").field(g).log_mu
+    b = Planner(occ, mode="log").field(g).log_mu
+    fin = np.isfinite(a)
+    assert np.array_equal(fin, np.isfinite(b))
+    np.testing.assert_allclose(a[fin], b[fin], rtol=1e-11, atol=1e-11)
+
+
+# ------------------------------------------------------------- never underflow
+
+def test_one_cell_maze_never_underflows():
+    occ = maze(160, 1, seed=0)  # 321 x 321, 1-cell corridors
+    assert occ.shape == (321, 321)
+    p = Planner(occ)
+    assert p.factor_kind == "log"  # the double factor underflows here
+    goal = (1, 1)
+    f = p.field(goal)
+    lm = f.log_mu
+    assert np.all(np.isfinite(lm[~occ])), "a connected cell got log mu = -inf"
+    assert lm[~occ].min() < -20000  # far beyond double range: mu ~ exp(-20000)
+    assert f.residual < 1e-9
+    # plain double precision loses most of the maze
+    u = p.field_double(goal)
+    assert np.count_nonzero(u[~occ] == 0) > 0.5 * np.count_nonzero(~occ)
+    assert_no_local_maximum(p, f)
+
+
+def assert_no_local_maximum(p: Planner, f) -> None:
+    """Every connected free non-goal cell has a strictly higher free neighbour."""
+    lm = f.log_mu
+    h, w = lm.shape
+    pad = np.full((h + 2, w + 2), -np.inf)
+    pad[1:-1, 1:-1] = np.where(p.free, lm, -np.inf)
+    best = np.full((h, w), -np.inf)
+    for dr, dc in NEIGHBOURS:
+        best = np.maximum(best, pad[1 + dr:1 + dr + h, 1 + dc:1 + dc + w])
+    cand = np.isfinite(lm) & p.free & ~f.goal_mask
+    assert np.all(best[cand] > lm[cand]), f"{np.count_nonzero(best[cand] <= lm[cand])} local maxima"
+
+
+def test_mixed_width_maze_ascent_reaches_goal_from_every_start():
+    occ = maze(90, (1, 3), seed=11, loops=0.02)
+    assert min(occ.shape) >= 257
+    p = Planner(occ)
+    free = np.argwhere(~occ)
+    goal = tuple(free[len(free) // 2])
+    f = p.field(goal)
+    assert np.all(np.isfinite(f.log_mu[~occ]))
+    assert f.residual < 1e-9
+    assert_no_local_maximum(p, f)  # implies ascent succeeds from every start
+    rng = np.random.default_rng(0)
+    for i in rng.choice(len(free), 100, replace=False):
+        plan = p.plan(tuple(free[i]), goal, field=f)
+        assert plan.cells[-1] == goal
+    plan = p.plan(tuple(free[0]), goal, field=f)
+    check_invariants(p, plan, [goal])
+
+
+def test_residual_certificate_detects_a_wrong_field():
+    occ = random_obstacles(20, 20, 0.2, seed=1)
+    p = Planner(occ)
+    g = tuple(np.argwhere(~occ)[0])
+    f = p.field(g)
+    assert f.residual < 1e-12
+    from mu_service.planner import _kernels as K
+
+    bad = f.log_mu.copy()
+    r, c = np.argwhere(~occ & ~f.goal_mask & np.isfinite(bad))[7]
+    bad[r, c] += 1e-3
+    assert K.harmonic_residual(bad, p.free, f.goal_mask) == pytest.approx(1e-3, rel=0.2)
+
+
+# ------------------------------------------------------------------ components
+
+def test_disconnected_start_is_no_valid_path():
+    occ = grid("""
+        ...#...
+        ...#...
+        ...#...
+    """)
+    p = Planner(occ)
+    f = p.field((1, 5))
+    assert np.all(f.log_mu[:, :3] == -np.inf)
+    assert np.all(np.isfinite(f.log_mu[:, 4:]))
+    with pytest.raises(NoValidPath, match=r"\(1, 0\)"):
+        p.plan((1, 0), (1, 5))
+
+
+# ---------------------------------------------------------------- typed errors
+
+@pytest.mark.parametrize(
+    "start,goal,exc,msg",
+    [
+        ((-1, 0), (1, 1), StartOutsideMap, r"\(-1, 0\)"),
+        ((0, 9), (1, 1), StartOutsideMap, r"outside the 3x4 map"),
+        ((0, 0), (3, 0), GoalOutsideMap, r"\(3, 0\)"),
+        ((0, 3), (1, 1), StartOccupied, r"\(0, 3\)"),
+        ((0, 0), (2, 3), GoalOccupied, r"\(2, 3\)"),
+        ((0.5, 0), (1, 1), InvalidRequest, r"integer"),
+        ((1, 2, 3), (1, 1), InvalidRequest, r"pair"),
+    ],
+)
+def test_typed_errors(start, goal, exc, msg):
+    occ = grid("""
+        ...#
+        ....
+        ...#
+    """)
+    p = Planner(occ)
+    with pytest.raises(exc, match=msg):
+        p.plan(start, goal)
+
+
+def test_error_codes_follow_nav2_names():
+    assert StartOutsideMap.code == "START_OUTSIDE_MAP"
+    assert GoalOccupied.code == "GOAL_OCCUPIED"
+    assert NoValidPath.code == "NO_VALID_PATH"
+
+
+def test_cached_field_for_other_goal_rejected():
+    p = Planner(np.zeros((4, 4), bool))
+    f = p.field((0, 0))
+    with pytest.raises(InvalidRequest, match="field is for goals"):
+        p.plan((3, 3), (1, 1), field=f)
