@@ -1,1 +1,105 @@
-"""mu_schemas"""
+"""mu_schemas: the wire contract of the mu-planner service.
+
+Imported by both the service and the clients: pydantic models of every message, the
+msgpack codec with its Zenoh encoding, the key-expression layout, error codes, the
+protocol version and the payload limits.  See ``docs/protocol.md``.
+"""
+
+from __future__ import annotations
+
+from . import keys, limits
+from .codec import MSGPACK_ENCODING, DecodeError, decode, encode, packb, unpackb, zenoh_encoding
+from .errors import ErrorCode
+from .keys import (
+    MAP_NAME_PATTERN,
+    SERVICE_LIVELINESS_GLOB,
+    SERVICE_LIVELINESS_PREFIX,
+    STATUS_KEY,
+    events_key,
+    field_key,
+    info_key,
+    is_valid_map_name,
+    liveliness_key,
+    map_key,
+    parse_map_key,
+    plan_key,
+    update_key,
+    validate_map_name,
+)
+from .messages import (
+    PROTOCOL_VERSION,
+    CacheStatus,
+    Cell,
+    ErrorReply,
+    FieldReply,
+    FieldRequest,
+    GridData,
+    InfoRequest,
+    LatencyStatus,
+    MapEvent,
+    MapInfo,
+    MapStatus,
+    MapUpdate,
+    Message,
+    PlanReply,
+    PlanRequest,
+    Point,
+    QueueStatus,
+    Rect,
+    RequestId,
+    Status,
+    StatusRequest,
+    Timings,
+    UpdateAck,
+)
+
+__all__ = [
+    "keys",
+    "limits",
+    "PROTOCOL_VERSION",
+    "MSGPACK_ENCODING",
+    "DecodeError",
+    "decode",
+    "encode",
+    "packb",
+    "unpackb",
+    "zenoh_encoding",
+    "ErrorCode",
+    "MAP_NAME_PATTERN",
+    "SERVICE_LIVELINESS_GLOB",
+    "SERVICE_LIVELINESS_PREFIX",
+    "STATUS_KEY",
+    "events_key",
+    "field_key",
+    "info_key",
+    "is_valid_map_name",
+    "liveliness_key",
+    "map_key",
+    "parse_map_key",
+    "plan_key",
+    "update_key",
+    "validate_map_name",
+    "CacheStatus",
+    "Cell",
+    "ErrorReply",
+    "FieldReply",
+    "FieldRequest",
+    "GridData",
+    "InfoRequest",
+    "LatencyStatus",
+    "MapEvent",
+    "MapInfo",
+    "MapStatus",
+    "MapUpdate",
+    "Message",
+    "PlanReply",
+    "PlanRequest",
+    "Point",
+    "QueueStatus",
+    "Rect",
+    "RequestId",
+    "Status",
+    "StatusRequest",
+    "Timings",
+    "UpdateAck",
+]

@@ -1,0 +1,126 @@
+"""The Zenoh key-expression layout of the protocol.
+
+=============================  ===========  ==========================================
+key expression                 kind         payload -> reply
+=============================  ===========  ==========================================
+``mu/maps/{map}/plan``         queryable    PlanRequest -> PlanReply | ErrorReply
+``mu/maps/{map}/info``         queryable    (empty) or InfoRequest -> MapInfo | ErrorReply
+``mu/maps/{map}/field``        queryable    FieldRequest -> FieldReply | ErrorReply
+``mu/maps/{map}/update``       queryable    MapUpdate -> UpdateAck | ErrorReply (acknowledged)
+``mu/maps/{map}/update``       subscriber   MapUpdate, fire-and-forget ``put``
+``mu/maps/{map}/events``       publication  MapEvent, one per applied version
+``mu/status``                  queryable    (empty) -> Status
+``mu/service/{instance}``      liveliness   one token per running, ready service instance
+=============================  ===========  ==========================================
+
+Map names follow :data:`MAP_NAME_PATTERN`: 1 to 64 characters from ``A-Z a-z 0-9 _ - .``,
+starting with a letter or digit.  They contain no ``/``, ``*``, ``$``, ``?`` or ``#``, so
+each name is exactly one chunk of a key expression.
+"""
+
+from __future__ import annotations
+
+import re
+
+__all__ = [
+    "PREFIX",
+    "MAP_NAME_PATTERN",
+    "KINDS",
+    "QUERY_KINDS",
+    "STATUS_KEY",
+    "SERVICE_LIVELINESS_PREFIX",
+    "SERVICE_LIVELINESS_GLOB",
+    "is_valid_map_name",
+    "validate_map_name",
+    "map_key",
+    "plan_key",
+    "info_key",
+    "field_key",
+    "update_key",
+    "events_key",
+    "liveliness_key",
+    "parse_map_key",
+    "map_glob",
+]
+
+PREFIX = "mu"
+MAP_NAME_PATTERN = r"[A-Za-z0-9][A-Za-z0-9_.\-]{0,63}"
+_MAP_NAME_RE = re.compile(MAP_NAME_PATTERN)
+
+#: Per-map key kinds (the last chunk of ``mu/maps/{map}/{kind}``).
+KINDS = ("plan", "info", "field", "update", "events")
+#: The kinds served by queryables.
+QUERY_KINDS = ("plan", "info", "field", "update")
+
+STATUS_KEY = f"{PREFIX}/status"
+SERVICE_LIVELINESS_PREFIX = f"{PREFIX}/service"
+SERVICE_LIVELINESS_GLOB = f"{SERVICE_LIVELINESS_PREFIX}/*"
+
+
+def is_valid_map_name(name: str) -> bool:
+    """True when ``name`` follows the map-name grammar."""
+    return isinstance(name, str) and _MAP_NAME_RE.fullmatch(name) is not None
+
+
+def validate_map_name(name: str) -> str:
+    """Return ``name`` or raise ``ValueError`` naming the grammar."""
+    if not is_valid_map_name(name):
+        raise ValueError(
+            f"invalid map name {name!r}: expected 1-64 characters of [A-Za-z0-9_.-], "
+            "starting with a letter or digit"
+        )
+    return name
+
+
+def map_key(name: str, kind: str) -> str:
+    """``mu/maps/{name}/{kind}``."""
+    if kind not in KINDS:
+        raise ValueError(f"unknown key kind {kind!r}; expected one of {KINDS}")
+    return f"{PREFIX}/maps/{validate_map_name(name)}/{kind}"
+
+
+def map_glob(kind: str) -> str:
+    """``mu/maps/*/{kind}``: the key expression the service declares for a kind."""
+    if kind not in KINDS:
+        raise ValueError(f"unknown key kind {kind!r}; expected one of {KINDS}")
+    return f"{PREFIX}/maps/*/{kind}"
+
+
+def plan_key(name: str) -> str:
+    return map_key(name, "plan")
+
+
+def info_key(name: str) -> str:
+    return map_key(name, "info")
+
+
+def field_key(name: str) -> str:
+    return map_key(name, "field")
+
+
+def update_key(name: str) -> str:
+    return map_key(name, "update")
+
+
+def events_key(name: str) -> str:
+    return map_key(name, "events")
+
+
+def liveliness_key(instance: str) -> str:
+    """``mu/service/{instance}``; ``instance`` is usually the session's Zenoh id."""
+    if not instance or any(ch in instance for ch in "/*$?#"):
+        raise ValueError(f"invalid instance id {instance!r}")
+    return f"{SERVICE_LIVELINESS_PREFIX}/{instance}"
+
+
+def parse_map_key(key: str) -> tuple[str, str] | None:
+    """Split ``mu/maps/{map}/{kind}`` into ``(map, kind)``.
+
+    Returns None when ``key`` does not have that shape.  The map chunk is returned as
+    is, even when it is not a valid map name (e.g. a glob), so that the caller can
+    report it.
+    """
+    parts = str(key).split("/")
+    if len(parts) != 4 or parts[0] != PREFIX or parts[1] != "maps" or parts[3] not in KINDS:
+        return None
+    return parts[2], parts[3]

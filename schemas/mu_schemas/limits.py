@@ -1,0 +1,50 @@
+"""Payload and per-request limits of the protocol.
+
+The service rejects anything beyond these with ``INVALID_REQUEST`` before allocating
+anything proportional to the request.  Clients can use them to validate early.
+"""
+
+from __future__ import annotations
+
+__all__ = [
+    "MAX_PAYLOAD_BYTES",
+    "MAX_UPDATE_PAYLOAD_BYTES",
+    "MAX_GOALS",
+    "MAX_UPDATE_CELLS",
+    "MAX_UPDATE_RECTS",
+    "MAX_GRID_CELLS",
+    "MAX_FIELD_CELLS",
+    "MAX_DOWNSAMPLE",
+    "MAX_ID_LENGTH",
+    "MAX_DEADLINE_MS",
+    "MAX_EVENT_CELLS",
+    "max_payload_for",
+]
+
+#: Largest payload of a plan, info, field or status query (bytes).
+MAX_PAYLOAD_BYTES = 64 * 1024
+#: Largest payload of a map update, query or publication (bytes).
+MAX_UPDATE_PAYLOAD_BYTES = 16 * 1024 * 1024
+#: Most goal cells in one plan or field request (a multi-goal field).
+MAX_GOALS = 64
+#: Most cells in each of ``set_occupied`` and ``set_free`` of one update.
+MAX_UPDATE_CELLS = 262_144
+#: Most rectangles in one update.
+MAX_UPDATE_RECTS = 4_096
+#: Largest grid (height * width) a whole-grid replacement may carry.
+MAX_GRID_CELLS = 4096 * 4096
+#: Largest field (after downsampling) a field query returns, in cells.
+MAX_FIELD_CELLS = 1024 * 1024
+#: Largest downsampling factor of a field query.
+MAX_DOWNSAMPLE = 64
+#: Longest request id string.
+MAX_ID_LENGTH = 128
+#: Longest deadline a request may ask for (ms); the service default is lower.
+MAX_DEADLINE_MS = 60_000.0
+#: Most changed cells listed in a MapEvent; beyond it the event is ``truncated``.
+MAX_EVENT_CELLS = 65_536
+
+
+def max_payload_for(kind: str) -> int:
+    """Payload limit (bytes) for a key kind (``plan``, ``update``, ...)."""
+    return MAX_UPDATE_PAYLOAD_BYTES if kind == "update" else MAX_PAYLOAD_BYTES

@@ -1,0 +1,426 @@
+"""pydantic models of every protocol message.
+
+Conventions:
+
+* Every message has ``protocol`` (an int, :data:`PROTOCOL_VERSION`).  A request with
+  another protocol version is rejected with ``INVALID_REQUEST``.
+* Unknown fields are rejected (``extra="forbid"``), so a typo is an error, not a
+  silently ignored option.
+* Cells are ``[row, col]`` pairs of integers, row 0 being the top row of the map
+  image.  World points are ``[x, y]`` in metres in the map frame (ROS map_server
+  convention: ``origin`` is the world pose of the bottom-left corner of the image).
+* Lengths and obstacle distances in replies (``length``, ``d_min``, ``d_avg``) are in
+  **cells**; multiply by ``resolution`` for metres.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Annotated, Any, Literal, Union
+
+from pydantic import (
+    BaseModel,
+    BeforeValidator,
+    ConfigDict,
+    Field,
+    StrictBool,
+    StrictBytes,
+    StrictInt,
+    StrictStr,
+    model_validator,
+)
+
+from .errors import ErrorCode
+from .limits import (
+    MAX_DEADLINE_MS,
+    MAX_DOWNSAMPLE,
+    MAX_GOALS,
+    MAX_GRID_CELLS,
+    MAX_ID_LENGTH,
+    MAX_UPDATE_CELLS,
+    MAX_UPDATE_RECTS,
+)
+
+__all__ = [
+    "PROTOCOL_VERSION",
+    "Cell",
+    "Point",
+    "Coord",
+    "RequestId",
+    "Message",
+    "PlanRequest",
+    "Timings",
+    "PlanReply",
+    "InfoRequest",
+    "MapInfo",
+    "FieldRequest",
+    "FieldReply",
+    "Rect",
+    "GridData",
+    "MapUpdate",
+    "UpdateAck",
+    "MapEvent",
+    "StatusRequest",
+    "MapStatus",
+    "CacheStatus",
+    "QueueStatus",
+    "LatencyStatus",
+    "Status",
+    "ErrorReply",
+]
+
+#: Version of this protocol; carried by every message.
+PROTOCOL_VERSION = 1
+
+
+def _finite_number(value: Any) -> Any:
+    """Accept int or float (not bool, not str) that is finite."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise ValueError("expected a number")
+    if isinstance(value, float) and not math.isfinite(value):
+        raise ValueError("expected a finite number (no NaN or infinity)")
+    if isinstance(value, int) and abs(value) > 2**63:
+        raise ValueError("number out of range")
+    return value
+
+
+#: A finite int or float (world coordinates, or cells before the mode check).
+Number = Annotated[Union[StrictInt, float], BeforeValidator(_finite_number)]
+#: ``[row, col]``.
+Cell = tuple[StrictInt, StrictInt]
+#: ``[x, y]`` in metres.
+Point = tuple[float, float]
+#: A cell or a world point, depending on the request's ``coords``.
+Coord = tuple[Number, Number]
+#: An opaque request id, echoed in the reply.
+RequestId = Union[StrictInt, Annotated[StrictStr, Field(max_length=MAX_ID_LENGTH)]]
+
+
+class Message(BaseModel):
+    """Base of every message."""
+
+    model_config = ConfigDict(extra="forbid", frozen=False)
+
+    protocol: StrictInt = PROTOCOL_VERSION
+
+    @model_validator(mode="after")
+    def _check_protocol(self) -> "Message":
+        if self.protocol != PROTOCOL_VERSION:
+            raise ValueError(
+                f"unsupported protocol version {self.protocol}; this side speaks {PROTOCOL_VERSION}"
+            )
+        return self
+
+
+def _check_coord_mode(coords: str, name: str, value: tuple[Any, Any]) -> None:
+    if coords == "cell" and not all(isinstance(v, int) for v in value):
+        raise ValueError(f"{name}: cells must be [row, col] integers when coords='cell'")
+
+
+class _GoalsMixin(Message):
+    goal: Coord | None = None
+    goals: Annotated[list[Coord], Field(min_length=1, max_length=MAX_GOALS)] | None = None
+    coords: Literal["cell", "world"] = "cell"
+
+    @model_validator(mode="after")
+    def _check_goals(self) -> "_GoalsMixin":
+        if (self.goal is None) == (self.goals is None):
+            raise ValueError("give exactly one of 'goal' and 'goals'")
+        for g in self.goal_list():
+            _check_coord_mode(self.coords, "goal", g)
+        return self
+
+    def goal_list(self) -> list[tuple[Any, Any]]:
+        """The goal(s) as a list, in the request's coordinates."""
+        if self.goal is not None:
+            return [self.goal]
+        return list(self.goals or [])
+
+
+class PlanRequest(_GoalsMixin):
+    """A plan query, sent to ``mu/maps/{map}/plan``."""
+
+    #: Optional; when given it must equal the map named in the key.
+    map: StrictStr | None = None
+    start: Coord
+    id: RequestId | None = None
+    #: Relative deadline: the service answers TIMEOUT if it cannot answer within this
+    #: many milliseconds of receiving the query.
+    deadline_ms: Annotated[float, Field(gt=0, le=MAX_DEADLINE_MS, allow_inf_nan=False)] | None = None
+    #: Refuse (STALE_VERSION) when the map's newest version is older than this.
+    min_version: Annotated[StrictInt, Field(ge=0)] | None = None
+
+    @model_validator(mode="after")
+    def _check_start(self) -> "PlanRequest":
+        _check_coord_mode(self.coords, "start", self.start)
+        return self
+
+
+class Timings(BaseModel):
+    """Where a request's time went, in milliseconds, measured by the service."""
+
+    model_config = ConfigDict(extra="forbid")
+    #: From arrival at the service to a worker picking it up.
+    queued_ms: float
+    #: Field solve (0 on a cache hit) plus path extraction.
+    solve_ms: float
+    #: From arrival to the reply being built.
+    total_ms: float
+
+
+class PlanReply(Message):
+    """The answer to a PlanRequest."""
+
+    map: str
+    id: RequestId | None = None
+    #: The map version the plan was computed on.
+    version: int
+    #: The path, start first, goal last.
+    cells: list[Cell]
+    #: World points (metres) of the cell centres of ``cells``.
+    world: list[Point]
+    start: Cell
+    #: The goal reached (one of the requested goals).
+    goal: Cell
+    n_steps: int
+    length: float
+    d_min: float
+    d_avg: float
+    resolution: float
+    cache_hit: bool
+    timings: Timings
+
+
+class InfoRequest(Message):
+    """Optional payload of a ``mu/maps/{map}/info`` query (an empty payload is fine)."""
+
+
+class MapInfo(Message):
+    """The answer to an info query."""
+
+    name: str
+    width: int
+    height: int
+    resolution: float
+    #: World pose ``[x, y, yaw]`` of the bottom-left corner of the map image.
+    origin: tuple[float, float, float]
+    version: int
+    #: Newest version whose factorization is ready (``== version`` unless refactoring).
+    ready_version: int
+    n_free: int
+    free_space_hash: str
+    source: str
+
+
+class FieldRequest(_GoalsMixin):
+    """A field query, sent to ``mu/maps/{map}/field``: the log-mu grid for a goal."""
+
+    map: StrictStr | None = None
+    id: RequestId | None = None
+    #: Keep every ``downsample``-th row and column.
+    downsample: Annotated[StrictInt, Field(ge=1, le=MAX_DOWNSAMPLE)] = 1
+    #: ``f32``: little-endian float32 row-major values of log mu (blocked cells carry
+    #: the core's value, typically -inf); ``png``: an 8-bit grayscale PNG, log mu of free
+    #: cells scaled to 1..255 and blocked cells 0.
+    format: Literal["f32", "png"] = "f32"
+    deadline_ms: Annotated[float, Field(gt=0, le=MAX_DEADLINE_MS, allow_inf_nan=False)] | None = None
+
+
+class FieldReply(Message):
+    map: str
+    id: RequestId | None = None
+    version: int
+    goals: list[Cell]
+    #: ``[height, width]`` of the returned grid (after downsampling).
+    shape: tuple[int, int]
+    downsample: int
+    format: Literal["f32", "png"]
+    data: bytes
+    #: The solver's residual certificate.
+    residual: float
+    cache_hit: bool
+    timings: Timings
+
+
+class Rect(BaseModel):
+    """An inclusive rectangle of cells, rows ``r0..r1`` and columns ``c0..c1``."""
+
+    model_config = ConfigDict(extra="forbid")
+    r0: StrictInt
+    c0: StrictInt
+    r1: StrictInt
+    c1: StrictInt
+    #: True: set the cells occupied; False: set them free.
+    occupied: StrictBool = True
+
+    @model_validator(mode="after")
+    def _check_order(self) -> "Rect":
+        if self.r1 < self.r0 or self.c1 < self.c0:
+            raise ValueError("rect corners must satisfy r0 <= r1 and c0 <= c1")
+        return self
+
+
+class GridData(BaseModel):
+    """A whole occupancy grid: ``height * width`` bytes, row-major, 0 = free, else occupied."""
+
+    model_config = ConfigDict(extra="forbid")
+    height: Annotated[StrictInt, Field(ge=1)]
+    width: Annotated[StrictInt, Field(ge=1)]
+    data: StrictBytes
+
+    @model_validator(mode="after")
+    def _check_size(self) -> "GridData":
+        if self.height * self.width > MAX_GRID_CELLS:
+            raise ValueError(f"grid of {self.height}x{self.width} exceeds {MAX_GRID_CELLS} cells")
+        if len(self.data) != self.height * self.width:
+            raise ValueError(
+                f"grid data has {len(self.data)} bytes, expected height*width = {self.height * self.width}"
+            )
+        return self
+
+
+class MapUpdate(Message):
+    """A map change: cells and/or rectangles, or a whole grid (not both).
+
+    Sent as a query to ``mu/maps/{map}/update`` (acknowledged with UpdateAck) or
+    published there (fire-and-forget).  The update is atomic: either all of it applies
+    (and the version increments by one) or none of it does.  A cell both set occupied
+    and set free (directly or through rectangles) is a contradiction and rejected.
+    """
+
+    map: StrictStr | None = None
+    id: RequestId | None = None
+    #: Compare-and-set: when given, the update applies only if the map's newest version
+    #: equals it (else STALE_VERSION).
+    base_version: Annotated[StrictInt, Field(ge=0)] | None = None
+    set_occupied: Annotated[list[Cell], Field(max_length=MAX_UPDATE_CELLS)] = []
+    set_free: Annotated[list[Cell], Field(max_length=MAX_UPDATE_CELLS)] = []
+    rects: Annotated[list[Rect], Field(max_length=MAX_UPDATE_RECTS)] = []
+    grid: GridData | None = None
+
+    @model_validator(mode="after")
+    def _check_form(self) -> "MapUpdate":
+        has_cells = bool(self.set_occupied or self.set_free or self.rects)
+        if self.grid is not None and has_cells:
+            raise ValueError("an update replaces the whole grid or changes cells, not both")
+        if self.grid is None and not has_cells:
+            raise ValueError("empty update: give set_occupied, set_free, rects or grid")
+        return self
+
+
+class UpdateAck(Message):
+    """The answer to an acknowledged update, sent once it is applied and persisted."""
+
+    map: str
+    id: RequestId | None = None
+    version: int
+    previous_version: int
+    #: Number of cells whose state actually changed.
+    changed: int
+    n_free: int
+    free_space_hash: str
+    #: True when the service runs with a state directory and the version is on disk.
+    persisted: bool
+
+
+class MapEvent(Message):
+    """Published on ``mu/maps/{map}/events`` for each applied version."""
+
+    map: str
+    version: int
+    previous_version: int
+    #: Cells that became occupied / free (each list capped at MAX_EVENT_CELLS).
+    occupied: list[Cell]
+    freed: list[Cell]
+    #: True when the lists were capped; then ``bbox`` covers every changed cell.
+    truncated: bool
+    #: ``[r0, c0, r1, c1]`` (inclusive) around every changed cell, or None if none changed.
+    bbox: tuple[int, int, int, int] | None
+    n_free: int
+    free_space_hash: str
+    #: The update's id, when it had one.
+    update_id: RequestId | None = None
+
+
+class StatusRequest(Message):
+    """Optional payload of a ``mu/status`` query."""
+
+
+class MapStatus(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    name: str
+    version: int
+    ready_version: int
+    height: int
+    width: int
+    n_free: int
+    factor_seconds: float
+    factor_bytes: int
+    updates_applied: int
+
+
+class CacheStatus(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    entries: int
+    bytes: int
+    capacity_bytes: int
+    hits: int
+    misses: int
+    #: Requests that waited for an identical in-flight computation (single flight).
+    coalesced: int
+    #: Fields actually solved.
+    computed: int
+    evictions: int
+    hit_rate: float
+
+
+class QueueStatus(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    depth: int
+    capacity: int
+    workers: int
+    busy: int
+
+
+class LatencyStatus(BaseModel):
+    """Service-side latency (arrival to reply) over the most recent requests, ms."""
+
+    model_config = ConfigDict(extra="forbid")
+    count: int
+    p50: float
+    p90: float
+    p99: float
+    max: float
+
+
+class Status(Message):
+    """The answer to a ``mu/status`` query."""
+
+    instance: str
+    uptime_s: float
+    maps: list[MapStatus]
+    cache: CacheStatus
+    queue: QueueStatus
+    #: Requests by kind then outcome: ``{"plan": {"OK": 10, "NO_VALID_PATH": 1}, ...}``.
+    requests: dict[str, dict[str, int]]
+    latency_ms: LatencyStatus
+
+
+class ErrorReply(Message):
+    """Every failure, sent as a Zenoh error reply (``reply.err``) with msgpack payload."""
+
+    code: ErrorCode
+    #: The code's name, e.g. ``"NO_VALID_PATH"`` (redundant with ``code``; for humans).
+    name: str = ""
+    message: str
+    details: dict[str, Any] = {}
+    id: RequestId | None = None
+    map: str | None = None
+    #: The map version the failure refers to, when known.
+    version: int | None = None
+
+    @model_validator(mode="after")
+    def _fill_name(self) -> "ErrorReply":
+        if not self.name:
+            self.name = self.code.name
+        return self
