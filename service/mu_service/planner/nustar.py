@@ -1,0 +1,584 @@
+"""ν* — the baseline planner the paper compares μ-planner against.
+
+ν* (Chattopadhyay, Mallapragada and Ray, *ν\\*: a robot path planning algorithm
+based on renormalised measure of probabilistic regular languages*, Int. J.
+Control 2009) as the μ-planner paper summarises it in its §3.  This module is a
+self-contained re-implementation for the benchmark in ``bench/paper.py``; it
+imports only numpy and scipy.
+
+Grid model (eq. 16)
+-------------------
+Every cell of the ``H×W`` grid, free or occupied, is a state; cell ``(r, c)`` is
+state ``r*W + c``.  There are no border states: a cell on the edge simply has
+fewer neighbours.  One extra state, ``Ob`` (index ``H*W``), is the collision
+state.
+
+* A **free** cell ``i`` has one *controllable* move to each of its ``n_i`` 8-
+  neighbours that lie inside the grid (``n_i`` is 8 inside, 5 on an edge, 3 in a
+  corner).  Free neighbours and occupied neighbours alike: moving into an
+  obstacle is allowed by the plant and has to be disabled by the supervisor.
+  With every move enabled (the initial supervisor) each move has probability
+  ``π_ij = 1/n_i`` — eq. 16's ``1/|enabled controllable moves|`` evaluated for
+  the all-enabled plant.  **Disabling** a move does *not* renormalise the
+  others: as the issue specifies, the probability ``π_ij`` of a disabled move is
+  added to the self-loop ``π_ii`` (the robot stays put instead).  This is the
+  supervisory-control convention of Chattopadhyay & Ray's language-measure
+  optimal control, where disabling an event makes the state re-enter itself.
+  So every row of Π keeps summing to 1.
+* An **occupied** cell has no controllable moves, only one *uncontrollable*
+  event, with probability 1, to ``Ob``.
+* ``Ob`` is **absorbing**: a self-loop with probability 1, and ``χ(Ob) = 0``.
+  So Π is a proper stochastic matrix on ``H*W + 1`` states, ``(1−θ)Π`` has every
+  row summing to ``1−θ < 1`` for ``θ ∈ (0, 1]`` (strictly substochastic), its
+  spectral radius is ``1−θ`` and ``I − (1−θ)Π`` is invertible (strictly
+  diagonally dominant by rows, in fact).  ``Ob`` carries no measure:
+  ``ν(Ob) = θ·0 + (1−θ)ν(Ob)`` gives ``ν(Ob) = 0``, hence every occupied cell
+  has exactly ``ν = −θ``.  (Giving ``Ob`` an empty row instead would yield the
+  same ν; the self-loop keeps Π stochastic.)
+
+Characteristic vector (eq. 17): ``χ = +1`` on the goal, ``−1`` on occupied
+cells, ``0`` on other free cells and on ``Ob``.
+
+Measure (eq. 18): ``ν = θ [I − (1−θ)Π]⁻¹ χ``, one sparse LU (SuperLU via
+:func:`scipy.sparse.linalg.splu`) per solve.
+
+Supervisor loop
+---------------
+1. Start with every controllable move enabled; solve for ν.
+2. For every controllable move ``i→j`` with ``d = ν_j − ν_i``: *enable* it if
+   ``d > tol``, *disable* it if ``d < −tol``, and otherwise (a tie, ``|d| ≤
+   tol``) keep its current state.  Re-solve.  ("Disable where ν_i > ν_j" in the
+   issue; a move to a better cell is re-enabled — this is the policy-iteration
+   step of language-measure optimal control.)
+3. Stop when two successive enabled/disabled sets are equal (``converged``).
+
+The **tolerance** is relative to the scale of the current measure::
+
+    tol = rtol * max(|ν|)            (rtol defaults to 1e-9)
+
+``max|ν| ≥ θ`` always (occupied cells have ``ν = −θ``), so the test scales with
+θ, as ν itself does.  A strict ``d > 0`` comparison flips moves between cells
+whose ν differ only by round-off and can oscillate forever; with the tolerance
+and "keep the current choice on ties", a move changes only on a real
+difference.  As a second guard the loop remembers (a hash of) every supervisor
+it has visited and stops with ``reason="supervisor cycle ..."`` when one
+repeats, and it stops after ``max_iter`` iterations with
+``reason="iteration cap ..."``.  Neither case is ``converged``.
+
+Path
+----
+Greedy ascent on the final ν from the start: at each step move along the
+enabled move whose target has the largest ν (ties broken by move order: N, S,
+W, E, then NW, NE, SW, SE); the target must have *strictly* larger ν than the
+current cell.  The ascent stops with a failure reason if no enabled move
+increases ν (a local maximum, or a flat ν where it underflowed — reported as
+underflow when ν there is below the smallest normal float), if a cell repeats,
+or after ``H*W`` steps.  A failed ascent is a *result* (``success=False`` with
+the reason), never an exception and never a hang.
+
+θ* — what we compute
+--------------------
+Chattopadhyay & Ray's θ* is a *closed-form critical lower bound* of the
+termination probability: from norm bounds on the inverse of the plant matrix
+(involving its Cesàro limit) they derive a θ* such that, for every
+``θ ∈ (0, θ*]``, the optimal supervisor is the same as in the limit θ → 0; the
+ν* paper recomputes that bound at every supervisor iteration.  We do **not**
+implement that bound.  Instead, at every iteration, for the current supervisor,
+:func:`estimate_theta` computes an *empirical* critical θ:
+
+    θ*  =  the largest θ in [theta_min, theta_max] such that the supervisor
+           produced by the update rule above from ν_θ equals the one produced
+           from ν_{θ/10},
+
+found by bisection on ``log10 θ`` to a resolution of ``theta_resolution``
+decades (0.1 by default).  If agreement already holds at ``theta_max`` that is
+θ*; if it fails even at ``theta_min`` we use ``theta_min`` (and say so in the
+per-iteration record).  Each bisection probe costs two sparse factorizations,
+so, like the paper's, this variant is expensive on purpose: around a dozen
+solves per iteration instead of one.  Differences from the closed-form bound:
+ours is a numerical test on the actual map rather than a guaranteed bound; it
+assumes agreement is monotone in θ (true below the bound, not proven above
+it); "agree" compares the induced supervisor — the sign of ``ν_j − ν_i`` beyond
+the tolerance on every controllable move — not the full total order of ν; and
+it is typically much larger (closer to the usable θ) than the analytical bound,
+which is very conservative.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Any, Sequence
+
+import numpy as np
+import scipy.sparse as sp
+from scipy import ndimage
+from scipy.sparse.linalg import splu
+
+from .errors import (
+    GoalOccupied,
+    GoalOutsideMap,
+    InvalidRequest,
+    StartOccupied,
+    StartOutsideMap,
+)
+from .metrics import PathMetrics, obstacle_distance, path_metrics
+
+#: The 8 move directions (dr, dc), in tie-break order: straight moves first.
+OFFSETS: tuple[tuple[int, int], ...] = (
+    (-1, 0),
+    (1, 0),
+    (0, -1),
+    (0, 1),
+    (-1, -1),
+    (-1, 1),
+    (1, -1),
+    (1, 1),
+)
+
+DEFAULT_RTOL = 1e-9
+DEFAULT_MAX_ITER = 200
+DEFAULT_THETA_MIN = 1e-6
+DEFAULT_THETA_MAX = 0.5
+DEFAULT_THETA_RESOLUTION = 0.1
+
+
+# ---------------------------------------------------------------------------
+# inputs
+
+
+def _occupancy(grid: Any) -> np.ndarray:
+    """A (H, W) bool array, True = blocked, from a GridMap-like or an array."""
+    occ = getattr(grid, "occupied", grid)
+    occ = np.asarray(occ)
+    if occ.ndim != 2 or occ.shape[0] < 1 or occ.shape[1] < 1:
+        raise InvalidRequest(f"occupancy must be a non-empty 2-D array, got shape {occ.shape}")
+    return occ.astype(bool, copy=False)
+
+
+def _cell(value: Any, shape: tuple[int, int], what: str) -> tuple[int, int]:
+    try:
+        r, c = value
+        r_i, c_i = int(r), int(c)
+    except (TypeError, ValueError):
+        raise InvalidRequest(f"{what} must be a (row, col) pair, got {value!r}") from None
+    if (r_i, c_i) != (r, c):
+        raise InvalidRequest(f"{what} must have integer coordinates, got {value!r}")
+    h, w = shape
+    if not (0 <= r_i < h and 0 <= c_i < w):
+        err = StartOutsideMap if what == "start" else GoalOutsideMap
+        raise err(f"{what} {(r_i, c_i)} is outside the {h}x{w} map")
+    return r_i, c_i
+
+
+def _check_theta(theta: float) -> float:
+    t = float(theta)
+    if not (0.0 < t <= 1.0) or math.isnan(t):
+        raise InvalidRequest(f"theta must be in (0, 1], got {theta!r}")
+    return t
+
+
+# ---------------------------------------------------------------------------
+# the model
+
+
+class NuStarModel:
+    """The PFSA of one map and goal: Π's structure, χ, and sparse solves.
+
+    Moves are indexed ``cell*8 + k`` for direction ``OFFSETS[k]``; ``valid`` is
+    True for the controllable moves that exist (free source, target in grid).
+    """
+
+    def __init__(self, occupied: np.ndarray, goal: tuple[int, int]) -> None:
+        occ = np.asarray(occupied, dtype=bool)
+        self.occupied = occ
+        self.shape = occ.shape
+        h, w = occ.shape
+        n = h * w
+        self.n_cells = n
+        self.ob = n  # index of the collision state
+        self.goal = goal
+        rr, cc = np.divmod(np.arange(n), w)
+        free = ~occ.ravel()
+        dst = np.full((n, 8), -1, dtype=np.int64)
+        for k, (dr, dc) in enumerate(OFFSETS):
+            r2, c2 = rr + dr, cc + dc
+            inside = (r2 >= 0) & (r2 < h) & (c2 >= 0) & (c2 < w)
+            dst[inside, k] = r2[inside] * w + c2[inside]
+        in_grid = dst >= 0
+        n_nbr = in_grid.sum(axis=1)  # n_i: 3, 5 or 8
+        valid = in_grid & free[:, None]
+        self.valid = valid.ravel()  # (8n,)
+        self.move_ids = np.flatnonzero(self.valid)
+        self.src = self.move_ids // 8
+        self.dst = dst.ravel()[self.move_ids]
+        self.prob = 1.0 / n_nbr[self.src]  # eq. 16 with all moves enabled
+        self.dst_table = dst  # (n, 8), -1 outside the grid
+
+        occ_idx = np.flatnonzero(~free)
+        free_idx = np.flatnonzero(free)
+        self.free_idx = free_idx
+        self.occ_idx = occ_idx
+        m = len(self.move_ids)
+        # Fixed sparsity pattern of A = I - (1-θ)Π: moves, then the diagonal of
+        # every state (cells and Ob), then occupied -> Ob.
+        rows = np.concatenate([self.src, np.arange(n + 1), occ_idx])
+        cols = np.concatenate([self.dst, np.arange(n + 1), np.full(len(occ_idx), n)])
+        self._m = m
+        self._nnz = len(rows)
+        pattern = sp.coo_matrix(
+            (np.arange(1, self._nnz + 1, dtype=np.float64), (rows, cols)),
+            shape=(n + 1, n + 1),
+        ).tocsc()
+        self._perm = pattern.data.astype(np.int64) - 1
+        self._indices = pattern.indices
+        self._indptr = pattern.indptr
+
+        chi = np.zeros(n + 1)
+        chi[occ_idx] = -1.0
+        chi[goal[0] * w + goal[1]] = 1.0
+        self.chi = chi  # eq. 17
+        self.n_solves = 0
+
+    # -- Π and ν --------------------------------------------------------------
+
+    def all_enabled(self) -> np.ndarray:
+        return np.ones(self._m, dtype=bool)
+
+    def pi_matrix(self, enabled: np.ndarray) -> sp.csr_matrix:
+        """Π (sparse, stochastic) for a supervisor given as a move mask."""
+        n = self.n_cells
+        self_loop = np.zeros(n + 1)
+        np.add.at(self_loop, self.src[~enabled], self.prob[~enabled])
+        self_loop[n] = 1.0
+        rows = np.concatenate([self.src[enabled], np.arange(n + 1), self.occ_idx])
+        cols = np.concatenate([self.dst[enabled], np.arange(n + 1), np.full(len(self.occ_idx), n)])
+        vals = np.concatenate([self.prob[enabled], self_loop, np.ones(len(self.occ_idx))])
+        pi = sp.coo_matrix((vals, (rows, cols)), shape=(n + 1, n + 1)).tocsr()
+        pi.eliminate_zeros()
+        return pi
+
+    def solve(self, theta: float, enabled: np.ndarray) -> np.ndarray:
+        """ν = θ [I − (1−θ)Π]⁻¹ χ on all H*W+1 states (eq. 18)."""
+        n = self.n_cells
+        a = 1.0 - theta
+        move_vals = np.where(enabled, -a * self.prob, 0.0)
+        disabled_mass = np.zeros(n + 1)
+        np.add.at(disabled_mass, self.src[~enabled], self.prob[~enabled])
+        diag = 1.0 - a * disabled_mass
+        diag[n] = theta  # Ob: 1 - (1-θ)*1
+        occ_vals = np.full(len(self.occ_idx), -a)
+        data = np.concatenate([move_vals, diag, occ_vals])[self._perm]
+        mat = sp.csc_matrix((data, self._indices, self._indptr), shape=(n + 1, n + 1))
+        self.n_solves += 1
+        lu = splu(mat)
+        return theta * lu.solve(self.chi)
+
+    # -- supervisor ------------------------------------------------------------
+
+    def update(self, enabled: np.ndarray, nu: np.ndarray, rtol: float) -> np.ndarray:
+        """One supervisor update with tolerance ``rtol * max|ν|``; ties keep."""
+        tol = rtol * float(np.max(np.abs(nu)))
+        d = nu[self.dst] - nu[self.src]
+        new = enabled.copy()
+        new[d > tol] = True
+        new[d < -tol] = False
+        return new
+
+    def enabled_grid(self, enabled: np.ndarray) -> np.ndarray:
+        """The move mask as an (H, W, 8) bool array (False where no move)."""
+        full = np.zeros(self.n_cells * 8, dtype=bool)
+        full[self.move_ids] = enabled
+        return full.reshape(self.shape[0], self.shape[1], 8)
+
+
+# ---------------------------------------------------------------------------
+# θ*
+
+
+@dataclass(frozen=True)
+class ThetaEstimate:
+    theta: float
+    probes: int  # number of θ values tried (each = one sparse solve, cached)
+    note: str | None  # None, or why the estimate sits at a bracket end
+
+
+def estimate_theta(
+    model: NuStarModel,
+    enabled: np.ndarray,
+    *,
+    rtol: float = DEFAULT_RTOL,
+    theta_min: float = DEFAULT_THETA_MIN,
+    theta_max: float = DEFAULT_THETA_MAX,
+    resolution: float = DEFAULT_THETA_RESOLUTION,
+) -> ThetaEstimate:
+    """The empirical θ* for one supervisor (see the module docstring).
+
+    The largest θ in ``[theta_min, theta_max]`` whose induced supervisor update
+    equals the one at θ/10, by bisection on log10 θ to ``resolution`` decades.
+    """
+    cache: dict[float, np.ndarray] = {}
+
+    def induced(log_t: float) -> np.ndarray:
+        key = round(log_t, 12)
+        if key not in cache:
+            nu = model.solve(10.0**log_t, enabled)
+            cache[key] = model.update(enabled, nu, rtol)
+        return cache[key]
+
+    def agree(log_t: float) -> bool:
+        return bool(np.array_equal(induced(log_t), induced(log_t - 1.0)))
+
+    lo, hi = math.log10(theta_min), math.log10(theta_max)
+    if agree(hi):
+        return ThetaEstimate(10.0**hi, len(cache), "agreement holds at theta_max")
+    if not agree(lo):
+        return ThetaEstimate(10.0**lo, len(cache), "no agreement even at theta_min")
+    while hi - lo > resolution:
+        mid = 0.5 * (lo + hi)
+        if agree(mid):
+            lo = mid
+        else:
+            hi = mid
+    return ThetaEstimate(10.0**lo, len(cache), None)
+
+
+# ---------------------------------------------------------------------------
+# results
+
+
+@dataclass(frozen=True)
+class NuStarResult:
+    """The outcome of the supervisor loop for one map and goal."""
+
+    nu: np.ndarray  # (H, W) final ν (occupied cells: -θ)
+    theta: float  # θ of the final solve
+    thetas: tuple[float, ...]  # θ used at each iteration (all equal if fixed)
+    theta_star: bool  # True if θ was estimated (θ*), False if fixed
+    iterations: int  # supervisor iterations (one ν solve each, plus θ* probes)
+    converged: bool  # two successive supervisors were equal
+    n_disabled: int  # disabled controllable moves in the final supervisor
+    n_moves: int  # controllable moves in the plant
+    reason: str | None  # None if converged, else why the loop stopped
+    elapsed: float  # seconds: model build + all solves (+ θ* probes)
+    n_solves: int  # sparse factorizations done, θ* probes included
+    goal: tuple[int, int]
+    enabled: np.ndarray  # (H, W, 8) final supervisor, direction order OFFSETS
+    theta_notes: tuple[str | None, ...] = field(default=())
+
+
+@dataclass(frozen=True)
+class NuStarPlan:
+    """A ν* plan: the greedy-ascent path on the final ν, or a failure."""
+
+    success: bool
+    cells: list[tuple[int, int]]  # the path (partial on failure)
+    metrics: PathMetrics | None  # eqs. 31-34, None on failure
+    reason: str | None  # None on success
+    result: NuStarResult
+
+    @property
+    def n_steps(self) -> int:
+        return len(self.cells) - 1
+
+
+# ---------------------------------------------------------------------------
+# the algorithm
+
+
+def nustar(
+    grid: Any,
+    goal: Sequence[int],
+    *,
+    theta: float | None = None,
+    rtol: float = DEFAULT_RTOL,
+    max_iter: int = DEFAULT_MAX_ITER,
+    theta_min: float = DEFAULT_THETA_MIN,
+    theta_max: float = DEFAULT_THETA_MAX,
+    theta_resolution: float = DEFAULT_THETA_RESOLUTION,
+) -> NuStarResult:
+    """Run the ν* supervisor loop for ``goal`` (row, col).
+
+    ``grid`` is a (H, W) bool occupancy array (True = blocked) or any object with
+    an ``.occupied`` such array (e.g. ``GridMap``).  ``theta=None`` estimates θ*
+    at every iteration (:func:`estimate_theta`); a number fixes θ ∈ (0, 1].
+    Stops after ``max_iter`` iterations at most; a loop that did not converge is
+    returned with ``converged=False`` and a ``reason``.
+    """
+    t0 = time.perf_counter()
+    occ = _occupancy(grid)
+    g = _cell(goal, occ.shape, "goal")
+    if occ[g]:
+        raise GoalOccupied(f"goal {g} is an occupied cell")
+    if theta is not None:
+        theta = _check_theta(theta)
+    if int(max_iter) < 1:
+        raise InvalidRequest(f"max_iter must be >= 1, got {max_iter!r}")
+    if not (rtol >= 0.0):
+        raise InvalidRequest(f"rtol must be >= 0, got {rtol!r}")
+    if theta is None:
+        _check_theta(theta_min)
+        _check_theta(theta_max)
+        if not theta_min < theta_max or not theta_resolution > 0:
+            raise InvalidRequest("need theta_min < theta_max and theta_resolution > 0")
+
+    model = NuStarModel(occ, g)
+    enabled = model.all_enabled()
+    seen = {hashlib.blake2b(enabled.tobytes(), digest_size=16).digest()}
+    thetas: list[float] = []
+    notes: list[str | None] = []
+    converged = False
+    reason: str | None = None
+    nu = np.zeros(model.n_cells + 1)
+    th = theta if theta is not None else theta_max
+    iterations = 0
+    for iterations in range(1, int(max_iter) + 1):
+        if theta is None:
+            est = estimate_theta(
+                model,
+                enabled,
+                rtol=rtol,
+                theta_min=theta_min,
+                theta_max=theta_max,
+                resolution=theta_resolution,
+            )
+            th = est.theta
+            notes.append(est.note)
+        thetas.append(th)
+        nu = model.solve(th, enabled)
+        new = model.update(enabled, nu, rtol)
+        if np.array_equal(new, enabled):
+            converged = True
+            break
+        key = hashlib.blake2b(new.tobytes(), digest_size=16).digest()
+        if key in seen:
+            reason = f"supervisor cycle: iteration {iterations} returned to an earlier supervisor"
+            enabled = new
+            break
+        seen.add(key)
+        enabled = new
+    else:
+        reason = (
+            f"iteration cap reached: the supervisor did not converge in max_iter={max_iter} iterations"
+        )
+    if not converged and reason is None:  # pragma: no cover - defensive
+        reason = "did not converge"
+    h, w = occ.shape
+    return NuStarResult(
+        nu=nu[: model.n_cells].reshape(h, w).copy(),
+        theta=float(th),
+        thetas=tuple(thetas),
+        theta_star=theta is None,
+        iterations=iterations,
+        converged=converged,
+        n_disabled=int(np.count_nonzero(~enabled)),
+        n_moves=int(enabled.size),
+        reason=reason,
+        elapsed=time.perf_counter() - t0,
+        n_solves=model.n_solves,
+        goal=g,
+        enabled=model.enabled_grid(enabled),
+        theta_notes=tuple(notes),
+    )
+
+
+def ascend(
+    result: NuStarResult, start: tuple[int, int], *, max_steps: int | None = None
+) -> tuple[list[tuple[int, int]], str | None]:
+    """Greedy ascent on ``result.nu`` over enabled moves; (cells, failure reason)."""
+    nu = result.nu
+    h, w = nu.shape
+    goal = result.goal
+    cap = h * w if max_steps is None else int(max_steps)
+    cur = (int(start[0]), int(start[1]))
+    cells = [cur]
+    visited = {cur}
+    tiny = np.finfo(np.float64).tiny
+    for _ in range(cap):
+        if cur == goal:
+            return cells, None
+        r, c = cur
+        best: tuple[int, int] | None = None
+        best_nu = -np.inf
+        for k, (dr, dc) in enumerate(OFFSETS):
+            if not result.enabled[r, c, k]:
+                continue
+            v = nu[r + dr, c + dc]
+            if v > best_nu:
+                best_nu, best = v, (r + dr, c + dc)
+        if best is None:
+            return cells, f"no enabled move at {cur}: every move out of it is disabled"
+        if not best_nu > nu[cur]:
+            if abs(nu[cur]) < tiny:
+                return cells, (
+                    f"ν underflowed at {cur} (ν={nu[cur]:.3g}): θ={result.theta:.3g} is too large"
+                    " for a path this long"
+                )
+            return cells, f"greedy ascent stuck at {cur}: no enabled neighbour has a larger ν (local maximum)"
+        if best in visited:  # cannot happen with a strict increase; kept as a guard
+            return cells, f"greedy ascent revisits {best}"
+        visited.add(best)
+        cells.append(best)
+        cur = best
+    if cur == goal:
+        return cells, None
+    return cells, f"greedy ascent did not reach the goal within {cap} steps"
+
+
+def _connected(occ: np.ndarray, a: tuple[int, int], b: tuple[int, int]) -> bool:
+    """Whether free cells ``a`` and ``b`` share an 8-connected free component."""
+    labels, _ = ndimage.label(~occ, structure=np.ones((3, 3), dtype=bool))
+    return bool(labels[a] == labels[b])
+
+
+def nustar_plan(
+    grid: Any,
+    start: Sequence[int],
+    goal: Sequence[int],
+    *,
+    result: NuStarResult | None = None,
+    **kwargs: Any,
+) -> NuStarPlan:
+    """ν* from ``start`` to ``goal`` (row, col): supervisor loop + greedy ascent.
+
+    ``kwargs`` go to :func:`nustar`.  Pass ``result`` (from :func:`nustar` for
+    the same map and goal) to reuse a computed ν.  ``success`` requires a
+    converged supervisor and an ascent that reaches the goal; otherwise
+    ``reason`` says what went wrong and ``cells`` holds the partial path.
+    Raises the core's typed errors for a start/goal outside the map or occupied.
+    """
+    occ = _occupancy(grid)
+    s = _cell(start, occ.shape, "start")
+    g = _cell(goal, occ.shape, "goal")
+    if occ[s]:
+        raise StartOccupied(f"start {s} is an occupied cell")
+    if occ[g]:
+        raise GoalOccupied(f"goal {g} is an occupied cell")
+    if result is None:
+        result = nustar(occ, g, **kwargs)
+    elif result.goal != g or result.nu.shape != occ.shape:
+        raise InvalidRequest("result was computed for another goal or map")
+    cells, why = ascend(result, s)
+    if why is not None and not _connected(occ, s, g):
+        why = f"goal {g} is unreachable from start {s} (no 8-connected free path); {why}"
+    if not result.converged:
+        why = result.reason if why is None else f"{result.reason}; {why}"
+    if why is not None:
+        return NuStarPlan(False, cells, None, why, result)
+    metrics = path_metrics(cells, obstacle_distance(occ))
+    return NuStarPlan(True, cells, metrics, None, result)
+
+
+__all__ = [
+    "OFFSETS",
+    "NuStarModel",
+    "NuStarResult",
+    "NuStarPlan",
+    "ThetaEstimate",
+    "estimate_theta",
+    "nustar",
+    "ascend",
+    "nustar_plan",
+]
