@@ -1,0 +1,715 @@
+"""Occupancy grids: the :class:`GridMap` type and its file loaders.
+
+A :class:`GridMap` is a boolean ``(H, W)`` array, ``True`` = blocked, plus the
+map metadata of a ROS ``map_server`` map (resolution, origin) and the path it
+was loaded from.
+
+Row convention
+--------------
+Cells are ``(row, col)`` and row 0 is the **top** row of the image, exactly as
+the pixels are stored in the file.  The grid is *not* flipped on load.  The
+flip to ROS' "cell (0, 0) is the lower-left corner" happens only in the
+world conversion (:meth:`GridMap.cell_to_world`,
+:meth:`GridMap.world_to_cell`)::
+
+    x = ox + (c + 0.5) * res
+    y = oy + (H - 1 - r + 0.5) * res
+
+so the origin ``(ox, oy)`` is the lower-left corner of the lower-left pixel
+(image row ``H - 1``, column 0).  A non-zero origin yaw rotates the whole grid
+counter-clockwise by ``yaw`` about the origin point ``(ox, oy)``: the offset
+above is rotated by ``yaw`` before ``(ox, oy)`` is added.  (ROS documents that
+many consumers ignore the yaw; yaw 0 is the common case.)
+
+File formats accepted by :meth:`GridMap.load` (suffix, case-insensitive)
+------------------------------------------------------------------------
+``.png``, ``.pgm``, ``.jpg``/``.jpeg`` (also ``.ppm``, ``.pnm``, ``.bmp``)
+    A bare image read with Pillow, interpreted like a ROS map YAML with the
+    defaults ``mode: trinary, negate: 0, occupied_thresh: 0.65,
+    free_thresh: 0.25``: black = occupied, white = free, grey = unknown.
+    ``resolution = 1.0`` and ``origin = (0, 0, 0)``.
+``.yaml``/``.yml``
+    A ROS / Nav2 ``map_server`` map description (read with PyYAML).
+``.map``
+    A Moving AI benchmark map (Sturtevant 2012).
+
+Image interpretation (follows Nav2 ``nav2_map_server/src/map_io.cpp``)
+----------------------------------------------------------------------
+For every pixel, ``shade`` in [0, 1] is the mean of the colour channels R, G,
+B divided by the channel maximum (255, or 65535 for 16-bit greyscale).  A
+greyscale pixel has R = G = B = its value; palette images are expanded to
+RGB(A) first.  Then ``occ = shade`` if ``negate`` else ``occ = 1 - shade``
+(that is ``p = (255 - v) / 255``, or ``v / 255`` with ``negate``).
+
+* ``trinary`` (default): ``occ > occupied_thresh`` -> occupied;
+  ``occ < free_thresh`` -> free; anything else -> unknown.  **Both
+  comparisons are strict**, so a pixel exactly at a threshold is unknown.
+  *Alpha*: if the image has an alpha channel, Nav2 averages the alpha value
+  (255 = opaque) in as a fourth channel, ``shade = (R + G + B + A) / 4 / 255``.
+  So an opaque black pixel of an RGBA image has ``occ = 0.75`` (occupied with
+  the defaults), a fully transparent white pixel ``occ = 0.25`` (unknown with
+  the defaults) and a fully transparent black one ``occ = 1`` (occupied).
+* ``scale``: any pixel whose alpha is below 255 (not fully opaque) is
+  unknown.  Otherwise (alpha is **not** averaged in) the same strict
+  thresholds give occupied / free.  Nav2 maps the values in between linearly
+  to costs 0..100; this binary grid has no costs, so **in-between values are
+  unknown** here.
+* ``raw``: the pixel is the occupancy value itself, ``v = round(shade * 255)``
+  (alpha and ``negate`` are ignored, as in Nav2).  Nav2 keeps ``0 <= v <= 100``
+  as the occupancy probability in percent and makes every other value (e.g.
+  255, the ``-1`` of a saved map) unknown.  For a binary grid we threshold the
+  percentage with the same strict rule: ``v > 100 * occupied_thresh`` ->
+  occupied, ``v < 100 * free_thresh`` -> free, other ``0..100`` -> unknown,
+  ``v > 100`` -> unknown.  With the default thresholds 0 is free, 100 is
+  occupied.
+
+Unknown cells are obstacles unless ``unknown_as_free=True``; either way the
+mask of unknown cells is kept in :attr:`GridMap.unknown`.
+
+ROS YAML keys
+-------------
+Required (as in Nav2): ``image`` (path, relative to the YAML file's directory
+unless absolute), ``resolution`` (> 0), ``origin`` ``[x, y, yaw]``,
+``occupied_thresh``, ``free_thresh``, ``negate`` (0/1 or a boolean).
+Optional: ``mode`` (``trinary`` | ``scale`` | ``raw``, default ``trinary``).
+Other keys are ignored.  Both thresholds must lie in [0, 1] and
+``free_thresh < occupied_thresh`` (Nav2 itself checks the order only when
+saving; we refuse such a file on load).
+
+Moving AI ``.map``
+------------------
+Header lines ``type octile``, ``height H``, ``width W``, ``map``, then H rows
+of W characters.  ``.``, ``G``, ``S`` are free; ``@``, ``O``, ``T``, ``W`` are
+blocked.  ``\\r`` is stripped (the street maps use CRLF line endings).  Any
+other character, a different header, or a row count / row length that does
+not match the header is an error.  ``resolution = 1.0``, origin ``(0, 0, 0)``,
+``unknown = None``.
+
+Every failure raises :class:`~mu_service.planner.errors.MapLoadError` naming
+the file and the problem.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+import operator
+import os
+import struct
+import textwrap
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Iterable, TypeAlias
+
+import numpy as np
+
+from .errors import MapLoadError
+
+__all__ = ["GridMap"]
+
+_PathArg: TypeAlias = "str | os.PathLike[str]"
+
+_IMAGE_SUFFIXES = frozenset({".png", ".pgm", ".ppm", ".pnm", ".jpg", ".jpeg", ".bmp"})
+_YAML_SUFFIXES = frozenset({".yaml", ".yml"})
+_MOVINGAI_SUFFIXES = frozenset({".map"})
+
+_MODES = ("trinary", "scale", "raw")
+_DEFAULT_OCCUPIED_THRESH = 0.65
+_DEFAULT_FREE_THRESH = 0.25
+
+_MOVINGAI_FREE = ".GS"
+_MOVINGAI_BLOCKED = "@OTW"
+_MOVINGAI_LUT_FREE = np.zeros(256, dtype=np.bool_)
+_MOVINGAI_LUT_FREE[[ord(ch) for ch in _MOVINGAI_FREE]] = True
+_MOVINGAI_LUT_BLOCKED = np.zeros(256, dtype=np.bool_)
+_MOVINGAI_LUT_BLOCKED[[ord(ch) for ch in _MOVINGAI_BLOCKED]] = True
+
+
+def _frozen_bool_grid(value: object, name: str) -> np.ndarray:
+    """A read-only, C-contiguous, 2-D bool copy of ``value`` (0/1 numbers accepted)."""
+    arr = np.asarray(value)
+    if arr.ndim != 2:
+        raise ValueError(f"{name} must be a 2-D array, got shape {arr.shape}")
+    if arr.shape[0] < 1 or arr.shape[1] < 1:
+        raise ValueError(f"{name} must have at least one cell, got shape {arr.shape}")
+    if arr.dtype != np.bool_:
+        if not (np.issubdtype(arr.dtype, np.integer) or np.issubdtype(arr.dtype, np.floating)):
+            raise ValueError(f"{name} must be a bool (or 0/1) array, got dtype {arr.dtype}")
+        bad = (arr != 0) & (arr != 1)
+        if bad.any():
+            r, c = (int(i) for i in np.argwhere(bad)[0])
+            raise ValueError(
+                f"{name} must hold only 0/1 (or bool) values; cell ({r}, {c}) is {arr[r, c]!r}"
+            )
+    if (
+        arr.dtype == np.bool_
+        and arr.flags.c_contiguous
+        and not arr.flags.writeable
+        and arr.flags.owndata
+    ):
+        return arr
+    out = np.array(arr, dtype=np.bool_, order="C", copy=True)
+    out.setflags(write=False)
+    return out
+
+
+@dataclass(frozen=True, eq=False)
+class GridMap:
+    """A binary occupancy grid with ROS ``map_server`` metadata.
+
+    * ``occupied[r, c]`` is ``True`` for a blocked cell.  Cells are
+      ``(row, col)`` with row 0 the top row of the image.  The array is a
+      read-only, C-contiguous bool copy; build a new map with
+      :meth:`with_cells` / :meth:`with_grid` to change it.
+    * **Cells outside the grid are boundary** (treated as blocked):
+      :meth:`is_free` is ``False`` for them, and planners must not leave the
+      grid.  :meth:`world_to_cell` may return such a cell; the caller checks
+      with :meth:`in_bounds`.
+    * ``resolution`` is metres per cell, ``origin`` the ROS origin
+      ``(x, y, yaw)``: the world pose of the lower-left corner of the
+      lower-left pixel (see the module docstring for the conversion and the
+      yaw rule).
+    * ``unknown`` is the mask of cells that were "unknown" in the source file
+      (``None`` for formats without unknown cells and for maps built from
+      arrays).  It describes the *source*: whether those cells are blocked was
+      decided at load time (``unknown_as_free``), and :meth:`with_cells` /
+      :meth:`with_grid` carry it unchanged.
+
+    Equality is identity (``eq=False``); compare grids with
+    :meth:`free_space_hash` or ``np.array_equal``.
+    """
+
+    occupied: np.ndarray
+    resolution: float = 1.0
+    origin: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    source: str | None = None
+    unknown: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        occ = _frozen_bool_grid(self.occupied, "occupied")
+        object.__setattr__(self, "occupied", occ)
+
+        try:
+            res = float(self.resolution)
+        except (TypeError, ValueError):
+            raise ValueError(f"resolution must be a number, got {self.resolution!r}") from None
+        if isinstance(self.resolution, bool) or not math.isfinite(res) or res <= 0.0:
+            raise ValueError(f"resolution must be a finite number > 0, got {self.resolution!r}")
+        object.__setattr__(self, "resolution", res)
+
+        try:
+            origin = tuple(float(v) for v in self.origin)  # type: ignore[union-attr]
+        except (TypeError, ValueError):
+            raise ValueError(f"origin must be (x, y, yaw) numbers, got {self.origin!r}") from None
+        if len(origin) != 3 or not all(math.isfinite(v) for v in origin):
+            raise ValueError(f"origin must be 3 finite numbers (x, y, yaw), got {self.origin!r}")
+        object.__setattr__(self, "origin", origin)
+
+        if self.source is not None:
+            object.__setattr__(self, "source", os.fspath(self.source))
+
+        if self.unknown is not None:
+            unk = _frozen_bool_grid(self.unknown, "unknown")
+            if unk.shape != occ.shape:
+                raise ValueError(
+                    f"unknown mask shape {unk.shape} does not match grid shape {occ.shape}"
+                )
+            object.__setattr__(self, "unknown", unk)
+
+    # ------------------------------------------------------------------ build
+    @classmethod
+    def load(cls, path: str | os.PathLike[str], *, unknown_as_free: bool = False) -> "GridMap":
+        """Load a map file; the format follows the suffix (see the module docstring).
+
+        Raises :class:`MapLoadError` for every failure.
+        """
+        p = Path(path)
+        suffix = p.suffix.lower()
+        if suffix in _YAML_SUFFIXES:
+            loader = _load_ros_yaml
+        elif suffix in _IMAGE_SUFFIXES:
+            loader = _load_bare_image
+        elif suffix in _MOVINGAI_SUFFIXES:
+            loader = _load_movingai
+        else:
+            known = sorted(_IMAGE_SUFFIXES | _YAML_SUFFIXES | _MOVINGAI_SUFFIXES)
+            raise MapLoadError(
+                path, f"unknown map file suffix {p.suffix!r} (expected one of {', '.join(known)})"
+            )
+        _check_readable(p, path)
+        return loader(p, path, unknown_as_free=unknown_as_free)
+
+    @classmethod
+    def from_array(
+        cls,
+        occupied: object,
+        *,
+        resolution: float = 1.0,
+        origin: tuple[float, float, float] = (0.0, 0.0, 0.0),
+        source: str | None = None,
+    ) -> "GridMap":
+        """A map from a 2-D array (bool, or numbers 0/1; ``True``/1 = blocked). Copies."""
+        return cls(occupied=occupied, resolution=resolution, origin=origin, source=source)  # type: ignore[arg-type]
+
+    @classmethod
+    def from_ascii(cls, text: str, **kw: object) -> "GridMap":
+        """A map from rows of ``.`` (free) and ``#`` or ``@`` (blocked).
+
+        Blank leading/trailing lines and the common indentation are stripped, so
+        a triple-quoted literal works.  Keyword arguments go to :meth:`from_array`.
+        """
+        lines = textwrap.dedent(text.expandtabs()).split("\n")
+        lines = [ln.rstrip() for ln in lines]
+        while lines and not lines[0]:
+            lines.pop(0)
+        while lines and not lines[-1]:
+            lines.pop()
+        if not lines:
+            raise ValueError("from_ascii: no rows")
+        width = len(lines[0])
+        grid = np.zeros((len(lines), width), dtype=np.bool_)
+        for r, line in enumerate(lines):
+            if len(line) != width:
+                raise ValueError(
+                    f"from_ascii: row {r} has {len(line)} characters, row 0 has {width}"
+                )
+            for c, ch in enumerate(line):
+                if ch in "#@":
+                    grid[r, c] = True
+                elif ch != ".":
+                    raise ValueError(f"from_ascii: unknown character {ch!r} at row {r}, col {c}")
+        return cls.from_array(grid, **kw)  # type: ignore[arg-type]
+
+    # ------------------------------------------------------------- properties
+    @property
+    def shape(self) -> tuple[int, int]:
+        return (int(self.occupied.shape[0]), int(self.occupied.shape[1]))
+
+    @property
+    def height(self) -> int:
+        return int(self.occupied.shape[0])
+
+    @property
+    def width(self) -> int:
+        return int(self.occupied.shape[1])
+
+    @property
+    def free(self) -> np.ndarray:
+        """``~occupied`` (a new writable array)."""
+        return ~self.occupied
+
+    @property
+    def n_free(self) -> int:
+        return int(self.occupied.size - np.count_nonzero(self.occupied))
+
+    # ------------------------------------------------------------------ cells
+    def in_bounds(self, r: int, c: int) -> bool:
+        return 0 <= r < self.occupied.shape[0] and 0 <= c < self.occupied.shape[1]
+
+    def is_free(self, r: int, c: int) -> bool:
+        """``True`` for an in-bounds free cell; cells outside the grid are boundary."""
+        return self.in_bounds(r, c) and not bool(self.occupied[r, c])
+
+    def cell_to_world(self, r: float, c: float) -> tuple[float, float]:
+        """World ``(x, y)`` of the centre of cell ``(r, c)`` (ROS map_server convention)."""
+        res = self.resolution
+        lx = (c + 0.5) * res
+        ly = (self.occupied.shape[0] - 1 - r + 0.5) * res
+        ox, oy, yaw = self.origin
+        if yaw == 0.0:
+            return (ox + lx, oy + ly)
+        cy, sy = math.cos(yaw), math.sin(yaw)
+        return (ox + cy * lx - sy * ly, oy + sy * lx + cy * ly)
+
+    def world_to_cell(self, x: float, y: float) -> tuple[int, int]:
+        """The cell ``(r, c)`` containing world point ``(x, y)``.
+
+        The result may lie outside the grid; check it with :meth:`in_bounds`.
+        A point on a cell edge belongs to the cell on its right / below in the
+        world frame (``floor``).
+        """
+        ox, oy, yaw = self.origin
+        dx, dy = x - ox, y - oy
+        if yaw != 0.0:
+            cy, sy = math.cos(yaw), math.sin(yaw)
+            dx, dy = cy * dx + sy * dy, -sy * dx + cy * dy
+        c = math.floor(dx / self.resolution)
+        r = self.occupied.shape[0] - 1 - math.floor(dy / self.resolution)
+        return (int(r), int(c))
+
+    # ---------------------------------------------------------------- derived
+    def free_space_hash(self) -> str:
+        """Hex SHA-256 over the shape and ``np.packbits(free)``.
+
+        Identical grids give identical hashes; resolution, origin, source and
+        the unknown mask are not part of it.
+        """
+        h = hashlib.sha256()
+        h.update(struct.pack("<qq", *self.shape))
+        h.update(np.packbits(self.free, axis=None).tobytes())
+        return h.hexdigest()
+
+    def with_cells(
+        self,
+        *,
+        occupied: Iterable[tuple[int, int]] = (),
+        free: Iterable[tuple[int, int]] = (),
+    ) -> "GridMap":
+        """A new map (same metadata) with the listed ``(r, c)`` cells blocked / freed.
+
+        Raises ``ValueError`` naming the cell for a cell out of bounds, a
+        malformed cell, or a cell listed both as occupied and as free.
+        """
+        occ_cells = self._check_cells(occupied, "occupied")
+        free_cells = self._check_cells(free, "free")
+        both = set(occ_cells) & set(free_cells)
+        if both:
+            cell = min(both)
+            raise ValueError(f"with_cells: cell {cell} is listed both as occupied and as free")
+        grid = np.array(self.occupied, copy=True)
+        for r, c in occ_cells:
+            grid[r, c] = True
+        for r, c in free_cells:
+            grid[r, c] = False
+        return self.with_grid(grid)
+
+    def with_grid(self, occupied: np.ndarray) -> "GridMap":
+        """A new map with the same metadata and grid ``occupied`` (same shape)."""
+        arr = np.asarray(occupied)
+        if arr.shape != self.occupied.shape:
+            raise ValueError(
+                f"with_grid: new grid shape {arr.shape} does not match the map shape "
+                f"{self.occupied.shape}"
+            )
+        return GridMap(
+            occupied=arr,
+            resolution=self.resolution,
+            origin=self.origin,
+            source=self.source,
+            unknown=self.unknown,
+        )
+
+    def _check_cells(self, cells: Iterable[tuple[int, int]], what: str) -> list[tuple[int, int]]:
+        out: list[tuple[int, int]] = []
+        for cell in cells:
+            try:
+                r, c = cell
+                r, c = operator.index(r), operator.index(c)
+            except (TypeError, ValueError):
+                raise ValueError(
+                    f"with_cells: {what} cell {cell!r} is not an (row, col) pair of integers"
+                ) from None
+            if not self.in_bounds(r, c):
+                raise ValueError(
+                    f"with_cells: {what} cell ({r}, {c}) is outside the {self.height}x{self.width} grid"
+                )
+            out.append((r, c))
+        return out
+
+    # ----------------------------------------------------------------- output
+    def save_png(self, path: str | os.PathLike[str]) -> None:
+        """Write an 8-bit greyscale PNG: black (0) = occupied, white (255) = free."""
+        from PIL import Image
+
+        pixels = np.where(self.occupied, np.uint8(0), np.uint8(255)).astype(np.uint8)
+        Image.fromarray(pixels).save(os.fspath(path), format="PNG")
+
+    def to_ascii(self) -> str:
+        """Rows of ``.`` (free) and ``#`` (blocked), joined by newlines."""
+        chars = np.where(self.occupied, "#", ".")
+        return "\n".join("".join(row) for row in chars)
+
+    def __repr__(self) -> str:
+        return (
+            f"GridMap({self.height}x{self.width}, n_free={self.n_free}, "
+            f"resolution={self.resolution}, origin={self.origin}, source={self.source!r})"
+        )
+
+
+# ====================================================================== loaders
+
+
+def _check_readable(p: Path, path: _PathArg) -> None:
+    if not p.exists():
+        raise MapLoadError(path, "file not found")
+    if not p.is_file():
+        raise MapLoadError(path, "not a regular file")
+
+
+def _read_pixels(image_path: Path) -> tuple[np.ndarray, np.ndarray | None, float]:
+    """``(rgb_sum, alpha, maxval)`` of an image, in raw channel units.
+
+    ``rgb_sum`` is R + G + B (a greyscale pixel has R = G = B), ``alpha``
+    the alpha channel (``None`` when the image has none), ``maxval`` the channel
+    maximum (255, or 65535 for 16-bit greyscale).  Pillow errors propagate; the
+    caller wraps them.
+    """
+    from PIL import Image
+
+    with Image.open(image_path) as opened:
+        opened.load()
+        img: Image.Image = opened
+        mode = img.mode
+        if mode in ("I;16", "I;16L", "I;16B", "I;16N", "I"):
+            vals = np.asarray(img).astype(np.float64)
+            if vals.size and (vals.min() < 0 or vals.max() > 65535):
+                raise ValueError(f"{mode} pixel values outside 0..65535")
+            return 3.0 * vals, None, 65535.0
+        if mode == "1":
+            img = img.convert("L")
+            mode = "L"
+        if mode == "L" and "transparency" not in img.info:
+            return 3.0 * np.asarray(img).astype(np.float64), None, 255.0
+        bands = img.getbands()
+        has_alpha = "A" in bands or "a" in bands or "transparency" in img.info
+        img = img.convert("RGBA" if has_alpha else "RGB")
+        arr = np.asarray(img).astype(np.float64)
+    rgb_sum = arr[..., :3].sum(axis=2)
+    alpha = arr[..., 3] if has_alpha else None
+    return rgb_sum, alpha, 255.0
+
+
+def _classify(
+    rgb_sum: np.ndarray,
+    alpha: np.ndarray | None,
+    maxval: float,
+    *,
+    mode: str,
+    negate: bool,
+    occupied_thresh: float,
+    free_thresh: float,
+) -> tuple[np.ndarray, np.ndarray]:
+    """``(occupied, unknown)`` masks by Nav2's rules (see the module docstring)."""
+    if mode == "trinary" and alpha is not None:
+        # Nav2: average alpha (max = opaque) in as a fourth channel.
+        shade = ((rgb_sum + alpha) / 4.0) / maxval
+    else:
+        shade = (rgb_sum / 3.0) / maxval
+
+    if mode == "raw":
+        value = np.floor(shade * 255.0 + 0.5)  # std::round; values are >= 0
+        in_range = value <= 100.0
+        occ = in_range & (value > 100.0 * occupied_thresh)
+        free = in_range & (value < 100.0 * free_thresh)
+        return occ, ~(occ | free)
+
+    p = shade if negate else 1.0 - shade
+    occ = occupied_thresh < p
+    free = (p < free_thresh) & ~occ
+    if mode == "scale" and alpha is not None:
+        opaque = alpha >= maxval
+        occ &= opaque
+        free &= opaque
+    return occ, ~(occ | free)
+
+
+def _image_map(
+    image_path: Path,
+    path: _PathArg,
+    *,
+    mode: str,
+    negate: bool,
+    occupied_thresh: float,
+    free_thresh: float,
+    resolution: float,
+    origin: tuple[float, float, float],
+    unknown_as_free: bool,
+    what: str = "image",
+) -> GridMap:
+    try:
+        rgb_sum, alpha, maxval = _read_pixels(image_path)
+    except MemoryError:
+        raise
+    except Exception as exc:  # Pillow raises many types (OSError, SyntaxError, ...)
+        raise MapLoadError(path, f"cannot read {what}: {exc}") from exc
+    if rgb_sum.ndim != 2 or rgb_sum.shape[0] < 1 or rgb_sum.shape[1] < 1:
+        raise MapLoadError(path, f"{what} has no pixels (shape {rgb_sum.shape})")
+    occ, unknown = _classify(
+        rgb_sum,
+        alpha,
+        maxval,
+        mode=mode,
+        negate=negate,
+        occupied_thresh=occupied_thresh,
+        free_thresh=free_thresh,
+    )
+    blocked = occ if unknown_as_free else (occ | unknown)
+    return GridMap(
+        occupied=blocked,
+        resolution=resolution,
+        origin=origin,
+        source=os.fspath(path),
+        unknown=unknown,
+    )
+
+
+def _load_bare_image(p: Path, path: _PathArg, *, unknown_as_free: bool) -> GridMap:
+    return _image_map(
+        p,
+        path,
+        mode="trinary",
+        negate=False,
+        occupied_thresh=_DEFAULT_OCCUPIED_THRESH,
+        free_thresh=_DEFAULT_FREE_THRESH,
+        resolution=1.0,
+        origin=(0.0, 0.0, 0.0),
+        unknown_as_free=unknown_as_free,
+    )
+
+
+def _yaml_number(doc: dict, key: str, path: _PathArg) -> float:
+    value = doc[key]
+    if isinstance(value, bool):
+        raise MapLoadError(path, f"'{key}' must be a number, got {value!r}")
+    try:
+        out = float(value)
+    except (TypeError, ValueError):
+        raise MapLoadError(path, f"'{key}' must be a number, got {value!r}") from None
+    if not math.isfinite(out):
+        raise MapLoadError(path, f"'{key}' must be finite, got {value!r}")
+    return out
+
+
+def _load_ros_yaml(p: Path, path: _PathArg, *, unknown_as_free: bool) -> GridMap:
+    import yaml
+
+    try:
+        text = p.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as exc:
+        raise MapLoadError(path, f"cannot read YAML file: {exc}") from exc
+    try:
+        doc = yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        raise MapLoadError(path, f"bad YAML: {exc}") from exc
+    if not isinstance(doc, dict):
+        raise MapLoadError(path, f"bad YAML: expected a mapping of map keys, got {type(doc).__name__}")
+
+    required = ("image", "resolution", "origin", "occupied_thresh", "free_thresh", "negate")
+    missing = [k for k in required if k not in doc or doc[k] is None]
+    if missing:
+        raise MapLoadError(path, f"missing required key(s): {', '.join(missing)}")
+
+    image = doc["image"]
+    if not isinstance(image, str) or not image.strip():
+        raise MapLoadError(path, f"'image' must be a non-empty path string, got {image!r}")
+    image_path = Path(os.path.expanduser(image))
+    if not image_path.is_absolute():
+        image_path = p.parent / image_path
+
+    resolution = _yaml_number(doc, "resolution", path)
+    if resolution <= 0.0:
+        raise MapLoadError(path, f"'resolution' must be > 0, got {doc['resolution']!r}")
+
+    origin_raw = doc["origin"]
+    if not isinstance(origin_raw, (list, tuple)) or len(origin_raw) != 3:
+        raise MapLoadError(path, f"'origin' must be a list [x, y, yaw], got {origin_raw!r}")
+    origin_vals = []
+    for v in origin_raw:
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+            raise MapLoadError(path, f"'origin' must hold 3 finite numbers, got {origin_raw!r}")
+        origin_vals.append(float(v))
+    origin = (origin_vals[0], origin_vals[1], origin_vals[2])
+
+    occ_t = _yaml_number(doc, "occupied_thresh", path)
+    free_t = _yaml_number(doc, "free_thresh", path)
+    if not (0.0 <= occ_t <= 1.0 and 0.0 <= free_t <= 1.0):
+        raise MapLoadError(
+            path,
+            f"thresholds out of range [0, 1]: free_thresh={free_t}, occupied_thresh={occ_t}",
+        )
+    if free_t >= occ_t:
+        raise MapLoadError(
+            path,
+            f"thresholds in the wrong order: free_thresh={free_t} must be < "
+            f"occupied_thresh={occ_t}",
+        )
+
+    negate_raw = doc["negate"]
+    if isinstance(negate_raw, bool):
+        negate = negate_raw
+    elif isinstance(negate_raw, int):
+        negate = negate_raw != 0
+    else:
+        raise MapLoadError(path, f"'negate' must be 0/1 or a boolean, got {negate_raw!r}")
+
+    mode = doc.get("mode", "trinary")
+    if mode is None:
+        mode = "trinary"
+    if mode not in _MODES:
+        raise MapLoadError(path, f"'mode' must be one of {', '.join(_MODES)}, got {mode!r}")
+
+    if not image_path.exists():
+        raise MapLoadError(path, f"image file {os.fspath(image_path)!r} not found")
+    if not image_path.is_file():
+        raise MapLoadError(path, f"image {os.fspath(image_path)!r} is not a regular file")
+
+    return _image_map(
+        image_path,
+        path,
+        mode=mode,
+        negate=negate,
+        occupied_thresh=occ_t,
+        free_thresh=free_t,
+        resolution=resolution,
+        origin=origin,
+        unknown_as_free=unknown_as_free,
+        what=f"image {os.fspath(image_path)!r}",
+    )
+
+
+def _load_movingai(p: Path, path: _PathArg, *, unknown_as_free: bool) -> GridMap:
+    del unknown_as_free  # the format has no unknown cells
+    try:
+        raw = p.read_bytes()
+    except OSError as exc:
+        raise MapLoadError(path, f"cannot read file: {exc}") from exc
+    try:
+        text = raw.decode("ascii")
+    except UnicodeDecodeError as exc:
+        raise MapLoadError(path, f"not an ASCII Moving AI map: {exc}") from exc
+    lines = [ln.rstrip("\r") for ln in text.split("\n")]
+
+    def header(i: int, key: str) -> str:
+        if i >= len(lines):
+            raise MapLoadError(path, f"wrong header: file ends before the '{key}' line")
+        parts = lines[i].split()
+        if not parts or parts[0] != key:
+            raise MapLoadError(
+                path, f"wrong header: line {i + 1} should start with '{key}', got {lines[i]!r}"
+            )
+        return " ".join(parts[1:])
+
+    kind = header(0, "type")
+    if kind != "octile":
+        raise MapLoadError(path, f"wrong header: type must be 'octile', got {kind!r}")
+    dims: dict[str, int] = {}
+    for i, key in ((1, "height"), (2, "width")):
+        value = header(i, key)
+        try:
+            n = int(value)
+        except ValueError:
+            raise MapLoadError(path, f"wrong header: {key} must be an integer, got {value!r}") from None
+        if n < 1:
+            raise MapLoadError(path, f"wrong header: {key} must be >= 1, got {n}")
+        dims[key] = n
+    if header(3, "map") != "":
+        raise MapLoadError(path, f"wrong header: line 4 should be 'map', got {lines[3]!r}")
+
+    h, w = dims["height"], dims["width"]
+    rows = lines[4:]
+    while rows and rows[-1].strip() == "":
+        rows.pop()
+    if len(rows) != h:
+        raise MapLoadError(path, f"size mismatch: header says height {h}, found {len(rows)} rows")
+    for r, row in enumerate(rows):
+        if len(row) != w:
+            raise MapLoadError(
+                path, f"size mismatch: header says width {w}, row {r} has {len(row)} characters"
+            )
+    chars = np.frombuffer("".join(rows).encode("ascii"), dtype=np.uint8).reshape(h, w)
+    grid = _MOVINGAI_LUT_BLOCKED[chars]
+    bad = ~(grid | _MOVINGAI_LUT_FREE[chars])
+    if bad.any():
+        r, c = (int(i) for i in np.argwhere(bad)[0])
+        raise MapLoadError(path, f"unknown map character {chr(chars[r, c])!r} at row {r}, col {c}")
+    return GridMap(occupied=grid, source=os.fspath(path))
