@@ -1,0 +1,153 @@
+"""The field cache: an LRU bounded in bytes, with single-flight computation.
+
+Keys are ``(map, version, goals)``.  Concurrent :meth:`FieldCache.get_or_compute`
+calls for the same missing key run the computation once; the others wait for it
+(counted as ``coalesced``).  A value larger than the whole capacity is returned but
+not kept.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections import OrderedDict
+from dataclasses import dataclass
+from typing import Any, Callable, Hashable
+
+__all__ = ["FieldCache", "CacheTimeout", "CacheStats"]
+
+
+class CacheTimeout(TimeoutError):
+    """Waiting for an in-flight computation exceeded the caller's deadline."""
+
+
+@dataclass
+class CacheStats:
+    entries: int
+    bytes: int
+    capacity_bytes: int
+    hits: int
+    misses: int
+    coalesced: int
+    computed: int
+    evictions: int
+
+    @property
+    def hit_rate(self) -> float:
+        total = self.hits + self.misses + self.coalesced
+        return self.hits / total if total else 0.0
+
+
+class _Flight:
+    __slots__ = ("done", "value", "error")
+
+    def __init__(self) -> None:
+        self.done = threading.Event()
+        self.value: Any = None
+        self.error: BaseException | None = None
+
+
+def _nbytes(value: Any) -> int:
+    return int(getattr(value, "nbytes", 0) or 0)
+
+
+class FieldCache:
+    def __init__(self, capacity_bytes: int, sizeof: Callable[[Any], int] = _nbytes) -> None:
+        if capacity_bytes < 0:
+            raise ValueError("cache capacity must be >= 0")
+        self.capacity_bytes = int(capacity_bytes)
+        self._sizeof = sizeof
+        self._lock = threading.Lock()
+        self._items: OrderedDict[Hashable, tuple[Any, int]] = OrderedDict()
+        self._flights: dict[Hashable, _Flight] = {}
+        self._bytes = 0
+        self.hits = self.misses = self.coalesced = self.computed = self.evictions = 0
+
+    def get(self, key: Hashable) -> Any | None:
+        with self._lock:
+            item = self._items.get(key)
+            if item is None:
+                return None
+            self._items.move_to_end(key)
+            return item[0]
+
+    def get_or_compute(self, key: Hashable, compute: Callable[[], Any],
+                       deadline: float | None = None) -> tuple[Any, bool]:
+        """``(value, hit)``; ``hit`` is True when no computation was needed by this call.
+
+        ``deadline`` (``time.monotonic()`` seconds) bounds the wait for another
+        caller's in-flight computation; raises :class:`CacheTimeout` past it.
+        Exceptions of ``compute`` propagate to every waiter and nothing is cached.
+        """
+        with self._lock:
+            item = self._items.get(key)
+            if item is not None:
+                self._items.move_to_end(key)
+                self.hits += 1
+                return item[0], True
+            flight = self._flights.get(key)
+            owner = flight is None
+            if owner:
+                flight = _Flight()
+                self._flights[key] = flight
+                self.misses += 1
+            else:
+                self.coalesced += 1
+        assert flight is not None
+        if not owner:
+            timeout = None if deadline is None else max(0.0, deadline - time.monotonic())
+            if not flight.done.wait(timeout):
+                raise CacheTimeout("timed out waiting for an identical in-flight computation")
+            if flight.error is not None:
+                raise flight.error
+            return flight.value, False
+        try:
+            value = compute()
+        except BaseException as exc:
+            flight.error = exc
+            with self._lock:
+                self._flights.pop(key, None)
+            flight.done.set()
+            raise
+        flight.value = value
+        with self._lock:
+            self.computed += 1
+            self._flights.pop(key, None)
+            self._insert(key, value)
+        flight.done.set()
+        return value, False
+
+    def _insert(self, key: Hashable, value: Any) -> None:
+        size = self._sizeof(value)
+        if size > self.capacity_bytes:
+            return
+        old = self._items.pop(key, None)
+        if old is not None:
+            self._bytes -= old[1]
+        self._items[key] = (value, size)
+        self._bytes += size
+        while self._bytes > self.capacity_bytes and self._items:
+            _, (_, s) = self._items.popitem(last=False)
+            self._bytes -= s
+            self.evictions += 1
+
+    def purge(self, predicate: Callable[[Hashable], bool]) -> int:
+        """Drop every entry whose key satisfies ``predicate``; returns how many."""
+        with self._lock:
+            dead = [k for k in self._items if predicate(k)]
+            for k in dead:
+                _, s = self._items.pop(k)
+                self._bytes -= s
+            return len(dead)
+
+    def stats(self) -> CacheStats:
+        with self._lock:
+            return CacheStats(
+                entries=len(self._items), bytes=self._bytes, capacity_bytes=self.capacity_bytes,
+                hits=self.hits, misses=self.misses, coalesced=self.coalesced,
+                computed=self.computed, evictions=self.evictions,
+            )
+
+    def __len__(self) -> int:
+        with self._lock:
+            return len(self._items)

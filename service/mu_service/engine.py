@@ -1,0 +1,611 @@
+"""The service's logic, free of Zenoh: maps, versions, updates, caching, replies.
+
+:meth:`Engine.handle` is the whole request path as a pure function of
+``(kind, map, payload bytes)`` returning a :class:`Response` (``ok`` flag and msgpack
+bytes of the reply or of an ``ErrorReply``).  It never raises.  The Zenoh layer
+(:mod:`mu_service.server`) only moves bytes in and out.
+
+Consistency rule (documented in docs/protocol.md):
+
+* Updates of a map are applied one at a time, in arrival order, by one applier thread
+  per map; each is validated completely before anything changes, then persisted (with
+  ``--state-dir``), then installed as the map's newest version, then acknowledged and
+  announced on the events key.
+* A background thread refactors the newest installed version (coalescing a burst of
+  updates into one factorization).
+* A plan is computed only on the factor of the newest installed version: start and
+  goal are checked on the newest grid, then the request waits (bounded by its deadline,
+  else TIMEOUT) until that version's factor is ready.  Just before the reply is built,
+  the path is checked against the newest grid once more; if an update that landed in
+  the meantime occupies a path cell, the plan is recomputed on the newer version.
+  The reply's ``version`` is the version whose factor and field produced the path.
+"""
+
+from __future__ import annotations
+
+import io
+import logging
+import math
+import queue
+import threading
+import time
+import traceback
+from dataclasses import dataclass
+from typing import Any, Callable, Sequence
+
+import numpy as np
+
+from mu_schemas import (
+    PROTOCOL_VERSION,
+    DecodeError,
+    ErrorCode,
+    FieldRequest,
+    InfoRequest,
+    MapUpdate,
+    PlanRequest,
+    StatusRequest,
+    decode,
+    is_valid_map_name,
+    packb,
+)
+from mu_schemas import limits
+from mu_service.cache import CacheTimeout, FieldCache
+from mu_service.stats import Stats
+from mu_service.store import StateStore
+from mu_service.updates import UpdateRejected, apply_update
+
+__all__ = ["Engine", "MapSlot", "Response", "ServiceError", "DEFAULT_DEADLINE_MS"]
+
+log = logging.getLogger("mu_service")
+
+DEFAULT_DEADLINE_MS = 5000.0
+_MAX_REPLAN = 8
+
+
+@dataclass(frozen=True)
+class Response:
+    ok: bool
+    payload: bytes
+    outcome: str = "OK"
+
+
+class ServiceError(Exception):
+    def __init__(self, code: ErrorCode, message: str, details: dict[str, Any] | None = None,
+                 version: int | None = None) -> None:
+        super().__init__(message)
+        self.code = code
+        self.message = message
+        self.details = details or {}
+        self.version = version
+
+
+def _error_bytes(code: ErrorCode, message: str, *, details: dict[str, Any] | None = None,
+                 req_id: Any = None, map_name: str | None = None, version: int | None = None) -> bytes:
+    return packb({
+        "protocol": PROTOCOL_VERSION, "code": int(code), "name": code.name, "message": message,
+        "details": details or {}, "id": req_id, "map": map_name, "version": version,
+    })
+
+
+def _peek_id(payload: bytes | None) -> Any:
+    """Best-effort request id of an undecodable request (for echoing in the error)."""
+    if not payload or len(payload) > limits.MAX_PAYLOAD_BYTES:
+        return None
+    try:
+        import msgpack
+
+        obj = msgpack.unpackb(payload, raw=False, strict_map_key=False)
+    except Exception:
+        return None
+    if isinstance(obj, dict):
+        rid = obj.get("id")
+        if (isinstance(rid, int) and not isinstance(rid, bool) and abs(rid) < 2**63) or (
+                isinstance(rid, str) and len(rid) <= limits.MAX_ID_LENGTH):
+            return rid
+    return None
+
+
+class MapSlot:
+    """One served map: its newest grid and version, its ready factor, its threads."""
+
+    def __init__(self, engine: "Engine", name: str, grid: Any, version: int, planner: Any,
+                 update_capacity: int = 256) -> None:
+        self.engine = engine
+        self.name = name
+        self.lock = threading.Lock()
+        self.cond = threading.Condition(self.lock)
+        self.grid = grid
+        self.version = version
+        self.planner = planner
+        self.ready_version = version
+        self.failed_version = -1
+        self.updates_applied = 0
+        self.updates: queue.Queue[tuple[bytes, Callable[[Response], None] | None] | None] = \
+            queue.Queue(maxsize=update_capacity)
+        self._stop = False
+        self._threads = [
+            threading.Thread(target=self._applier, name=f"mu-apply-{name}", daemon=True),
+            threading.Thread(target=self._refactorer, name=f"mu-factor-{name}", daemon=True),
+        ]
+
+    # ---------------------------------------------------------------- state
+    def start(self) -> None:
+        for t in self._threads:
+            t.start()
+
+    def stop(self) -> None:
+        with self.cond:
+            self._stop = True
+            self.cond.notify_all()
+        try:
+            self.updates.put_nowait(None)
+        except queue.Full:
+            pass
+        for t in self._threads:
+            if t.is_alive():
+                t.join(timeout=5)
+
+    def snapshot(self) -> tuple[Any, int]:
+        with self.lock:
+            return self.grid, self.version
+
+    def wait_ready(self, version: int, deadline: float) -> tuple[Any, int]:
+        """The planner of a version >= ``version``, waiting for it until ``deadline``."""
+        with self.cond:
+            while self.ready_version < version:
+                if self._stop:
+                    raise ServiceError(ErrorCode.UNKNOWN, "service is shutting down")
+                remaining = deadline - time.monotonic()
+                if remaining <= 0:
+                    raise ServiceError(
+                        ErrorCode.TIMEOUT,
+                        f"map {self.name!r} version {version} is still being factorized "
+                        f"(ready: {self.ready_version})", version=version)
+                self.cond.wait(remaining)
+            return self.planner, self.ready_version
+
+    def path_clear(self, cells: Sequence[tuple[int, int]]) -> bool:
+        """True when no path cell is occupied in the newest installed grid."""
+        arr = np.asarray(cells, dtype=np.int64).reshape(-1, 2)
+        occ = self.grid.occupied
+        return not bool(occ[arr[:, 0], arr[:, 1]].any())
+
+    # -------------------------------------------------------------- updates
+    def submit(self, payload: bytes, respond: Callable[[Response], None] | None) -> bool:
+        try:
+            self.updates.put_nowait((payload, respond))
+            return True
+        except queue.Full:
+            return False
+
+    def _applier(self) -> None:
+        while True:
+            item = self.updates.get()
+            if item is None:
+                return
+            payload, respond = item
+            resp = self.engine._apply_update(self, payload)
+            if respond is not None:
+                try:
+                    respond(resp)
+                except Exception:  # the transport failed; the update stands
+                    log.exception("failed to send an update acknowledgement")
+            elif not resp.ok:
+                log.warning("published update to %r rejected: %s", self.name, resp.outcome)
+
+    def install(self, grid: Any, version: int) -> None:
+        with self.cond:
+            self.grid = grid
+            self.version = version
+            self.updates_applied += 1
+            self.cond.notify_all()
+
+    def _refactorer(self) -> None:
+        from mu_service.planner import Planner
+
+        while True:
+            with self.cond:
+                while not self._stop and (self.ready_version >= self.version
+                                          or self.failed_version == self.version):
+                    self.cond.wait()
+                if self._stop:
+                    return
+                grid, version = self.grid, self.version
+            t0 = time.perf_counter()
+            try:
+                planner = Planner(grid)
+            except Exception:
+                log.exception("refactorization of %r version %d failed", self.name, version)
+                with self.cond:
+                    self.failed_version = version
+                continue
+            with self.cond:
+                self.planner = planner
+                self.ready_version = version
+                self.cond.notify_all()
+            self.engine.cache.purge(lambda k: k[0] == self.name and k[1] < version)
+            log.info("map %r version %d factorized in %.3fs", self.name, version,
+                     time.perf_counter() - t0)
+
+
+class Engine:
+    """All served maps, the field cache and the counters; see the module docstring."""
+
+    def __init__(self, *, cache_mb: float = 256.0, state_dir: str | None = None,
+                 default_deadline_ms: float = DEFAULT_DEADLINE_MS, instance: str = "local",
+                 update_capacity: int = 256) -> None:
+        self.cache = FieldCache(int(cache_mb * 1024 * 1024))
+        self.stats = Stats()
+        self.store = StateStore(state_dir) if state_dir else None
+        self.default_deadline_ms = float(default_deadline_ms)
+        self.instance = instance
+        self.maps: dict[str, MapSlot] = {}
+        self.started = time.monotonic()
+        self.update_capacity = update_capacity
+        #: Called with (map name, MapEvent msgpack bytes) after each applied version.
+        self.on_event: Callable[[str, bytes], None] | None = None
+        #: Returns (depth, capacity, workers, busy) of the request queue.
+        self.queue_info: Callable[[], tuple[int, int, int, int]] = lambda: (0, 0, 0, 0)
+
+    # ------------------------------------------------------------ lifecycle
+    def add_map(self, name: str, grid: Any, *, progress: Callable[[float], None] | None = None,
+                planner: Any = None) -> MapSlot:
+        """Serve ``grid`` as ``name``, resuming its persisted version; factorizes it."""
+        from mu_service.planner import Planner
+
+        if not is_valid_map_name(name):
+            raise ValueError(f"invalid map name {name!r}")
+        if name in self.maps:
+            raise ValueError(f"map {name!r} given twice")
+        version = 0
+        if self.store is not None:
+            saved = self.store.load(name)
+            if saved is not None:
+                if saved.occupied.shape != tuple(grid.shape):
+                    raise ValueError(
+                        f"state file {self.store.path(name)} holds a {saved.occupied.shape} grid "
+                        f"but map {name!r} is {tuple(grid.shape)}; remove it or use another --state-dir")
+                grid = grid.with_grid(saved.occupied)
+                version = saved.version
+            else:
+                self.store.save(name, 0, grid.occupied)
+        if planner is None:
+            planner = Planner(grid, progress=progress)
+        slot = MapSlot(self, name, grid, version, planner, self.update_capacity)
+        self.maps[name] = slot
+        slot.start()
+        return slot
+
+    def close(self) -> None:
+        for slot in self.maps.values():
+            slot.stop()
+
+    # --------------------------------------------------------------- entry
+    def handle(self, kind: str, map_name: str | None, payload: bytes | None,
+               arrived: float | None = None) -> Response:
+        """Answer one query (plan, info, field, status, update); never raises."""
+        arrived = time.monotonic() if arrived is None else arrived
+        if kind == "update":
+            return self._update_sync(map_name, payload)
+        try:
+            data = self._dispatch(kind, map_name, payload or b"", arrived)
+            resp = Response(True, data, "OK")
+        except ServiceError as exc:
+            resp = Response(False, _error_bytes(exc.code, exc.message, details=exc.details,
+                                                req_id=_peek_id(payload), map_name=map_name,
+                                                version=exc.version), exc.code.name)
+        except Exception as exc:  # a bug: answer UNKNOWN, keep serving
+            log.error("internal error on %s %r:\n%s", kind, map_name, traceback.format_exc())
+            resp = Response(False, _error_bytes(ErrorCode.UNKNOWN, f"internal error: {type(exc).__name__}: {exc}",
+                                                req_id=_peek_id(payload), map_name=map_name), "UNKNOWN")
+        latency = (time.monotonic() - arrived) * 1e3 if kind == "plan" else None
+        self.stats.record(kind, resp.outcome, latency)
+        return resp
+
+    def error_response(self, kind: str, code: ErrorCode, message: str, map_name: str | None = None,
+                       payload: bytes | None = None) -> Response:
+        """An error reply built outside the request path (e.g. OVERLOADED); counted."""
+        self.stats.record(kind, code.name)
+        return Response(False, _error_bytes(code, message, map_name=map_name, req_id=_peek_id(payload)),
+                        code.name)
+
+    def submit_update(self, map_name: str | None, payload: bytes | None,
+                      respond: Callable[[Response], None] | None) -> bool:
+        """Queue an update for its map's applier; False when that queue is full.
+
+        Unknown maps and oversized payloads are answered at once (``respond``).
+        """
+        try:
+            slot = self._slot(map_name)
+            if payload is not None and len(payload) > limits.MAX_UPDATE_PAYLOAD_BYTES:
+                raise ServiceError(ErrorCode.INVALID_REQUEST,
+                                   f"payload of {len(payload)} bytes exceeds the limit of "
+                                   f"{limits.MAX_UPDATE_PAYLOAD_BYTES} bytes")
+        except ServiceError as exc:
+            self.stats.record("update", exc.code.name)
+            if respond is not None:
+                respond(Response(False, _error_bytes(exc.code, exc.message, map_name=map_name,
+                                                     details=exc.details), exc.code.name))
+            return True
+        return slot.submit(payload or b"", respond)
+
+    def _update_sync(self, map_name: str | None, payload: bytes | None) -> Response:
+        box: list[Response] = []
+        done = threading.Event()
+
+        def respond(r: Response) -> None:
+            box.append(r)
+            done.set()
+
+        if not self.submit_update(map_name, payload, respond):
+            return self.error_response("update", ErrorCode.OVERLOADED,
+                                       "the map's update queue is full", map_name)
+        done.wait()
+        return box[0]
+
+    # ------------------------------------------------------------ requests
+    def _slot(self, map_name: str | None) -> MapSlot:
+        if map_name is None or not is_valid_map_name(map_name):
+            raise ServiceError(ErrorCode.INVALID_REQUEST,
+                               f"map name {map_name!r} in the key is not a concrete map name")
+        slot = self.maps.get(map_name)
+        if slot is None:
+            raise ServiceError(ErrorCode.UNKNOWN_MAP, f"unknown map {map_name!r}; served: "
+                               f"{sorted(self.maps)}", {"maps": sorted(self.maps)})
+        return slot
+
+    def _dispatch(self, kind: str, map_name: str | None, payload: bytes, arrived: float) -> bytes:
+        try:
+            if kind == "status":
+                decode(StatusRequest, payload, allow_empty=True)
+                return self._status()
+            slot = self._slot(map_name)
+            if kind == "plan":
+                return self._plan(slot, decode(PlanRequest, payload), arrived)
+            if kind == "info":
+                decode(InfoRequest, payload, allow_empty=True)
+                return self._info(slot)
+            if kind == "field":
+                return self._field(slot, decode(FieldRequest, payload), arrived)
+        except DecodeError as exc:
+            raise ServiceError(exc.code, exc.message, exc.details) from None
+        raise ServiceError(ErrorCode.INVALID_REQUEST, f"unknown request kind {kind!r}")
+
+    def _deadline(self, arrived: float, deadline_ms: float | None) -> float:
+        ms = self.default_deadline_ms if deadline_ms is None else deadline_ms
+        return arrived + ms / 1e3
+
+    @staticmethod
+    def _to_cell(grid: Any, value: tuple[Any, Any], coords: str, what: str) -> tuple[int, int]:
+        if coords == "world":
+            try:
+                r, c = grid.world_to_cell(float(value[0]), float(value[1]))
+            except (OverflowError, ValueError):
+                code = ErrorCode.START_OUTSIDE_MAP if what == "start" else ErrorCode.GOAL_OUTSIDE_MAP
+                raise ServiceError(code, f"{what} {list(value)} m is outside the map") from None
+            return int(r), int(c)
+        return int(value[0]), int(value[1])
+
+    def _check_cells(self, slot: MapSlot, grid: Any, version: int, start: tuple[int, int] | None,
+                     goals: list[tuple[int, int]]) -> None:
+        h, w = grid.shape
+        occ = grid.occupied
+        if start is not None:
+            r, c = start
+            if not (0 <= r < h and 0 <= c < w):
+                raise ServiceError(ErrorCode.START_OUTSIDE_MAP,
+                                   f"start {list(start)} is outside the {h}x{w} map {slot.name!r}",
+                                   {"start": list(start), "shape": [h, w]}, version)
+        for g in goals:
+            r, c = g
+            if not (0 <= r < h and 0 <= c < w):
+                raise ServiceError(ErrorCode.GOAL_OUTSIDE_MAP,
+                                   f"goal {list(g)} is outside the {h}x{w} map {slot.name!r}",
+                                   {"goal": list(g), "shape": [h, w]}, version)
+        if start is not None and occ[start]:
+            raise ServiceError(ErrorCode.START_OCCUPIED, f"start {list(start)} is an occupied cell "
+                               f"in version {version}", {"start": list(start)}, version)
+        for g in goals:
+            if occ[g]:
+                raise ServiceError(ErrorCode.GOAL_OCCUPIED, f"goal {list(g)} is an occupied cell "
+                                   f"in version {version}", {"goal": list(g)}, version)
+
+    def _solve(self, slot: MapSlot, req: Any, start_value: Any, arrived: float,
+               deadline: float) -> tuple[Any, Any, Any, int, bool, tuple[int, int] | None, float]:
+        """Shared by plan and field: -> (grid, planner, field, version, hit, start, solve_ms)."""
+        from mu_service.planner import PlannerError
+
+        if req.map is not None and req.map != slot.name:
+            raise ServiceError(ErrorCode.INVALID_REQUEST,
+                               f"payload names map {req.map!r} but the key names {slot.name!r}")
+        if time.monotonic() > deadline:
+            raise ServiceError(ErrorCode.TIMEOUT, "the deadline passed while the request was queued")
+        grid, version = slot.snapshot()
+        if getattr(req, "min_version", None) is not None and version < req.min_version:
+            raise ServiceError(ErrorCode.STALE_VERSION,
+                               f"map {slot.name!r} is at version {version}, older than the required "
+                               f"{req.min_version}", {"min_version": req.min_version}, version)
+        start = None if start_value is None else self._to_cell(grid, start_value, req.coords, "start")
+        goals = sorted({self._to_cell(grid, g, req.coords, "goal") for g in req.goal_list()})
+        self._check_cells(slot, grid, version, start, goals)
+        planner, rv = slot.wait_ready(version, deadline)
+        key = (slot.name, rv, tuple(goals))
+        t0 = time.perf_counter()
+        try:
+            field, hit = self.cache.get_or_compute(key, lambda: planner.field(goals), deadline)
+        except CacheTimeout as exc:
+            raise ServiceError(ErrorCode.TIMEOUT, str(exc), version=rv) from None
+        except PlannerError as exc:
+            raise ServiceError(ErrorCode.from_name(exc.code), str(exc), version=rv) from None
+        return grid, planner, field, rv, hit, start, (time.perf_counter() - t0) * 1e3
+
+    def _plan(self, slot: MapSlot, req: PlanRequest, arrived: float) -> bytes:
+        from mu_service.planner import PlannerError
+
+        started = time.monotonic()
+        deadline = self._deadline(arrived, req.deadline_ms)
+        for _attempt in range(_MAX_REPLAN):
+            grid, planner, field, rv, hit, start, solve_ms = self._solve(slot, req, req.start, arrived, deadline)
+            t1 = time.perf_counter()
+            try:
+                plan = planner.plan(start, list(field.goals), field=field)
+            except PlannerError as exc:
+                raise ServiceError(ErrorCode.from_name(exc.code), str(exc), version=rv) from None
+            solve_ms += (time.perf_counter() - t1) * 1e3
+            if slot.path_clear(plan.cells):
+                break
+            hit = False  # a newer version occupied a path cell: plan again on it
+        else:
+            raise ServiceError(ErrorCode.TIMEOUT, "the map changed under every attempt to plan",
+                               version=rv)
+        queued_ms = (started - arrived) * 1e3
+        total_ms = (time.monotonic() - arrived) * 1e3
+        world = [grid.cell_to_world(r, c) for r, c in plan.cells]
+        return packb({
+            "protocol": PROTOCOL_VERSION, "map": slot.name, "id": req.id, "version": rv,
+            "cells": plan.cells, "world": world, "start": plan.start, "goal": plan.goal,
+            "n_steps": int(plan.n_steps), "length": float(plan.length), "d_min": float(plan.d_min),
+            "d_avg": float(plan.d_avg), "resolution": float(grid.resolution), "cache_hit": bool(hit),
+            "timings": {"queued_ms": queued_ms, "solve_ms": solve_ms, "total_ms": total_ms},
+        })
+
+    def _field(self, slot: MapSlot, req: FieldRequest, arrived: float) -> bytes:
+        started = time.monotonic()
+        deadline = self._deadline(arrived, req.deadline_ms)
+        grid = slot.grid
+        k = req.downsample
+        h, w = grid.shape
+        oh, ow = -(-h // k), -(-w // k)
+        if oh * ow > limits.MAX_FIELD_CELLS:
+            raise ServiceError(ErrorCode.INVALID_REQUEST,
+                               f"field of {oh}x{ow} cells exceeds {limits.MAX_FIELD_CELLS}; downsample more")
+        grid, _planner, field, rv, hit, _s, solve_ms = self._solve(slot, req, None, arrived, deadline)
+        sub = np.ascontiguousarray(field.log_mu[::k, ::k])
+        if req.format == "f32":
+            data = sub.astype("<f4").tobytes()
+        else:
+            data = _field_png(sub)
+        return packb({
+            "protocol": PROTOCOL_VERSION, "map": slot.name, "id": req.id, "version": rv,
+            "goals": list(field.goals), "shape": list(sub.shape), "downsample": k, "format": req.format,
+            "data": data, "residual": float(field.residual), "cache_hit": bool(hit),
+            "timings": {"queued_ms": (started - arrived) * 1e3, "solve_ms": solve_ms,
+                        "total_ms": (time.monotonic() - arrived) * 1e3},
+        })
+
+    def _info(self, slot: MapSlot) -> bytes:
+        with slot.lock:
+            grid, version, ready = slot.grid, slot.version, slot.ready_version
+        h, w = grid.shape
+        return packb({
+            "protocol": PROTOCOL_VERSION, "name": slot.name, "width": int(w), "height": int(h),
+            "resolution": float(grid.resolution), "origin": [float(v) for v in grid.origin],
+            "version": version, "ready_version": ready, "n_free": int(grid.n_free),
+            "free_space_hash": grid.free_space_hash(), "source": str(grid.source or ""),
+        })
+
+    def _status(self) -> bytes:
+        cs = self.cache.stats()
+        depth, capacity, workers, busy = self.queue_info()
+        maps = []
+        for slot in self.maps.values():
+            with slot.lock:
+                grid, version, ready, planner, applied = (slot.grid, slot.version, slot.ready_version,
+                                                          slot.planner, slot.updates_applied)
+            h, w = grid.shape
+            maps.append({"name": slot.name, "version": version, "ready_version": ready,
+                         "height": int(h), "width": int(w), "n_free": int(grid.n_free),
+                         "factor_seconds": float(getattr(planner, "factor_seconds", 0.0)),
+                         "factor_bytes": int(getattr(planner, "nbytes", 0)),
+                         "updates_applied": applied})
+        return packb({
+            "protocol": PROTOCOL_VERSION, "instance": self.instance,
+            "uptime_s": time.monotonic() - self.started, "maps": maps,
+            "cache": {"entries": cs.entries, "bytes": cs.bytes, "capacity_bytes": cs.capacity_bytes,
+                      "hits": cs.hits, "misses": cs.misses, "coalesced": cs.coalesced,
+                      "computed": cs.computed, "evictions": cs.evictions, "hit_rate": cs.hit_rate},
+            "queue": {"depth": depth, "capacity": capacity, "workers": workers, "busy": busy},
+            "requests": self.stats.counts(), "latency_ms": self.stats.latency(),
+        })
+
+    # ------------------------------------------------------------- updates
+    def _apply_update(self, slot: MapSlot, payload: bytes) -> Response:
+        """Validate, persist, install, announce one update (applier thread only)."""
+        req_id = None
+        try:
+            try:
+                upd = decode(MapUpdate, payload, max_bytes=limits.MAX_UPDATE_PAYLOAD_BYTES)
+            except DecodeError as exc:
+                raise ServiceError(exc.code, exc.message, exc.details) from None
+            req_id = upd.id
+            if upd.map is not None and upd.map != slot.name:
+                raise ServiceError(ErrorCode.INVALID_REQUEST,
+                                   f"payload names map {upd.map!r} but the key names {slot.name!r}")
+            grid, version = slot.snapshot()
+            if upd.base_version is not None and upd.base_version != version:
+                raise ServiceError(ErrorCode.STALE_VERSION,
+                                   f"update is based on version {upd.base_version} but map "
+                                   f"{slot.name!r} is at version {version}",
+                                   {"base_version": upd.base_version}, version)
+            try:
+                applied = apply_update(grid.occupied, upd)
+            except UpdateRejected as exc:
+                raise ServiceError(ErrorCode.INVALID_REQUEST, exc.message, dict(exc.details), version) from None
+            new_version = version + 1
+            new_grid = grid.with_grid(applied.occupied)
+            if self.store is not None:
+                self.store.save(slot.name, new_version, applied.occupied)
+            slot.install(new_grid, new_version)
+        except ServiceError as exc:
+            self.stats.record("update", exc.code.name)
+            return Response(False, _error_bytes(exc.code, exc.message, details=exc.details, req_id=req_id,
+                                                map_name=slot.name, version=exc.version), exc.code.name)
+        except Exception as exc:
+            log.error("update of %r failed:\n%s", slot.name, traceback.format_exc())
+            self.stats.record("update", "UNKNOWN")
+            return Response(False, _error_bytes(ErrorCode.UNKNOWN, f"update failed, map unchanged: "
+                                                f"{type(exc).__name__}: {exc}", req_id=req_id,
+                                                map_name=slot.name), "UNKNOWN")
+        fsh = new_grid.free_space_hash()
+        n_free = int(new_grid.n_free)
+        self._announce(slot.name, new_version, version, applied, fsh, n_free, upd.id)
+        self.stats.record("update", "OK")
+        return Response(True, packb({
+            "protocol": PROTOCOL_VERSION, "map": slot.name, "id": upd.id, "version": new_version,
+            "previous_version": version, "changed": applied.changed, "n_free": n_free,
+            "free_space_hash": fsh, "persisted": self.store is not None,
+        }))
+
+    def _announce(self, name: str, version: int, previous: int, applied: Any, fsh: str, n_free: int,
+                  update_id: Any) -> None:
+        if self.on_event is None:
+            return
+        occ, freed = applied.newly_occupied, applied.newly_freed
+        cap = limits.MAX_EVENT_CELLS
+        truncated = len(occ) > cap or len(freed) > cap
+        both = np.concatenate([occ, freed]) if (len(occ) or len(freed)) else None
+        bbox = None if both is None else [int(both[:, 0].min()), int(both[:, 1].min()),
+                                          int(both[:, 0].max()), int(both[:, 1].max())]
+        event = packb({
+            "protocol": PROTOCOL_VERSION, "map": name, "version": version, "previous_version": previous,
+            "occupied": occ[:cap].tolist(), "freed": freed[:cap].tolist(), "truncated": truncated,
+            "bbox": bbox, "n_free": n_free, "free_space_hash": fsh, "update_id": update_id,
+        })
+        try:
+            self.on_event(name, event)
+        except Exception:
+            log.exception("failed to publish the event of %r version %d", name, version)
+
+
+def _field_png(sub: np.ndarray) -> bytes:
+    from PIL import Image
+
+    finite = np.isfinite(sub)
+    img = np.zeros(sub.shape, dtype=np.uint8)
+    if finite.any():
+        lo, hi = float(sub[finite].min()), float(sub[finite].max())
+        span = hi - lo if hi > lo and math.isfinite(hi - lo) else 1.0
+        img[finite] = (1 + np.round(254 * (sub[finite] - lo) / span)).astype(np.uint8)
+    buf = io.BytesIO()
+    Image.fromarray(img, mode="L").save(buf, format="PNG")
+    return buf.getvalue()

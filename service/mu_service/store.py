@@ -1,0 +1,102 @@
+"""Crash-safe persistence of map versions (``--state-dir``).
+
+One file per map, ``{state_dir}/{map}.state``: a msgpack map with the version, the
+shape, the packed occupancy bits and their SHA-256.  Each write goes to
+``{map}.state.tmp``, is flushed and fsynced, then ``os.replace``-d over the state
+file, and the directory is fsynced.  A crash at any point leaves either the old or
+the new complete file; a leftover ``.tmp`` is ignored (and removed at start-up).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import msgpack
+import numpy as np
+
+__all__ = ["StateStore", "SavedState", "StateError"]
+
+FORMAT = "mu-state/1"
+
+
+class StateError(RuntimeError):
+    """A state file exists but cannot be used (corrupt, or for another map shape)."""
+
+
+@dataclass(frozen=True)
+class SavedState:
+    map: str
+    version: int
+    occupied: np.ndarray
+
+
+class StateStore:
+    def __init__(self, directory: str | os.PathLike[str]) -> None:
+        self.dir = Path(directory)
+        self.dir.mkdir(parents=True, exist_ok=True)
+        for tmp in self.dir.glob("*.state.tmp"):
+            try:
+                tmp.unlink()
+            except OSError:
+                pass
+
+    def path(self, name: str) -> Path:
+        return self.dir / f"{name}.state"
+
+    def save(self, name: str, version: int, occupied: np.ndarray) -> None:
+        """Atomically persist ``version`` of map ``name``; returns once it is durable."""
+        occ = np.ascontiguousarray(occupied, dtype=bool)
+        bits = np.packbits(occ, axis=None).tobytes()
+        doc = {
+            "format": FORMAT,
+            "map": name,
+            "version": int(version),
+            "height": int(occ.shape[0]),
+            "width": int(occ.shape[1]),
+            "occupied": bits,
+            "sha256": hashlib.sha256(bits).hexdigest(),
+        }
+        data = msgpack.packb(doc, use_bin_type=True)
+        final = self.path(name)
+        tmp = final.with_name(final.name + ".tmp")
+        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
+        try:
+            view = memoryview(data)
+            while view:
+                n = os.write(fd, view)
+                view = view[n:]
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+        os.replace(tmp, final)
+        dfd = os.open(self.dir, os.O_RDONLY)
+        try:
+            os.fsync(dfd)
+        finally:
+            os.close(dfd)
+
+    def load(self, name: str) -> SavedState | None:
+        """The saved state of ``name``, None if there is none; raises StateError if unusable."""
+        path = self.path(name)
+        try:
+            data = path.read_bytes()
+        except FileNotFoundError:
+            return None
+        try:
+            doc = msgpack.unpackb(data, raw=False)
+            if doc.get("format") != FORMAT or doc.get("map") != name:
+                raise ValueError("not a state file of this map")
+            h, w = int(doc["height"]), int(doc["width"])
+            bits = doc["occupied"]
+            if hashlib.sha256(bits).hexdigest() != doc["sha256"]:
+                raise ValueError("checksum mismatch")
+            occ = np.unpackbits(np.frombuffer(bits, dtype=np.uint8), count=h * w).astype(bool)
+            version = int(doc["version"])
+            if version < 0:
+                raise ValueError("negative version")
+        except Exception as exc:
+            raise StateError(f"{path}: unusable state file: {exc}") from None
+        return SavedState(map=name, version=version, occupied=occ.reshape(h, w))
