@@ -315,3 +315,27 @@ def test_cached_field_for_other_goal_rejected():
     f = p.field((0, 0))
     with pytest.raises(InvalidRequest, match="field is for goals"):
         p.plan((3, 3), (1, 1), field=f)
+
+
+def test_double_factor_with_field_beyond_double_range_uses_extended_solve():
+    # 3-cell corridors: the factor stays in double range, the field does not
+    occ = maze(30, 3, seed=2)
+    p = Planner(occ)
+    assert p.factor_kind == "double"
+    f = p.field((1, 1))
+    assert f.log_mu[~occ].min() < -1000
+    ref = Planner(occ, mode="log").field((1, 1))
+    np.testing.assert_allclose(f.log_mu[~occ], ref.log_mu[~occ], rtol=1e-12, atol=1e-9)
+    assert f.residual < 1e-10
+    assert_no_local_maximum(p, f)
+
+
+def test_double_fast_path_matches_log_factor_on_open_map():
+    occ = random_obstacles(60, 70, 0.2, seed=9)
+    free = [tuple(x) for x in np.argwhere(~occ)]
+    for goal in (free[10], [free[10], free[200], free[-5]]):
+        a = Planner(occ).field(goal)
+        b = Planner(occ, mode="log").field(goal)
+        fin = np.isfinite(b.log_mu)
+        assert np.array_equal(np.isfinite(a.log_mu), fin)
+        np.testing.assert_allclose(a.log_mu[fin], b.log_mu[fin], rtol=1e-11, atol=1e-11)

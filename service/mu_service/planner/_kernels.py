@@ -159,11 +159,12 @@ def log_abs(x, out):
 
 
 @njit(cache=True, nogil=True)
-def forward_log(Lp, Li, Lx, parent, g, y, touched):
+def forward_log(Lp, Li, Lx, parent, g, y, touched, lx_is_log):
     """Sparse forward solve ``L y = e_g`` in the log domain.
 
     ``y`` must be -inf on entry.  Fills ``touched`` with the etree path from
-    ``g`` (the support of y) and returns its length.
+    ``g`` (the support of y) and returns its length.  ``Lx`` holds log|L| when
+    ``lx_is_log``, else the double entries of L (<= 0).
     """
     y[g] = 0.0
     m = 0
@@ -175,7 +176,8 @@ def forward_log(Lp, Li, Lx, parent, g, y, touched):
         if yj != NEG_INF:
             for p in range(Lp[j], Lp[j + 1]):
                 r = Li[p]
-                y[r] = _lae(y[r], Lx[p] + yj)
+                lv = Lx[p] if lx_is_log else math.log(-Lx[p])
+                y[r] = _lae(y[r], lv + yj)
         j = parent[j]
     return m
 
@@ -202,6 +204,126 @@ def backward_log(Lp, Li, Lx, x):
         x[j] = m + math.log(s)
 
 
+_ZERO_EXP = -(1 << 40)
+_LN2 = math.log(2.0)
+#: 2**-k for k = 0..1075 (the last entries are subnormal, then 0)
+POW2NEG = np.ldexp(1.0, -np.arange(1077)).astype(np.float64)
+
+
+@njit(cache=True, nogil=True)
+def log_to_ext(logv, mant, expo):
+    """Split log values into mantissa in [0.5, 1) and a binary exponent."""
+    for i in range(len(logv)):
+        v = logv[i]
+        if v == NEG_INF:
+            mant[i] = 0.0
+            expo[i] = _ZERO_EXP
+        else:
+            e = int(math.floor(v / _LN2)) + 1
+            m, e2 = math.frexp(math.exp(v - e * _LN2))
+            mant[i] = m
+            expo[i] = e + e2
+
+
+@njit(cache=True, nogil=True)
+def ext_to_log(mant, expo, logv):
+    for i in range(len(mant)):
+        m = mant[i]
+        logv[i] = math.log(m) + expo[i] * _LN2 if m > 0.0 else NEG_INF
+
+
+@njit(cache=True, nogil=True)
+def backward_ext(Lp, Li, Lx, mant, expo, pow2neg):
+    """In-place back solve ``L^T x = z`` with x = mant * 2**expo.
+
+    ``Lx`` holds the (double, <= 0) entries of L; every term added is
+    non-negative, and each column's terms are scaled to the column's largest
+    binary exponent before summing, so no term over- or underflows that
+    matters.  This is the double-factor twin of :func:`backward_log`.
+    """
+    n = len(Lp) - 1
+    kmax = len(pow2neg) - 1
+    for j in range(n - 1, -1, -1):
+        p0 = Lp[j]
+        p1 = Lp[j + 1]
+        E = expo[j]
+        for p in range(p0, p1):
+            e = expo[Li[p]]
+            if e > E:
+                E = e
+        if E == _ZERO_EXP:
+            continue
+        k = E - expo[j]
+        s = mant[j] * pow2neg[k if k < kmax else kmax]
+        for p in range(p0, p1):
+            i = Li[p]
+            k = E - expo[i]
+            s -= Lx[p] * mant[i] * pow2neg[k if k < kmax else kmax]
+        m, e2 = math.frexp(s)
+        mant[j] = m
+        expo[j] = E + e2
+
+
+@njit(cache=True, nogil=True)
+def forward_double(Lp, Li, Lx, parent, g, y, touched):
+    """Sparse forward solve ``L y = e_g`` in plain double; ``y`` zero on entry.
+
+    Returns the path length; the caller checks the values for underflow.
+    """
+    y[g] = 1.0
+    m = 0
+    j = g
+    while j != -1:
+        touched[m] = j
+        m += 1
+        yj = y[j]
+        if yj != 0.0:
+            for p in range(Lp[j], Lp[j + 1]):
+                y[Li[p]] -= Lx[p] * yj
+        j = parent[j]
+    return m
+
+
+@njit(cache=True, nogil=True)
+def backward_double(Lp, Li, Lx, x, tiny):
+    """In-place back solve ``L^T x = z`` in plain double, for z >= 0.
+
+    Every term is non-negative, so the result is relatively accurate unless a
+    value underflowed.  Returns the count of positive entries below ``tiny``
+    (0 means no value came near underflow); exact zeros are checked by the
+    caller against the size of the goal's connected component.
+    """
+    n = len(Lp) - 1
+    small = 0
+    for j in range(n - 1, -1, -1):
+        s = x[j]
+        for p in range(Lp[j], Lp[j + 1]):
+            s -= Lx[p] * x[Li[p]]
+        x[j] = s
+        if 0.0 < s < tiny:
+            small += 1
+    return small
+
+
+@njit(cache=True, nogil=True)
+def output_double(x, xg, pos, logmu_flat, u_flat):
+    """Write x / x_g (permuted order) into flat grids of log u and u."""
+    for k in range(len(x)):
+        q = pos[k]
+        v = x[k] / xg
+        u_flat[q] = v
+        logmu_flat[q] = math.log(v) if v > 0.0 else NEG_INF
+
+
+@njit(cache=True, nogil=True)
+def count_positive(x):
+    c = 0
+    for v in x:
+        if v > 0.0:
+            c += 1
+    return c
+
+
 @njit(cache=True, nogil=True)
 def solve_double(Lp, Li, Lx, D, b):
     """Plain double-precision solve ``L D L^T x = b`` in place (for comparison)."""
@@ -218,6 +340,81 @@ def solve_double(Lp, Li, Lx, D, b):
         for p in range(Lp[j], Lp[j + 1]):
             s -= Lx[p] * b[Li[p]]
         b[j] = s
+
+
+@njit(cache=True, nogil=True)
+def output_ext(mant, expo, mg, eg, pos, logmu_flat, u_flat):
+    """Write x / x_g (x = mant * 2**expo, permuted order) into flat grids of
+    log u and of u itself (u underflows to 0 where log u < -745)."""
+    for k in range(len(mant)):
+        q = pos[k]
+        m = mant[k]
+        if m == 0.0:
+            logmu_flat[q] = NEG_INF
+            u_flat[q] = 0.0
+            continue
+        m = m / mg
+        e = expo[k] - eg
+        logmu_flat[q] = math.log(m) + e * _LN2
+        u_flat[q] = math.ldexp(m, e) if e > -1100 else 0.0
+
+
+@njit(cache=True, nogil=True)
+def output_log(x, lg, pos, logmu_flat, u_flat):
+    """Write log x - lg (permuted order) into flat grids of log u and u."""
+    for k in range(len(x)):
+        q = pos[k]
+        v = x[k] - lg
+        logmu_flat[q] = v
+        u_flat[q] = math.exp(v) if v > -745.0 else 0.0
+
+
+@njit(cache=True, nogil=True)
+def harmonic_residual_fast(logu, u, free, goalmask):
+    """:func:`harmonic_residual`, using the double ``u`` where it is in range.
+
+    Where a cell and its largest neighbour are above exp(-650), the neighbours
+    are summed in double (anything lost to underflow is below 1e-26 of the
+    sum); elsewhere the log-sum-exp is used.
+    """
+    h, w = logu.shape
+    worst = 0.0
+    log8 = math.log(8.0)
+    for r in range(h):
+        for c in range(w):
+            if not free[r, c] or goalmask[r, c]:
+                continue
+            m = NEG_INF
+            for k in range(8):
+                rr = r + _DR[k]
+                cc = c + _DC[k]
+                if 0 <= rr < h and 0 <= cc < w and free[rr, cc]:
+                    v = logu[rr, cc]
+                    if v > m:
+                        m = v
+            li = logu[r, c]
+            if m == NEG_INF and li == NEG_INF:
+                continue
+            if m == NEG_INF or li == NEG_INF:
+                return np.inf
+            s = 0.0
+            if m > -650.0 and li > -650.0:
+                for k in range(8):
+                    rr = r + _DR[k]
+                    cc = c + _DC[k]
+                    if 0 <= rr < h and 0 <= cc < w and free[rr, cc]:
+                        s += u[rr, cc]
+                res = abs(math.log(s) - log8 - li)
+            else:
+                for k in range(8):
+                    rr = r + _DR[k]
+                    cc = c + _DC[k]
+                    if 0 <= rr < h and 0 <= cc < w and free[rr, cc]:
+                        s += math.exp(logu[rr, cc] - m)
+                res = abs(m + math.log(s) - log8 - li)
+            if res > worst:
+                worst = res
+    return worst
 
 
 @njit(cache=True, nogil=True)

@@ -83,6 +83,8 @@ class Planner:
         if self.n_free:
             perm = nested_dissection(self.free)
             self.factor: Factorization | None = Factorization(A, perm, mode=mode, progress=progress)
+            # flat grid position of each permuted unknown
+            self._pos = np.flatnonzero(self.free.ravel())[perm]
         else:
             self.factor = None
         self.factor_seconds = time.perf_counter() - t0
@@ -153,12 +155,13 @@ class Planner:
                 src.append(int(self.index[r, c]))
         if not src:  # cannot happen on a finite grid, kept for safety
             src = [int(self.index[r, c]) for r, c in goals]
-        logx = self.factor.solve_log_sources(src)
         log_mu = np.full(self.shape, -np.inf)
-        log_mu[self.rows, self.cols] = logx
-        # goal cells are exactly u = 1; disconnected goal-region interiors too
+        u = np.zeros(self.shape)
+        self.factor.solve_into(src, self._pos, log_mu.reshape(-1), u.reshape(-1))
+        # goal cells are exactly u = 1 (goal-region interiors included)
         log_mu[gmask] = 0.0
-        residual = float(K.harmonic_residual(log_mu, self.free, gmask))
+        u[gmask] = 1.0
+        residual = float(K.harmonic_residual_fast(log_mu, u, self.free, gmask))
         log_mu.setflags(write=False)
         gmask.setflags(write=False)
         return Field(

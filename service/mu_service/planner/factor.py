@@ -6,8 +6,9 @@ corridors the fill entries of ``L`` fall below the double range (transfer
 probabilities through a corridor decay like exp(-2 * length)); when any entry
 of the double factor is below :data:`TINY` the factor is recomputed in the log
 domain, where every off-diagonal is accumulated with log-add-exp and no
-relative accuracy is lost (see :mod:`._kernels`).  Either way the factor is
-stored as ``log|L|`` plus ``D``.
+relative accuracy is lost (see :mod:`._kernels`).  A double factor is kept
+as double entries (its solves use an extended-exponent back substitution); a
+log-domain factor is kept as ``log|L|``.
 
 Solves run entirely in the log domain: for a non-negative right-hand side,
 forward and back substitution on an M-matrix factor only add non-negative
@@ -29,6 +30,9 @@ from . import _kernels as K
 #: factorization: anything smaller may have lost relative accuracy to underflow
 #: somewhere in its accumulation.
 TINY = 1e-280
+
+#: A plain double solve is accepted only if no value falls below this.
+TINY_SOLVE = 1e-290
 
 Progress = Callable[[float], None]
 
@@ -131,13 +135,19 @@ class Factorization:
             else:
                 kind = "double"
                 np.log(self.D, out=self.logD)
-                K.log_abs(self.Lx, self.Lx)
         if kind == "log":
             run(True, (0.5 if mode == "auto" else 0.0, 1.0))
         if progress is not None:
             progress(1.0)
         self.kind = kind
         self.nnz = nnz
+        # subtree sizes of the elimination forest: one tree per connected
+        # component, so the root's size is the component's size
+        size = np.ones(n, dtype=np.int64)
+        for k in range(n):
+            if parent[k] >= 0:
+                size[parent[k]] += size[k]
+        self.subtree = size
         self.seconds = time.perf_counter() - t0
         self._local = threading.local()
 
@@ -159,9 +169,65 @@ class Factorization:
         """log of ``L^-1 e_g`` on its support: (indices, values), permuted order."""
         y, touched = self._work()
         y[:] = -np.inf
-        m = K.forward_log(self.Lp, self.Li, self.Lx, self.parent, g, y, touched)
+        m = K.forward_log(self.Lp, self.Li, self.Lx, self.parent, g, y, touched, self.kind == "log")
         idx = touched[:m].copy()
         return idx, y[idx].copy()
+
+    def _solve_double_fast(self, ps: np.ndarray, pos: np.ndarray, logmu_flat: np.ndarray,
+                           u_flat: np.ndarray) -> bool:
+        """Plain double solve, accepted only when provably exact.
+
+        All terms are non-negative, so double arithmetic is relatively accurate
+        as long as nothing approaches underflow: the solve is accepted when
+        every unknown of the goals' components is positive and none is below
+        :data:`TINY_SOLVE`.  Otherwise the caller runs the extended-exponent
+        solve.  Returns True when accepted.
+        """
+        y, touched = self._work()
+        n = self.n
+        fw = []
+        roots = set()
+        for g in ps:
+            yy = np.zeros(n)
+            m = K.forward_double(self.Lp, self.Li, self.Lx, self.parent, int(g), yy, touched)
+            idx = touched[:m].copy()
+            vals = yy[idx]
+            if np.any((vals > 0) & (vals < TINY_SOLVE)):
+                return False
+            fw.append((idx, vals))
+            roots.add(int(idx[-1]))
+        expected = int(sum(self.subtree[r] for r in roots))
+        x = np.zeros(n)
+        if len(ps) == 1:
+            idx, vals = fw[0]
+            x[idx] = vals / self.D[idx]
+        else:
+            mg = len(ps)
+            X = np.zeros((mg, mg))
+            dense = []
+            for idx, vals in fw:
+                v = np.zeros(n)
+                v[idx] = vals / np.sqrt(self.D[idx])
+                dense.append((idx, v))
+            for a in range(mg):
+                ia, va = dense[a]
+                for b in range(a, mg):
+                    ib, vb = dense[b]
+                    common = ia if len(ia) <= len(ib) else ib
+                    X[a, b] = X[b, a] = float(np.dot(va[common], vb[common]))
+            c = np.maximum(np.linalg.solve(X, np.ones(mg)), 0.0)
+            for a in range(mg):
+                idx, vals = fw[a]
+                x[idx] += c[a] * vals / self.D[idx]
+        small = K.backward_double(self.Lp, self.Li, self.Lx, x, TINY_SOLVE)
+        if small or K.count_positive(x) != expected:
+            return False
+        xg = float(x[ps[0]]) if len(ps) == 1 else 1.0
+        K.output_double(x, xg, pos, logmu_flat, u_flat)
+        if len(ps) > 1:
+            logmu_flat[pos[ps]] = 0.0
+            u_flat[pos[ps]] = 1.0
+        return True
 
     def solve_log_sources(self, sources: Sequence[int]) -> np.ndarray:
         """``log u`` over the unknowns (original order) for a set of source rows.
@@ -170,19 +236,39 @@ class Factorization:
         ``sources`` and chosen so that ``u = 1`` at every source: the harmonic
         measure of the goal set.  Returns an (n,) array, -inf where u = 0.
         """
+        logmu = np.empty(self.n)
+        u = np.empty(self.n)
+        self.solve_into(sources, self.iperm_pos_identity(), logmu, u)
+        return logmu
+
+    def iperm_pos_identity(self) -> np.ndarray:
+        p = getattr(self, "_pos_id", None)
+        if p is None:
+            p = self.perm.copy()  # permuted unknown k -> original unknown perm[k]
+            self._pos_id = p
+        return p
+
+    def solve_into(self, sources: Sequence[int], pos: np.ndarray, logmu_flat: np.ndarray,
+                   u_flat: np.ndarray) -> None:
+        """Solve for the harmonic measure of ``sources`` and scatter it.
+
+        ``pos[k]`` is where the k-th *permuted* unknown goes in the flat output
+        arrays ``logmu_flat`` (log u) and ``u_flat`` (u, underflowing to 0).
+        Positions not in ``pos`` are left untouched.
+        """
         src = np.unique(np.asarray(sources, dtype=np.int64))
         if src.size == 0:
             raise ValueError("at least one source is required")
         if src.min() < 0 or src.max() >= self.n:
             raise ValueError(f"source index out of range 0..{self.n - 1}")
         ps = self.iperm[src]
+        if self.kind == "double" and self._solve_double_fast(ps, pos, logmu_flat, u_flat):
+            return
         fw = [self._forward(int(g)) for g in ps]
         x = np.full(self.n, -np.inf)
         if len(ps) == 1:
             idx, vals = fw[0]
             x[idx] = vals - self.logD[idx]
-            K.backward_log(self.Lp, self.Li, self.Lx, x)
-            x -= x[ps[0]]
         else:
             m = len(ps)
             # X_GG = Y^T D^-1 Y on the sparse etree paths (log domain); entries are
@@ -200,10 +286,9 @@ class Factorization:
                     common = ia if len(ia) <= len(ib) else ib
                     t = va[common] + vb[common]
                     tmax = np.max(t)
-                    s = tmax + np.log(np.sum(np.exp(t - tmax))) if np.isfinite(tmax) else -np.inf
-                    X[a, b] = X[b, a] = s
-            Xd = np.exp(X)
-            c = np.linalg.solve(Xd, np.ones(m))
+                    sm = tmax + np.log(np.sum(np.exp(t - tmax))) if np.isfinite(tmax) else -np.inf
+                    X[a, b] = X[b, a] = sm
+            c = np.linalg.solve(np.exp(X), np.ones(m))
             c = np.maximum(c, 0.0)
             with np.errstate(divide="ignore"):
                 logc = np.log(c)
@@ -211,16 +296,33 @@ class Factorization:
                 idx, vals = fw[a]
                 if logc[a] == -np.inf:
                     continue
-                t = vals - self.logD[idx] + logc[a]
-                x[idx] = np.logaddexp(x[idx], t)
+                x[idx] = np.logaddexp(x[idx], vals - self.logD[idx] + logc[a])
+        if self.kind == "log":
             K.backward_log(self.Lp, self.Li, self.Lx, x)
-            x[ps] = 0.0
-        return x[self.iperm]
+            lg = float(x[ps[0]]) if len(ps) == 1 else 0.0
+            K.output_log(x, lg, pos, logmu_flat, u_flat)
+        else:
+            mant = np.zeros(self.n)
+            expo = np.full(self.n, K._ZERO_EXP, dtype=np.int64)
+            sup = np.flatnonzero(np.isfinite(x))
+            sm_, se_ = np.empty(len(sup)), np.empty(len(sup), dtype=np.int64)
+            K.log_to_ext(x[sup], sm_, se_)
+            mant[sup] = sm_
+            expo[sup] = se_
+            K.backward_ext(self.Lp, self.Li, self.Lx, mant, expo, K.POW2NEG)
+            if len(ps) == 1:
+                mg, eg = float(mant[ps[0]]), int(expo[ps[0]])
+            else:
+                mg, eg = 1.0, 0
+            K.output_ext(mant, expo, mg, eg, pos, logmu_flat, u_flat)
+        if len(ps) > 1:
+            logmu_flat[pos[ps]] = 0.0
+            u_flat[pos[ps]] = 1.0
 
     def solve_double(self, b: np.ndarray) -> np.ndarray:
         """Plain double-precision ``A^-1 b`` with the same factor (comparison only)."""
         bp = np.asarray(b, dtype=np.float64)[self.perm].copy()
-        Lx = -np.exp(self.Lx)
+        Lx = -np.exp(self.Lx) if self.kind == "log" else self.Lx
         K.solve_double(self.Lp, self.Li, Lx, self.D, bp)
         return bp[self.iperm]
 
