@@ -151,19 +151,33 @@ def test_supervisor_loop_terminates_at_a_fixed_point(theta):
     assert res.n_disabled == np.count_nonzero(~enabled)
 
 
+def _agrees(model, en, theta):
+    ref = model.decisions(model.solve(theta / 10, en), 1e-9)
+    dec = model.decisions(model.solve(theta, en), 1e-9)
+    return np.array_equal(dec[ref != 0], ref[ref != 0])
+
+
 def test_estimate_theta_agrees_with_theta_over_ten():
     model = NuStarModel(ROOMS, (0, 19))
     en = model.update(model.all_enabled(), model.solve(1e-3, model.all_enabled()), 1e-9)
     est = estimate_theta(model, en)
-    assert 1e-6 <= est.theta <= 0.5
-    if est.note is None:
-        a = model.update(en, model.solve(est.theta, en), 1e-9)
-        b = model.update(en, model.solve(est.theta / 10, en), 1e-9)
-        assert np.array_equal(a, b)
-        hi = est.theta * 10**0.1
-        a = model.update(en, model.solve(hi, en), 1e-9)
-        b = model.update(en, model.solve(hi / 10, en), 1e-9)
-        assert not np.array_equal(a, b)
+    assert est.note is None
+    assert 1e-6 < est.theta < 0.5
+    assert _agrees(model, en, est.theta)
+    # the bracket closes within 0.1 decade above, at a θ that disagrees
+    assert est.theta < est.upper <= est.theta * 10**0.1 * (1 + 1e-12)
+    assert not _agrees(model, en, est.upper)
+
+
+def test_estimate_theta_bracket_ends():
+    model = NuStarModel(ROOMS, (0, 19))
+    en = model.update(model.all_enabled(), model.solve(1e-3, model.all_enabled()), 1e-9)
+    top = estimate_theta(model, en, theta_min=1e-6, theta_max=1e-4)  # agreement at the top already
+    assert top.theta == pytest.approx(1e-4) and "theta_max" in top.note
+    res = nustar(ROOMS, (0, 19))
+    assert len(res.theta_notes) == res.iterations
+    # only the all-enabled first iteration may fall back to theta_min
+    assert all(n is None or "theta_max" in n for n in res.theta_notes[1:])
 
 
 # ---------------------------------------------------------------------------

@@ -86,22 +86,37 @@ termination probability: from norm bounds on the inverse of the plant matrix
 implement that bound.  Instead, at every iteration, for the current supervisor,
 :func:`estimate_theta` computes an *empirical* critical θ:
 
-    θ*  =  the largest θ in [theta_min, theta_max] such that the supervisor
-           produced by the update rule above from ν_θ equals the one produced
-           from ν_{θ/10},
+    θ*  =  the largest θ in [theta_min, theta_max] at which ν_θ decides every
+           controllable move the way ν_{θ/10} does, wherever ν_{θ/10} decides
+           it at all,
 
-found by bisection on ``log10 θ`` to a resolution of ``theta_resolution``
-decades (0.1 by default).  If agreement already holds at ``theta_max`` that is
-θ*; if it fails even at ``theta_min`` we use ``theta_min`` (and say so in the
-per-iteration record).  Each bisection probe costs two sparse factorizations,
-so, like the paper's, this variant is expensive on purpose: around a dozen
-solves per iteration instead of one.  Differences from the closed-form bound:
+where a move ``i→j`` is *decided* by ν as "enable" if ``ν_j − ν_i > tol``,
+"disable" if ``ν_j − ν_i < −tol`` and undecided (a tie) otherwise — the update
+rule of the supervisor loop.  So θ agrees with θ/10 when it gives the same
+enable/disable decision on every move that θ/10 decides: a sign conflict is a
+disagreement, and so is a move that θ/10 decides but θ leaves as a tie (ν
+decays along the path faster for larger θ and far-away differences drop under
+the tolerance — information lost).  A move that θ/10 leaves as a tie is not
+compared: the differences of ν shrink in proportion to θ as θ → 0, so at θ/10
+some differences fall under the (fixed, relative-to-max|ν|) tolerance without
+any change in the ordering.
+
+θ* is found by bisection on ``log10 θ`` to a resolution of
+``theta_resolution`` decades (0.1 by default).  If agreement already holds at
+``theta_max`` that is θ*; if it fails even at ``theta_min`` we use
+``theta_min`` and record the note in ``NuStarResult.theta_notes`` (typically the
+first, all-enabled iteration, whose far-field ordering is decided by
+differences too small to settle at any θ).  Each bisection probe costs up to
+two sparse factorizations (θ and θ/10, cached), so, like the paper's, this
+variant is expensive on purpose: some 10-20 solves per iteration instead of
+one.  Differences from the closed-form bound:
 ours is a numerical test on the actual map rather than a guaranteed bound; it
-assumes agreement is monotone in θ (true below the bound, not proven above
-it); "agree" compares the induced supervisor — the sign of ``ν_j − ν_i`` beyond
-the tolerance on every controllable move — not the full total order of ν; and
-it is typically much larger (closer to the usable θ) than the analytical bound,
-which is very conservative.
+assumes agreement is monotone in θ (bisection finds *a* boundary, not
+necessarily the largest agreeing θ if agreement comes and goes); "agree"
+compares the decisions on the controllable moves — the sign of ``ν_j − ν_i``
+beyond the tolerance between neighbours — not the full total order of ν; and
+it is meant to be much larger (closer to the usable θ) than the analytical
+bound, which is very conservative.
 """
 
 from __future__ import annotations
@@ -278,13 +293,18 @@ class NuStarModel:
 
     # -- supervisor ------------------------------------------------------------
 
-    def update(self, enabled: np.ndarray, nu: np.ndarray, rtol: float) -> np.ndarray:
-        """One supervisor update with tolerance ``rtol * max|ν|``; ties keep."""
+    def decisions(self, nu: np.ndarray, rtol: float) -> np.ndarray:
+        """Per move: +1 enable (``d > tol``), −1 disable (``d < −tol``), 0 tie."""
         tol = rtol * float(np.max(np.abs(nu)))
         d = nu[self.dst] - nu[self.src]
+        return (d > tol).astype(np.int8) - (d < -tol).astype(np.int8)
+
+    def update(self, enabled: np.ndarray, nu: np.ndarray, rtol: float) -> np.ndarray:
+        """One supervisor update with tolerance ``rtol * max|ν|``; ties keep."""
+        dec = self.decisions(nu, rtol)
         new = enabled.copy()
-        new[d > tol] = True
-        new[d < -tol] = False
+        new[dec > 0] = True
+        new[dec < 0] = False
         return new
 
     def enabled_grid(self, enabled: np.ndarray) -> np.ndarray:
@@ -301,8 +321,9 @@ class NuStarModel:
 @dataclass(frozen=True)
 class ThetaEstimate:
     theta: float
-    probes: int  # number of θ values tried (each = one sparse solve, cached)
+    probes: int  # number of θ values solved for (one sparse solve each, cached)
     note: str | None  # None, or why the estimate sits at a bracket end
+    upper: float | None = None  # the disagreeing θ closing the bracket (None at theta_max)
 
 
 def estimate_theta(
@@ -316,33 +337,35 @@ def estimate_theta(
 ) -> ThetaEstimate:
     """The empirical θ* for one supervisor (see the module docstring).
 
-    The largest θ in ``[theta_min, theta_max]`` whose induced supervisor update
-    equals the one at θ/10, by bisection on log10 θ to ``resolution`` decades.
+    The largest θ in ``[theta_min, theta_max]`` whose move decisions agree with
+    those at θ/10 wherever θ/10 decides, by bisection on log10 θ to
+    ``resolution`` decades.
     """
     cache: dict[float, np.ndarray] = {}
 
-    def induced(log_t: float) -> np.ndarray:
+    def decided(log_t: float) -> np.ndarray:
         key = round(log_t, 12)
         if key not in cache:
-            nu = model.solve(10.0**log_t, enabled)
-            cache[key] = model.update(enabled, nu, rtol)
+            cache[key] = model.decisions(model.solve(10.0**log_t, enabled), rtol)
         return cache[key]
 
     def agree(log_t: float) -> bool:
-        return bool(np.array_equal(induced(log_t), induced(log_t - 1.0)))
+        ref = decided(log_t - 1.0)  # the decisions at θ/10 are the reference
+        mask = ref != 0
+        return bool(np.array_equal(decided(log_t)[mask], ref[mask]))
 
     lo, hi = math.log10(theta_min), math.log10(theta_max)
     if agree(hi):
         return ThetaEstimate(10.0**hi, len(cache), "agreement holds at theta_max")
     if not agree(lo):
-        return ThetaEstimate(10.0**lo, len(cache), "no agreement even at theta_min")
+        return ThetaEstimate(10.0**lo, len(cache), "no agreement even at theta_min", 10.0**lo)
     while hi - lo > resolution:
         mid = 0.5 * (lo + hi)
         if agree(mid):
             lo = mid
         else:
             hi = mid
-    return ThetaEstimate(10.0**lo, len(cache), None)
+    return ThetaEstimate(10.0**lo, len(cache), None, 10.0**hi)
 
 
 # ---------------------------------------------------------------------------
