@@ -19,6 +19,9 @@ import numpy as np
 from numba import njit
 
 NEG_INF = -np.inf
+_ZERO_EXP = -(1 << 40)
+_ZERO_EXPF = -1e18
+_LN2 = math.log(2.0)
 
 # moves in the planner's fixed order: N, E, S, W, NE, SE, SW, NW
 _DR = np.array([-1, 0, 1, 0, -1, 1, 1, -1], dtype=np.int64)
@@ -159,12 +162,13 @@ def log_abs(x, out):
 
 
 @njit(cache=True, nogil=True)
-def forward_log(Lp, Li, Lx, parent, g, y, touched, lx_is_log):
+def forward_log(Lp, Li, Lx, Le, parent, g, y, touched, ext):
     """Sparse forward solve ``L y = e_g`` in the log domain.
 
     ``y`` must be -inf on entry.  Fills ``touched`` with the etree path from
-    ``g`` (the support of y) and returns its length.  ``Lx`` holds log|L| when
-    ``lx_is_log``, else the double entries of L (<= 0).
+    ``g`` (the support of y) and returns its length.  When ``ext``, |L| is
+    ``Lx * 2**Le`` (mantissa and exponent), else ``Lx`` holds the double
+    entries of L (<= 0) and ``Le`` is ignored.
     """
     y[g] = 0.0
     m = 0
@@ -176,7 +180,10 @@ def forward_log(Lp, Li, Lx, parent, g, y, touched, lx_is_log):
         if yj != NEG_INF:
             for p in range(Lp[j], Lp[j + 1]):
                 r = Li[p]
-                lv = Lx[p] if lx_is_log else math.log(-Lx[p])
+                if ext:
+                    lv = math.log(Lx[p]) + Le[p] * _LN2
+                else:
+                    lv = math.log(-Lx[p])
                 y[r] = _lae(y[r], lv + yj)
         j = parent[j]
     return m
@@ -204,8 +211,6 @@ def backward_log(Lp, Li, Lx, x):
         x[j] = m + math.log(s)
 
 
-_ZERO_EXP = -(1 << 40)
-_LN2 = math.log(2.0)
 #: 2**-k for k = 0..1075 (the last entries are subnormal, then 0)
 POW2NEG = np.ldexp(1.0, -np.arange(1077)).astype(np.float64)
 
@@ -306,16 +311,6 @@ def backward_double(Lp, Li, Lx, x, tiny):
 
 
 @njit(cache=True, nogil=True)
-def output_double(x, xg, pos, logmu_flat, u_flat):
-    """Write x / x_g (permuted order) into flat grids of log u and u."""
-    for k in range(len(x)):
-        q = pos[k]
-        v = x[k] / xg
-        u_flat[q] = v
-        logmu_flat[q] = math.log(v) if v > 0.0 else NEG_INF
-
-
-@njit(cache=True, nogil=True)
 def count_positive(x):
     c = 0
     for v in x:
@@ -340,6 +335,155 @@ def solve_double(Lp, Li, Lx, D, b):
         for p in range(Lp[j], Lp[j + 1]):
             s -= Lx[p] * b[Li[p]]
         b[j] = s
+
+
+@njit(cache=True, nogil=True)
+def log_to_mant_exp(logv, mant, expo):
+    """log|L| -> mantissa in [0.5, 1) and int32 exponent (in place allowed)."""
+    for i in range(len(logv)):
+        v = logv[i]
+        if v == NEG_INF:
+            mant[i] = 0.0
+            expo[i] = 0
+        else:
+            e = int(math.floor(v / _LN2)) + 1
+            m, e2 = math.frexp(math.exp(v - e * _LN2))
+            mant[i] = m
+            expo[i] = e + e2
+
+
+@njit(cache=True, nogil=True)
+def log_to_x(logv, X):
+    """log values -> X[:, 0] mantissa in [0.5, 1), X[:, 1] binary exponent."""
+    for i in range(len(logv)):
+        v = logv[i]
+        if v == NEG_INF:
+            X[i, 0] = 0.0
+            X[i, 1] = _ZERO_EXPF
+        else:
+            e = math.floor(v / _LN2) + 1.0
+            m, e2 = math.frexp(math.exp(v - e * _LN2))
+            X[i, 0] = m
+            X[i, 1] = e + e2
+
+
+def _make_backward_x(ext):
+    @njit(cache=True, nogil=True)
+    def backward_x(Lp, Li, Lx, Le, X, pow2neg):
+        n = len(Lp) - 1
+        kmax = len(pow2neg) - 1
+        for j in range(n - 1, -1, -1):
+            s = X[j, 0]
+            E = X[j, 1]
+            for p in range(Lp[j], Lp[j + 1]):
+                i = Li[p]
+                if ext:
+                    e = X[i, 1] + Le[p]
+                    t = Lx[p] * X[i, 0]
+                else:
+                    e = X[i, 1]
+                    t = -Lx[p] * X[i, 0]
+                if e > E:
+                    k = e - E
+                    s = s * pow2neg[int(k) if k < kmax else kmax] + t
+                    E = e
+                else:
+                    k = E - e
+                    s += t * pow2neg[int(k) if k < kmax else kmax]
+            if s == 0.0:
+                X[j, 0] = 0.0
+                X[j, 1] = _ZERO_EXPF
+            else:
+                mm, e2 = math.frexp(s)
+                X[j, 0] = mm
+                X[j, 1] = E + e2
+
+    return backward_x
+
+
+#: In-place back solve ``L^T x = z`` with x[i] = X[i,0] * 2**X[i,1].
+#:
+#: One pass per column: terms are summed scaled to the running largest binary
+#: exponent (rescaling the partial sum when a larger one appears), so nothing
+#: that matters over- or underflows.  Every term is non-negative.  |L| is
+#: ``-Lx`` for a double factor (:data:`backward_x_double`) or ``Lx * 2**Le``
+#: for a log-domain one (:data:`backward_x_ext`).  Zeros carry exponent -1e18,
+#: so their scale factor is exactly 0.
+backward_x_double = _make_backward_x(False)
+backward_x_ext = _make_backward_x(True)
+
+
+@njit(cache=True, nogil=True)
+def output_x(X, mg, eg, pos, logmu_flat, posu, u_flat):
+    """Write x / x_g (x = X[:,0] * 2**X[:,1], permuted order) into flat grids
+    of log u (at ``pos``) and u (at ``posu``; underflows to 0 below ~1e-308)."""
+    for k in range(X.shape[0]):
+        q = pos[k]
+        m = X[k, 0]
+        if m == 0.0:
+            logmu_flat[q] = NEG_INF
+            u_flat[posu[k]] = 0.0
+            continue
+        m = m / mg
+        e = X[k, 1] - eg
+        logmu_flat[q] = math.log(m) + e * _LN2
+        u_flat[posu[k]] = math.ldexp(m, int(e)) if e > -1100.0 else 0.0
+
+
+@njit(cache=True, nogil=True)
+def output_double(x, xg, pos, logmu_flat, posu, u_flat):
+    """Write x / x_g (permuted order) into flat grids of log u and u."""
+    for k in range(len(x)):
+        v = x[k] / xg
+        u_flat[posu[k]] = v
+        logmu_flat[pos[k]] = math.log(v) if v > 0.0 else NEG_INF
+
+
+@njit(cache=True, nogil=True)
+def residual_padded(logu, upad, free, goalmask):
+    """The harmonic residual certificate (see :func:`harmonic_residual`).
+
+    ``upad`` is u on the grid padded by one ring of zeros (blocked cells 0).
+    Where a cell and its neighbour sum are above 1e-290 the double sum is used
+    (anything lost to underflow is below 1e-18 of it); elsewhere the exact
+    log-sum-exp over ``logu``.
+    """
+    h, w = logu.shape
+    worst = 0.0
+    log8 = math.log(8.0)
+    for r in range(h):
+        for c in range(w):
+            if not free[r, c] or goalmask[r, c]:
+                continue
+            ui = upad[r + 1, c + 1]
+            s = (upad[r, c] + upad[r, c + 1] + upad[r, c + 2] + upad[r + 1, c]
+                 + upad[r + 1, c + 2] + upad[r + 2, c] + upad[r + 2, c + 1] + upad[r + 2, c + 2])
+            if ui > 1e-290 and s > 1e-290:
+                res = abs(math.log(s / (8.0 * ui)))
+            else:
+                m = NEG_INF
+                for k in range(8):
+                    rr = r + _DR[k]
+                    cc = c + _DC[k]
+                    if 0 <= rr < h and 0 <= cc < w and free[rr, cc]:
+                        v = logu[rr, cc]
+                        if v > m:
+                            m = v
+                li = logu[r, c]
+                if m == NEG_INF and li == NEG_INF:
+                    continue
+                if m == NEG_INF or li == NEG_INF:
+                    return np.inf
+                sl = 0.0
+                for k in range(8):
+                    rr = r + _DR[k]
+                    cc = c + _DC[k]
+                    if 0 <= rr < h and 0 <= cc < w and free[rr, cc]:
+                        sl += math.exp(logu[rr, cc] - m)
+                res = abs(m + math.log(sl) - log8 - li)
+            if res > worst:
+                worst = res
+    return worst
 
 
 @njit(cache=True, nogil=True)

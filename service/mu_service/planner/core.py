@@ -85,6 +85,8 @@ class Planner:
             self.factor: Factorization | None = Factorization(A, perm, mode=mode, progress=progress)
             # flat grid position of each permuted unknown
             self._pos = np.flatnonzero(self.free.ravel())[perm]
+            fpad = np.pad(self.free, 1)
+            self._pos_pad = np.flatnonzero(fpad.ravel())[perm]
         else:
             self.factor = None
         self.factor_seconds = time.perf_counter() - t0
@@ -156,12 +158,12 @@ class Planner:
         if not src:  # cannot happen on a finite grid, kept for safety
             src = [int(self.index[r, c]) for r, c in goals]
         log_mu = np.full(self.shape, -np.inf)
-        u = np.zeros(self.shape)
-        self.factor.solve_into(src, self._pos, log_mu.reshape(-1), u.reshape(-1))
+        upad = np.zeros((h + 2, w + 2))
+        how = self.factor.solve_into(src, self._pos, log_mu.reshape(-1), self._pos_pad, upad.reshape(-1))
         # goal cells are exactly u = 1 (goal-region interiors included)
         log_mu[gmask] = 0.0
-        u[gmask] = 1.0
-        residual = float(K.harmonic_residual_fast(log_mu, u, self.free, gmask))
+        upad[1:-1, 1:-1][gmask] = 1.0
+        residual = float(K.residual_padded(log_mu, upad, self.free, gmask))
         log_mu.setflags(write=False)
         gmask.setflags(write=False)
         return Field(
@@ -169,7 +171,7 @@ class Planner:
             goals=tuple(goals),
             residual=residual,
             seconds=time.perf_counter() - t0,
-            method=f"{self.factor.kind}-factor/log-substitution",
+            method=f"{self.factor.kind}-factor/{how}-substitution",
             goal_mask=gmask,
         )
 

@@ -7,8 +7,8 @@ probabilities through a corridor decay like exp(-2 * length)); when any entry
 of the double factor is below :data:`TINY` the factor is recomputed in the log
 domain, where every off-diagonal is accumulated with log-add-exp and no
 relative accuracy is lost (see :mod:`._kernels`).  A double factor is kept
-as double entries (its solves use an extended-exponent back substitution); a
-log-domain factor is kept as ``log|L|``.
+as double entries; a log-domain factor as mantissa and binary exponent per
+entry.
 
 Solves run entirely in the log domain: for a non-negative right-hand side,
 forward and back substitution on an M-matrix factor only add non-negative
@@ -95,7 +95,7 @@ class Factorization:
         nnz = int(Lp[-1])
         self.parent = parent
         self.Lp = Lp
-        self.Li = np.empty(nnz, dtype=np.int64)
+        self.Li = np.empty(nnz, dtype=np.int32)  # n < 2**31 unknowns
         self.Lx = np.empty(nnz, dtype=np.float64)
         self.D = np.empty(n, dtype=np.float64)
         self.logD = np.empty(n, dtype=np.float64)
@@ -141,6 +141,13 @@ class Factorization:
             progress(1.0)
         self.kind = kind
         self.nnz = nnz
+        if kind == "log":
+            # keep |L| as mantissa * 2**exponent: the log-domain factor's entries
+            # are far outside double range, the mantissas are not
+            self.Le = np.empty(nnz, dtype=np.int32)
+            K.log_to_mant_exp(self.Lx, self.Lx, self.Le)
+        else:
+            self.Le = np.zeros(0, dtype=np.int32)
         # subtree sizes of the elimination forest: one tree per connected
         # component, so the root's size is the component's size
         size = np.ones(n, dtype=np.int64)
@@ -148,14 +155,16 @@ class Factorization:
             if parent[k] >= 0:
                 size[parent[k]] += size[k]
         self.subtree = size
+        self._attempts = self._fast_ok = self._fast_fail = 0
         self.seconds = time.perf_counter() - t0
         self._local = threading.local()
 
     # ------------------------------------------------------------------ info
     @property
     def nbytes(self) -> int:
-        return int(self.Lp.nbytes + self.Li.nbytes + self.Lx.nbytes + self.D.nbytes
-                   + self.logD.nbytes + self.parent.nbytes + self.perm.nbytes + self.iperm.nbytes)
+        return int(self.Lp.nbytes + self.Li.nbytes + self.Lx.nbytes + self.Le.nbytes + self.D.nbytes
+                   + self.logD.nbytes + self.parent.nbytes + self.perm.nbytes + self.iperm.nbytes
+                   + self.subtree.nbytes)
 
     def _work(self) -> tuple[np.ndarray, np.ndarray]:
         w = getattr(self._local, "work", None)
@@ -169,12 +178,92 @@ class Factorization:
         """log of ``L^-1 e_g`` on its support: (indices, values), permuted order."""
         y, touched = self._work()
         y[:] = -np.inf
-        m = K.forward_log(self.Lp, self.Li, self.Lx, self.parent, g, y, touched, self.kind == "log")
+        m = K.forward_log(self.Lp, self.Li, self.Lx, self.Le, self.parent, g, y, touched,
+                          self.kind == "log")
         idx = touched[:m].copy()
         return idx, y[idx].copy()
 
+    def _combine(self, fw: list[tuple[np.ndarray, np.ndarray]], logD: np.ndarray) -> np.ndarray:
+        """Weights ``log c`` of the goal sources so that u = 1 on every source.
+
+        ``X_GG = Y^T D^-1 Y`` (the Green's function on the goals) is built on the
+        sparse etree paths in the log domain; its entries are bounded by its
+        diagonal, so the small dense system is solved in double.  ``c >= 0``
+        (the flux out of each goal); round-off negatives are clipped.
+        """
+        m = len(fw)
+        X = np.empty((m, m))
+        half = [(idx, vals - 0.5 * logD[idx]) for idx, vals in fw]
+        pos = [dict(zip(idx.tolist(), range(len(idx)))) for idx, _ in half]
+        for a in range(m):
+            ia, va = half[a]
+            for b in range(a, m):
+                ib, vb = half[b]
+                common = np.intersect1d(ia, ib, assume_unique=True)
+                if common.size == 0:
+                    X[a, b] = X[b, a] = -np.inf
+                    continue
+                ta = va[[pos[a][k] for k in common.tolist()]]
+                tb = vb[[pos[b][k] for k in common.tolist()]]
+                t = ta + tb
+                tmax = np.max(t)
+                X[a, b] = X[b, a] = tmax + np.log(np.sum(np.exp(t - tmax)))
+        c = np.maximum(np.linalg.solve(np.exp(X), np.ones(m)), 0.0)
+        with np.errstate(divide="ignore"):
+            return np.log(c)
+
+    def solve_into(self, sources: Sequence[int], pos: np.ndarray, logmu_flat: np.ndarray,
+                   posu: np.ndarray, u_flat: np.ndarray) -> str:
+        """Solve for the harmonic measure of ``sources`` and scatter it.
+
+        ``u`` solves ``A u = f`` with ``f >= 0`` supported on the source rows and
+        chosen so that ``u = 1`` at every source.  The k-th *permuted* unknown's
+        ``log u`` goes to ``logmu_flat[pos[k]]`` and its ``u`` (underflowing to
+        0) to ``u_flat[posu[k]]``.  Returns the method used.
+        """
+        src = np.unique(np.asarray(sources, dtype=np.int64))
+        if src.size == 0:
+            raise ValueError("at least one source is required")
+        if src.min() < 0 or src.max() >= self.n:
+            raise ValueError(f"source index out of range 0..{self.n - 1}")
+        ps = self.iperm[src]
+        if self.kind == "double":
+            # the plain double solve is tried while it usually succeeds on this
+            # map (fields of far goals may leave double range), and now and
+            # then otherwise; a failed attempt costs one extra back substitution
+            self._attempts += 1
+            if self._fast_ok >= self._fast_fail or self._attempts % 16 == 0:
+                if self._solve_double_fast(ps, pos, logmu_flat, posu, u_flat):
+                    self._fast_ok += 1
+                    return "double"
+                self._fast_fail += 1
+        fw = [self._forward(int(g)) for g in ps]
+        z = np.full(self.n, -np.inf)
+        if len(ps) == 1:
+            idx, vals = fw[0]
+            z[idx] = vals - self.logD[idx]
+        else:
+            logc = self._combine(fw, self.logD)
+            for a in range(len(ps)):
+                idx, vals = fw[a]
+                if logc[a] != -np.inf:
+                    z[idx] = np.logaddexp(z[idx], vals - self.logD[idx] + logc[a])
+        X = np.empty((self.n, 2))
+        K.log_to_x(z, X)
+        bx = K.backward_x_ext if self.kind == "log" else K.backward_x_double
+        bx(self.Lp, self.Li, self.Lx, self.Le, X, K.POW2NEG)
+        if len(ps) == 1:
+            mg, eg = float(X[ps[0], 0]), float(X[ps[0], 1])
+        else:
+            mg, eg = 1.0, 0.0
+        K.output_x(X, mg, eg, pos, logmu_flat, posu, u_flat)
+        if len(ps) > 1:
+            logmu_flat[pos[ps]] = 0.0
+            u_flat[posu[ps]] = 1.0
+        return "extended"
+
     def _solve_double_fast(self, ps: np.ndarray, pos: np.ndarray, logmu_flat: np.ndarray,
-                           u_flat: np.ndarray) -> bool:
+                           posu: np.ndarray, u_flat: np.ndarray) -> bool:
         """Plain double solve, accepted only when provably exact.
 
         All terms are non-negative, so double arithmetic is relatively accurate
@@ -183,7 +272,7 @@ class Factorization:
         :data:`TINY_SOLVE`.  Otherwise the caller runs the extended-exponent
         solve.  Returns True when accepted.
         """
-        y, touched = self._work()
+        _, touched = self._work()
         n = self.n
         fw = []
         roots = set()
@@ -202,129 +291,36 @@ class Factorization:
             idx, vals = fw[0]
             x[idx] = vals / self.D[idx]
         else:
-            mg = len(ps)
-            X = np.zeros((mg, mg))
-            dense = []
-            for idx, vals in fw:
-                v = np.zeros(n)
-                v[idx] = vals / np.sqrt(self.D[idx])
-                dense.append((idx, v))
-            for a in range(mg):
-                ia, va = dense[a]
-                for b in range(a, mg):
-                    ib, vb = dense[b]
-                    common = ia if len(ia) <= len(ib) else ib
-                    X[a, b] = X[b, a] = float(np.dot(va[common], vb[common]))
-            c = np.maximum(np.linalg.solve(X, np.ones(mg)), 0.0)
-            for a in range(mg):
+            with np.errstate(divide="ignore"):
+                logc = self._combine([(i, np.log(v)) for i, v in fw], self.logD)
+            c = np.exp(logc)
+            for a in range(len(ps)):
                 idx, vals = fw[a]
                 x[idx] += c[a] * vals / self.D[idx]
         small = K.backward_double(self.Lp, self.Li, self.Lx, x, TINY_SOLVE)
         if small or K.count_positive(x) != expected:
             return False
         xg = float(x[ps[0]]) if len(ps) == 1 else 1.0
-        K.output_double(x, xg, pos, logmu_flat, u_flat)
+        K.output_double(x, xg, pos, logmu_flat, posu, u_flat)
         if len(ps) > 1:
             logmu_flat[pos[ps]] = 0.0
-            u_flat[pos[ps]] = 1.0
+            u_flat[posu[ps]] = 1.0
         return True
 
     def solve_log_sources(self, sources: Sequence[int]) -> np.ndarray:
-        """``log u`` over the unknowns (original order) for a set of source rows.
-
-        ``u`` is the solution of ``A u = f`` with ``f >= 0`` supported on
-        ``sources`` and chosen so that ``u = 1`` at every source: the harmonic
-        measure of the goal set.  Returns an (n,) array, -inf where u = 0.
-        """
+        """``log u`` over the unknowns (original order) for a set of sources."""
         logmu = np.empty(self.n)
         u = np.empty(self.n)
-        self.solve_into(sources, self.iperm_pos_identity(), logmu, u)
+        self.solve_into(sources, self.perm, logmu, self.perm, u)
         return logmu
-
-    def iperm_pos_identity(self) -> np.ndarray:
-        p = getattr(self, "_pos_id", None)
-        if p is None:
-            p = self.perm.copy()  # permuted unknown k -> original unknown perm[k]
-            self._pos_id = p
-        return p
-
-    def solve_into(self, sources: Sequence[int], pos: np.ndarray, logmu_flat: np.ndarray,
-                   u_flat: np.ndarray) -> None:
-        """Solve for the harmonic measure of ``sources`` and scatter it.
-
-        ``pos[k]`` is where the k-th *permuted* unknown goes in the flat output
-        arrays ``logmu_flat`` (log u) and ``u_flat`` (u, underflowing to 0).
-        Positions not in ``pos`` are left untouched.
-        """
-        src = np.unique(np.asarray(sources, dtype=np.int64))
-        if src.size == 0:
-            raise ValueError("at least one source is required")
-        if src.min() < 0 or src.max() >= self.n:
-            raise ValueError(f"source index out of range 0..{self.n - 1}")
-        ps = self.iperm[src]
-        if self.kind == "double" and self._solve_double_fast(ps, pos, logmu_flat, u_flat):
-            return
-        fw = [self._forward(int(g)) for g in ps]
-        x = np.full(self.n, -np.inf)
-        if len(ps) == 1:
-            idx, vals = fw[0]
-            x[idx] = vals - self.logD[idx]
-        else:
-            m = len(ps)
-            # X_GG = Y^T D^-1 Y on the sparse etree paths (log domain); entries are
-            # bounded by the diagonal (Green's function), so exp() is safe.
-            X = np.empty((m, m))
-            dense = []
-            for idx, vals in fw:
-                v = np.full(self.n, -np.inf)
-                v[idx] = vals - 0.5 * self.logD[idx]
-                dense.append((idx, v))
-            for a in range(m):
-                ia, va = dense[a]
-                for b in range(a, m):
-                    ib, vb = dense[b]
-                    common = ia if len(ia) <= len(ib) else ib
-                    t = va[common] + vb[common]
-                    tmax = np.max(t)
-                    sm = tmax + np.log(np.sum(np.exp(t - tmax))) if np.isfinite(tmax) else -np.inf
-                    X[a, b] = X[b, a] = sm
-            c = np.linalg.solve(np.exp(X), np.ones(m))
-            c = np.maximum(c, 0.0)
-            with np.errstate(divide="ignore"):
-                logc = np.log(c)
-            for a in range(m):
-                idx, vals = fw[a]
-                if logc[a] == -np.inf:
-                    continue
-                x[idx] = np.logaddexp(x[idx], vals - self.logD[idx] + logc[a])
-        if self.kind == "log":
-            K.backward_log(self.Lp, self.Li, self.Lx, x)
-            lg = float(x[ps[0]]) if len(ps) == 1 else 0.0
-            K.output_log(x, lg, pos, logmu_flat, u_flat)
-        else:
-            mant = np.zeros(self.n)
-            expo = np.full(self.n, K._ZERO_EXP, dtype=np.int64)
-            sup = np.flatnonzero(np.isfinite(x))
-            sm_, se_ = np.empty(len(sup)), np.empty(len(sup), dtype=np.int64)
-            K.log_to_ext(x[sup], sm_, se_)
-            mant[sup] = sm_
-            expo[sup] = se_
-            K.backward_ext(self.Lp, self.Li, self.Lx, mant, expo, K.POW2NEG)
-            if len(ps) == 1:
-                mg, eg = float(mant[ps[0]]), int(expo[ps[0]])
-            else:
-                mg, eg = 1.0, 0
-            K.output_ext(mant, expo, mg, eg, pos, logmu_flat, u_flat)
-        if len(ps) > 1:
-            logmu_flat[pos[ps]] = 0.0
-            u_flat[pos[ps]] = 1.0
 
     def solve_double(self, b: np.ndarray) -> np.ndarray:
         """Plain double-precision ``A^-1 b`` with the same factor (comparison only)."""
         bp = np.asarray(b, dtype=np.float64)[self.perm].copy()
-        Lx = -np.exp(self.Lx) if self.kind == "log" else self.Lx
+        with np.errstate(under="ignore"):
+            Lx = -np.ldexp(self.Lx, self.Le) if self.kind == "log" else self.Lx
         K.solve_double(self.Lp, self.Li, Lx, self.D, bp)
         return bp[self.iperm]
 
 
-__all__ = ["Factorization", "FactorizationError", "TINY"]
+__all__ = ["Factorization", "FactorizationError", "TINY", "TINY_SOLVE"]
