@@ -205,9 +205,13 @@ def test_one_cell_maze_never_underflows():
     occ = maze(160, 1, seed=0)  # 321 x 321, 1-cell corridors
     assert occ.shape == (321, 321)
     p = Planner(occ)
-    assert p.factor_kind == "log"  # the double factor underflows here
+    f0 = p.factor
+    assert p.factor_kind == "double" and not f0.exact  # double factor entries underflow
     goal = (1, 1)
     f = p.field(goal)
+    # the certificate rejected the double factor's field: the planner switched
+    assert p.factor_kind == "log" and p.factor is not f0 and p.factor.exact
+    assert f.method.startswith("log-factor")
     lm = f.log_mu
     assert np.all(np.isfinite(lm[~occ])), "a connected cell got log mu = -inf"
     assert lm[~occ].min() < -20000  # far beyond double range: mu ~ exp(-20000)
@@ -339,3 +343,23 @@ def test_double_fast_path_matches_log_factor_on_open_map():
         fin = np.isfinite(b.log_mu)
         assert np.array_equal(np.isfinite(a.log_mu), fin)
         np.testing.assert_allclose(a.log_mu[fin], b.log_mu[fin], rtol=1e-11, atol=1e-11)
+
+
+def test_inexact_double_factor_kept_when_certificate_passes():
+    # On large open maps (1024^2 with 20% random obstacles, see bench/scale.py)
+    # a few fill entries between far-apart separator cells fall below 1e-280
+    # without mattering.  Such a factor is flagged inexact; its fields are then
+    # accepted on their certificate and no log factor is built.  Small maps do
+    # not underflow, so the flag is set by hand here to exercise that logic.
+    occ = random_obstacles(80, 90, 0.2, seed=4)
+    p = Planner(occ)
+    assert p.factor.exact
+    p.factor.tiny = 3
+    before = p.factor
+    g = tuple(np.argwhere(~occ)[100])
+    f = p.field(g)
+    assert p.factor is before and p.factor_kind == "double"
+    assert f.residual < 1e-12
+    ref = Planner(occ, mode="log").field(g)
+    fin = np.isfinite(ref.log_mu)
+    np.testing.assert_allclose(f.log_mu[fin], ref.log_mu[fin], rtol=1e-11, atol=1e-11)

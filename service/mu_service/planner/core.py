@@ -42,6 +42,18 @@ def _as_cell(value: Any, what: str) -> Cell:
     return int(r), int(c)
 
 
+def residual_tolerance(log_mu: np.ndarray) -> float:
+    """Largest residual certificate accepted from an inexact factor.
+
+    The log-space residual of an exact field is a few ulps of the largest
+    |log u| (about 1e-11 at log u = -30,000); underflowed factor entries that
+    matter leave residuals of order 1 or infinity.
+    """
+    fin = log_mu[np.isfinite(log_mu)]
+    scale = float(-fin.min()) if fin.size else 0.0
+    return 1e-9 + 1e-13 * scale
+
+
 class Planner:
     """μ-planner over one occupancy grid.
 
@@ -96,6 +108,7 @@ class Planner:
     # ------------------------------------------------------------------ info
     @property
     def factor_kind(self) -> str:
+        """"double" or "log" (the current factor; may switch once, see field())."""
         return self.factor.kind if self.factor is not None else "empty"
 
     @property
@@ -135,10 +148,32 @@ class Planner:
 
     # ----------------------------------------------------------------- field
     def field(self, goal: Cell | Sequence[Cell]) -> Field:
-        """The exact log-μ field of a goal cell or goal set (see :class:`Field`)."""
+        """The exact log-μ field of a goal cell or goal set (see :class:`Field`).
+
+        With a double factor that had entries near underflow, the field is
+        accepted only if its residual certificate is within
+        :func:`residual_tolerance`; otherwise the planner switches, once and
+        for good, to a log-domain factor and solves again.
+        """
         goals = self._goals(goal)
         t0 = time.perf_counter()
-        assert self.factor is not None  # a valid goal means a free cell exists
+        factor = self.factor
+        assert factor is not None  # a valid goal means a free cell exists
+        f = self._field(goals, factor, t0)
+        if not factor.exact and not f.residual <= residual_tolerance(f.log_mu):
+            self._switch_to_log(factor)
+            assert self.factor is not None
+            f = self._field(goals, self.factor, t0)
+        return f
+
+    def _switch_to_log(self, failed: Factorization) -> None:
+        with self._lock:
+            if self.factor is failed:
+                A, _ = build_operator(self.free)
+                self.factor = Factorization(A, failed.perm, mode="log")
+                self.factor_seconds += self.factor.seconds
+
+    def _field(self, goals: list[Cell], factor: Factorization, t0: float) -> Field:
         h, w = self.shape
         gmask = np.zeros(self.shape, dtype=bool)
         for r, c in goals:
@@ -159,7 +194,7 @@ class Planner:
             src = [int(self.index[r, c]) for r, c in goals]
         log_mu = np.full(self.shape, -np.inf)
         upad = np.zeros((h + 2, w + 2))
-        how = self.factor.solve_into(src, self._pos, log_mu.reshape(-1), self._pos_pad, upad.reshape(-1))
+        how = factor.solve_into(src, self._pos, log_mu.reshape(-1), self._pos_pad, upad.reshape(-1))
         # goal cells are exactly u = 1 (goal-region interiors included)
         log_mu[gmask] = 0.0
         upad[1:-1, 1:-1][gmask] = 1.0
@@ -171,7 +206,7 @@ class Planner:
             goals=tuple(goals),
             residual=residual,
             seconds=time.perf_counter() - t0,
-            method=f"{self.factor.kind}-factor/{how}-substitution",
+            method=f"{factor.kind}-factor/{how}-substitution",
             goal_mask=gmask,
         )
 

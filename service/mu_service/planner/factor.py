@@ -2,11 +2,14 @@
 
 ``A = L D L^T`` (after a nested-dissection permutation) is computed once per map.
 The factor is first computed in double precision.  On maps with long narrow
-corridors the fill entries of ``L`` fall below the double range (transfer
-probabilities through a corridor decay like exp(-2 * length)); when any entry
-of the double factor is below :data:`TINY` the factor is recomputed in the log
-domain, where every off-diagonal is accumulated with log-add-exp and no
-relative accuracy is lost (see :mod:`._kernels`).  A double factor is kept
+corridors, and on very large maps, some fill entries of ``L`` fall below the
+double range (transfer probabilities decay like exp(-c * distance)).  Such a
+factor is flagged inexact; its fields are accepted only when their residual
+certificate passes, and otherwise the factor is recomputed in the log domain,
+where every off-diagonal is accumulated with log-add-exp and no relative
+accuracy is lost (see :mod:`._kernels`).  On open maps the underflowed entries
+are negligible and the certificate passes; on mazes the log factor is needed,
+and cheap, since mazes have little fill.  A double factor is kept
 as double entries; a log-domain factor as mantissa and binary exponent per
 entry.
 
@@ -52,8 +55,11 @@ class Factorization:
     perm:
         Elimination order: ``perm[k]`` is the row of ``A`` eliminated k-th.
     mode:
-        ``"auto"`` (double, falling back to log when entries underflow),
-        ``"double"`` or ``"log"``.
+        ``"double"`` (``"auto"`` is the same) or ``"log"``.  A double factor
+        with entries below :data:`TINY` is not exact by construction
+        (:attr:`exact` is False); its fields must be checked by their residual
+        certificate, and the caller falls back to a log factor when one fails
+        (see :class:`~mu_service.planner.core.Planner`).
     progress:
         Optional callable receiving the completed fraction in [0, 1].
     """
@@ -126,17 +132,16 @@ class Factorization:
                 if progress is not None:
                     progress(share[0] + (share[1] - share[0]) * k1 / n)
 
-        kind = mode
         if mode in ("auto", "double"):
-            run(False, (0.0, 0.5 if mode == "auto" else 1.0))
-            absmin = float(np.min(-self.Lx)) if nnz else 1.0
-            if mode == "auto" and not absmin >= TINY:
-                kind = "log"
-            else:
-                kind = "double"
-                np.log(self.D, out=self.logD)
-        if kind == "log":
-            run(True, (0.5 if mode == "auto" else 0.0, 1.0))
+            kind = "double"
+            run(False, (0.0, 1.0))
+            np.log(self.D, out=self.logD)
+            #: entries that may have lost relative accuracy to underflow
+            self.tiny = int(np.count_nonzero(-self.Lx < TINY)) if nnz else 0
+        else:
+            kind = "log"
+            run(True, (0.0, 1.0))
+            self.tiny = 0
         if progress is not None:
             progress(1.0)
         self.kind = kind
@@ -160,6 +165,11 @@ class Factorization:
         self._local = threading.local()
 
     # ------------------------------------------------------------------ info
+    @property
+    def exact(self) -> bool:
+        """True when no factor entry came near underflow: every solve is exact."""
+        return self.tiny == 0
+
     @property
     def nbytes(self) -> int:
         return int(self.Lp.nbytes + self.Li.nbytes + self.Lx.nbytes + self.Le.nbytes + self.D.nbytes
