@@ -363,3 +363,25 @@ def test_inexact_double_factor_kept_when_certificate_passes():
     ref = Planner(occ, mode="log").field(g)
     fin = np.isfinite(ref.log_mu)
     np.testing.assert_allclose(f.log_mu[fin], ref.log_mu[fin], rtol=1e-11, atol=1e-11)
+
+
+DATA = __import__("pathlib").Path(__file__).resolve().parents[1] / "data" / "movingai"
+
+
+@pytest.mark.parametrize("name", ["maze-32-32-2.map", "room-32-32-4.map", "random-32-32-20.map",
+                                  "den312d.map", "Berlin_1_256.map"])
+def test_movingai_maps_every_connected_start_reaches_the_goal(name):
+    from mu_service.planner import GridMap
+
+    grid = GridMap.load(DATA / name)
+    p = Planner(grid)
+    free = np.argwhere(grid.free)
+    goal = tuple(map(int, free[len(free) // 3]))
+    f = p.field(goal)
+    assert f.residual < 1e-10
+    assert_no_local_maximum(p, f)
+    starts = np.argwhere(np.isfinite(f.log_mu) & grid.free)
+    rng = np.random.default_rng(7)
+    for s in starts[rng.choice(len(starts), min(60, len(starts)), replace=False)]:
+        plan = p.plan(tuple(map(int, s)), goal, field=f)
+        check_invariants(p, plan, [goal])
