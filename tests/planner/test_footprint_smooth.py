@@ -1,0 +1,114 @@
+"""Robot footprints (inflation), goal tolerance, and smooth paths."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from mu_service.planner import GoalOccupied, GridMap, InvalidRequest, Planner, StartOccupied
+from mu_service.planner.footprint import (
+    check_not_inflated,
+    components,
+    inflate,
+    radius_to_cells,
+    resolve_goal,
+)
+from mu_service.planner.generate import maze, random_obstacles
+from mu_service.planner.smooth import path_length, smooth_path, total_turning
+
+
+def test_inflation_is_euclidean_and_border_counts():
+    occ = np.zeros((9, 9), dtype=bool)
+    occ[4, 4] = True
+    inf = inflate(occ, 1.5)
+    # cells within 1.5 of (4,4): the 3x3 block (diagonal distance sqrt 2)
+    expect = np.zeros_like(occ)
+    expect[3:6, 3:6] = True
+    # border: distance 1 from the outside ring
+    expect[0, :] = expect[-1, :] = expect[:, 0] = expect[:, -1] = True
+    assert np.array_equal(inf, expect)
+    assert np.array_equal(inflate(occ, 0.0), occ)
+
+
+def test_radius_validation():
+    assert radius_to_cells(0.25, 0.05) == pytest.approx(5.0)
+    for bad in (-1.0, float("nan"), float("inf")):
+        with pytest.raises(InvalidRequest, match="radius"):
+            radius_to_cells(bad, 0.05)
+
+
+def test_inflated_start_error_names_inflation():
+    occ = np.zeros((10, 10), dtype=bool)
+    occ[5, 5] = True
+    inf = inflate(occ, 1.0)
+    with pytest.raises(StartOccupied, match="inflation"):
+        check_not_inflated(occ, inf, (5, 6), "start", 0.05)
+    with pytest.raises(GoalOccupied, match="robot radius 0.05 m"):
+        check_not_inflated(occ, inf, (4, 5), "goal", 0.05)
+    check_not_inflated(occ, inf, (2, 2), "start", 0.05)  # free and not inflated
+
+
+def test_inflated_planner_keeps_clearance():
+    grid = GridMap.load(__import__("pathlib").Path(__file__).resolve().parents[2] / "maps" / "scattered.png")
+    radius = 1.5
+    occ_inf = inflate(grid.occupied, radius)
+    p = Planner(occ_inf)
+    free = np.argwhere(~occ_inf)
+    plan = p.plan(tuple(map(int, free[0])), tuple(map(int, free[-1])))
+    from mu_service.planner import obstacle_distance
+
+    d = obstacle_distance(grid.occupied)
+    assert min(d[r, c] for r, c in plan.cells) > radius
+
+
+def test_goal_tolerance_picks_nearest_reachable_free_cell():
+    occ = np.zeros((7, 11), dtype=bool)
+    occ[:, 5] = True          # a wall splits the map
+    occ[3, 7] = True          # the requested goal is blocked
+    free = ~occ
+    lab = components(free)
+    # nearest free cells to (3,7) within 1: (2,7),(4,7),(3,6),(3,8); ties -> lowest (row, col)
+    assert resolve_goal(free, lab, (0, 10), (3, 7), 1.0) == (2, 7)
+    # from the other side of the wall nothing is reachable within 1.5 ...
+    with pytest.raises(GoalOccupied, match="tolerance"):
+        resolve_goal(free, lab, (0, 0), (3, 7), 1.5)
+    # ... but (3,4) is, 3 cells away
+    assert resolve_goal(free, lab, (0, 0), (3, 7), 3.0) == (3, 4)
+    # a free goal is kept; no tolerance on a blocked goal is GOAL_OCCUPIED
+    assert resolve_goal(free, lab, (0, 0), (1, 1), 0.0) == (1, 1)
+    with pytest.raises(GoalOccupied):
+        resolve_goal(free, lab, (0, 0), (3, 7), 0.0)
+
+
+def _segments_free(free, pts):
+    h, w = free.shape
+    for (y0, x0), (y1, x1) in zip(pts, pts[1:]):
+        ends_on_centres = all(float(v).is_integer() for v in (y0, x0, y1, x1))
+        if ends_on_centres and max(abs(y1 - y0), abs(x1 - x0)) == 1:
+            # a discrete 8-connected move between free cell centres
+            assert free[int(y0), int(x0)] and free[int(y1), int(x1)]
+            continue
+        for t in np.linspace(0, 1, 9):
+            r, c = int(round(y0 + t * (y1 - y0))), int(round(x0 + t * (x1 - x0)))
+            assert 0 <= r < h and 0 <= c < w and free[r, c], f"point near ({r},{c}) is not free"
+
+
+@pytest.mark.parametrize("occ", [random_obstacles(40, 50, 0.15, seed=2), maze(8, 3, seed=1)])
+def test_smooth_path_stays_free_and_reaches_goal(occ):
+    p = Planner(occ)
+    free = np.argwhere(~occ)
+    start, goal = tuple(map(int, free[0])), tuple(map(int, free[-1]))
+    f = p.field(goal)
+    plan = p.plan(start, goal, field=f)
+    pts = smooth_path(f, p.free, plan.cells)
+    assert pts[0] == (float(start[0]), float(start[1]))
+    assert pts[-1] == (float(goal[0]), float(goal[1]))
+    _segments_free(p.free, pts)
+    # every step moves at most one cell diagonal
+    steps = np.hypot(*np.diff(np.asarray(pts), axis=0).T)
+    assert steps.max() <= np.sqrt(2) + 1e-9
+
+
+def test_turning_metric():
+    assert total_turning([(0, 0), (0, 1), (0, 2)]) == 0.0
+    assert total_turning([(0, 0), (0, 1), (1, 1)]) == pytest.approx(np.pi / 2)
