@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import numpy as np
 import scipy.sparse as sp
+from numba import njit
 
 #: The 8 moves (dr, dc) in the planner's fixed order: orthogonal first
 #: (N, E, S, W), then diagonal (NE, SE, SW, NW).  Greedy ascent breaks exact
@@ -59,11 +60,66 @@ def neighbour_pairs(free: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return np.concatenate(src), np.concatenate(dst)
 
 
+@njit(cache=True, nogil=True)
+def _operator_csr(free):
+    """CSR arrays of ``A = I - P`` over the free cells (row-major, sorted columns)."""
+    h, w = free.shape
+    idx = np.full((h, w), -1, dtype=np.int64)
+    n = 0
+    for r in range(h):
+        for c in range(w):
+            if free[r, c]:
+                idx[r, c] = n
+                n += 1
+    indptr = np.zeros(n + 1, dtype=np.int64)
+    nnz = 0
+    for r in range(h):
+        for c in range(w):
+            if free[r, c]:
+                for dr in range(-1, 2):
+                    rr = r + dr
+                    if 0 <= rr < h:
+                        for dc in range(-1, 2):
+                            cc = c + dc
+                            if 0 <= cc < w and free[rr, cc]:
+                                nnz += 1
+    indices = np.empty(nnz, dtype=np.int32)
+    data = np.empty(nnz, dtype=np.float64)
+    p = 0
+    for r in range(h):
+        for c in range(w):
+            i = idx[r, c]
+            if i < 0:
+                continue
+            # neighbours in row-major order are in increasing column index
+            for dr in range(-1, 2):
+                rr = r + dr
+                if 0 <= rr < h:
+                    for dc in range(-1, 2):
+                        cc = c + dc
+                        if 0 <= cc < w and free[rr, cc]:
+                            indices[p] = idx[rr, cc]
+                            data[p] = 1.0 if (dr == 0 and dc == 0) else -0.125
+                            p += 1
+            indptr[i + 1] = p
+    return indptr, indices, data, idx
+
+
 def build_operator(free: np.ndarray) -> tuple[sp.csr_matrix, np.ndarray]:
     """``A = I - P`` over the free cells (row-major order) and the index map.
 
     Returns ``(A, idx)`` with ``idx`` from :func:`free_index`.
     """
+    free = np.ascontiguousarray(free, dtype=np.bool_)
+    indptr, indices, data, idx = _operator_csr(free)
+    n = len(indptr) - 1
+    A = sp.csr_matrix((data, indices, indptr), shape=(n, n))
+    A.has_sorted_indices = True
+    return A, idx
+
+
+def _build_operator_reference(free: np.ndarray) -> tuple[sp.csr_matrix, np.ndarray]:
+    """The original numpy construction (kept for tests)."""
     idx = free_index(free)
     n = int((idx >= 0).sum())
     a, b = neighbour_pairs(free)
