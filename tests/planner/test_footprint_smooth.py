@@ -88,7 +88,7 @@ def _segments_free(free, pts):
             # a discrete 8-connected move between free cell centres
             assert free[int(y0), int(x0)] and free[int(y1), int(x1)]
             continue
-        for t in np.linspace(0, 1, 9):
+        for t in np.linspace(0, 1, 101):
             r, c = int(round(y0 + t * (y1 - y0))), int(round(x0 + t * (x1 - x0)))
             assert 0 <= r < h and 0 <= c < w and free[r, c], f"point near ({r},{c}) is not free"
 
@@ -112,3 +112,18 @@ def test_smooth_path_stays_free_and_reaches_goal(occ):
 def test_turning_metric():
     assert total_turning([(0, 0), (0, 1), (0, 2)]) == 0.0
     assert total_turning([(0, 0), (0, 1), (1, 1)]) == pytest.approx(np.pi / 2)
+
+
+def test_segment_cells_cover_dense_samples():
+    from mu_service.planner.smooth import segment_cells
+
+    rng = np.random.default_rng(3)
+    for _ in range(300):
+        p = tuple(rng.uniform(0, 10, 2))
+        q = tuple(np.asarray(p) + rng.uniform(-1, 1, 2))
+        cells = set(segment_cells(p, q))
+        for t in np.linspace(0, 1, 401):
+            y, x = p[0] + t * (q[0] - p[0]), p[1] + t * (q[1] - p[1])
+            assert (int(np.floor(y + 0.5)), int(np.floor(x + 0.5))) in cells
+    # passing exactly through a corner touches all four cells around it
+    assert {(0, 0), (0, 1), (1, 0), (1, 1)} <= set(segment_cells((0.0, 0.0), (1.0, 1.0)))

@@ -4,8 +4,8 @@ The path follows the gradient of the bilinear interpolant of ``log_mu`` over
 cell centres with a fixed step (``step`` cells).  Where the interpolation
 square touches a blocked cell, where the gradient is flat, or where a step
 fails to increase the interpolated value (oscillation), the walker falls back
-to one discrete greedy step (to the best neighbour's centre), which always
-increases μ.  Every position stays inside a free cell and every segment only
+to the discrete greedy step: it heads for the best neighbour's centre of the
+current cell (by at most one step), which always increases μ at cell centres.  Every position stays inside a free cell and every segment only
 crosses free cells; the walk ends at the goal cell's centre, so the guarantee
 of reaching the goal is kept.  If the continuous walk has not arrived within
 its step budget, it finishes along the discrete path.
@@ -52,13 +52,52 @@ def _best_neighbour(lm: np.ndarray, free: np.ndarray, r: int, c: int) -> tuple[i
     return out
 
 
+def segment_cells(p: tuple[float, float], q: tuple[float, float]) -> list[tuple[int, int]]:
+    """Every cell whose closed square meets the segment p-q (cell (r, c) is
+    the square [r - 1/2, r + 1/2] x [c - 1/2, c + 1/2]); a grid traversal
+    (Amanatides-Woo) that also takes both side cells where it passes exactly
+    through a corner."""
+    y0, x0 = p[0] + 0.5, p[1] + 0.5
+    y1, x1 = q[0] + 0.5, q[1] + 0.5
+    r, c = int(math.floor(y0)), int(math.floor(x0))
+    r1, c1 = int(math.floor(y1)), int(math.floor(x1))
+    dy, dx = y1 - y0, x1 - x0
+    sr = 1 if dy > 0 else -1
+    sc = 1 if dx > 0 else -1
+    tdy = abs(1.0 / dy) if dy != 0 else math.inf
+    tdx = abs(1.0 / dx) if dx != 0 else math.inf
+    ty = ((r + 1 - y0) if dy > 0 else (y0 - r)) * tdy if dy != 0 else math.inf
+    tx = ((c + 1 - x0) if dx > 0 else (x0 - c)) * tdx if dx != 0 else math.inf
+    out = [(r, c)]
+    # points lying exactly on a cell border also touch the neighbour square
+    if y0 == math.floor(y0):
+        out.append((r - 1, c))
+    if x0 == math.floor(x0):
+        out.append((r, c - 1))
+    for _ in range(4 * (abs(r1 - r) + abs(c1 - c)) + 4):
+        if (r, c) == (r1, c1) or min(ty, tx) > 1.0:
+            break
+        if abs(ty - tx) < 1e-12:
+            out.append((r + sr, c))
+            out.append((r, c + sc))
+            r += sr
+            c += sc
+            ty += tdy
+            tx += tdx
+        elif ty < tx:
+            r += sr
+            ty += tdy
+        else:
+            c += sc
+            tx += tdx
+        out.append((r, c))
+    return out
+
+
 def _segment_free(free: np.ndarray, p: tuple[float, float], q: tuple[float, float]) -> bool:
-    """True when the cells under segment p-q (sampled finely) are all free."""
-    n = max(2, int(math.ceil(4 * max(abs(q[0] - p[0]), abs(q[1] - p[1])))) + 1)
+    """True when every cell the segment p-q touches is free (exact traversal)."""
     h, w = free.shape
-    for t in np.linspace(0.0, 1.0, n):
-        r = int(round(p[0] + t * (q[0] - p[0])))
-        c = int(round(p[1] + t * (q[1] - p[1])))
+    for r, c in segment_cells(p, q):
         if not (0 <= r < h and 0 <= c < w and free[r, c]):
             return False
     return True
@@ -96,18 +135,28 @@ def smooth_path(field, free: np.ndarray, cells: Sequence[tuple[int, int]], *,  #
                     pts.append((y, x))
                     moved = True
         if not moved:
-            # discrete fallback: snap to the current cell's centre, then one greedy step
-            if (y, x) != (float(cr), float(cc)):
-                if not _segment_free(free, (y, x), (cr, cc)):  # pragma: no cover - rounding keeps us inside
-                    break
-                y, x = float(cr), float(cc)
-                pts.append((y, x))
-                continue
+            # discrete fallback: head for the best neighbour of the current cell
+            # (the discrete greedy step), by at most one step length; when even
+            # that segment is not clear, snap to the cell centre and take the
+            # discrete move itself
             nb = _best_neighbour(lm, free, cr, cc)
             if nb is None:  # pragma: no cover - excluded by the maximum principle
                 break
-            y, x = float(nb[0]), float(nb[1])
-            pts.append((y, x))
+            dy, dx = nb[0] - y, nb[1] - x
+            dist = math.hypot(dy, dx)
+            if dist <= step:
+                ny, nx = float(nb[0]), float(nb[1])
+            else:
+                ny, nx = y + step * dy / dist, x + step * dx / dist
+            if _segment_free(free, (y, x), (ny, nx)):
+                y, x = ny, nx
+                pts.append((y, x))
+            elif (y, x) != (float(cr), float(cc)):
+                y, x = float(cr), float(cc)
+                pts.append((y, x))
+            else:
+                y, x = float(nb[0]), float(nb[1])
+                pts.append((y, x))
     # budget exhausted: finish along the discrete path from the current cell
     cr, cc = int(round(y)), int(round(x))
     if (y, x) != (float(cr), float(cc)):
@@ -137,4 +186,4 @@ def total_turning(points: Sequence[Sequence[float]]) -> float:
     return float(np.sum(np.abs(turn)))
 
 
-__all__ = ["smooth_path", "path_length", "total_turning"]
+__all__ = ["smooth_path", "segment_cells", "path_length", "total_turning"]
