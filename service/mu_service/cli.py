@@ -1,0 +1,179 @@
+"""``mu-service``: the planning microservice over Zenoh.
+
+    mu-service --map maps/cave.png [--map NAME=PATH ...] [--zenoh-config FILE]
+               [--listen EP ...] [--connect EP ...] [--state-dir DIR] [--workers N]
+               [--cache-mb MB] [--queue-size N] [--log-level LEVEL]
+
+A map given as ``PATH`` is named after the file stem (``maps/cave.png`` -> ``cave``).
+An image with a ROS map YAML of the same stem beside it (``maps/cave.yaml`` whose
+``image`` is that file) is loaded through the YAML, so resolution and origin apply.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import signal
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+__all__ = ["main", "parse_args", "resolve_map_spec"]
+
+log = logging.getLogger("mu_service")
+
+_IMAGE_SUFFIXES = {".png", ".pgm", ".jpg", ".jpeg", ".ppm", ".pnm", ".bmp"}
+
+
+def resolve_map_spec(spec: str) -> tuple[str, Path]:
+    """``NAME=PATH`` or ``PATH`` -> ``(name, path to load)``."""
+    from mu_schemas import validate_map_name
+
+    if "=" in spec:
+        name, _, path_text = spec.partition("=")
+        path = Path(path_text)
+    else:
+        path = Path(spec)
+        name = path.stem
+    validate_map_name(name)
+    if path.suffix.lower() in _IMAGE_SUFFIXES:
+        for suffix in (".yaml", ".yml"):
+            side = path.with_suffix(suffix)
+            if side.is_file() and _yaml_points_to(side, path):
+                return name, side
+    return name, path
+
+
+def _yaml_points_to(yaml_path: Path, image: Path) -> bool:
+    try:
+        import yaml
+
+        doc = yaml.safe_load(yaml_path.read_text(encoding="utf-8"))
+        target = Path(os.path.expanduser(str(doc.get("image", ""))))
+        if not target.is_absolute():
+            target = yaml_path.parent / target
+        return target.resolve() == image.resolve()
+    except Exception:
+        return False
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(prog="mu-service", description="mu-planner path-planning service over Zenoh")
+    p.add_argument("--map", action="append", required=True, metavar="[NAME=]PATH",
+                   help="map file to serve (repeatable); NAME defaults to the file stem")
+    p.add_argument("--zenoh-config", metavar="FILE", help="Zenoh json5 config file")
+    p.add_argument("--listen", action="append", metavar="EP",
+                   help="endpoint to listen on (repeatable; default tcp/127.0.0.1:7447 without a config file)")
+    p.add_argument("--connect", action="append", metavar="EP", help="endpoint to connect to (repeatable)")
+    p.add_argument("--multicast", action="store_true",
+                   help="enable multicast scouting (off by default without a config file)")
+    p.add_argument("--state-dir", metavar="DIR", help="persist every map version here and resume from it")
+    p.add_argument("--workers", type=int, default=max(1, os.cpu_count() or 1), help="planning worker threads")
+    p.add_argument("--cache-mb", type=float, default=256.0, help="field cache capacity (MiB)")
+    p.add_argument("--queue-size", type=int, default=1024,
+                   help="bounded request queue; beyond it queries get OVERLOADED")
+    p.add_argument("--deadline-ms", type=float, default=5000.0,
+                   help="deadline of requests that give none (ms)")
+    p.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
+    args = p.parse_args(argv)
+    if args.workers < 1 or args.queue_size < 1 or args.cache_mb < 0 or args.deadline_ms <= 0:
+        p.error("--workers and --queue-size must be >= 1, --cache-mb >= 0, --deadline-ms > 0")
+    return args
+
+
+def _factorize(engine: Any, name: str, grid: Any, console: Any) -> Any:
+    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+
+    with Progress(TextColumn("factorizing [bold]{task.description}"), BarColumn(),
+                  TextColumn("{task.percentage:>3.0f}%"), TimeElapsedColumn(),
+                  console=console, transient=True) as progress:
+        task = progress.add_task(f"{name} ({grid.height}x{grid.width})", total=1.0)
+        slot = engine.add_map(name, grid, progress=lambda done: progress.update(task, completed=float(done)))
+        progress.update(task, completed=1.0)
+    return slot
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse_args(argv)
+    logging.basicConfig(level=getattr(logging, args.log_level), stream=sys.stderr,
+                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    from rich.console import Console
+
+    console = Console(stderr=True, highlight=False, soft_wrap=True)
+    out = Console(highlight=False, soft_wrap=True)
+
+    from mu_service.engine import Engine
+    from mu_service.planner import GridMap, MapLoadError
+    from mu_service.server import Server, build_config
+
+    stop = threading.Event()
+
+    def on_signal(signum: int, _frame: Any) -> None:
+        stop.set()
+
+    signal.signal(signal.SIGINT, on_signal)
+    signal.signal(signal.SIGTERM, on_signal)
+
+    try:
+        specs = [resolve_map_spec(m) for m in args.map]
+    except ValueError as exc:
+        console.print(f"mu-service: error: {exc}")
+        return 2
+    names = [n for n, _ in specs]
+    if len(set(names)) != len(names):
+        console.print(f"mu-service: error: duplicate map names in {names}")
+        return 2
+    engine = Engine(cache_mb=args.cache_mb, state_dir=args.state_dir, default_deadline_ms=args.deadline_ms)
+    try:
+        for name, path in specs:
+            t0 = time.perf_counter()
+            grid = GridMap.load(path)
+            slot = _factorize(engine, name, grid, console)
+            g = slot.grid
+            out.print(f"mu-service: map [bold]{name}[/] from {path}: {g.height}x{g.width} cells, "
+                      f"{g.n_free} free, resolution {g.resolution} m, version {slot.version}"
+                      f"{' (resumed from ' + args.state_dir + ')' if args.state_dir and slot.version else ''}, "
+                      f"ready in {time.perf_counter() - t0:.2f} s")
+            if stop.is_set():
+                engine.close()
+                return 0
+    except (MapLoadError, ValueError, OSError) as exc:
+        console.print(f"mu-service: error: {exc}")
+        engine.close()
+        return 2
+    try:
+        config = build_config(args.zenoh_config, args.listen, args.connect,
+                              multicast=True if args.multicast else None)
+        server = Server(engine, config, workers=args.workers, queue_size=args.queue_size).start()
+    except Exception as exc:
+        console.print(f"mu-service: error: cannot start Zenoh: {exc}")
+        engine.close()
+        return 2
+    try:
+        listen = config.get_json("listen/endpoints")
+    except Exception:
+        listen = "?"
+    try:
+        connect = config.get_json("connect/endpoints")
+    except Exception:
+        connect = "[]"
+    out.print(f"mu-service: zenoh {config.get_json('mode')} {server.instance} listening on {listen}, "
+              f"connecting to {connect}; {args.workers} workers, cache {args.cache_mb:g} MiB")
+    out.print(f"mu-service: ready; serving {', '.join(names)} on mu/maps/{{map}}/(plan|info|field|update), "
+              f"status on mu/status")
+    sys.stdout.flush()
+    try:
+        while not stop.wait(0.5):
+            pass
+    finally:
+        out.print("mu-service: shutting down")
+        server.close()
+        out.print("mu-service: stopped")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,226 @@
+"""The Zenoh side of the service: queryables, the update subscriber, events, liveliness.
+
+Zenoh runs each queryable's callbacks one at a time on its own thread, so callbacks
+do no work beyond reading the key and payload: plan, info and field queries become
+:class:`~mu_service.dispatch.Job` s on the bounded request queue (OVERLOADED at once
+when it is full); updates go straight onto their map's ordered update queue.  Every
+query is answered exactly once and dropped, on every path.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import threading
+import time
+from typing import Any, Callable
+
+import zenoh
+
+from mu_schemas import (
+    MSGPACK_ENCODING,
+    STATUS_KEY,
+    ErrorCode,
+    events_key,
+    is_valid_map_name,
+    liveliness_key,
+    map_key,
+    parse_map_key,
+)
+from mu_schemas.keys import map_glob
+from mu_service.dispatch import Dispatcher, Job
+from mu_service.engine import Engine, Response
+
+__all__ = ["Server", "build_config", "DEFAULT_ENDPOINT"]
+
+log = logging.getLogger("mu_service")
+
+#: Where the embedded peer listens by default.
+DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+
+
+def build_config(config_file: str | None = None, listen: list[str] | None = None,
+                 connect: list[str] | None = None, *, multicast: bool | None = None) -> zenoh.Config:
+    """A Zenoh config: ``config_file`` if given, else an embedded peer on DEFAULT_ENDPOINT
+    with multicast scouting off.  ``listen`` / ``connect`` endpoints override the file's."""
+    if config_file:
+        conf = zenoh.Config.from_file(config_file)
+    else:
+        conf = zenoh.Config()
+        conf.insert_json5("mode", json.dumps("peer"))
+        if multicast is None:
+            multicast = False
+        if not listen:
+            listen = [DEFAULT_ENDPOINT]
+    if multicast is not None:
+        conf.insert_json5("scouting/multicast/enabled", json.dumps(bool(multicast)))
+    if listen:
+        conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
+    if connect:
+        conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
+    return conf
+
+
+class Server:
+    """Serve an :class:`Engine` over a Zenoh session."""
+
+    def __init__(self, engine: Engine, config: zenoh.Config, *, workers: int = 2,
+                 queue_size: int = 1024) -> None:
+        self.engine = engine
+        self.config = config
+        self.workers = workers
+        self.queue_size = queue_size
+        self.encoding = zenoh.Encoding(MSGPACK_ENCODING)
+        self.session: zenoh.Session | None = None
+        self.dispatcher: Dispatcher | None = None
+        self._entities: list[Any] = []
+        self._publishers: dict[str, Any] = {}
+        self._token: Any = None
+        self._closed = threading.Event()
+        self.instance = ""
+
+    # ------------------------------------------------------------ lifecycle
+    def start(self) -> "Server":
+        self.session = zenoh.open(self.config)
+        self.instance = str(self.session.zid())
+        self.engine.instance = self.instance
+        self.dispatcher = Dispatcher(self.engine, self.workers, self.queue_size)
+        s = self.session
+        for name in self.engine.maps:
+            self._publishers[name] = s.declare_publisher(events_key(name), encoding=self.encoding)
+        self.engine.on_event = self._publish_event
+        # One complete queryable per served map and kind; Zenoh's default BEST_MATCHING
+        # target sends a concrete query to the nearest complete queryable only, so a map
+        # served by one of several instances gets exactly one answer.  A catch-all
+        # (incomplete) queryable per kind answers UNKNOWN_MAP for maps nobody here serves.
+        for name in self.engine.maps:
+            for kind in ("plan", "info", "field", "update"):
+                self._entities.append(s.declare_queryable(
+                    map_key(name, kind), self._map_handler(name, kind), complete=True))
+        for kind in ("plan", "info", "field", "update"):
+            self._entities.append(s.declare_queryable(map_glob(kind), self._catch_all(kind)))
+        self._entities.append(s.declare_queryable(STATUS_KEY, self._status_handler))  # every instance answers
+        self._entities.append(s.declare_subscriber(map_glob("update"), self._on_update_put))
+        # readiness: the token appears only once every map is factorized and served
+        self._token = s.liveliness().declare_token(liveliness_key(self.instance))
+        return self
+
+    def close(self) -> None:
+        if self._closed.is_set():
+            return
+        self._closed.set()
+        for obj in [self._token, *self._entities]:
+            try:
+                if obj is not None:
+                    obj.undeclare()
+            except Exception:
+                pass
+        if self.dispatcher is not None:
+            self.dispatcher.close()
+        self.engine.close()
+        for pub in self._publishers.values():
+            try:
+                pub.undeclare()
+            except Exception:
+                pass
+        if self.session is not None:
+            self.session.close()
+
+    def __enter__(self) -> "Server":
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # -------------------------------------------------------------- replies
+    def _send(self, query: zenoh.Query, key: str | None, resp: Response) -> None:
+        try:
+            if resp.ok and key is not None:
+                query.reply(key, resp.payload, encoding=self.encoding)
+            else:
+                query.reply_err(resp.payload, encoding=self.encoding)
+        except Exception:
+            log.exception("failed to send a reply")
+        finally:
+            try:
+                query.drop()
+            except Exception:
+                pass
+
+    def _publish_event(self, name: str, data: bytes) -> None:
+        pub = self._publishers.get(name)
+        if pub is not None:
+            pub.put(data, encoding=self.encoding)
+
+    # -------------------------------------------------------------- queries
+    def _map_handler(self, name: str, kind: str) -> Callable[[zenoh.Query], None]:
+        own_key = map_key(name, kind)
+
+        def on_query(query: zenoh.Query) -> None:
+            arrived = time.monotonic()
+            try:
+                if str(query.key_expr) != own_key and kind != "info":
+                    query.drop()  # a glob query: the catch-all answers it
+                    return
+                payload = query.payload.to_bytes() if query.payload is not None else b""
+            except Exception as exc:
+                self._send(query, None, self.engine.error_response(kind, ErrorCode.UNKNOWN, f"bad query: {exc}"))
+                return
+            self._submit(query, kind, name, own_key, payload, arrived)
+        return on_query
+
+    def _status_handler(self, query: zenoh.Query) -> None:
+        arrived = time.monotonic()
+        try:
+            payload = query.payload.to_bytes() if query.payload is not None else b""
+        except Exception as exc:
+            self._send(query, None, self.engine.error_response("status", ErrorCode.UNKNOWN, f"bad query: {exc}"))
+            return
+        self._submit(query, "status", None, STATUS_KEY, payload, arrived)
+
+    def _submit(self, query: zenoh.Query, kind: str, name: str | None, reply_key: str,
+                payload: bytes, arrived: float) -> None:
+        if kind == "update":
+            ok = self.engine.submit_update(name, payload, lambda resp: self._send(query, reply_key, resp))
+            if not ok:
+                self._send(query, reply_key, self.engine.error_response(
+                    "update", ErrorCode.OVERLOADED, f"the update queue of map {name!r} is full", name, payload))
+            return
+        assert self.dispatcher is not None
+        job = Job(kind, name, payload, lambda resp: self._send(query, reply_key, resp), arrived)
+        if not self.dispatcher.submit(job):
+            self._send(query, reply_key, self.engine.error_response(
+                kind, ErrorCode.OVERLOADED, f"the request queue is full ({self.queue_size} queued); retry later",
+                name, payload))
+
+    def _catch_all(self, kind: str) -> Callable[[zenoh.Query], None]:
+        def on_query(query: zenoh.Query) -> None:
+            try:
+                key = str(query.key_expr)
+                parsed = parse_map_key(key)
+                name = parsed[0] if parsed is not None and parsed[1] == kind else None
+                concrete = name is not None and is_valid_map_name(name)
+                if (concrete and name in self.engine.maps) or (not concrete and kind == "info"):
+                    query.drop()  # a served map's own queryable answers (info: one per map)
+                    return
+                payload = query.payload.to_bytes() if query.payload is not None else b""
+            except Exception as exc:
+                self._send(query, None, self.engine.error_response(kind, ErrorCode.UNKNOWN, f"bad query: {exc}"))
+                return
+            # unknown map (UNKNOWN_MAP) or a glob key (INVALID_REQUEST): the engine says which
+            self._send(query, None, self.engine.handle(kind, name if concrete else key, payload))
+        return on_query
+
+    # -------------------------------------------------------------- updates
+    def _on_update_put(self, sample: zenoh.Sample) -> None:
+        try:
+            if sample.kind != zenoh.SampleKind.PUT:
+                return
+            parsed = parse_map_key(str(sample.key_expr))
+            name = parsed[0] if parsed is not None else None
+            payload = sample.payload.to_bytes()
+            if not self.engine.submit_update(name, payload, None):
+                self.engine.error_response("update", ErrorCode.OVERLOADED, "update queue full", name)
+                log.warning("dropped a published update of %r: its update queue is full", name)
+        except Exception:
+            log.exception("failed to take a published update")
