@@ -115,6 +115,10 @@ def smooth_path(field, free: np.ndarray, cells: Sequence[tuple[int, int]], *,  #
     goal = cells[-1]
     pts: list[tuple[float, float]] = [(float(start[0]), float(start[1]))]
     y, x = pts[0]
+    # V: the walker's value, strictly increasing over accepted moves (the
+    # interpolated log mu after a gradient step, the cell's log mu after a
+    # discrete one), which rules out oscillation
+    V = float(lm[start])
     budget = 8 * len(cells) + 100
     for _ in range(budget):
         cr, cc = int(round(y)), int(round(x))
@@ -123,40 +127,25 @@ def smooth_path(field, free: np.ndarray, cells: Sequence[tuple[int, int]], *,  #
                 pts.append((float(cr), float(cc)))
             return pts
         cur = _bilinear(lm, free, y, x)
-        moved = False
         if cur is not None:
             v, gy, gx = cur
             g = math.hypot(gy, gx)
             if g > 1e-12:
                 ny, nx = y + step * gy / g, x + step * gx / g
                 nxt = _bilinear(lm, free, ny, nx)
-                if nxt is not None and nxt[0] > v and _segment_free(free, (y, x), (ny, nx)):
-                    y, x = ny, nx
+                if nxt is not None and nxt[0] > max(v, V) and _segment_free(free, (y, x), (ny, nx)):
+                    y, x, V = ny, nx, float(nxt[0])
                     pts.append((y, x))
-                    moved = True
-        if not moved:
-            # discrete fallback: head for the best neighbour of the current cell
-            # (the discrete greedy step), by at most one step length; when even
-            # that segment is not clear, snap to the cell centre and take the
-            # discrete move itself
-            nb = _best_neighbour(lm, free, cr, cc)
-            if nb is None:  # pragma: no cover - excluded by the maximum principle
-                break
-            dy, dx = nb[0] - y, nb[1] - x
-            dist = math.hypot(dy, dx)
-            if dist <= step:
-                ny, nx = float(nb[0]), float(nb[1])
-            else:
-                ny, nx = y + step * dy / dist, x + step * dx / dist
-            if _segment_free(free, (y, x), (ny, nx)):
-                y, x = ny, nx
-                pts.append((y, x))
-            elif (y, x) != (float(cr), float(cc)):
-                y, x = float(cr), float(cc)
-                pts.append((y, x))
-            else:
-                y, x = float(nb[0]), float(nb[1])
-                pts.append((y, x))
+                    continue
+        # discrete fallback: move to the best neighbour B of the current cell C;
+        # lm[B] is at least any interpolated value around C, so V still grows
+        nb = _best_neighbour(lm, free, cr, cc)
+        if nb is None:  # pragma: no cover - excluded by the maximum principle
+            break
+        if not _segment_free(free, (y, x), (float(nb[0]), float(nb[1]))) and (y, x) != (float(cr), float(cc)):
+            pts.append((float(cr), float(cc)))  # back to C's centre first
+        y, x, V = float(nb[0]), float(nb[1]), max(V, float(lm[nb]))
+        pts.append((y, x))
     # budget exhausted: finish along the discrete path from the current cell
     cr, cc = int(round(y)), int(round(x))
     if (y, x) != (float(cr), float(cc)):
