@@ -107,10 +107,11 @@ def test_smooth_path_stays_free_and_reaches_goal(occ):
     # a step goes at most from inside the current cell to a neighbour's centre
     steps = np.hypot(*np.diff(np.asarray(pts), axis=0).T)
     assert steps.max() <= 1.5 * np.sqrt(2) + 1e-9
-    # and the walker's cell never gets worse for long: the log mu of the cells
-    # visited by consecutive points is non-decreasing at discrete moves
-    lm = [f.log_mu[int(round(y)), int(round(x))] for y, x in pts if float(y).is_integer() and float(x).is_integer()]
-    assert lm[-1] == 0.0
+    # log mu at the cell centres the walker visits increases (discrete moves
+    # only ever go to a better cell), apart from snaps back to the current centre
+    centres = [(int(y), int(x)) for y, x in pts if float(y).is_integer() and float(x).is_integer()]
+    vals = [f.log_mu[c] for c in centres]
+    assert vals[-1] == 0.0 and vals[0] == min(vals)
 
 
 def test_turning_metric():
