@@ -460,7 +460,7 @@ class Engine:
                                version=rv)
         queued_ms = (started - arrived) * 1e3
         total_ms = (time.monotonic() - arrived) * 1e3
-        world = [grid.cell_to_world(r, c) for r, c in plan.cells]
+        world = _world_points(grid, plan.cells)
         return packb({
             "protocol": PROTOCOL_VERSION, "map": slot.name, "id": req.id, "version": rv,
             "cells": plan.cells, "world": world, "start": plan.start, "goal": plan.goal,
@@ -595,6 +595,18 @@ class Engine:
             self.on_event(name, event)
         except Exception:
             log.exception("failed to publish the event of %r version %d", name, version)
+
+
+def _world_points(grid: Any, cells: Sequence[tuple[int, int]]) -> list[tuple[float, float]]:
+    """``grid.cell_to_world`` of every cell, vectorized for the common yaw-0 case."""
+    ox, oy, yaw = grid.origin
+    if yaw != 0.0:
+        return [grid.cell_to_world(r, c) for r, c in cells]
+    arr = np.asarray(cells, dtype=np.float64).reshape(-1, 2)
+    res = grid.resolution
+    xs = ox + (arr[:, 1] + 0.5) * res
+    ys = oy + (grid.occupied.shape[0] - 1 - arr[:, 0] + 0.5) * res
+    return list(zip(xs.tolist(), ys.tolist()))
 
 
 def _field_png(sub: np.ndarray) -> bytes:
