@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
@@ -18,6 +20,7 @@ from mu_service.planner.errors import (
 )
 from mu_service.planner.nustar import (
     NuStarModel,
+    ascend,
     estimate_theta,
     nustar,
     nustar_plan,
@@ -235,9 +238,12 @@ def dense_nustar(occ, goal, start, theta, rtol=1e-9, max_iter=500):
     path = [start]
     while path[-1] != goal:
         cur = path[-1]
-        cand = [b for b in nbrs[cur] if enabled[(cur, b)]]
-        best = max(cand, key=lambda b: grid_nu[b])
-        assert grid_nu[best] > grid_nu[cur]
+        order = [(-1, 0), (1, 0), (0, -1), (0, 1), (-1, -1), (-1, 1), (1, -1), (1, 1)]
+        cand = [(cur[0] + dr, cur[1] + dc) for dr, dc in order]
+        cand = [b for b in cand if b in nbrs.get(cur, []) and enabled[(cur, b)]]
+        top = max(grid_nu[b] for b in cand)
+        # documented rule: near-ties (relative rtol) go to the first in move order
+        best = next(b for b in cand if grid_nu[b] >= top - rtol * abs(top) and grid_nu[b] > grid_nu[cur])
         path.append(best)
     n_dis = sum(1 for e in enabled.values() if not e)
     return grid_nu, path, n_dis
@@ -385,3 +391,40 @@ def test_random_small_maps(case, theta):
         assert is_8_path(plan.cells, occ)
     else:
         assert not plan.success and "unreachable" in plan.reason
+
+
+ROW4 = ascii_map(
+    """
+    ..#.......
+    ...#..#...
+    ..#...##..
+    ........#.
+    ..........
+    .#.....#.#
+    ........#.
+    ...#......
+    ........#.
+    ..........
+    #.#.#.....
+    ....#.#...
+    ....#..#..
+    """
+)
+
+
+def test_near_ties_do_not_make_the_path_wiggle():
+    # row 4 is free from (4,4) to the goal (4,8); cells next to the goal tie in
+    # exact arithmetic, and breaking the tie by round-off (rtol=0) detours
+    plan = nustar_plan(ROW4, (4, 4), (4, 8), theta=1e-2)
+    assert plan.success
+    assert plan.cells == [(4, c) for c in range(4, 9)]
+    cells, why = ascend(dataclasses.replace(plan.result, rtol=0.0), (4, 4))
+    assert why is None and cells[-1] == (4, 8) and cells != plan.cells  # the rule matters here
+
+
+@pytest.mark.parametrize("theta", [1e-2, 1e-3, None])
+def test_open_map_path_is_straight(theta):
+    occ = np.zeros((9, 13), dtype=bool)
+    plan = nustar_plan(occ, (4, 0), (4, 12), theta=theta)
+    assert plan.success, plan.reason
+    assert plan.cells == [(4, c) for c in range(13)]

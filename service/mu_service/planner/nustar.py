@@ -68,9 +68,12 @@ repeats, and it stops after ``max_iter`` iterations with
 Path
 ----
 Greedy ascent on the final ν from the start: at each step move along the
-enabled move whose target has the largest ν (ties broken by move order: N, S,
-W, E, then NW, NE, SW, SE); the target must have *strictly* larger ν than the
-current cell.  The ascent stops with a failure reason if no enabled move
+enabled move whose target has the largest ν; targets within a relative
+``rtol`` of the largest (``ν ≥ top − rtol·|top|``) count as tied and the first in
+move order wins (N, S, W, E, then NW, NE, SW, SE), so round-off never picks the
+direction (cells next to the goal, for instance, all have exactly the same ν in
+exact arithmetic).  The target must have *strictly* larger ν than the current
+cell.  The ascent stops with a failure reason if no enabled move
 increases ν (a local maximum, or a flat ν where it underflowed — reported as
 underflow when ν there is below the smallest normal float), if a cell repeats,
 or after ``H*W`` steps.  A failed ascent is a *result* (``success=False`` with
@@ -390,6 +393,7 @@ class NuStarResult:
     goal: tuple[int, int]
     enabled: np.ndarray  # (H, W, 8) final supervisor, direction order OFFSETS
     theta_notes: tuple[str | None, ...] = field(default=())
+    rtol: float = DEFAULT_RTOL  # the tolerance used (also for ascent near-ties)
 
 
 @dataclass(frozen=True)
@@ -504,6 +508,7 @@ def nustar(
         goal=g,
         enabled=model.enabled_grid(enabled),
         theta_notes=tuple(notes),
+        rtol=float(rtol),
     )
 
 
@@ -519,18 +524,24 @@ def ascend(
     cells = [cur]
     visited = {cur}
     tiny = np.finfo(np.float64).tiny
+    rtol = result.rtol
     for _ in range(cap):
         if cur == goal:
             return cells, None
         r, c = cur
+        cand = [
+            (nu[r + dr, c + dc], (r + dr, c + dc))
+            for k, (dr, dc) in enumerate(OFFSETS)
+            if result.enabled[r, c, k]
+        ]
         best: tuple[int, int] | None = None
         best_nu = -np.inf
-        for k, (dr, dc) in enumerate(OFFSETS):
-            if not result.enabled[r, c, k]:
-                continue
-            v = nu[r + dr, c + dc]
-            if v > best_nu:
-                best_nu, best = v, (r + dr, c + dc)
+        if cand:
+            # near-ties (relative difference <= rtol) go to the first move in
+            # OFFSETS order, so round-off does not pick the direction
+            top = max(v for v, _ in cand)
+            tied = [(v, cell) for v, cell in cand if v >= top - rtol * abs(top) and v > nu[cur]]
+            best_nu, best = tied[0] if tied else max(cand)
         if best is None:
             return cells, f"no enabled move at {cur}: every move out of it is disabled"
         if not best_nu > nu[cur]:
