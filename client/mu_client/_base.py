@@ -1,0 +1,461 @@
+"""The I/O-free half of both clients: request building and reply decoding.
+
+Nothing here touches Zenoh.  Each public operation of the clients is first turned into
+a :class:`Call` (key expression, msgpack payload, timeouts, whether a retry is safe,
+and how to decode the answer).  The sync and async clients only move the bytes of a
+:class:`Call` over Zenoh and hand the first reply back to :meth:`Call.finish` (or call
+:meth:`Call.no_reply` when none came), which returns the typed result or raises the
+typed exception.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+import operator
+import threading
+from dataclasses import dataclass, field
+from functools import cached_property
+from typing import Any, Callable, Generic, Iterable, Literal, Mapping, Sequence, TypeVar, Union
+
+from pydantic import ValidationError
+
+from mu_schemas import (
+    MSGPACK_ENCODING,
+    STATUS_KEY,
+    DecodeError,
+    ErrorCode,
+    ErrorReply,
+    FieldReply,
+    FieldRequest,
+    GridData,
+    MapEvent,
+    MapInfo,
+    MapUpdate,
+    PlanReply,
+    PlanRequest,
+    Rect,
+    RequestId,
+    Status,
+    Timings,
+    UpdateAck,
+    decode,
+    encode,
+    field_key,
+    info_key,
+    limits,
+    plan_key,
+    unpackb,
+    update_key,
+)
+
+from .errors import (
+    ClientClosed,
+    InvalidRequest,
+    NoService,
+    PlanError,
+    QueryTimeout,
+    ZenohError,
+    error_from_reply,
+    known_code,
+)
+
+__all__ = [
+    "DEFAULT_ENDPOINT",
+    "DEFAULT_TIMEOUT",
+    "ClientState",
+    "Coords",
+    "Plan",
+    "PlanSpec",
+    "Call",
+    "BaseClient",
+    "as_rect",
+    "as_grid",
+    "path_touches",
+]
+
+#: Where ``mu-service`` listens by default (its embedded Zenoh peer).
+DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+#: Default per-call timeout (seconds).
+DEFAULT_TIMEOUT = 5.0
+#: Extra Zenoh-side time beyond a request's service deadline, so that a late request is
+#: answered TIMEOUT by the service rather than cut off by Zenoh: ``max(MIN, FRAC * t)``.
+_MARGIN_MIN = 0.25
+_MARGIN_FRAC = 0.1
+
+Coords = Literal["cell", "world"]
+XY = Union[Sequence[float], Sequence[int]]
+T = TypeVar("T")
+
+
+class ClientState(enum.Enum):
+    """Lifecycle of a client: usable while OPEN; every call after close raises ClientClosed."""
+
+    OPEN = "open"
+    CLOSED = "closed"
+
+
+@dataclass(frozen=True)
+class Plan:
+    """A planned path, as returned by ``plan()``.
+
+    ``cells`` are ``(row, col)`` from start to goal; ``world`` the matching cell centres
+    in metres.  ``length``, ``d_min`` and ``d_avg`` are in cells (``*_m`` in metres).
+    ``latency_ms`` is the round trip measured by the client.
+    """
+
+    map: str
+    version: int
+    cells: tuple[tuple[int, int], ...]
+    world: tuple[tuple[float, float], ...]
+    start: tuple[int, int]
+    goal: tuple[int, int]
+    n_steps: int
+    length: float
+    d_min: float
+    d_avg: float
+    resolution: float
+    cache_hit: bool
+    timings: Timings
+    id: RequestId | None = None
+    latency_ms: float = 0.0
+
+    @classmethod
+    def from_reply(cls, reply: PlanReply, latency_ms: float = 0.0) -> "Plan":
+        return cls(
+            map=reply.map, version=reply.version,
+            cells=tuple((int(r), int(c)) for r, c in reply.cells),
+            world=tuple((float(x), float(y)) for x, y in reply.world),
+            start=(int(reply.start[0]), int(reply.start[1])),
+            goal=(int(reply.goal[0]), int(reply.goal[1])),
+            n_steps=reply.n_steps, length=reply.length, d_min=reply.d_min, d_avg=reply.d_avg,
+            resolution=reply.resolution, cache_hit=reply.cache_hit, timings=reply.timings,
+            id=reply.id, latency_ms=latency_ms,
+        )
+
+    @property
+    def length_m(self) -> float:
+        return self.length * self.resolution
+
+    @property
+    def d_min_m(self) -> float:
+        return self.d_min * self.resolution
+
+    @property
+    def d_avg_m(self) -> float:
+        return self.d_avg * self.resolution
+
+    @cached_property
+    def cell_set(self) -> frozenset[tuple[int, int]]:
+        return frozenset(self.cells)
+
+    def touches(self, cells: Iterable[Sequence[int]] = (),
+                bbox: Sequence[int] | None = None) -> bool:
+        """True when the path visits any of ``cells`` or lies partly in ``bbox``
+        (``[r0, c0, r1, c1]`` inclusive)."""
+        return path_touches(self.cells, self.cell_set, cells, bbox)
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain data (JSON-friendly), as ``mu-plan --json`` prints it."""
+        return {
+            "map": self.map, "map_version": self.version, "id": self.id,
+            "cells": [list(c) for c in self.cells], "world": [list(p) for p in self.world],
+            "start": list(self.start), "goal": list(self.goal),
+            "metrics": {"n_steps": self.n_steps, "length": self.length, "length_m": self.length_m,
+                        "d_min": self.d_min, "d_min_m": self.d_min_m, "d_avg": self.d_avg,
+                        "d_avg_m": self.d_avg_m},
+            "resolution": self.resolution, "cache_hit": self.cache_hit,
+            "timings_ms": {"queued": self.timings.queued_ms, "solve": self.timings.solve_ms,
+                           "total": self.timings.total_ms, "round_trip": self.latency_ms},
+        }
+
+
+def path_touches(path: Sequence[tuple[int, int]], path_set: frozenset[tuple[int, int]] | set[tuple[int, int]],
+                 cells: Iterable[Sequence[int]] = (), bbox: Sequence[int] | None = None) -> bool:
+    for cell in cells:
+        if (int(cell[0]), int(cell[1])) in path_set:
+            return True
+    if bbox is not None:
+        r0, c0, r1, c1 = (int(v) for v in bbox)
+        for r, c in path:
+            if r0 <= r <= r1 and c0 <= c <= c1:
+                return True
+    return False
+
+
+@dataclass(frozen=True)
+class PlanSpec:
+    """One request of ``plan_many``: the arguments of ``plan()``."""
+
+    map: str
+    start: XY
+    goal: XY | None = None
+    goals: Sequence[XY] | None = None
+    coords: Coords = "cell"
+    min_version: int | None = None
+    id: RequestId | None = None
+
+
+def _int_like(v: Any) -> Any:
+    try:
+        return operator.index(v)  # int, numpy integers
+    except TypeError:
+        return v  # left for validation to reject
+
+
+def _xy(value: Any, coords: str) -> tuple[Any, Any]:
+    if len(value) != 2:
+        raise ValueError(f"expected a pair, got {value!r}")
+    if coords == "cell":
+        return (_int_like(value[0]), _int_like(value[1]))
+    return (float(value[0]), float(value[1]))
+
+
+def as_rect(value: Rect | Mapping[str, Any] | Sequence[Any], occupied: bool | None = None) -> Rect:
+    """A :class:`Rect` from a Rect, a dict, or ``(r0, c0, r1, c1[, occupied])``."""
+    if isinstance(value, Rect):
+        rect = value
+    elif isinstance(value, Mapping):
+        rect = Rect.model_validate(dict(value))
+    else:
+        seq = list(value)
+        if len(seq) not in (4, 5):
+            raise ValueError(f"a rect is (r0, c0, r1, c1[, occupied]), got {value!r}")
+        rect = Rect(r0=int(seq[0]), c0=int(seq[1]), r1=int(seq[2]), c1=int(seq[3]),
+                    occupied=bool(seq[4]) if len(seq) == 5 else True)
+    if occupied is not None and rect.occupied != occupied:
+        rect = rect.model_copy(update={"occupied": occupied})
+    return rect
+
+
+def as_grid(value: Any) -> GridData:
+    """A :class:`GridData` from a GridData or a 2-D array-like (nonzero = occupied)."""
+    if isinstance(value, GridData):
+        return value
+    import numpy as np
+
+    arr = np.asarray(value)
+    if arr.ndim != 2:
+        raise ValueError(f"a grid must be 2-D, got shape {arr.shape}")
+    data = (arr != 0).astype(np.uint8).tobytes()
+    return GridData(height=int(arr.shape[0]), width=int(arr.shape[1]), data=data)
+
+
+def _invalid(exc: Exception, what: str) -> InvalidRequest:
+    if isinstance(exc, ValidationError):
+        parts = []
+        for err in exc.errors(include_url=False, include_input=False)[:5]:
+            loc = ".".join(str(p) for p in err.get("loc", ())) or "(message)"
+            parts.append(f"{loc}: {err.get('msg', 'invalid')}")
+        text = "; ".join(parts)
+    else:
+        text = str(exc)
+    return InvalidRequest(f"invalid {what} (client-side check): {text}")
+
+
+@dataclass
+class Call(Generic[T]):
+    """One query, ready to send: what, where, how long, how to decode the answer."""
+
+    kind: str
+    key: str
+    payload: bytes
+    #: Zenoh-side timeout (s): the service deadline plus a margin.
+    zenoh_timeout: float
+    #: Total time budget (s) including waiting for a service to appear.
+    budget: float
+    #: True when sending it twice is harmless (plans, info, status, fields).
+    idempotent: bool
+    decoder: Callable[[bytes, float], T]
+    encoding: str = MSGPACK_ENCODING
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    def finish(self, ok: bool, payload: bytes, latency_ms: float) -> T:
+        """Decode the first reply; raises the typed error of an error reply."""
+        if ok:
+            try:
+                return self.decoder(payload, latency_ms)
+            except DecodeError as exc:
+                raise ZenohError(f"undecodable {self.kind} reply on {self.key}: {exc}", key=self.key) from None
+        raise decode_error_reply(payload, self.key)
+
+    def no_reply(self, elapsed: float, *, matched: bool | None = None) -> Exception:
+        """The exception for a query that ended with no reply after ``elapsed`` seconds."""
+        if elapsed >= self.zenoh_timeout * 0.95:
+            return QueryTimeout(f"no reply to the {self.kind} query on {self.key} within "
+                                f"{self.zenoh_timeout:.3g} s", key=self.key)
+        sent = bool(matched)
+        return NoService(f"no mu-service answers {self.key} (none running or reachable"
+                         f"{', or it went away mid-query' if sent else ''})", key=self.key, sent=sent)
+
+
+def decode_error_reply(payload: bytes, key: str | None = None) -> Exception:
+    """The exception of an error reply: typed PlanError, or a transport error."""
+    if payload == b"Timeout":  # Zenoh's own error reply when a query times out
+        return QueryTimeout(f"the query on {key} timed out in Zenoh", key=key)
+    try:
+        return error_from_reply(decode(ErrorReply, payload))
+    except DecodeError:
+        pass
+    try:  # a code this client does not know yet: keep what we can
+        obj = unpackb(payload)
+        if isinstance(obj, dict) and isinstance(obj.get("code"), int):
+            code = obj["code"]
+            err = PlanError(str(obj.get("message", "")), details=obj.get("details") or {})
+            member = known_code(code)
+            err.code = ErrorCode.UNKNOWN if member is None else member
+            if member is None:
+                err.details.setdefault("wire_code", code)
+            return err
+    except DecodeError:
+        pass
+    return ZenohError(f"error reply on {key} that is not an ErrorReply: {payload[:200]!r}", key=key)
+
+
+def _decode_plan(data: bytes, latency_ms: float) -> Plan:
+    return Plan.from_reply(decode(PlanReply, data), latency_ms)
+
+
+def _decoder(model: type[Any], max_bytes: int = limits.MAX_UPDATE_PAYLOAD_BYTES) -> Callable[[bytes, float], Any]:
+    def dec(data: bytes, _latency_ms: float) -> Any:
+        return decode(model, data, max_bytes=max_bytes)
+    return dec
+
+
+class BaseClient:
+    """State, defaults and the builders of every :class:`Call`; shared by both clients."""
+
+    def __init__(self, *, timeout: float = DEFAULT_TIMEOUT, wait: bool = True) -> None:
+        if not (timeout > 0 and math.isfinite(timeout)):
+            raise ValueError(f"timeout must be a positive number of seconds, got {timeout!r}")
+        self.timeout = float(timeout)
+        #: When True, a call made while no service is up waits for one (within its timeout).
+        self.wait = bool(wait)
+        self._state = ClientState.OPEN
+        self._state_lock = threading.Lock()
+
+    # ------------------------------------------------------------- state
+    @property
+    def state(self) -> ClientState:
+        return self._state
+
+    def _check_open(self) -> None:
+        if self._state is not ClientState.OPEN:
+            raise ClientClosed(f"{type(self).__name__} is closed")
+
+    def _mark_closed(self) -> bool:
+        """Switch to CLOSED; True the first time (the caller then releases resources)."""
+        with self._state_lock:
+            if self._state is ClientState.CLOSED:
+                return False
+            self._state = ClientState.CLOSED
+            return True
+
+    def _timeouts(self, timeout: float | None) -> tuple[float, float]:
+        t = self.timeout if timeout is None else float(timeout)
+        if not (t > 0 and math.isfinite(t)):
+            raise ValueError(f"timeout must be a positive number of seconds, got {timeout!r}")
+        return t, t + max(_MARGIN_MIN, _MARGIN_FRAC * t)
+
+    # ------------------------------------------------------------ builders
+    def _plan_call(self, map: str, start: XY, goal: XY | None = None, *, goals: Sequence[XY] | None = None,
+                   coords: Coords = "cell", timeout: float | None = None, min_version: int | None = None,
+                   id: RequestId | None = None) -> Call[Plan]:
+        self._check_open()
+        t, zt = self._timeouts(timeout)
+        try:
+            key = plan_key(map)
+            req = PlanRequest(
+                start=_xy(start, coords),
+                goal=None if goal is None else _xy(goal, coords),
+                goals=None if goals is None else [_xy(g, coords) for g in goals],
+                coords=coords, id=id, min_version=min_version,
+                deadline_ms=min(t * 1e3, limits.MAX_DEADLINE_MS),
+            )
+        except (ValidationError, ValueError, TypeError, IndexError) as exc:
+            raise _invalid(exc, "plan request") from None
+        return Call("plan", key, encode(req), zt, t, True, _decode_plan)
+
+    def _spec_call(self, spec: PlanSpec | PlanRequest | Mapping[str, Any] | Sequence[Any],
+                   timeout: float | None) -> Call[Plan]:
+        if isinstance(spec, PlanSpec):
+            return self._plan_call(spec.map, spec.start, spec.goal, goals=spec.goals, coords=spec.coords,
+                                   timeout=timeout, min_version=spec.min_version, id=spec.id)
+        if isinstance(spec, PlanRequest):
+            if spec.map is None:
+                raise InvalidRequest("a PlanRequest given to plan_many must name its map")
+            return self._plan_call(spec.map, spec.start, spec.goal, goals=spec.goals, coords=spec.coords,
+                                   timeout=timeout, min_version=spec.min_version, id=spec.id)
+        if isinstance(spec, Mapping):
+            kw = dict(spec)
+            return self._plan_call(timeout=kw.pop("timeout", timeout), **kw)
+        seq = list(spec)
+        if len(seq) != 3:
+            raise InvalidRequest(f"a plan_many request is a PlanSpec, a PlanRequest, a dict, or "
+                                 f"(map, start, goal); got {spec!r}")
+        return self._plan_call(seq[0], seq[1], seq[2], timeout=timeout)
+
+    def _info_call(self, map: str, timeout: float | None) -> Call[MapInfo]:
+        self._check_open()
+        t, _ = self._timeouts(timeout)
+        try:
+            key = info_key(map)
+        except ValueError as exc:
+            raise _invalid(exc, "map name") from None
+        return Call("info", key, b"", t, t, True, _decoder(MapInfo))
+
+    def _status_call(self, timeout: float | None) -> Call[Status]:
+        self._check_open()
+        t, _ = self._timeouts(timeout)
+        return Call("status", STATUS_KEY, b"", t, t, True, _decoder(Status))
+
+    def _field_call(self, map: str, goal: XY | None, *, goals: Sequence[XY] | None, coords: Coords,
+                    downsample: int, format: Literal["f32", "png"], timeout: float | None) -> Call[FieldReply]:
+        self._check_open()
+        t, zt = self._timeouts(timeout)
+        try:
+            key = field_key(map)
+            req = FieldRequest(goal=None if goal is None else _xy(goal, coords),
+                               goals=None if goals is None else [_xy(g, coords) for g in goals],
+                               coords=coords, downsample=downsample, format=format,
+                               deadline_ms=min(t * 1e3, limits.MAX_DEADLINE_MS))
+        except (ValidationError, ValueError, TypeError, IndexError) as exc:
+            raise _invalid(exc, "field request") from None
+        return Call("field", key, encode(req), zt, t, True, _decoder(FieldReply))
+
+    def _update_message(self, map: str, *, set_occupied: Iterable[Sequence[int]] = (),
+                        set_free: Iterable[Sequence[int]] = (), rects: Iterable[Any] = (),
+                        grid: Any = None, base_version: int | None = None,
+                        id: RequestId | None = None) -> tuple[str, bytes]:
+        self._check_open()
+        try:
+            key = update_key(map)
+            upd = MapUpdate(
+                map=map, id=id, base_version=base_version,
+                set_occupied=[(int(c[0]), int(c[1])) for c in set_occupied],
+                set_free=[(int(c[0]), int(c[1])) for c in set_free],
+                rects=[as_rect(r) for r in rects],
+                grid=None if grid is None else as_grid(grid),
+            )
+        except (ValidationError, ValueError, TypeError, IndexError) as exc:
+            raise _invalid(exc, "map update") from None
+        payload = encode(upd)
+        if len(payload) > limits.MAX_UPDATE_PAYLOAD_BYTES:
+            raise InvalidRequest(f"update payload of {len(payload)} bytes exceeds the limit of "
+                                 f"{limits.MAX_UPDATE_PAYLOAD_BYTES} bytes")
+        return key, payload
+
+    def _update_call(self, map: str, *, timeout: float | None, **kw: Any) -> Call[UpdateAck]:
+        key, payload = self._update_message(map, **kw)
+        t, _ = self._timeouts(timeout)
+        return Call("update", key, payload, t, t, False, _decoder(UpdateAck))
+
+    def _raw_call(self, key: str, payload: bytes, timeout: float | None) -> Call[bytes]:
+        self._check_open()
+        t, _ = self._timeouts(timeout)
+        return Call("raw", key, bytes(payload), t, t, False, lambda data, _lat: data)
+
+
+def decode_event(data: bytes) -> MapEvent:
+    """Decode a MapEvent publication (raises mu_schemas.DecodeError)."""
+    return decode(MapEvent, data, max_bytes=limits.MAX_UPDATE_PAYLOAD_BYTES)
