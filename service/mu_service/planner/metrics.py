@@ -20,6 +20,7 @@ from dataclasses import dataclass
 from typing import Sequence
 
 import numpy as np
+from numba import njit
 from scipy import ndimage
 
 
@@ -44,21 +45,39 @@ class PathMetrics:
 
 def path_metrics(cells: Sequence[tuple[int, int]], distance: np.ndarray) -> PathMetrics:
     """Metrics of eqs. 31-34 for a cell path, given :func:`obstacle_distance`."""
-    if len(cells) == 0:
-        raise ValueError("path_metrics: empty path")
     arr = np.asarray(cells, dtype=np.int64).reshape(-1, 2)
-    steps = np.abs(np.diff(arr, axis=0))
-    if steps.size and (steps.max() > 1):
+    if len(arr) == 0:
+        raise ValueError("path_metrics: empty path")
+    n_steps, n_diag, d_min, d_sum, ok = _metrics(arr, np.asarray(distance, dtype=np.float64))
+    if not ok:
         raise ValueError("path_metrics: path is not 8-connected")
-    diag = (steps.sum(axis=1) == 2) if steps.size else np.zeros(0, dtype=bool)
-    length = float(np.count_nonzero(~diag) + np.sqrt(2.0) * np.count_nonzero(diag))
-    d = distance[arr[:, 0], arr[:, 1]]
     return PathMetrics(
-        n_steps=int(len(arr) - 1),
-        length=length,
-        d_min=float(d.min()),
-        d_avg=float(d.mean()),
+        n_steps=int(n_steps),
+        length=float((n_steps - n_diag) + np.sqrt(2.0) * n_diag),
+        d_min=float(d_min),
+        d_avg=float(d_sum / len(arr)),
     )
+
+
+@njit(cache=True, nogil=True)
+def _metrics(arr, distance):  # type: ignore[no-untyped-def]
+    m = arr.shape[0]
+    n_diag = 0
+    ok = True
+    d_min = distance[arr[0, 0], arr[0, 1]]
+    d_sum = d_min
+    for k in range(1, m):
+        dr = abs(arr[k, 0] - arr[k - 1, 0])
+        dc = abs(arr[k, 1] - arr[k - 1, 1])
+        if dr > 1 or dc > 1:
+            ok = False
+        if dr == 1 and dc == 1:
+            n_diag += 1
+        d = distance[arr[k, 0], arr[k, 1]]
+        d_sum += d
+        if d < d_min:
+            d_min = d
+    return m - 1, n_diag, d_min, d_sum, ok
 
 
 __all__ = ["obstacle_distance", "PathMetrics", "path_metrics"]

@@ -36,18 +36,26 @@ def ascend(field: Field, free: np.ndarray, start: tuple[int, int]) -> list[tuple
     ties go to the first neighbour in the order N, E, S, W, NE, SE, SW, NW
     (straight moves before diagonal ones).  The walk ends on a goal cell.
     """
-    h, w = free.shape
+    arr = ascend_array(field, free, start)
+    return None if arr is None else list(map(tuple, arr.tolist()))
+
+
+def ascend_array(field: Field, free: np.ndarray, start: tuple[int, int]) -> np.ndarray | None:
+    """:func:`ascend` as an (m, 2) int64 array of (row, col)."""
+    # a strictly increasing walk visits each free cell at most once
     maxsteps = int(np.count_nonzero(free)) + 1
     out = np.empty((maxsteps, 2), dtype=np.int64)
     m = K.ascend(field.log_mu, free, field.goal_mask, int(start[0]), int(start[1]), maxsteps, out)
     if m < 0:
         return None
-    return [(int(r), int(c)) for r, c in out[:m]]
+    return out[:m]
 
 
-def make_plan(cells: list[tuple[int, int]], field: Field, distance: np.ndarray) -> Plan:
-    pm = path_metrics(cells, distance)
-    lm = [float(field.log_mu[r, c]) for r, c in cells]
+def make_plan(cells: list[tuple[int, int]] | np.ndarray, field: Field, distance: np.ndarray) -> Plan:
+    arr = np.asarray(cells, dtype=np.int64).reshape(-1, 2)
+    pm = path_metrics(arr, distance)
+    lm = field.log_mu[arr[:, 0], arr[:, 1]].tolist()
+    cells = list(map(tuple, arr.tolist()))
     return Plan(
         start=cells[0],
         goal=cells[-1],
