@@ -71,7 +71,7 @@ VARIANTS: tuple[tuple[str, float | None], ...] = (
 )
 
 #: The paper's measurements (Intel i3), seconds; fixed θ as (low, high).
-PAPER_TIME = {
+PAPER_TIME: dict[str, dict[str, Any]] = {
     "local_minimum": {"mu": 0.084, "theta*": 1.59, "fixed": (0.96, 1.0)},
     "cave": {"mu": 1.10, "theta*": 609.0, "fixed": (26.0, 26.0)},
     "scattered": {"mu": 1.00, "theta*": 242.0, "fixed": (28.0, 28.0)},
@@ -403,13 +403,13 @@ def write_markdown(ws: list[Workspace], out: Path, *, n_starts: int, repeats: in
             nu_mean = float(np.mean(w.nu_times[lab]))
             r = nu_mean / mu_mean
             bar, text = paper_ratio(w.name, lab)
-            ok = r >= bar
+            beats = r >= bar
             r_med = float(np.median(w.nu_times[lab]) / np.median(w.mu_times))
             if lab == "ν* θ*":
-                verdict.append((w.name, r, bar, ok))
+                verdict.append((w.name, r, bar, beats))
                 verdict_med.append(r_med >= bar)
             add(f"| {TITLES[w.name]} | {lab} | {mu_mean:.4g} | {nu_mean:.4g} | {r:.1f} | {r_med:.1f}"
-                f" | {nu_mean / mu_field:.1f} | {text} | {'yes' if ok else 'no'} |")
+                f" | {nu_mean / mu_field:.1f} | {text} | {'yes' if beats else 'no'} |")
     add("")
     n_ok = sum(1 for v in verdict if v[3])
     add(f"**Verdict:** μ-planner beats ν* with θ* by at least the paper's ratio on {n_ok} of {len(verdict)}"
@@ -426,25 +426,25 @@ def write_markdown(ws: list[Workspace], out: Path, *, n_starts: int, repeats: in
     add("|---|---|---|---|---|---|---|---|---|---|")
     for w in ws:
         for lab in labels:
-            r = w.nu_results[lab]
+            res = w.nu_results[lab]
             reached = sum(1 for t in w.trials if t.nu[lab] is not None)
-            add(f"| {TITLES[w.name]} | {lab} | {r.iterations} | {r.n_solves} | {'yes' if r.converged else 'no: ' + str(r.reason)}"
-                f" | {r.theta:.3g} | {min(r.thetas):.3g} – {max(r.thetas):.3g}"
-                f" | {sum(1 for n in r.theta_notes if n and 'theta_min' in n) if r.theta_star else '—'}"
-                f" | {r.n_disabled} / {r.n_moves}"
+            add(f"| {TITLES[w.name]} | {lab} | {res.iterations} | {res.n_solves} | {'yes' if res.converged else 'no: ' + str(res.reason)}"
+                f" | {res.theta:.3g} | {min(res.thetas):.3g} – {max(res.thetas):.3g}"
+                f" | {sum(1 for n in res.theta_notes if n and 'theta_min' in n) if res.theta_star else '—'}"
+                f" | {res.n_disabled} / {res.n_moves}"
                 f" | {reached}/{len(w.trials)} |")
-    fails = [(w.name, lab, t.start, t.nu_reason[lab]) for w in ws for t in w.trials for lab in labels
-             if t.nu[lab] is None]
+    nu_fails = [(w.name, lab, t.start, t.nu_reason[lab]) for w in ws for t in w.trials for lab in labels
+                if t.nu[lab] is None]
     add("")
     add("“θ* at θ_min”: iterations whose move decisions differed from those at θ/10 even at"
         " θ = 1e-6, so the estimate fell back to θ_min = 1e-6 (expected for the first, all-enabled"
         " iteration, whose far-field ordering rests on differences of ν too small to settle at any θ).")
     add("")
-    if fails:
+    if nu_fails:
         add("ν* failures on random starts:")
         add("")
-        for name, lab, s, why in fails:
-            add(f"- {TITLES[name]}, {lab}, start {s}: {why}")
+        for name, lab, st, why in nu_fails:
+            add(f"- {TITLES[name]}, {lab}, start {st}: {why}")
         add("")
 
     add("## Paper reference (Intel i3)")
@@ -561,7 +561,7 @@ def draw_figure(w: Workspace, grid: GridMap, path: Path) -> None:
     banner = 3 * 18 + 10
     img = np.full((h, wd, 3), 255, dtype=np.uint8)
     img[occ] = (40, 40, 40)
-    base = Image.fromarray(img, "RGB").resize((wd * s, h * s), Image.NEAREST)
+    base = Image.fromarray(img, "RGB").resize((wd * s, h * s), Image.Resampling.NEAREST)
     canvas = Image.new("RGB", (wd * s, h * s + banner), (255, 255, 255))
     canvas.paste(base, (0, banner))
     d = ImageDraw.Draw(canvas)
