@@ -20,8 +20,9 @@ from .errors import (
 )
 from .factor import Factorization
 from .field import Field
+from .supernodal import SupernodalFactor, TreeOutgrown
 from .metrics import obstacle_distance
-from .operator import build_operator
+from .operator import build_operator, free_index
 from .ordering import nested_dissection
 from .path import Plan, ascend, make_plan
 
@@ -75,9 +76,12 @@ class Planner:
         k2: float = 1.0,
         mode: str = "auto",
         progress: Callable[[float], None] | None = None,
+        _factor: Any = None,
     ) -> None:
         if not (np.isfinite(k1) and np.isfinite(k2)) or not k2 > k1:
             raise InvalidRequest(f"need finite K1 < K2, got K1={k1!r}, K2={k2!r}")
+        if mode not in ("auto", "double", "log", "scalar"):
+            raise ValueError(f"mode must be 'auto', 'double', 'log' or 'scalar', got {mode!r}")
         occ = getattr(grid, "occupied", grid)
         occ = np.asarray(occ)
         if occ.ndim != 2 or occ.size == 0:
@@ -85,25 +89,87 @@ class Planner:
         self.grid = grid
         self.k1 = float(k1)
         self.k2 = float(k2)
+        self.mode = mode
         self.occupied = np.ascontiguousarray(occ, dtype=bool)
         self.free = ~self.occupied
         self.shape = self.occupied.shape
         t0 = time.perf_counter()
-        A, self.index = build_operator(self.free)
-        self.n_free = A.shape[0]
+        self.index = free_index(self.free)
+        self.n_free = int(np.count_nonzero(self.free))
         self.rows, self.cols = np.nonzero(self.free)
-        if self.n_free:
-            perm = nested_dissection(self.free)
-            self.factor: Factorization | None = Factorization(A, perm, mode=mode, progress=progress)
-            # flat grid position of each permuted unknown
-            self._pos = np.flatnonzero(self.free.ravel())[perm]
-            fpad = np.pad(self.free, 1)
-            self._pos_pad = np.flatnonzero(fpad.ravel())[perm]
-        else:
-            self.factor = None
+        self.factor: Any = None
+        if _factor is not None:
+            self.factor = _factor
+        elif self.n_free:
+            if mode in ("auto", "double"):
+                # multifrontal Cholesky by dense fronts (see .supernodal)
+                self.factor = SupernodalFactor(self.free, progress=progress)
+            else:
+                # the scalar up-looking LDL^T: the log-domain factor ("log") and
+                # its double-precision twin kept as a reference ("scalar")
+                A, _ = build_operator(self.free)
+                perm = nested_dissection(self.free)
+                self.factor = Factorization(A, perm, mode="log" if mode == "log" else "double",
+                                            progress=progress)
+        if self.factor is not None:
+            self._set_positions(self.factor.perm)
         self.factor_seconds = time.perf_counter() - t0
         self._distance: np.ndarray | None = None
         self._lock = threading.Lock()
+
+    def _set_positions(self, perm: np.ndarray) -> None:
+        # flat grid position of each permuted unknown (plain and one-cell padded grid)
+        self._pos = np.flatnonzero(self.free.ravel())[perm]
+        fpad = np.pad(self.free, 1)
+        self._pos_pad = np.flatnonzero(fpad.ravel())[perm]
+
+    # --------------------------------------------------------------- updates
+    def updated(self, grid_or_occupied: Any, *, changed: Iterable[Cell] | None = None) -> "Planner":
+        """A new Planner for a new version of the map, reusing this one's work.
+
+        ``grid_or_occupied`` is the new map (a GridMap, an object with a boolean
+        ``occupied`` array, or the array itself) of the same shape; ``changed``
+        optionally lists the (row, col) cells that differ (they are checked
+        against the grids' difference, which is always computed: it costs a
+        millisecond at 1024²).  ``self`` is not modified and stays valid: it can
+        keep answering, from any thread, while the new Planner is built.
+
+        With the (default) supernodal double factor, only the fronts whose
+        boxes contain or touch a changed cell, and their ancestors, are
+        recomputed (see :meth:`.supernodal.SupernodalFactor.updated`); the
+        results equal, to rounding, those of ``Planner(new_grid)`` (which may
+        order the unknowns differently).  A planner on a log-domain factor (a
+        maze) refactorizes the new map in the log domain; a map of another
+        shape is factorized from scratch.
+        """
+        occ = getattr(grid_or_occupied, "occupied", grid_or_occupied)
+        occ = np.ascontiguousarray(np.asarray(occ), dtype=bool)
+        kw: dict[str, Any] = dict(k1=self.k1, k2=self.k2)
+        if occ.shape != self.shape or self.factor is None:
+            return Planner(grid_or_occupied, mode=self.mode, **kw)
+        diff = np.argwhere(occ != self.occupied)
+        if changed is not None:
+            listed = {_as_cell(c, "changed cell") for c in changed}
+            missing = [tuple(map(int, d)) for d in diff if tuple(map(int, d)) not in listed]
+            if missing:
+                raise InvalidRequest(f"changed omits {len(missing)} differing cells, e.g. {missing[0]}")
+        t0 = time.perf_counter()
+        factor: Any = None
+        if not diff.size:
+            factor = self.factor  # immutable: shared
+        elif isinstance(self.factor, SupernodalFactor):
+            try:
+                factor = self.factor.updated(~occ, diff[:, 0], diff[:, 1])
+            except TreeOutgrown:
+                factor = None
+        elif self.factor.kind == "log":
+            A, _ = build_operator(~occ)
+            factor = Factorization(A, nested_dissection(~occ), mode="log") if np.any(~occ) else None
+        if factor is None:
+            return Planner(grid_or_occupied, mode=self.mode, **kw)
+        p = Planner(grid_or_occupied, mode=self.mode, _factor=factor, **kw)
+        p.factor_seconds = time.perf_counter() - t0
+        return p
 
     # ------------------------------------------------------------------ info
     @property
@@ -150,17 +216,18 @@ class Planner:
     def field(self, goal: Cell | Sequence[Cell]) -> Field:
         """The exact log-μ field of a goal cell or goal set (see :class:`Field`).
 
-        With a double factor that had entries near underflow, the field is
-        accepted only if its residual certificate is within
-        :func:`residual_tolerance`; otherwise the planner switches, once and
-        for good, to a log-domain factor and solves again.
+        With a double factor, the field is accepted only if its residual
+        certificate is within :func:`residual_tolerance` (a double factor with
+        entries near underflow, ``factor.exact == False``, may fail it);
+        otherwise the planner switches, once and for good, to a log-domain
+        factor and solves again.
         """
         goals = self._goals(goal)
         t0 = time.perf_counter()
         factor = self.factor
         assert factor is not None  # a valid goal means a free cell exists
         f = self._field(goals, factor, t0)
-        if not factor.exact and not f.residual <= residual_tolerance(f.log_mu):
+        if factor.kind == "double" and not f.residual <= residual_tolerance(f.log_mu):
             self._switch_to_log(factor)
             assert self.factor is not None
             f = self._field(goals, self.factor, t0)
@@ -170,8 +237,10 @@ class Planner:
         with self._lock:
             if self.factor is failed:
                 A, _ = build_operator(self.free)
-                self.factor = Factorization(A, failed.perm, mode="log")
-                self.factor_seconds += self.factor.seconds
+                # same elimination order, so the unknowns' grid positions stay valid
+                factor = Factorization(A, failed.perm, mode="log")
+                self.factor = factor
+                self.factor_seconds += factor.seconds
 
     def _field(self, goals: list[Cell], factor: Factorization, t0: float) -> Field:
         h, w = self.shape

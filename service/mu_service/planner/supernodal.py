@@ -1,0 +1,954 @@
+"""Grid-specific multifrontal Cholesky of the μ-planner operator, with BLAS-3 fronts.
+
+The nested-dissection tree of :func:`.ordering.nd_tree` is the assembly tree:
+node ``j`` is a box of the grid; its *pivots* are the free cells of its
+separator line (or, at a leaf, of the whole box) and its *ring* is the free
+cells just outside the box, all of which belong to ancestors' separators.  The
+front of ``j`` is the dense (pivots + ring)² matrix assembled from the operator's
+rows of the pivots and the children's update matrices; a dense partial
+Cholesky (LAPACK ``dpotrf``, BLAS ``dtrsm`` and ``dsyrk``) turns it into the
+factor's columns ``[L11; L21]`` for the pivots and the update matrix
+``F22 - L21 L21^T`` on the ring, which goes to the parent.  The operator is
+never built: its entries (1 on the diagonal, -1/8 between free 8-neighbours)
+are read straight off the grid.
+
+``A = L L^T`` is an M-matrix factorization: every off-diagonal of ``A``, of
+``L`` and of every update matrix is <= 0, so the off-diagonal recurrences
+(triangular solves, Schur updates) only *add* terms of one sign, whatever
+blocking order BLAS uses.  The off-diagonals therefore keep full componentwise
+relative accuracy unless they leave double range; entries below
+:data:`~.factor.TINY` are counted (:attr:`tiny`), and the planner then checks
+every field's residual certificate (and falls back to the log-domain factor
+when one fails, as before).
+
+Solves are exact at any magnitude: vectors are kept as mantissa and binary
+exponent per cell.  The forward substitution (along the goal's path to the
+root) adds terms with exponent alignment; the back substitution scales each
+front by its largest exponent and runs in plain double, which is provably
+exact when every output of the front is above 2^-900 of that scale (anything
+lost to underflow is then below 2^-140 relative); a front that fails the test
+is redone term by term with per-entry exponents.
+
+Partial refactorization (:meth:`SupernodalFactor.updated`): the tree geometry
+(boxes, separator lines) is kept across map versions and every cell of the grid
+belongs to exactly one node, so a changed cell only affects the nodes whose box
+grown by one cell contains it, and their ancestors.  Only those fronts are
+recomputed; the others' factor columns are copied.  Recomputing a front needs
+its unaffected children's update matrices: they are kept for large subtrees
+(see ``keep_cells``) and recomputed from scratch for small ones.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import glob
+import math
+import os
+import threading
+import time
+from typing import Callable, Sequence
+
+import numpy as np
+from numba import njit
+from numba.extending import get_cython_function_address
+
+from . import _kernels as K
+from .ordering import COL_SEP, LEAF, ROW_SEP, NDTree, nd_tree
+
+TINY = 1e-280
+_ZERO_EXPF = -1e18
+_LN2 = math.log(2.0)
+#: a front solved in scaled double is accepted when every output is at least
+#: this fraction of the front's scale (see the module docstring)
+_SAFE = 2.0 ** -900
+
+Progress = Callable[[float], None]
+
+# ----------------------------------------------------------------- BLAS/LAPACK
+_vp = ctypes.c_void_p
+
+
+def _fn(module: str, name: str, nargs: int):  # type: ignore[no-untyped-def]
+    return ctypes.CFUNCTYPE(None, *([_vp] * nargs))(get_cython_function_address(module, name))
+
+
+_DPOTRF = _fn("scipy.linalg.cython_lapack", "dpotrf", 5)
+_DTRSM = _fn("scipy.linalg.cython_blas", "dtrsm", 11)
+_DSYRK = _fn("scipy.linalg.cython_blas", "dsyrk", 10)
+
+
+def _openblas_local_threads() -> Callable[[int], int] | None:
+    """``openblas_set_num_threads_local`` of the OpenBLAS behind scipy's BLAS."""
+    try:
+        import scipy
+
+        libs = glob.glob(os.path.join(os.path.dirname(scipy.__file__) + ".libs", "libscipy_openblas*.so*"))
+        libs += glob.glob(os.path.join(os.path.dirname(scipy.__file__), "..", "scipy_openblas32", "lib", "*.so*"))
+        for path in libs:
+            lib = ctypes.CDLL(path)
+            fn = getattr(lib, "openblas_set_num_threads_local", None)
+            if fn is not None:
+                fn.argtypes = [ctypes.c_int]
+                fn.restype = ctypes.c_int
+                return fn  # type: ignore[no-any-return]
+    except OSError:  # pragma: no cover - BLAS not found: run with its defaults
+        pass
+    return None  # pragma: no cover
+
+
+_SET_LOCAL_THREADS = _openblas_local_threads()
+
+
+def _blas_threads(n: int) -> int:
+    """Set this thread's BLAS thread count; returns the previous one (0: unknown).
+
+    Fronts are small and many; OpenBLAS's own threads only add contention, so
+    the factorization runs them single-threaded and parallelizes over subtrees.
+    """
+    if _SET_LOCAL_THREADS is not None:
+        return int(_SET_LOCAL_THREADS(n))
+    return 0  # pragma: no cover
+
+
+# ------------------------------------------------------------------- symbolic
+@njit(cache=True, nogil=True)
+def _symbolic(free, box, kind, line, parent):
+    """Pivots, rings, children and factor offsets of every node for ``free``."""
+    h, w = free.shape
+    nn = len(kind)
+    node_ptr = np.zeros(nn + 1, dtype=np.int64)
+    ring_ptr = np.zeros(nn + 1, dtype=np.int64)
+    for j in range(nn):
+        r0, r1, c0, c1 = box[j, 0], box[j, 1], box[j, 2], box[j, 3]
+        k = 0
+        if kind[j] == LEAF:
+            for r in range(r0, r1):
+                for c in range(c0, c1):
+                    if free[r, c]:
+                        k += 1
+        elif kind[j] == ROW_SEP:
+            s = line[j]
+            for c in range(c0, c1):
+                if free[s, c]:
+                    k += 1
+        else:
+            s = line[j]
+            for r in range(r0, r1):
+                if free[r, s]:
+                    k += 1
+        b = 0
+        for c in range(c0 - 1, c1 + 1):
+            if 0 <= c < w:
+                if r0 - 1 >= 0 and free[r0 - 1, c]:
+                    b += 1
+                if r1 < h and free[r1, c]:
+                    b += 1
+        for r in range(r0, r1):
+            if c0 - 1 >= 0 and free[r, c0 - 1]:
+                b += 1
+            if c1 < w and free[r, c1]:
+                b += 1
+        node_ptr[j + 1] = node_ptr[j] + k
+        ring_ptr[j + 1] = ring_ptr[j] + b
+    n = node_ptr[nn]
+    perm = np.empty(n, dtype=np.int64)
+    ring = np.empty(ring_ptr[nn], dtype=np.int32)
+    for j in range(nn):
+        r0, r1, c0, c1 = box[j, 0], box[j, 1], box[j, 2], box[j, 3]
+        p = node_ptr[j]
+        if kind[j] == LEAF:
+            for r in range(r0, r1):
+                for c in range(c0, c1):
+                    if free[r, c]:
+                        perm[p] = r * w + c
+                        p += 1
+        elif kind[j] == ROW_SEP:
+            s = line[j]
+            for c in range(c0, c1):
+                if free[s, c]:
+                    perm[p] = s * w + c
+                    p += 1
+        else:
+            s = line[j]
+            for r in range(r0, r1):
+                if free[r, s]:
+                    perm[p] = r * w + s
+                    p += 1
+        q = ring_ptr[j]
+        if r0 - 1 >= 0:
+            for c in range(c0 - 1, c1 + 1):
+                if 0 <= c < w and free[r0 - 1, c]:
+                    ring[q] = (r0 - 1) * w + c
+                    q += 1
+        for r in range(r0, r1):
+            if c0 - 1 >= 0 and free[r, c0 - 1]:
+                ring[q] = r * w + c0 - 1
+                q += 1
+            if c1 < w and free[r, c1]:
+                ring[q] = r * w + c1
+                q += 1
+        if r1 < h:
+            for c in range(c0 - 1, c1 + 1):
+                if 0 <= c < w and free[r1, c]:
+                    ring[q] = r1 * w + c
+                    q += 1
+    # children (in postorder), subtree pivot counts, update-matrix existence
+    nch = np.zeros(nn + 1, dtype=np.int64)
+    for j in range(nn):
+        if parent[j] >= 0:
+            nch[parent[j] + 1] += 1
+    child_ptr = np.cumsum(nch)
+    child = np.empty(child_ptr[nn], dtype=np.int32)
+    fill = child_ptr[:nn].copy()
+    sub = np.zeros(nn, dtype=np.int64)
+    for j in range(nn):
+        sub[j] += node_ptr[j + 1] - node_ptr[j]
+        pj = parent[j]
+        if pj >= 0:
+            child[fill[pj]] = j
+            fill[pj] += 1
+            sub[pj] += sub[j]
+    L_off = np.zeros(nn + 1, dtype=np.int64)
+    for j in range(nn):
+        k = node_ptr[j + 1] - node_ptr[j]
+        m = k + ring_ptr[j + 1] - ring_ptr[j]
+        L_off[j + 1] = L_off[j] + m * k
+    cpos = np.full(h * w, -1, dtype=np.int64)
+    for i in range(n):
+        cpos[perm[i]] = i
+    return node_ptr, perm, ring_ptr, ring, child_ptr, child, sub, L_off, cpos
+
+
+# -------------------------------------------------------------------- numeric
+@njit(cache=True, nogil=True)
+def _stack_need(order, ring_ptr, child_ptr, child, has_u, keep, compute):
+    """Largest transient update-matrix stack for processing ``order``."""
+    sp = 0
+    top = 0
+    for j in order:
+        if not compute[j]:
+            continue
+        for ci in range(child_ptr[j], child_ptr[j + 1]):
+            c = child[ci]
+            if has_u[c] and not keep[c]:
+                b = ring_ptr[c + 1] - ring_ptr[c]
+                sp -= b * b
+        if has_u[j] and not keep[j]:
+            b = ring_ptr[j + 1] - ring_ptr[j]
+            sp += b * b
+            if sp > top:
+                top = sp
+    return top
+
+
+@njit(cache=True, nogil=True)
+def _numeric(order, compute, free, node_ptr, perm, cpos, ring_ptr, ring, child_ptr, child,
+             has_u, keep, U_off, Ux, L_off, Lx, stack, scratch, where, potrf, trsm, syrk):
+    """Factor the fronts ``order`` (postorder) where ``compute``; returns -1 or a failed node.
+
+    A front is factorized in place: its pivot columns ``[F11; F21]`` (m x k,
+    column-major) in the factor's own slot of ``Lx``, its ring block ``F22``
+    (b x b) in the node's slot of ``Ux`` when the update matrix is kept, else
+    in ``scratch`` and then on the ``stack`` of transient update matrices.
+    Only lower triangles are used.  Children not in ``compute`` must be kept.
+    """
+    h, w = free.shape
+    chars = np.array([ord('L'), ord('R'), ord('T'), ord('N')], dtype=np.uint8)
+    iv = np.zeros(4, dtype=np.int32)  # m, k, b, info
+    dv = np.array([1.0, -1.0])
+    cp = chars.ctypes.data
+    sp = 0
+    for j in order:
+        if not compute[j]:
+            continue
+        p0 = node_ptr[j]
+        k = node_ptr[j + 1] - p0
+        q0 = ring_ptr[j]
+        b = ring_ptr[j + 1] - q0
+        m = k + b
+        for t in range(k):
+            where[perm[p0 + t]] = t
+        for t in range(b):
+            where[ring[q0 + t]] = k + t
+        o = L_off[j]
+        Ls = Lx[o:o + m * k]
+        Ls[:] = 0.0
+        if keep[j]:
+            F22 = Ux[U_off[j]:U_off[j] + b * b]
+        else:
+            F22 = scratch[:b * b]
+        for jj in range(b):
+            F22[jj * b + jj:(jj + 1) * b] = 0.0
+        # the operator's rows of the pivots
+        for t in range(k):
+            q = perm[p0 + t]
+            r = q // w
+            c = q - r * w
+            Ls[t + t * m] += 1.0
+            for dr in range(-1, 2):
+                rr = r + dr
+                if rr < 0 or rr >= h:
+                    continue
+                for dc in range(-1, 2):
+                    cc = c + dc
+                    if (dr == 0 and dc == 0) or cc < 0 or cc >= w or not free[rr, cc]:
+                        continue
+                    q2 = rr * w + cc
+                    if cpos[q2] < p0:
+                        continue  # eliminated in a descendant: assembled there
+                    u = where[q2]
+                    if u > t:
+                        Ls[u + t * m] -= 0.125
+        # children's update matrices (extend-add); transient ones are on the stack
+        for ci in range(child_ptr[j + 1] - 1, child_ptr[j] - 1, -1):
+            ch = child[ci]
+            if not has_u[ch]:
+                continue
+            cq = ring_ptr[ch]
+            bc = ring_ptr[ch + 1] - cq
+            if keep[ch]:
+                U = Ux[U_off[ch]:U_off[ch] + bc * bc]
+            else:
+                sp -= bc * bc
+                U = stack[sp:sp + bc * bc]
+            for jj in range(bc):
+                cj = where[ring[cq + jj]]
+                for ii in range(jj, bc):
+                    a = where[ring[cq + ii]]
+                    v = U[ii + jj * bc]
+                    lo = cj
+                    hi = a
+                    if a < cj:
+                        lo = a
+                        hi = cj
+                    if lo < k:
+                        Ls[hi + lo * m] += v
+                    else:
+                        F22[(hi - k) + (lo - k) * b] += v
+        if k > 0:
+            iv[0] = m
+            iv[1] = k
+            iv[2] = b
+            iv[3] = 0
+            potrf(cp, iv[1:].ctypes.data, Ls.ctypes.data, iv.ctypes.data, iv[3:].ctypes.data)
+            if iv[3] != 0:
+                return j
+            if b > 0:
+                Lb = Ls[k:]
+                trsm(cp + 1, cp, cp + 2, cp + 3, iv[2:].ctypes.data, iv[1:].ctypes.data, dv.ctypes.data,
+                     Ls.ctypes.data, iv.ctypes.data, Lb.ctypes.data, iv.ctypes.data)
+                syrk(cp, cp + 3, iv[2:].ctypes.data, iv[1:].ctypes.data, dv[1:].ctypes.data, Lb.ctypes.data,
+                     iv.ctypes.data, dv.ctypes.data, F22.ctypes.data, iv[2:].ctypes.data)
+        if has_u[j] and not keep[j]:
+            D = stack[sp:sp + b * b]
+            for jj in range(b):
+                D[jj * b + jj:(jj + 1) * b] = F22[jj * b + jj:(jj + 1) * b]
+            sp += b * b
+    return -1
+
+
+@njit(cache=True, nogil=True)
+def _count_tiny(Lx, L_off, nodes, tiny, out):
+    """Per node: factor entries that are non-zero but below ``tiny`` in magnitude."""
+    for j in nodes:
+        c = 0
+        for i in range(L_off[j], L_off[j + 1]):
+            v = Lx[i]
+            if v != 0.0 and abs(v) < tiny:
+                c += 1
+        out[j] = c
+
+
+@njit(cache=True, nogil=True)
+def _copy_unaffected(affected, old_L_off, old_Lx, new_L_off, new_Lx, old_keep, old_U_off, old_Ux,
+                     new_keep, new_U_off, new_Ux, ring_ptr):
+    for j in range(len(affected)):
+        if affected[j]:
+            continue
+        a = old_L_off[j]
+        n = old_L_off[j + 1] - a
+        b0 = new_L_off[j]
+        for i in range(n):
+            new_Lx[b0 + i] = old_Lx[a + i]
+        if new_keep[j]:
+            bb = ring_ptr[j + 1] - ring_ptr[j]
+            a = old_U_off[j]
+            b0 = new_U_off[j]
+            for i in range(bb * bb):
+                new_Ux[b0 + i] = old_Ux[a + i]
+
+
+@njit(cache=True, nogil=True)
+def _affected_nodes(box, parent, rows, cols):
+    """Nodes whose box grown by one cell contains a changed cell (closed under ancestors)."""
+    nn = len(parent)
+    aff = np.zeros(nn, dtype=np.bool_)
+    for j in range(nn):
+        r0, r1, c0, c1 = box[j, 0] - 1, box[j, 1] + 1, box[j, 2] - 1, box[j, 3] + 1
+        for i in range(len(rows)):
+            if r0 <= rows[i] < r1 and c0 <= cols[i] < c1:
+                aff[j] = True
+                break
+    return aff
+
+
+@njit(cache=True, nogil=True)
+def _compute_set(affected, keep, has_u, child_ptr, child):
+    """Affected nodes plus whole subtrees of their unaffected children without a kept update."""
+    nn = len(affected)
+    comp = affected.copy()
+    stack = np.empty(nn, dtype=np.int64)
+    for j in range(nn):
+        if not affected[j]:
+            continue
+        for ci in range(child_ptr[j], child_ptr[j + 1]):
+            c = child[ci]
+            if affected[c] or keep[c] or not has_u[c]:
+                continue
+            stack[0] = c
+            sp = 1
+            while sp > 0:
+                sp -= 1
+                x = stack[sp]
+                comp[x] = True
+                for cj in range(child_ptr[x], child_ptr[x + 1]):
+                    y = child[cj]
+                    if has_u[y] and not keep[y]:
+                        stack[sp] = y
+                        sp += 1
+    return comp
+
+
+# --------------------------------------------------------------------- solves
+@njit(cache=True, nogil=True)
+def _norm(X, q):
+    m = X[q, 0]
+    if m == 0.0:
+        X[q, 1] = _ZERO_EXPF
+    else:
+        mm, e = math.frexp(m)
+        X[q, 0] = mm
+        X[q, 1] += e
+
+
+@njit(cache=True, nogil=True)
+def _add_ext(X, q, t, e):
+    """X[q] += t * 2**e (t > 0), X[q] = X[q,0] * 2**X[q,1]."""
+    m = X[q, 0]
+    if m == 0.0:
+        X[q, 0] = t
+        X[q, 1] = e
+        return
+    E = X[q, 1]
+    if e > E:
+        d = E - e
+        X[q, 0] = (m * 2.0 ** d if d > -1100.0 else 0.0) + t
+        X[q, 1] = e
+    else:
+        d = e - E
+        if d > -1100.0:
+            X[q, 0] = m + t * 2.0 ** d
+    if X[q, 0] > 1e200:
+        _norm(X, q)
+
+
+@njit(cache=True, nogil=True)
+def _forward_ext(g, j0, node_ptr, perm, ring_ptr, ring, parent, L_off, Lx, X, path):
+    """``L w = e_g`` with w = X[:,0] * 2**X[:,1] (cell-indexed, zero on entry).
+
+    Writes the nodes from g's node to the root in ``path``; returns their count.
+    """
+    X[g, 0] = 1.0
+    X[g, 1] = 0.0
+    j = j0
+    npath = 0
+    first = True
+    while j != -1:
+        path[npath] = j
+        npath += 1
+        p0 = node_ptr[j]
+        k = node_ptr[j + 1] - p0
+        q0 = ring_ptr[j]
+        m = k + ring_ptr[j + 1] - q0
+        o = L_off[j]
+        c0 = 0
+        if first:
+            while perm[p0 + c0] != g:
+                c0 += 1
+            first = False
+        for c in range(c0, k):
+            q = perm[p0 + c]
+            if X[q, 0] == 0.0:
+                continue
+            X[q, 0] /= Lx[o + c * m + c]
+            _norm(X, q)
+            mq = X[q, 0]
+            eq = X[q, 1]
+            base = o + c * m
+            for r in range(c + 1, m):
+                lv = Lx[base + r]
+                if lv == 0.0:
+                    continue
+                qq = perm[p0 + r] if r < k else ring[q0 + r - k]
+                _add_ext(X, qq, -lv * mq, eq)
+        j = parent[j]
+    return npath
+
+
+@njit(cache=True, nogil=True)
+def _backward_ext(node_ptr, perm, ring_ptr, ring, L_off, Lx, X, yP, yR, mR, eR, mP, eP):
+    """In-place ``L^T x = z`` (x, z >= 0 as mantissa/exponent, cell-indexed).
+
+    Each front runs in double scaled by its largest exponent; it is redone with
+    per-entry exponents when an output falls below ``_SAFE`` of that scale.
+    Returns the number of fronts redone.
+    """
+    nn = len(node_ptr) - 1
+    redone = 0
+    for j in range(nn - 1, -1, -1):
+        p0 = node_ptr[j]
+        k = node_ptr[j + 1] - p0
+        if k == 0:
+            continue
+        q0 = ring_ptr[j]
+        b = ring_ptr[j + 1] - q0
+        m = k + b
+        o = L_off[j]
+        E = _ZERO_EXPF
+        for t in range(b):
+            q = ring[q0 + t]
+            mR[t] = X[q, 0]
+            eR[t] = X[q, 1]
+            if mR[t] != 0.0 and eR[t] > E:
+                E = eR[t]
+        for t in range(k):
+            q = perm[p0 + t]
+            mP[t] = X[q, 0]
+            eP[t] = X[q, 1]
+            if mP[t] != 0.0 and eP[t] > E:
+                E = eP[t]
+        if E == _ZERO_EXPF:
+            continue  # all zero: the outputs are exactly zero
+        for t in range(b):
+            d = eR[t] - E
+            yR[t] = math.ldexp(mR[t], int(d)) if d > -1100.0 else 0.0
+        for t in range(k):
+            d = eP[t] - E
+            yP[t] = math.ldexp(mP[t], int(d)) if d > -1100.0 else 0.0
+        ok = True
+        for c in range(k - 1, -1, -1):
+            base = o + c * m
+            s = 0.0
+            for r in range(c + 1, m):
+                yr = yP[r] if r < k else yR[r - k]
+                s += Lx[base + r] * yr
+            v = (yP[c] - s) / Lx[base + c]
+            yP[c] = v
+            if not v >= _SAFE:
+                ok = False
+        if ok:
+            for t in range(k):
+                q = perm[p0 + t]
+                mm, e2 = math.frexp(yP[t])
+                X[q, 0] = mm
+                X[q, 1] = E + e2
+            continue
+        # exact redo with per-entry exponents (mP/eP hold z)
+        redone += 1
+        for c in range(k - 1, -1, -1):
+            base = o + c * m
+            s = mP[c]
+            Ec = eP[c] if s != 0.0 else _ZERO_EXPF
+            for r in range(c + 1, m):
+                lv = Lx[base + r]
+                if r < k:
+                    mr = mP[r]
+                    er = eP[r]
+                else:
+                    mr = mR[r - k]
+                    er = eR[r - k]
+                if lv == 0.0 or mr == 0.0:
+                    continue
+                t = -lv * mr
+                if er > Ec:
+                    d = Ec - er
+                    s = (s * 2.0 ** d if d > -1100.0 else 0.0) + t
+                    Ec = er
+                else:
+                    d = er - Ec
+                    if d > -1100.0:
+                        s += t * 2.0 ** d
+            if s == 0.0:
+                mP[c] = 0.0
+                eP[c] = _ZERO_EXPF
+            else:
+                mm, e2 = math.frexp(s / Lx[base + c])
+                mP[c] = mm
+                eP[c] = Ec + e2
+        for t in range(k):
+            q = perm[p0 + t]
+            X[q, 0] = mP[t]
+            X[q, 1] = eP[t]
+    return redone
+
+
+@njit(cache=True, nogil=True)
+def _path_cells(path, npath, node_ptr, perm, X, cells, logv):
+    """Normalize and extract log w on the pivots of the path nodes; returns the count."""
+    n = 0
+    for i in range(npath):
+        j = path[i]
+        for p in range(node_ptr[j], node_ptr[j + 1]):
+            q = perm[p]
+            _norm(X, q)
+            cells[n] = q
+            m = X[q, 0]
+            logv[n] = math.log(m) + X[q, 1] * _LN2 if m > 0.0 else -np.inf
+            n += 1
+    return n
+
+
+@njit(cache=True, nogil=True)
+def _output_cells(X, perm, mg, eg, pos, logmu_flat, posu, u_flat):
+    for k in range(len(perm)):
+        q = perm[k]
+        m = X[q, 0]
+        if m == 0.0:
+            logmu_flat[pos[k]] = -np.inf
+            u_flat[posu[k]] = 0.0
+            continue
+        m = m / mg
+        e = X[q, 1] - eg
+        logmu_flat[pos[k]] = math.log(m) + e * _LN2
+        u_flat[posu[k]] = math.ldexp(m, int(e)) if e > -1100.0 else 0.0
+
+
+@njit(cache=True, nogil=True)
+def _solve_plain(node_ptr, perm, ring_ptr, ring, L_off, Lx, x):
+    """Plain double ``L L^T x = b`` in place (cell-indexed), for comparison only."""
+    nn = len(node_ptr) - 1
+    for j in range(nn):
+        p0 = node_ptr[j]
+        k = node_ptr[j + 1] - p0
+        q0 = ring_ptr[j]
+        m = k + ring_ptr[j + 1] - q0
+        o = L_off[j]
+        for c in range(k):
+            q = perm[p0 + c]
+            v = x[q] / Lx[o + c * m + c]
+            x[q] = v
+            for r in range(c + 1, m):
+                qq = perm[p0 + r] if r < k else ring[q0 + r - k]
+                x[qq] -= Lx[o + c * m + r] * v
+    for j in range(nn - 1, -1, -1):
+        p0 = node_ptr[j]
+        k = node_ptr[j + 1] - p0
+        q0 = ring_ptr[j]
+        m = k + ring_ptr[j + 1] - q0
+        o = L_off[j]
+        for c in range(k - 1, -1, -1):
+            s = x[perm[p0 + c]]
+            for r in range(c + 1, m):
+                qq = perm[p0 + r] if r < k else ring[q0 + r - k]
+                s -= Lx[o + c * m + r] * x[qq]
+            x[perm[p0 + c]] = s / Lx[o + c * m + c]
+
+
+# ---------------------------------------------------------------------- class
+class TreeOutgrown(ValueError):
+    """A map update made a leaf of the kept tree too large; build a new tree."""
+
+
+class SupernodalFactor:
+    """``A = L L^T`` of the μ-planner operator of a grid, by dense fronts.
+
+    Drop-in for :class:`~.factor.Factorization` (``kind == "double"``): same
+    :meth:`solve_into`, :meth:`solve_log_sources`, :meth:`solve_double`,
+    ``n``, ``perm`` (free-cell indices in elimination order), ``iperm``,
+    ``exact``, ``tiny``, ``nbytes``, ``seconds``.
+
+    ``free`` is the (H, W) boolean free mask.  ``tree`` (optional) is the
+    :class:`~.ordering.NDTree` to use (built with ``keep_empty=True``);
+    ``keep_cells``: update matrices of subtrees with at least this many free
+    cells are kept for :meth:`updated`.
+    """
+
+    kind = "double"
+    LEAF = 24
+
+    def __init__(self, free: np.ndarray, *, tree: NDTree | None = None, keep_cells: int = 6000,
+                 threads: int = 2, progress: Progress | None = None,
+                 _reuse: "tuple[SupernodalFactor, np.ndarray] | None" = None) -> None:
+        t0 = time.perf_counter()
+        self.free = np.ascontiguousarray(free, dtype=np.bool_)
+        h, w = self.free.shape
+        if tree is None:
+            tree = nd_tree(self.free, self.LEAF, keep_empty=True)
+        self.tree = tree
+        self.keep_cells = int(keep_cells)
+        (self.node_ptr, self.cells, self.ring_ptr, self.ring, self.child_ptr, self.child, self.sub,
+         self.L_off, self.cpos) = _symbolic(self.free, tree.box, tree.kind, tree.line, tree.parent)
+        nn = len(tree.kind)
+        self.n = n = int(self.node_ptr[-1])
+        if _reuse is not None:
+            kl = np.diff(self.node_ptr)[tree.kind == LEAF]
+            if kl.size and int(kl.max()) > max(4 * tree.leaf, 128):
+                raise TreeOutgrown(f"a leaf of the kept tree now has {int(kl.max())} free cells")
+        b = np.diff(self.ring_ptr)
+        self.has_u = (b > 0) & (self.sub > 0)
+        self.keep = self.has_u & (self.sub >= self.keep_cells)
+        self.Lx = np.empty(int(self.L_off[-1]))
+        # free-cell (row-major) index of every cell, and the elimination order in it
+        cidx = np.cumsum(self.free.ravel(), dtype=np.int64) - 1
+        self.perm = cidx[self.cells]
+        self.iperm = np.empty(n, dtype=np.int64)
+        self.iperm[self.perm] = np.arange(n)
+        self.node_of = np.repeat(np.arange(nn, dtype=np.int32), np.diff(self.node_ptr))
+        self.tiny_node = np.zeros(nn, dtype=np.int64)
+        if _reuse is None:
+            self._factor_full(threads, progress)
+            _count_tiny(self.Lx, self.L_off, np.arange(nn), TINY, self.tiny_node)
+        else:
+            old, affected = _reuse
+            computed = self._factor_partial(old, affected)
+            self.tiny_node[:] = old.tiny_node
+            _count_tiny(self.Lx, self.L_off, computed, TINY, self.tiny_node)
+        #: factor entries that may have lost relative accuracy to underflow
+        self.tiny = int(self.tiny_node.sum())
+        self.seconds = time.perf_counter() - t0
+        self._local = threading.local()
+        if progress is not None:
+            progress(1.0)
+
+    # ---------------------------------------------------------------- numeric
+    def _alloc_u(self, keep: np.ndarray) -> None:
+        b2 = np.diff(self.ring_ptr) ** 2
+        self.U_off = np.zeros(len(keep) + 1, dtype=np.int64)
+        np.cumsum(np.where(keep, b2, 0), out=self.U_off[1:])
+        self.Ux = np.empty(int(self.U_off[-1]))
+
+    def _run(self, order: np.ndarray, compute: np.ndarray, keep: np.ndarray) -> None:
+        need = _stack_need(order, self.ring_ptr, self.child_ptr, self.child, self.has_u, keep, compute)
+        stack = np.empty(max(int(need), 1))
+        b = np.diff(self.ring_ptr)[order]
+        nk = b[~keep[order]] if len(order) else b
+        scratch = np.empty(max(int((nk ** 2).max(initial=1)), 1))
+        where = np.empty(self.free.size, dtype=np.int64)
+        prev = _blas_threads(1)
+        try:
+            bad = _numeric(order, compute, self.free, self.node_ptr, self.cells, self.cpos, self.ring_ptr,
+                       self.ring, self.child_ptr, self.child, self.has_u, keep, self.U_off, self.Ux,
+                           self.L_off, self.Lx, stack, scratch, where, _DPOTRF, _DTRSM, _DSYRK)
+        finally:
+            if prev > 0:
+                _blas_threads(prev)
+        if bad >= 0:
+            from .factor import FactorizationError
+
+            raise FactorizationError(f"front {bad} is not positive definite: "
+                                     "the operator is not a nonsingular M-matrix")
+
+    def _factor_full(self, threads: int, progress: Progress | None) -> None:
+        nn = len(self.tree.kind)
+        parent = self.tree.parent
+        # cost estimate per node: dense flops of the front
+        k = np.diff(self.node_ptr).astype(np.float64)
+        b = np.diff(self.ring_ptr).astype(np.float64)
+        cost = k ** 3 / 3 + k * k * b + k * b * b + b * b + 50.0
+        sub_cost = cost.copy()
+        first = np.arange(nn)  # first descendant in postorder
+        for j in range(nn):
+            p = parent[j]
+            if p >= 0:
+                sub_cost[p] += sub_cost[j]
+                first[p] = min(first[p], first[j])
+        keep = self.keep.copy()
+        top = np.zeros(nn, dtype=bool)
+        tasks = [int(j) for j in np.flatnonzero(parent < 0)]
+        if threads > 1:
+            # split the most expensive subtrees until the work balances over the threads
+            while True:
+                tasks.sort(key=lambda j: -sub_cost[j])
+                big = tasks[0]
+                kids = self.child[self.child_ptr[big]:self.child_ptr[big + 1]]
+                if len(kids) == 0 or (len(tasks) >= 4 * threads and sub_cost[big] < 0.25 * sub_cost[tasks].sum()):
+                    break
+                tasks.pop(0)
+                top[big] = True
+                tasks.extend(int(c) for c in kids)
+                if len(tasks) > 64:
+                    break
+        keep[tasks] = self.has_u[tasks]  # the top fronts read the tasks' updates from Ux
+        self._alloc_u(keep)
+        self.keep = keep
+        compute = np.ones(nn, dtype=bool)
+        if threads <= 1 or len(tasks) < 2:
+            self._run(np.arange(nn, dtype=np.int64), compute, keep)
+        else:
+            bins: list[list[int]] = [[] for _ in range(threads)]
+            load = [0.0] * threads
+            for j in sorted(tasks, key=lambda j: -sub_cost[j]):
+                i = int(np.argmin(load))
+                bins[i].append(j)
+                load[i] += sub_cost[j]
+            errors: list[BaseException] = []
+
+            def work(mine: list[int]) -> None:
+                try:
+                    order = np.concatenate([np.arange(first[j], j + 1) for j in sorted(mine)]) if mine else \
+                        np.zeros(0, dtype=np.int64)
+                    self._run(order.astype(np.int64), compute, keep)
+                except BaseException as e:  # pragma: no cover - re-raised below
+                    errors.append(e)
+
+            ths = [threading.Thread(target=work, args=(bn,), daemon=True) for bn in bins]
+            for t in ths:
+                t.start()
+            for t in ths:
+                t.join()
+            if errors:
+                raise errors[0]
+            if progress is not None:
+                progress(0.8)
+            self._run(np.flatnonzero(top).astype(np.int64), compute, keep)
+
+    def _factor_partial(self, old: "SupernodalFactor", affected: np.ndarray) -> np.ndarray:
+        # kept updates: the same nodes as before where unaffected (they are copied)
+        keep = np.where(affected, self.keep | old.keep, old.keep) & self.has_u
+        self.keep = keep
+        self._alloc_u(keep)
+        _copy_unaffected(affected, old.L_off, old.Lx, self.L_off, self.Lx, old.keep, old.U_off, old.Ux,
+                         keep, self.U_off, self.Ux, self.ring_ptr)
+        compute = _compute_set(affected, keep, self.has_u, self.child_ptr, self.child)
+        #: fronts recomputed by the last partial refactorization
+        self.recomputed = int(compute.sum())
+        order = np.flatnonzero(compute).astype(np.int64)
+        self._run(order, compute, keep)
+        return order
+
+    def updated(self, free: np.ndarray, changed_rows: np.ndarray, changed_cols: np.ndarray
+                ) -> "SupernodalFactor":
+        """The factor of the same grid with the cells ``(rows, cols)`` flipped to ``free``.
+
+        Reuses the tree geometry, the factor columns of unaffected fronts and the
+        kept update matrices; ``self`` is left untouched.
+        """
+        aff = _affected_nodes(self.tree.box, self.tree.parent, np.asarray(changed_rows, dtype=np.int64),
+                              np.asarray(changed_cols, dtype=np.int64))
+        return SupernodalFactor(free, tree=self.tree, keep_cells=self.keep_cells, _reuse=(self, aff))
+
+    # ------------------------------------------------------------------ info
+    @property
+    def exact(self) -> bool:
+        """True when no factor entry came near underflow."""
+        return self.tiny == 0
+
+    @property
+    def nnz(self) -> int:
+        return int(self.L_off[-1])
+
+    @property
+    def nbytes(self) -> int:
+        arrays = (self.Lx, self.Ux, self.U_off, self.L_off, self.node_ptr, self.cells, self.ring_ptr, self.ring,
+                  self.child_ptr, self.child, self.sub, self.cpos, self.perm, self.iperm, self.node_of,
+                  self.has_u, self.keep, self.tree.box, self.tree.kind, self.tree.line, self.tree.parent)
+        return int(sum(a.nbytes for a in arrays))
+
+    def _work(self) -> tuple[np.ndarray, ...]:
+        w = getattr(self._local, "work", None)
+        if w is None:
+            mx = int(max(np.diff(self.node_ptr).max(initial=1), np.diff(self.ring_ptr).max(initial=1)))
+            w = (np.empty(len(self.node_ptr)), np.empty(mx), np.empty(mx), np.empty(mx), np.empty(mx),
+                 np.empty(mx), np.empty(mx), np.empty(self.n, dtype=np.int64), np.empty(self.n))
+            self._local.work = w
+        return w
+
+    # ----------------------------------------------------------------- solves
+    def _forward(self, g: int, X: np.ndarray) -> tuple[np.ndarray, int]:
+        path = np.empty(len(self.node_ptr), dtype=np.int64)
+        cell = int(self.cells[g])
+        npath = _forward_ext(cell, int(self.node_of[g]), self.node_ptr, self.cells, self.ring_ptr, self.ring,
+                             self.tree.parent, self.L_off, self.Lx, X, path)
+        return path, npath
+
+    def solve_into(self, sources: Sequence[int], pos: np.ndarray, logmu_flat: np.ndarray,
+                   posu: np.ndarray, u_flat: np.ndarray) -> str:
+        """As :meth:`~.factor.Factorization.solve_into` (sources are free-cell indices)."""
+        src = np.unique(np.asarray(sources, dtype=np.int64))
+        if src.size == 0:
+            raise ValueError("at least one source is required")
+        if src.min() < 0 or src.max() >= self.n:
+            raise ValueError(f"source index out of range 0..{self.n - 1}")
+        ps = self.iperm[src]
+        _, yP, yR, mR, eR, mP, eP, cells_buf, log_buf = self._work()
+        X = np.zeros((self.free.size, 2))
+        if len(ps) == 1:
+            self._forward(int(ps[0]), X)
+        else:
+            fw = []
+            for g in ps:
+                X[:] = 0.0
+                path, npath = self._forward(int(g), X)
+                m = _path_cells(path, npath, self.node_ptr, self.cells, X, cells_buf, log_buf)
+                fw.append((cells_buf[:m].copy(), log_buf[:m].copy()))
+            logc = _combine(fw)
+            z = np.full(self.free.size, -np.inf)
+            for a in range(len(ps)):
+                idx, vals = fw[a]
+                if logc[a] != -np.inf:
+                    z[idx] = np.logaddexp(z[idx], vals + logc[a])
+            K.log_to_x(z, X)
+        self.redone = _backward_ext(self.node_ptr, self.cells, self.ring_ptr, self.ring, self.L_off, self.Lx, X,
+                                    yP, yR, mR, eR, mP, eP)
+        if len(ps) == 1:
+            q = int(self.cells[ps[0]])
+            mg, eg = float(X[q, 0]), float(X[q, 1])
+        else:
+            mg, eg = 1.0, 0.0
+        _output_cells(X, self.cells, mg, eg, pos, logmu_flat, posu, u_flat)
+        if len(ps) > 1:
+            logmu_flat[pos[ps]] = 0.0
+            u_flat[posu[ps]] = 1.0
+        return "extended"
+
+    def solve_log_sources(self, sources: Sequence[int]) -> np.ndarray:
+        """``log u`` over the unknowns (original order) for a set of sources."""
+        logmu = np.empty(self.n)
+        u = np.empty(self.n)
+        self.solve_into(sources, self.perm, logmu, self.perm, u)
+        return logmu
+
+    def solve_double(self, b: np.ndarray) -> np.ndarray:
+        """Plain double-precision ``A^-1 b`` with the same factor (comparison only)."""
+        x = np.zeros(self.free.size)
+        x[np.flatnonzero(self.free.ravel())] = np.asarray(b, dtype=np.float64)
+        with np.errstate(all="ignore"):
+            _solve_plain(self.node_ptr, self.cells, self.ring_ptr, self.ring, self.L_off, self.Lx, x)
+        return x[np.flatnonzero(self.free.ravel())]
+
+
+def _combine(fw: list[tuple[np.ndarray, np.ndarray]]) -> np.ndarray:
+    """Weights ``log c`` so that u = 1 on every source (see Factorization._combine).
+
+    With ``A = L L^T`` and ``w_a = L^-1 e_a``, the Green's function on the
+    sources is ``X_ab = w_a . w_b`` (on the common part of their paths).
+    """
+    m = len(fw)
+    X = np.empty((m, m))
+    for a in range(m):
+        ia, va = fw[a]
+        for b in range(a, m):
+            ib, vb = fw[b]
+            common, pa, pb = np.intersect1d(ia, ib, assume_unique=True, return_indices=True)
+            if common.size == 0:
+                X[a, b] = X[b, a] = -np.inf
+                continue
+            t = va[pa] + vb[pb]
+            tmax = np.max(t)
+            X[a, b] = X[b, a] = tmax + np.log(np.sum(np.exp(t - tmax))) if tmax > -np.inf else -np.inf
+    c = np.maximum(np.linalg.solve(np.exp(X), np.ones(m)), 0.0)
+    with np.errstate(divide="ignore"):
+        return np.log(c)
+
+
+__all__ = ["SupernodalFactor", "TreeOutgrown", "TINY"]
