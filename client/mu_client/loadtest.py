@@ -1,0 +1,648 @@
+"""``mu-loadtest``: a simulated fleet against a running mu-service.
+
+    mu-loadtest --map cave --robots 100 --duration 30 [--rate HZ] [--goals K]
+                [--update-rate HZ] [--processes P] [--json out.json]
+
+**Robots.**  ``--robots`` robots are spread over ``--processes`` worker processes
+(``spawn``; each with its own Zenoh session and an :class:`AsyncPlannerClient`, one
+asyncio task per robot), so the client's GIL is not the bottleneck.  A robot drives
+from goal station to goal station: each request's goal is one of ``--goals`` K stations
+(free cells drawn once), its start is the robot's previous goal or, half of the time, a
+random free cell.  Stations and starts come from the largest 4-connected free region,
+so every request has a path on the initial map.  With ``--rate`` each robot asks that
+many times per second; without it, as fast as it can (one request in flight per robot).
+Before the clock starts, one plan per station warms the field cache, so without
+updates the test measures cached-goal plans.
+
+**Concurrent updates.**  With ``--update-rate HZ``, the main process adds random small
+obstacles (rectangles up to ``--obstacle-size`` cells a side, on free cells, never on a
+station) and removes them again, keeping at most ``--max-obstacles`` at a time.  Each
+update is *acknowledged* and sent with ``base_version`` = the version it was computed
+on, so the grid of every version is known exactly; the free-space hash of each ack is
+checked against the reconstruction.  Outstanding obstacles are removed at the end.
+
+**Validation.**  Every returned path is checked, cell by cell, against the grid of the
+version the reply claims, rebuilt from the initial grid plus the acknowledged updates
+(:class:`mu_client.grids.VersionHistory`).  The initial grid is read from
+``--grid-file`` or else from the file the service reports as the map's ``source``,
+and must have the service's free-space hash (``--reset-grid`` instead makes the
+file's grid the current version with an acknowledged whole-grid update).
+
+**Report.**  A live progress line, then a table: requests, plans, throughput, p50 / p95
+/ p99 / max round-trip latency, errors by code, invalid plans.  ``--json`` writes the
+same as JSON (``throughput``, ``latency_ms``, ``errors``, ``invalid_plans``, ...).
+
+**Exit status.**  0 when every plan was valid, every plan could be checked, and no
+unexpected error happened; 1 otherwise; 2 on bad usage or an unusable map.  Expected
+errors: with updates, START_OCCUPIED, GOAL_OCCUPIED and NO_VALID_PATH (an obstacle may
+land on a start or close a corridor); add more with ``--allow-errors``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import multiprocessing as mp
+import os
+import queue
+import random
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+
+from ._base import Plan
+from ._sync import PlannerClient
+from .cli import add_connection_args, client_from_args, error_name
+from .errors import MuError, StaleVersion, TransportError
+from .grids import VersionHistory, free_space_hash, load_grid
+
+__all__ = ["main", "parse_args", "run", "LoadConfig"]
+
+EXPECTED_WITH_UPDATES = frozenset({"START_OCCUPIED", "GOAL_OCCUPIED", "NO_VALID_PATH"})
+_PROGRESS_S = 0.5
+
+
+# ------------------------------------------------------------------ config
+@dataclass
+class LoadConfig:
+    """Everything a worker process needs (pickled to it)."""
+
+    wid: int
+    connect: list[str] | None
+    zenoh_config: str | None
+    map: str
+    robots: list[int]
+    duration: float
+    rate: float
+    timeout: float
+    seed: int
+    stations: list[tuple[int, int]]
+    pool: np.ndarray
+    base: np.ndarray
+    base_version: int
+
+
+@dataclass
+class WorkerResult:
+    wid: int
+    requests: int = 0
+    plans: int = 0
+    cache_hits: int = 0
+    invalid: int = 0
+    unverified: int = 0
+    errors: dict[str, int] = field(default_factory=dict)
+    latency_ms: bytes = b""
+    service_ms: bytes = b""
+    invalid_examples: list[dict[str, Any]] = field(default_factory=list)
+    versions: tuple[int, int] = (0, 0)
+    fatal: str | None = None
+
+
+def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(prog="mu-loadtest", description="Simulated robot fleet against mu-service.",
+                                epilog="See the module documentation of mu_client.loadtest.")
+    p.add_argument("--map", required=True, help="map name (e.g. cave)")
+    p.add_argument("--robots", type=int, default=10, help="simulated robots (default 10)")
+    p.add_argument("--duration", type=float, default=10.0, help="seconds of load (default 10)")
+    p.add_argument("--rate", type=float, default=0.0, metavar="HZ",
+                   help="requests per second per robot (default 0: as fast as possible)")
+    p.add_argument("--goals", type=int, default=8, metavar="K", help="goal stations (default 8)")
+    p.add_argument("--update-rate", type=float, default=0.0, metavar="HZ",
+                   help="acknowledged map updates per second (default 0: none)")
+    p.add_argument("--obstacle-size", type=int, default=3, help="largest obstacle side in cells (default 3)")
+    p.add_argument("--max-obstacles", type=int, default=4, help="obstacles present at once at most (default 4)")
+    p.add_argument("--processes", type=int, default=0,
+                   help="worker processes (default: min(robots, CPU count))")
+    p.add_argument("--grid-file", help="the map file the service loaded (default: the map's reported source)")
+    p.add_argument("--reset-grid", action="store_true",
+                   help="if the service's grid differs from the file's, replace it by the file's (acknowledged)")
+    p.add_argument("--allow-errors", default="", metavar="CODES",
+                   help="comma-separated error names that count as expected (e.g. NO_SERVICE,QUERY_TIMEOUT)")
+    p.add_argument("--seed", type=int, default=1, help="random seed (default 1)")
+    p.add_argument("--json", metavar="OUT", help="write the report as JSON here")
+    p.add_argument("--quiet", action="store_true", help="no progress line")
+    add_connection_args(p)
+    args = p.parse_args(argv)
+    if args.robots < 1 or args.duration <= 0 or args.goals < 1 or args.rate < 0 or args.update_rate < 0:
+        p.error("--robots and --goals must be >= 1, --duration > 0, rates >= 0")
+    if args.processes < 0 or args.obstacle_size < 1 or args.max_obstacles < 1:
+        p.error("--processes >= 0, --obstacle-size and --max-obstacles >= 1")
+    return args
+
+
+# ------------------------------------------------------------------ worker
+def _worker_entry(cfg: LoadConfig, inbox: Any, outbox: Any) -> None:
+    try:
+        asyncio.run(_worker(cfg, inbox, outbox))
+    except BaseException as exc:  # report, never hang the parent
+        outbox.put(("result", WorkerResult(cfg.wid, fatal=f"{type(exc).__name__}: {exc}")))
+
+
+async def _worker(cfg: LoadConfig, inbox: Any, outbox: Any) -> None:
+    from ._async import AsyncPlannerClient
+
+    loop = asyncio.get_running_loop()
+    history = VersionHistory(cfg.base, cfg.base_version)
+    start_fut: asyncio.Future[float] = loop.create_future()
+    end_fut: asyncio.Future[int] = loop.create_future()
+    res = WorkerResult(cfg.wid)
+    latencies: list[float] = []
+    service_ms: list[float] = []
+    pending: list[tuple[int, tuple[tuple[int, int], ...]]] = []
+
+    def check(version: int, cells: tuple[tuple[int, int], ...]) -> None:
+        bad = history.blocked_cells(cells, version)
+        if bad:
+            res.invalid += 1
+            if len(res.invalid_examples) < 5:
+                res.invalid_examples.append({"version": version, "blocked": bad[:10], "n_cells": len(cells)})
+
+    def on_message(msg: tuple[Any, ...]) -> None:  # on the loop
+        kind = msg[0]
+        if kind == "start" and not start_fut.done():
+            start_fut.set_result(float(msg[1]))
+        elif kind == "delta":
+            _, version, occ, freed = msg
+            history.apply(version, occ, freed)
+            still = []
+            for v, cells in pending:
+                if history.known(v):
+                    check(v, cells)
+                else:
+                    still.append((v, cells))
+            pending[:] = still
+        elif kind == "end" and not end_fut.done():
+            end_fut.set_result(int(msg[1]))
+
+    def reader() -> None:  # a thread: blocking reads of the parent's messages
+        while True:
+            msg = inbox.get()
+            try:
+                loop.call_soon_threadsafe(on_message, msg)
+            except RuntimeError:
+                return
+            if msg[0] == "end":
+                return
+
+    threading.Thread(target=reader, name="mu-loadtest-inbox", daemon=True).start()
+    client = AsyncPlannerClient(cfg.connect, config=cfg.zenoh_config, timeout=cfg.timeout)
+    try:
+        await client.wait_for_service(30.0, map=cfg.map)
+        outbox.put(("ready", cfg.wid))
+        t0 = await start_fut
+        await asyncio.sleep(max(0.0, t0 - time.time()))
+        stop_at = time.monotonic() + cfg.duration
+        pool: list[tuple[int, int]] = [(int(r), int(c)) for r, c in cfg.pool]
+
+        async def robot(rid: int) -> None:
+            rng = random.Random(cfg.seed * 1_000_003 + rid)
+            here: tuple[int, int] = rng.choice(cfg.stations)
+            period = 1.0 / cfg.rate if cfg.rate > 0 else 0.0
+            next_at = time.monotonic() + rng.random() * period
+            while True:
+                if period:
+                    now = time.monotonic()
+                    if next_at > now:
+                        await asyncio.sleep(next_at - now)
+                    next_at = max(next_at + period, time.monotonic() - period)
+                if time.monotonic() >= stop_at:
+                    return
+                goal = rng.choice(cfg.stations)
+                start = here if rng.random() < 0.5 else rng.choice(pool)
+                cur = history.current()
+                for _ in range(8):
+                    if start != goal and not cur[start]:
+                        break
+                    start = rng.choice(pool)
+                res.requests += 1
+                t = time.perf_counter()
+                try:
+                    plan: Plan = await client.plan(cfg.map, start, goal)
+                except MuError as exc:
+                    name = error_name(exc)
+                    res.errors[name] = res.errors.get(name, 0) + 1
+                    here = start if not cur[start] else rng.choice(pool)
+                    continue
+                latencies.append((time.perf_counter() - t) * 1e3)
+                service_ms.append(plan.timings.total_ms)
+                res.plans += 1
+                res.cache_hits += plan.cache_hit
+                if history.known(plan.version):
+                    check(plan.version, plan.cells)
+                elif plan.version > history.latest:
+                    pending.append((plan.version, plan.cells))
+                else:
+                    res.unverified += 1
+                here = plan.goal
+
+        async def progress() -> None:
+            while True:
+                await asyncio.sleep(_PROGRESS_S)
+                outbox.put(("progress", cfg.wid, res.requests, res.plans, sum(res.errors.values()), res.invalid))
+
+        ticker = asyncio.ensure_future(progress())
+        await asyncio.gather(*(robot(r) for r in cfg.robots))
+        ticker.cancel()
+        outbox.put(("done", cfg.wid))
+        final = await end_fut
+        # every delta up to `final` was queued before "end": they are all applied now
+        for v, _cells in pending:
+            if not history.known(v):
+                res.unverified += 1
+        del final
+        res.versions = (history.base_version, history.latest)
+    finally:
+        client.close()
+    res.latency_ms = np.asarray(latencies, dtype=np.float32).tobytes()
+    res.service_ms = np.asarray(service_ms, dtype=np.float32).tobytes()
+    outbox.put(("result", res))
+
+
+# ----------------------------------------------------------------- updates
+class Updater:
+    """Adds and removes small obstacles with acknowledged, compare-and-set updates,
+    keeping the exact grid of each version; broadcasts each version's changes."""
+
+    def __init__(self, client: PlannerClient, map: str, history: VersionHistory, rate: float,
+                 stations: Sequence[tuple[int, int]], size: int, max_obstacles: int, seed: int,
+                 inboxes: Sequence[Any]) -> None:
+        self.client = client
+        self.map = map
+        self.history = history
+        self.rate = rate
+        self.protect = np.zeros(history.shape, dtype=bool)
+        for r, c in stations:
+            self.protect[r, c] = True
+        self.size = size
+        self.max_obstacles = max_obstacles
+        self.rng = random.Random(seed ^ 0x5EED)
+        self.inboxes = list(inboxes)
+        self.outstanding: list[list[tuple[int, int]]] = []
+        self.applied = 0
+        self.failed: dict[str, int] = {}
+        self.lost: str | None = None
+        self.hash_mismatches = 0
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    def start(self) -> None:
+        self._thread = threading.Thread(target=self._run, name="mu-loadtest-updater", daemon=True)
+        self._thread.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join()
+
+    def _run(self) -> None:
+        period = 1.0 / self.rate
+        next_at = time.monotonic()
+        while not self._stop.is_set() and self.lost is None:
+            next_at += period
+            if self._stop.wait(max(0.0, next_at - time.monotonic())):
+                return
+            add = (not self.outstanding) or (len(self.outstanding) < self.max_obstacles and self.rng.random() < 0.5)
+            if add:
+                cells = self._new_obstacle()
+                if cells:
+                    if self.apply(cells, []):
+                        self.outstanding.append(cells)
+            else:
+                cells = self.outstanding[0]
+                if self.apply([], cells):
+                    self.outstanding.pop(0)
+
+    def cleanup(self) -> None:
+        while self.outstanding and self.lost is None:
+            if not self.apply([], self.outstanding[0]):
+                return
+            self.outstanding.pop(0)
+
+    def _new_obstacle(self) -> list[tuple[int, int]]:
+        cur = self.history.current()
+        h, w = cur.shape
+        free = np.argwhere(~cur & ~self.protect)
+        if len(free) == 0:
+            return []
+        r0, c0 = (int(v) for v in free[self.rng.randrange(len(free))])
+        dr, dc = self.rng.randint(1, self.size), self.rng.randint(1, self.size)
+        cells = [(r, c) for r in range(r0, min(h, r0 + dr)) for c in range(c0, min(w, c0 + dc))
+                 if not cur[r, c] and not self.protect[r, c]]
+        return cells
+
+    def apply(self, occupy: list[tuple[int, int]], free: list[tuple[int, int]]) -> bool:
+        """One acknowledged update on top of the latest known version; True if applied."""
+        base = self.history.latest
+        expected = self.history.current().copy()
+        for rc in occupy:
+            expected[rc] = True
+        for rc in free:
+            expected[rc] = False
+        expected_hash = free_space_hash(expected)
+        try:
+            ack = self.client.update_map(self.map, set_occupied=occupy, set_free=free, base_version=base)
+        except StaleVersion as exc:
+            self.lost = f"another writer changed the map (at version {exc.version}, expected {base})"
+            return False
+        except TransportError as exc:
+            if not exc.sent:
+                self._count(error_name(exc))
+                return False
+            return self._resolve(base, occupy, free, expected_hash, exc)
+        except MuError as exc:
+            self._count(error_name(exc))
+            return False
+        if ack.version != base + 1:
+            self.lost = f"ack of version {ack.version} on top of {base}"
+            return False
+        if ack.free_space_hash != expected_hash:
+            self.hash_mismatches += 1
+        self._record(ack.version, occupy, free)
+        return True
+
+    def _resolve(self, base: int, occupy: list[tuple[int, int]], free: list[tuple[int, int]],
+                 expected_hash: str, exc: MuError) -> bool:
+        """The ack was lost (e.g. the service died): read the map to learn the outcome."""
+        self._count(error_name(exc))
+        try:
+            self.client.wait_for_service(60.0, map=self.map)
+            info = self.client.map_info(self.map)
+        except MuError as exc2:
+            self.lost = f"lost an update's acknowledgement and cannot read the map: {exc2}"
+            return False
+        if info.version == base + 1 and info.free_space_hash == expected_hash:
+            self._record(info.version, occupy, free)
+            return True
+        if info.version == base and info.free_space_hash == free_space_hash(self.history.current()):
+            return False
+        self.lost = (f"lost an update's acknowledgement; the map is at version {info.version} "
+                     f"(expected {base} or {base + 1})")
+        return False
+
+    def _record(self, version: int, occupy: list[tuple[int, int]], free: list[tuple[int, int]]) -> None:
+        self.history.apply(version, occupy, free)
+        self.applied += 1
+        for box in self.inboxes:
+            box.put(("delta", version, occupy, free))
+
+    def _count(self, name: str) -> None:
+        self.failed[name] = self.failed.get(name, 0) + 1
+
+
+# -------------------------------------------------------------------- main
+def _largest_region(occupied: np.ndarray) -> np.ndarray:
+    from scipy import ndimage  # type: ignore[import-untyped, unused-ignore]
+
+    labels, n = ndimage.label(~occupied)
+    if n == 0:
+        return np.zeros((0, 2), dtype=np.int64)
+    sizes = np.bincount(labels.ravel())
+    sizes[0] = 0
+    return np.argwhere(labels == int(np.argmax(sizes)))
+
+
+def _percentiles(values: np.ndarray) -> dict[str, float]:
+    if values.size == 0:
+        return {"p50": 0.0, "p95": 0.0, "p99": 0.0, "max": 0.0, "mean": 0.0}
+    p50, p95, p99 = np.percentile(values, [50, 95, 99])
+    return {"p50": float(p50), "p95": float(p95), "p99": float(p99), "max": float(values.max()),
+            "mean": float(values.mean())}
+
+
+def _initial_grid(client: PlannerClient, args: argparse.Namespace, say: Any) -> tuple[np.ndarray, int]:
+    info = client.map_info(args.map)
+    path = args.grid_file or info.source
+    if not path or not Path(path).is_file():
+        raise SystemExit(f"mu-loadtest: cannot read the map file {path!r} the service reports for "
+                         f"{args.map!r}; pass --grid-file")
+    grid = load_grid(path)
+    if grid.shape != (info.height, info.width):
+        raise SystemExit(f"mu-loadtest: {path} is {grid.shape[0]}x{grid.shape[1]} but map {args.map!r} is "
+                         f"{info.height}x{info.width}")
+    if free_space_hash(grid) == info.free_space_hash:
+        return grid, info.version
+    if not args.reset_grid:
+        raise SystemExit(f"mu-loadtest: the grid of {args.map!r} (version {info.version}) differs from {path}; "
+                         "pass --reset-grid to replace it by the file's grid")
+    ack = client.update_map(args.map, grid=grid, base_version=info.version)
+    say(f"reset {args.map} to the grid of {path}: version {ack.version}")
+    return grid, ack.version
+
+
+def run(args: argparse.Namespace) -> tuple[dict[str, Any], int]:
+    """Run the load test; returns (report, exit status)."""
+    def say(message: str) -> None:
+        if not args.quiet:
+            print(message, file=sys.stderr, flush=True)
+
+    allowed = {s.strip().upper() for s in args.allow_errors.split(",") if s.strip()}
+    if args.update_rate > 0:
+        allowed |= EXPECTED_WITH_UPDATES
+    nproc = args.processes or min(args.robots, os.cpu_count() or 1)
+    nproc = max(1, min(nproc, args.robots))
+    with client_from_args(args) as client:
+        grid, v0 = _initial_grid(client, args, say)
+        history = VersionHistory(grid, v0)
+        region = _largest_region(grid)
+        if len(region) < 2:
+            raise SystemExit(f"mu-loadtest: map {args.map!r} has fewer than two connected free cells")
+        rng = np.random.default_rng(args.seed)
+        k = min(args.goals, len(region))
+        stations = [(int(r), int(c)) for r, c in region[rng.choice(len(region), size=k, replace=False)]]
+        # warm the field cache: one plan to each station
+        warm = client.plan_many([(args.map, stations[(i + 1) % k] if k > 1 else tuple(region[0]), s)
+                                 for i, s in enumerate(stations)], return_exceptions=True)
+        bad_warm = [w for w in warm if isinstance(w, MuError)]
+        if bad_warm:
+            say(f"warm-up: {len(bad_warm)} of {k} station plans failed: {bad_warm[0]}")
+
+        ctx = mp.get_context("spawn")
+        outbox = ctx.Queue()
+        inboxes = [ctx.Queue() for _ in range(nproc)]
+        robots = list(range(args.robots))
+        procs = []
+        for w in range(nproc):
+            cfg = LoadConfig(w, args.connect, args.zenoh_config, args.map, robots[w::nproc], args.duration,
+                             args.rate, args.timeout, args.seed, stations, region, grid, v0)
+            pr = ctx.Process(target=_worker_entry, args=(cfg, inboxes[w], outbox), name=f"mu-loadtest-{w}",
+                             daemon=True)
+            pr.start()
+            procs.append(pr)
+        results: dict[int, WorkerResult] = {}
+        ready: set[int] = set()
+        deadline = time.monotonic() + 60.0
+        while len(ready) < nproc:
+            try:
+                msg = outbox.get(timeout=max(0.1, deadline - time.monotonic()))
+            except queue.Empty:
+                raise SystemExit("mu-loadtest: worker processes did not get ready within 60 s") from None
+            if msg[0] == "ready":
+                ready.add(msg[1])
+            elif msg[0] == "result":
+                results[msg[1].wid] = msg[1]
+                raise SystemExit(f"mu-loadtest: worker {msg[1].wid} failed: {msg[1].fatal}")
+        updater = None
+        if args.update_rate > 0:
+            updater = Updater(client, args.map, history, args.update_rate, stations, args.obstacle_size,
+                              args.max_obstacles, args.seed, inboxes)
+        t0 = time.time() + 0.2
+        for box in inboxes:
+            box.put(("start", t0))
+        time.sleep(max(0.0, t0 - time.time()))
+        started = time.monotonic()
+        if updater is not None:
+            updater.start()
+        progress: dict[int, tuple[int, int, int, int]] = {}
+        done: set[int] = set()
+        last_line = 0.0
+        rate_mark = (started, 0)
+        rate = 0.0
+        while len(done) < nproc:
+            try:
+                msg = outbox.get(timeout=_PROGRESS_S)
+            except queue.Empty:
+                msg = ("tick",)
+                if not any(p.is_alive() for p in procs):
+                    break
+            if msg[0] == "progress":
+                progress[msg[1]] = msg[2:]
+            elif msg[0] == "done":
+                done.add(msg[1])
+            elif msg[0] == "result":
+                results[msg[1].wid] = msg[1]
+                done.add(msg[1].wid)
+            now = time.monotonic()
+            if not args.quiet and now - last_line >= _PROGRESS_S:
+                req = sum(p[0] for p in progress.values())
+                ok = sum(p[1] for p in progress.values())
+                errs = sum(p[2] for p in progress.values())
+                inval = sum(p[3] for p in progress.values())
+                if now - rate_mark[0] >= 1.0:
+                    rate = (ok - rate_mark[1]) / (now - rate_mark[0])
+                    rate_mark = (now, ok)
+                ver = history.latest
+                print(f"\r[{now - started:6.1f}s] {req:>9,} requests {ok:>9,} plans {rate:>8,.0f}/s "
+                      f"errors {errs:<6,} invalid {inval:<4} v{ver}   ", end="", file=sys.stderr, flush=True)
+                last_line = now
+        elapsed = time.monotonic() - started
+        if not args.quiet:
+            print(file=sys.stderr)
+        if updater is not None:
+            updater.stop()
+        for box in inboxes:
+            box.put(("end", history.latest))
+        end_deadline = time.monotonic() + 60.0
+        while len(results) < nproc and time.monotonic() < end_deadline:
+            try:
+                msg = outbox.get(timeout=1.0)
+            except queue.Empty:
+                if not any(p.is_alive() for p in procs):
+                    break
+                continue
+            if msg[0] == "result":
+                results[msg[1].wid] = msg[1]
+        for pr in procs:
+            pr.join(timeout=10)
+            if pr.is_alive():
+                pr.terminate()
+        if updater is not None:
+            updater.cleanup()
+        final_info = client.map_info(args.map)
+
+    # ------------------------------------------------------------ report
+    lat = np.concatenate([np.frombuffer(r.latency_ms, dtype=np.float32) for r in results.values()] or
+                         [np.zeros(0, np.float32)])
+    svc = np.concatenate([np.frombuffer(r.service_ms, dtype=np.float32) for r in results.values()] or
+                         [np.zeros(0, np.float32)])
+    errors: dict[str, int] = {}
+    for r in results.values():
+        for name, n in r.errors.items():
+            errors[name] = errors.get(name, 0) + n
+    requests = sum(r.requests for r in results.values())
+    plans = sum(r.plans for r in results.values())
+    invalid = sum(r.invalid for r in results.values())
+    unverified = sum(r.unverified for r in results.values())
+    unexpected = sum(n for name, n in errors.items() if name not in allowed)
+    fatal = [f"worker {r.wid}: {r.fatal}" for r in results.values() if r.fatal]
+    missing = nproc - len(results)
+    report: dict[str, Any] = {
+        "map": args.map, "map_shape": list(grid.shape), "robots": args.robots, "processes": nproc,
+        "duration_s": elapsed, "rate_hz": args.rate or None, "goals": len(stations),
+        "update_rate_hz": args.update_rate,
+        "requests": requests, "plans": plans,
+        "throughput": plans / elapsed if elapsed > 0 else 0.0,
+        "latency_ms": _percentiles(lat), "service_latency_ms": _percentiles(svc),
+        "cache_hit_rate": (sum(r.cache_hits for r in results.values()) / plans) if plans else 0.0,
+        "errors": dict(sorted(errors.items())), "unexpected_errors": unexpected,
+        "invalid_plans": invalid, "unverified_plans": unverified,
+        "invalid_examples": [e for r in results.values() for e in r.invalid_examples][:5],
+        "versions": {"first": v0, "last_checked": history.latest, "final": final_info.version},
+        "updates": None if updater is None else {
+            "applied": updater.applied, "failed": updater.failed, "hash_mismatches": updater.hash_mismatches,
+            "tracking_lost": updater.lost},
+        "worker_failures": fatal + ([f"{missing} worker(s) sent no result"] if missing else []),
+    }
+    failed = (invalid > 0 or unexpected > 0 or unverified > 0 or bool(report["worker_failures"])
+              or (updater is not None and (updater.lost is not None or updater.hash_mismatches > 0)))
+    report["ok"] = not failed
+    return report, (1 if failed else 0)
+
+
+def format_table(rep: dict[str, Any]) -> str:
+    lat, svc = rep["latency_ms"], rep["service_latency_ms"]
+    rows = [
+        ("map", f"{rep['map']} ({rep['map_shape'][0]}x{rep['map_shape'][1]})"),
+        ("robots / processes", f"{rep['robots']} / {rep['processes']}"),
+        ("rate per robot", f"{rep['rate_hz']:g} Hz" if rep["rate_hz"] else "as fast as possible"),
+        ("goal stations", str(rep["goals"])),
+        ("updates", f"{rep['update_rate_hz']:g} Hz, {rep['updates']['applied']} applied"
+         if rep["updates"] else "none"),
+        ("duration", f"{rep['duration_s']:.1f} s"),
+        ("requests", f"{rep['requests']:,}"),
+        ("plans", f"{rep['plans']:,} ({rep['cache_hit_rate']:.1%} cache hits)"),
+        ("throughput", f"{rep['throughput']:,.0f} plans/s"),
+        ("latency p50 / p95 / p99 / max", f"{lat['p50']:.2f} / {lat['p95']:.2f} / {lat['p99']:.2f} / "
+                                          f"{lat['max']:.2f} ms"),
+        ("service time p50 / p99", f"{svc['p50']:.2f} / {svc['p99']:.2f} ms"),
+        ("errors", ", ".join(f"{k} {v}" for k, v in rep["errors"].items()) or "none"),
+        ("unexpected errors", str(rep["unexpected_errors"])),
+        ("invalid plans", str(rep["invalid_plans"])),
+        ("unverified plans", str(rep["unverified_plans"])),
+        ("versions", f"{rep['versions']['first']} .. {rep['versions']['last_checked']}"),
+    ]
+    if rep["updates"] and rep["updates"]["tracking_lost"]:
+        rows.append(("tracking lost", rep["updates"]["tracking_lost"]))
+    for f in rep["worker_failures"]:
+        rows.append(("worker failure", f))
+    width = max(len(k) for k, _ in rows)
+    lines = [f"  {k:<{width}}  {v}" for k, v in rows]
+    lines.append(f"  {'result':<{width}}  {'OK' if rep['ok'] else 'FAILED'}")
+    return "\n".join(lines)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = parse_args(argv)
+    try:
+        report, status = run(args)
+    except MuError as exc:
+        print(f"mu-loadtest: {error_name(exc)}: {exc}", file=sys.stderr)
+        return 2
+    except SystemExit as exc:
+        if isinstance(exc.code, str):
+            print(exc.code, file=sys.stderr)
+            return 2
+        raise
+    print(format_table(report))
+    if args.json:
+        Path(args.json).write_text(json.dumps(report, indent=2) + "\n", encoding="utf-8")
+    return status
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
