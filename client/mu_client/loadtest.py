@@ -21,8 +21,9 @@ update is *acknowledged* and sent with ``base_version`` = the version it was com
 on, so the grid of every version is known exactly; the free-space hash of each ack is
 checked against the reconstruction.  Outstanding obstacles are removed at the end.
 
-**Validation.**  Every returned path is checked, cell by cell, against the grid of the
-version the reply claims, rebuilt from the initial grid plus the acknowledged updates
+**Validation.**  Every returned path must run from the requested start to the goal by
+8-neighbour moves, and is checked, cell by cell, against the grid of the version the
+reply claims, rebuilt from the initial grid plus the acknowledged updates
 (:class:`mu_client.grids.VersionHistory`).  The initial grid is read from
 ``--grid-file`` or else from the file the service reports as the map's ``source``,
 and must have the service's free-space hash (``--reset-grid`` instead makes the
@@ -163,6 +164,17 @@ async def _worker(cfg: LoadConfig, inbox: Any, outbox: Any) -> None:
             if len(res.invalid_examples) < 5:
                 res.invalid_examples.append({"version": version, "blocked": bad[:10], "n_cells": len(cells)})
 
+    def shape_error(plan: Plan, start: tuple[int, int], goal: tuple[int, int]) -> str | None:
+        """Why the path is not a chain of 8-neighbour moves from start to goal, if it is not."""
+        if not plan.cells or plan.cells[0] != start or plan.cells[-1] != goal:
+            return "does not run from the start to the goal"
+        if len(plan.cells) > 1:
+            arr = np.asarray(plan.cells, dtype=np.int64)
+            steps = np.abs(np.diff(arr, axis=0)).max(axis=1)
+            if not (steps == 1).all():
+                return "has a move that is not to an 8-neighbour"
+        return None
+
     def on_message(msg: tuple[Any, ...]) -> None:  # on the loop
         kind = msg[0]
         if kind == "start" and not start_fut.done():
@@ -233,7 +245,13 @@ async def _worker(cfg: LoadConfig, inbox: Any, outbox: Any) -> None:
                 service_ms.append(plan.timings.total_ms)
                 res.plans += 1
                 res.cache_hits += plan.cache_hit
-                if history.known(plan.version):
+                why = shape_error(plan, start, goal)
+                if why is not None:
+                    res.invalid += 1
+                    if len(res.invalid_examples) < 5:
+                        res.invalid_examples.append({"version": plan.version, "reason": why,
+                                                     "start": list(start), "goal": list(goal)})
+                elif history.known(plan.version):
                     check(plan.version, plan.cells)
                 elif plan.version > history.latest:
                     pending.append((plan.version, plan.cells))

@@ -120,13 +120,22 @@ class Presence:
 
 def ready(svc: Service, map: str = "cave", timeout: float = 60.0) -> PlannerClient:
     """A client of ``svc`` once the service is up (its liveliness token and queryables)."""
+    import time
+
+    from mu_client import NoService
+
     client = svc.client()
-    try:
-        client.wait_for_service(timeout, map=map)
-    except BaseException:
-        client.close()
-        raise AssertionError(f"service did not come up:\n{svc.output()}")
-    return client
+    deadline = time.monotonic() + timeout
+    while True:
+        try:
+            # liveliness + matching, in slices so that a crashed service fails fast
+            client.wait_for_service(1.0, map=map)
+            return client
+        except NoService:
+            assert svc.proc is not None
+            if svc.proc.poll() is not None or time.monotonic() > deadline:
+                client.close()
+                raise AssertionError(f"service did not come up:\n{svc.output()}") from None
 
 
 def free_cells(grid: np.ndarray) -> list[tuple[int, int]]:
