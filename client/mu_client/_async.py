@@ -32,7 +32,7 @@ from mu_schemas import (
     plan_key,
 )
 
-from ._base import DEFAULT_TIMEOUT, XY, BaseClient, Call, Coords, Plan, PlanSpec, decode_event
+from ._base import DEFAULT_TIMEOUT, XY, BaseClient, Call, ClientState, Coords, Plan, PlanSpec, decode_event
 from ._transport import Presence, close_quietly, open_session, reply_bytes
 from .errors import ClientClosed, MuError, NoService, ZenohError
 
@@ -247,18 +247,19 @@ class AsyncPlannerClient(BaseClient):
         self._check_open()
         deadline = time.monotonic() + call.budget
         while True:
-            if not call.idempotent and self.wait and not self._presence.matching(call.key):
-                if not await self._wait_ready(call.key, max(0.0, deadline - time.monotonic())):
+            if not call.idempotent and not self._presence.matching(call.key):
+                # not idempotent: send only once something can receive it, and only once
+                if not self.wait or not await self._wait_ready(call.key, max(0.0, deadline - time.monotonic())):
                     raise NoService(f"no mu-service answers {call.key}", key=call.key, sent=False)
-            matched = self._presence.matching(call.key)
             first, elapsed = await self._get(call)
             if first is not None:
                 return call.finish(first[0], first[1], elapsed * 1e3)
-            if self.state is not self.state.OPEN:
+            if self.state is not ClientState.OPEN:
                 raise ClientClosed("the client was closed during the call")
-            err = call.no_reply(elapsed, matched=matched)
-            retry = isinstance(err, NoService) and self.wait and (call.idempotent or not matched)
-            if not retry:
+            # an empty answer: no queryable matched, or the service went away mid-query
+            sent = (not call.idempotent) or self._presence.matching(call.key)
+            err = call.no_reply(elapsed, matched=sent)
+            if not (isinstance(err, NoService) and self.wait and call.idempotent):
                 raise err
             remaining = deadline - time.monotonic()
             if remaining <= 0 or not await self._wait_ready(call.key, remaining):

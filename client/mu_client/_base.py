@@ -124,8 +124,8 @@ class Plan:
     def from_reply(cls, reply: PlanReply, latency_ms: float = 0.0) -> "Plan":
         return cls(
             map=reply.map, version=reply.version,
-            cells=tuple((int(r), int(c)) for r, c in reply.cells),
-            world=tuple((float(x), float(y)) for x, y in reply.world),
+            cells=tuple(reply.cells),  # validated: (int, int) tuples
+            world=tuple(reply.world),
             start=(int(reply.start[0]), int(reply.start[1])),
             goal=(int(reply.goal[0]), int(reply.goal[1])),
             n_steps=reply.n_steps, length=reply.length, d_min=reply.d_min, d_avg=reply.d_avg,

@@ -18,6 +18,7 @@ from ._base import (
     XY,
     BaseClient,
     Call,
+    ClientState,
     Coords,
     Plan,
     PlanSpec,
@@ -154,18 +155,18 @@ class PlannerClient(BaseClient):
         self._check_open()
         deadline = time.monotonic() + call.budget
         while True:
-            if not call.idempotent and self.wait and not self._presence.matching(call.key):
-                # not idempotent: send only once something can receive it
-                if not self._presence.wait_sync(call.key, max(0.0, deadline - time.monotonic())):
+            if not call.idempotent and not self._presence.matching(call.key):
+                # not idempotent: send only once something can receive it, and only once
+                if not self.wait or not self._presence.wait_sync(call.key, max(0.0, deadline - time.monotonic())):
                     raise NoService(f"no mu-service answers {call.key}", key=call.key, sent=False)
-            matched = self._presence.matching(call.key)
             first, elapsed = self._get(call)
             if first is not None:
                 return call.finish(first[0], first[1], elapsed * 1e3)
-            err = call.no_reply(elapsed, matched=matched)
-            retry = (isinstance(err, NoService) and self.wait and (call.idempotent or not matched)
-                     and self._state is not self._state.CLOSED)
-            if not retry:
+            # an empty answer: no queryable matched, or the service went away mid-query
+            sent = (not call.idempotent) or self._presence.matching(call.key)
+            err = call.no_reply(elapsed, matched=sent)
+            if not (isinstance(err, NoService) and self.wait and call.idempotent
+                    and self._state is ClientState.OPEN):
                 raise err
             remaining = deadline - time.monotonic()
             if remaining <= 0 or not self._presence.wait_sync(call.key, remaining):
