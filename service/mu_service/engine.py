@@ -211,9 +211,12 @@ class MapSlot:
                 if self._stop:
                     return
                 grid, version = self.grid, self.version
+                previous = self.planner
             t0 = time.perf_counter()
             try:
-                planner = Planner(grid)
+                # incremental: only the fronts touched by the changed cells are
+                # refactorized (Planner.updated); a fresh factorization otherwise
+                planner = previous.updated(grid) if previous is not None else Planner(grid)
             except Exception:
                 log.exception("refactorization of %r version %d failed", self.name, version)
                 with self.cond:
