@@ -18,6 +18,9 @@ __all__ = [
     "MAX_ID_LENGTH",
     "MAX_DEADLINE_MS",
     "MAX_EVENT_CELLS",
+    "MAX_ROBOT_RADIUS_M",
+    "MAX_TOLERANCE_M",
+    "MAX_ROBOT_VARIANTS",
     "max_payload_for",
 ]
 
@@ -43,6 +46,14 @@ MAX_ID_LENGTH = 128
 MAX_DEADLINE_MS = 60_000.0
 #: Most changed cells listed in a MapEvent; beyond it the event is ``truncated``.
 MAX_EVENT_CELLS = 65_536
+
+#: Largest robot radius a request may ask for (metres).
+MAX_ROBOT_RADIUS_M = 10.0
+#: Largest goal tolerance a request may ask for (metres).
+MAX_TOLERANCE_M = 10.0
+#: Most robot radii (footprint variants, each with its own factorization) kept per map;
+#: beyond it the least recently used variant is dropped.
+MAX_ROBOT_VARIANTS = 8
 
 
 def max_payload_for(kind: str) -> int:

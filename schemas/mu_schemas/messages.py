@@ -37,6 +37,8 @@ from .limits import (
     MAX_GOALS,
     MAX_GRID_CELLS,
     MAX_ID_LENGTH,
+    MAX_ROBOT_RADIUS_M,
+    MAX_TOLERANCE_M,
     MAX_UPDATE_CELLS,
     MAX_UPDATE_RECTS,
 )
@@ -121,11 +123,20 @@ class _GoalsMixin(Message):
     goal: Coord | None = None
     goals: Annotated[list[Coord], Field(min_length=1, max_length=MAX_GOALS)] | None = None
     coords: Literal["cell", "world"] = "cell"
+    #: Robot radius (metres): obstacles are inflated by it before planning.
+    robot_radius: Annotated[float, Field(ge=0, le=MAX_ROBOT_RADIUS_M, allow_inf_nan=False)] | None = None
+    #: A named robot profile of the service (its radius); exclusive with robot_radius.
+    robot: Annotated[StrictStr, Field(min_length=1, max_length=64)] | None = None
+    #: Goal tolerance (metres): a blocked goal is replaced by the nearest free cell
+    #: reachable from the start within this distance (as NavFn's tolerance).
+    tolerance: Annotated[float, Field(ge=0, le=MAX_TOLERANCE_M, allow_inf_nan=False)] | None = None
 
     @model_validator(mode="after")
     def _check_goals(self) -> "_GoalsMixin":
         if (self.goal is None) == (self.goals is None):
             raise ValueError("give exactly one of 'goal' and 'goals'")
+        if self.robot is not None and self.robot_radius is not None:
+            raise ValueError("give at most one of 'robot' and 'robot_radius'")
         for g in self.goal_list():
             _check_coord_mode(self.coords, "goal", g)
         return self
@@ -149,6 +160,8 @@ class PlanRequest(_GoalsMixin):
     deadline_ms: Annotated[float, Field(gt=0, le=MAX_DEADLINE_MS, allow_inf_nan=False)] | None = None
     #: Refuse (STALE_VERSION) when the map's newest version is older than this.
     min_version: Annotated[StrictInt, Field(ge=0)] | None = None
+    #: Also return a smooth path following the gradient of log mu (``smooth_world``).
+    smooth: StrictBool = False
 
     @model_validator(mode="after")
     def _check_start(self) -> "PlanRequest":
@@ -189,6 +202,10 @@ class PlanReply(Message):
     resolution: float
     cache_hit: bool
     timings: Timings
+    #: The robot radius (metres) the obstacles were inflated by.
+    robot_radius: float = 0.0
+    #: With ``smooth``: world points (metres) of the smooth path, start to goal.
+    smooth_world: list[Point] | None = None
 
 
 class InfoRequest(Message):

@@ -73,6 +73,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--state-dir", metavar="DIR", help="persist every map version here and resume from it")
     p.add_argument("--workers", type=int, default=max(1, os.cpu_count() or 1), help="planning worker threads")
     p.add_argument("--cache-mb", type=float, default=256.0, help="field cache capacity (MiB)")
+    p.add_argument("--robot", action="append", default=[], metavar="NAME=RADIUS",
+                   help="a named robot profile: requests with robot=NAME plan with obstacles "
+                        "inflated by RADIUS metres (repeatable)")
     p.add_argument("--queue-size", type=int, default=1024,
                    help="bounded request queue; beyond it queries get OVERLOADED")
     p.add_argument("--deadline-ms", type=float, default=5000.0,
@@ -126,7 +129,20 @@ def main(argv: list[str] | None = None) -> int:
     if len(set(names)) != len(names):
         console.print(f"mu-service: error: duplicate map names in {names}")
         return 2
-    engine = Engine(cache_mb=args.cache_mb, state_dir=args.state_dir, default_deadline_ms=args.deadline_ms)
+    robots: dict[str, float] = {}
+    for spec in args.robot:
+        name, sep, value = spec.partition("=")
+        try:
+            radius = float(value)
+        except ValueError:
+            radius = float("nan")
+        if not sep or not name or not (0 <= radius <= 10.0):
+            print(f"mu-service: --robot expects NAME=RADIUS with 0 <= RADIUS <= 10 metres, got {spec!r}",
+                  file=sys.stderr)
+            return 2
+        robots[name] = radius
+    engine = Engine(cache_mb=args.cache_mb, state_dir=args.state_dir, default_deadline_ms=args.deadline_ms,
+                    robots=robots)
     try:
         for name, path in specs:
             t0 = time.perf_counter()

@@ -27,6 +27,7 @@ import io
 import logging
 import math
 import queue
+from collections import OrderedDict
 import threading
 import time
 import traceback
@@ -120,6 +121,9 @@ class MapSlot:
         self.ready_version = version
         self.failed_version = -1
         self.updates_applied = 0
+        #: footprint variants: radius (m) -> (version, planner on the inflated grid, labels)
+        self.variants: "OrderedDict[float, tuple[int, Any, np.ndarray]]" = OrderedDict()
+        self.variant_lock = threading.Lock()
         self.updates: queue.Queue[tuple[bytes, Callable[[Response], None] | None] | None] = \
             queue.Queue(maxsize=update_capacity)
         self._stop = False
@@ -163,6 +167,28 @@ class MapSlot:
                         f"(ready: {self.ready_version})", version=version)
                 self.cond.wait(remaining)
             return self.planner, self.ready_version
+
+    def variant(self, radius_m: float, base: Any, version: int) -> tuple[Any, np.ndarray]:
+        """(planner, component labels) of the grid inflated by ``radius_m``, at
+        ``version``; built on first use (incrementally from an older version
+        when there is one) and kept for at most MAX_ROBOT_VARIANTS radii."""
+        from mu_service.planner import Planner
+        from mu_service.planner.footprint import components, inflate, radius_to_cells
+
+        with self.variant_lock:
+            have = self.variants.get(radius_m)
+            if have is not None and have[0] == version:
+                self.variants.move_to_end(radius_m)
+                return have[1], have[2]
+            grid = base.grid
+            occ = inflate(grid.occupied, radius_to_cells(radius_m, float(grid.resolution)))
+            planner = have[1].updated(occ) if have is not None else Planner(occ)
+            labels = components(~occ)
+            self.variants[radius_m] = (version, planner, labels)
+            self.variants.move_to_end(radius_m)
+            while len(self.variants) > limits.MAX_ROBOT_VARIANTS:
+                self.variants.popitem(last=False)
+            return planner, labels
 
     def path_clear(self, cells: Sequence[tuple[int, int]]) -> bool:
         """True when no path cell is occupied in the newest installed grid."""
@@ -227,6 +253,12 @@ class MapSlot:
                 self.ready_version = version
                 self.cond.notify_all()
             self.engine.cache.purge(lambda k: k[0] == self.name and k[1] < version)
+            # map updates apply to every footprint variant in use
+            for radius in list(self.variants):
+                try:
+                    self.variant(radius, planner, version)
+                except Exception:
+                    log.exception("refreshing the %g m variant of %r failed", radius, self.name)
             log.info("map %r version %d factorized in %.3fs", self.name, version,
                      time.perf_counter() - t0)
 
@@ -236,7 +268,9 @@ class Engine:
 
     def __init__(self, *, cache_mb: float = 256.0, state_dir: str | None = None,
                  default_deadline_ms: float = DEFAULT_DEADLINE_MS, instance: str = "local",
-                 update_capacity: int = 256) -> None:
+                 update_capacity: int = 256, robots: dict[str, float] | None = None) -> None:
+        #: named robot profiles: name -> radius (metres)
+        self.robots: dict[str, float] = dict(robots or {})
         self.cache = FieldCache(int(cache_mb * 1024 * 1024))
         self.stats = Stats()
         self.store = StateStore(state_dir) if state_dir else None
@@ -413,6 +447,38 @@ class Engine:
                 raise ServiceError(ErrorCode.GOAL_OCCUPIED, f"goal {list(g)} is an occupied cell "
                                    f"in version {version}", {"goal": list(g)}, version)
 
+    def _radius(self, req: Any) -> float:
+        if getattr(req, "robot", None) is not None:
+            if req.robot not in self.robots:
+                raise ServiceError(ErrorCode.INVALID_REQUEST,
+                                   f"unknown robot profile {req.robot!r}; known: {sorted(self.robots)}",
+                                   {"robots": sorted(self.robots)})
+            return float(self.robots[req.robot])
+        return float(getattr(req, "robot_radius", None) or 0.0)
+
+    def _footprint_goals(self, slot: MapSlot, grid: Any, planner: Any, labels: Any,
+                         start: tuple[int, int] | None, goals: list[tuple[int, int]], radius: float,
+                         tol_cells: float, version: int) -> list[tuple[int, int]]:
+        """Inflation errors for start and goals, and the goal tolerance."""
+        from mu_service.planner import PlannerError
+        from mu_service.planner.footprint import check_not_inflated, components, resolve_goal
+
+        occ = grid.occupied
+        infl = planner.occupied
+        try:
+            if start is not None:
+                check_not_inflated(occ, infl, start, "start", radius)
+            if tol_cells <= 0:
+                for g in goals:
+                    check_not_inflated(occ, infl, g, "goal", radius)
+                return goals
+            if labels is None:
+                labels = components(planner.free)
+            anchor = start if start is not None else goals[0]
+            return sorted({resolve_goal(planner.free, labels, anchor, g, tol_cells) for g in goals})
+        except PlannerError as exc:
+            raise ServiceError(ErrorCode.from_name(exc.code), str(exc), version=version) from None
+
     def _solve(self, slot: MapSlot, req: Any, start_value: Any, arrived: float,
                deadline: float) -> tuple[Any, Any, Any, int, bool, tuple[int, int] | None, float]:
         """Shared by plan and field: -> (grid, planner, field, version, hit, start, solve_ms)."""
@@ -430,9 +496,20 @@ class Engine:
                                f"{req.min_version}", {"min_version": req.min_version}, version)
         start = None if start_value is None else self._to_cell(grid, start_value, req.coords, "start")
         goals = sorted({self._to_cell(grid, g, req.coords, "goal") for g in req.goal_list()})
-        self._check_cells(slot, grid, version, start, goals)
+        radius = self._radius(req)
+        tol_cells = float(req.tolerance or 0.0) / float(grid.resolution)
+        if tol_cells > 0:
+            # blocked goals are resolved below; only bounds and the start are checked here
+            self._check_cells(slot, grid, version, start, [])
+        else:
+            self._check_cells(slot, grid, version, start, goals)
         planner, rv = slot.wait_ready(version, deadline)
-        key = (slot.name, rv, tuple(goals))
+        labels = None
+        if radius > 0:
+            planner, labels = slot.variant(radius, planner, rv)
+        if radius > 0 or tol_cells > 0:
+            goals = self._footprint_goals(slot, grid, planner, labels, start, goals, radius, tol_cells, rv)
+        key = (slot.name, rv, tuple(goals), radius)
         t0 = time.perf_counter()
         try:
             field, hit = self.cache.get_or_compute(key, lambda: planner.field(goals), deadline)
@@ -464,12 +541,19 @@ class Engine:
         queued_ms = (started - arrived) * 1e3
         total_ms = (time.monotonic() - arrived) * 1e3
         world = _world_points(grid, plan.cells)
+        smooth_world = None
+        if req.smooth:
+            from mu_service.planner.smooth import smooth_path
+
+            pts = smooth_path(field, planner.free, plan.cells)
+            smooth_world = [list(grid.cell_to_world(y, x)) for y, x in pts]
         return packb({
             "protocol": PROTOCOL_VERSION, "map": slot.name, "id": req.id, "version": rv,
             "cells": plan.cells, "world": world, "start": plan.start, "goal": plan.goal,
             "n_steps": int(plan.n_steps), "length": float(plan.length), "d_min": float(plan.d_min),
             "d_avg": float(plan.d_avg), "resolution": float(grid.resolution), "cache_hit": bool(hit),
             "timings": {"queued_ms": queued_ms, "solve_ms": solve_ms, "total_ms": total_ms},
+            "robot_radius": self._radius(req), "smooth_world": smooth_world,
         })
 
     def _field(self, slot: MapSlot, req: FieldRequest, arrived: float) -> bytes:
