@@ -82,10 +82,15 @@ class ServiceError(Exception):
 
 def _error_bytes(code: ErrorCode, message: str, *, details: dict[str, Any] | None = None,
                  req_id: Any = None, map_name: str | None = None, version: int | None = None) -> bytes:
-    return packb({
+    doc = {
         "protocol": PROTOCOL_VERSION, "code": int(code), "name": code.name, "message": message,
         "details": details or {}, "id": req_id, "map": map_name, "version": version,
-    })
+    }
+    try:
+        return packb(doc)
+    except (OverflowError, TypeError, ValueError):  # details msgpack cannot carry: drop them
+        doc["details"] = {}
+        return packb(doc)
 
 
 def _peek_id(payload: bytes | None) -> Any:
@@ -420,6 +425,9 @@ class Engine:
             except (OverflowError, ValueError):
                 code = ErrorCode.START_OUTSIDE_MAP if what == "start" else ErrorCode.GOAL_OUTSIDE_MAP
                 raise ServiceError(code, f"{what} {list(value)} m is outside the map") from None
+            if abs(r) >= 2**63 or abs(c) >= 2**63:  # far outside; also beyond msgpack's ints
+                code = ErrorCode.START_OUTSIDE_MAP if what == "start" else ErrorCode.GOAL_OUTSIDE_MAP
+                raise ServiceError(code, f"{what} {list(value)} m is outside the map")
             return int(r), int(c)
         return int(value[0]), int(value[1])
 
