@@ -32,6 +32,8 @@ from mu_schemas import (
     plan_key,
 )
 
+from mu_schemas.keys import map_glob
+
 from ._base import DEFAULT_TIMEOUT, XY, BaseClient, Call, ClientState, Coords, Plan, PlanSpec, decode_event
 from ._transport import Presence, close_quietly, open_session, reply_bytes
 from .errors import ClientClosed, MuError, NoService, ZenohError
@@ -75,6 +77,30 @@ class _Query:
             self._post((None, time.perf_counter() - self.t0))
 
 
+class _QueryAll:
+    """Collects every reply of one query; resolves when Zenoh finishes it."""
+
+    __slots__ = ("loop", "future", "replies")
+
+    def __init__(self, loop: asyncio.AbstractEventLoop) -> None:
+        self.loop = loop
+        self.future: asyncio.Future[list[tuple[bool, bytes]]] = loop.create_future()
+        self.replies: list[tuple[bool, bytes]] = []
+
+    def _resolve(self) -> None:
+        if not self.future.done():
+            self.future.set_result(list(self.replies))
+
+    def on_reply(self, reply: zenoh.Reply) -> None:  # Zenoh thread
+        self.replies.append(reply_bytes(reply))
+
+    def on_done(self) -> None:  # Zenoh thread
+        try:
+            self.loop.call_soon_threadsafe(self._resolve)
+        except RuntimeError:
+            pass
+
+
 class AsyncWatch:
     """A subscription made by :meth:`AsyncPlannerClient.watch`.
 
@@ -83,10 +109,9 @@ class AsyncWatch:
     iterating ``async for event in watch``.
     """
 
-    def __init__(self, loop: asyncio.AbstractEventLoop,
-                 callback: Callable[[MapEvent], Any] | None) -> None:
+    def __init__(self, loop: asyncio.AbstractEventLoop, callback: Callable[[Any], Any] | None) -> None:
         self._loop = loop
-        self._queue: asyncio.Queue[MapEvent | None] = asyncio.Queue()
+        self._queue: asyncio.Queue[Any] = asyncio.Queue()
         self._callback = callback
         self._undeclare: Callable[[], None] | None = None
         self._task: asyncio.Task[None] | None = None
@@ -94,13 +119,13 @@ class AsyncWatch:
             self._task = loop.create_task(self._run(callback))
         self.closed = False
 
-    def _push(self, event: MapEvent | None) -> None:  # any thread
+    def _push(self, event: Any) -> None:  # any thread
         try:
             self._loop.call_soon_threadsafe(self._queue.put_nowait, event)
         except RuntimeError:
             pass
 
-    async def _run(self, callback: Callable[[MapEvent], Any]) -> None:
+    async def _run(self, callback: Callable[[Any], Any]) -> None:
         while True:
             event = await self._queue.get()
             if event is None:
@@ -278,6 +303,23 @@ class AsyncPlannerClient(BaseClient):
         self._check_open()
         return self._presence.instances()
 
+    def watch_services(self, callback: Callable[[str, bool], Any]) -> AsyncWatch:
+        """``callback(instance, alive)`` on the running loop (a function or a coroutine
+        function) whenever a service instance appears or goes away."""
+        self._check_open()
+        watch = AsyncWatch(asyncio.get_running_loop(), lambda item: callback(item[0], item[1]))
+        remove = self._presence.on_service(lambda inst, alive: watch._push((inst, alive)))
+
+        def undeclare() -> None:
+            with self._watch_lock:
+                self._watches.discard(watch)
+            remove()
+
+        watch._undeclare = undeclare
+        with self._watch_lock:
+            self._watches.add(watch)
+        return watch
+
     # ------------------------------------------------------------ planning
     async def plan(self, map: str, start: XY, goal: XY | None = None, *, goals: Sequence[XY] | None = None,
                    coords: Coords = "cell", timeout: float | None = None, min_version: int | None = None,
@@ -302,6 +344,18 @@ class AsyncPlannerClient(BaseClient):
 
     async def map_info(self, map: str, *, timeout: float | None = None) -> MapInfo:
         return await self._execute(self._info_call(map, timeout))
+
+    async def maps(self, *, timeout: float | None = None) -> list[MapInfo]:
+        """MapInfo of every served map (an info query on ``mu/maps/*/info``)."""
+        call = self._info_call("x", timeout)
+        q = _QueryAll(asyncio.get_running_loop())
+        try:
+            self._session.get(map_glob("info"), zenoh.handlers.Callback(q.on_reply, q.on_done, indirect=False),
+                              timeout=call.zenoh_timeout)
+        except zenoh.ZError as exc:
+            raise ZenohError(f"Zenoh failed: {exc}") from None
+        out = [call.finish(True, data, 0.0) for ok, data in await q.future if ok]
+        return sorted(out, key=lambda m: m.name)
 
     async def status(self, *, timeout: float | None = None) -> Status:
         return await self._execute(self._status_call(timeout))

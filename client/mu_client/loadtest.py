@@ -5,7 +5,9 @@
 
 **Robots.**  ``--robots`` robots are spread over ``--processes`` worker processes
 (``spawn``; each with its own Zenoh session and an :class:`AsyncPlannerClient`, one
-asyncio task per robot), so the client's GIL is not the bottleneck.  A robot drives
+asyncio task per robot), so the client's GIL is not the bottleneck.  The default is
+half the CPUs (at least one), leaving the other half to a service on the same host;
+give more when the service runs elsewhere.  A robot drives
 from goal station to goal station: each request's goal is one of ``--goals`` K stations
 (free cells drawn once), its start is the robot's previous goal or, half of the time, a
 random free cell.  Stations and starts come from the largest 4-connected free region,
@@ -119,7 +121,7 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     p.add_argument("--obstacle-size", type=int, default=3, help="largest obstacle side in cells (default 3)")
     p.add_argument("--max-obstacles", type=int, default=4, help="obstacles present at once at most (default 4)")
     p.add_argument("--processes", type=int, default=0,
-                   help="worker processes (default: min(robots, CPU count))")
+                   help="worker processes (default: half the CPU count, at least 1)")
     p.add_argument("--grid-file", help="the map file the service loaded (default: the map's reported source)")
     p.add_argument("--reset-grid", action="store_true",
                    help="if the service's grid differs from the file's, replace it by the file's (acknowledged)")
@@ -462,7 +464,8 @@ def run(args: argparse.Namespace) -> tuple[dict[str, Any], int]:
     allowed = {s.strip().upper() for s in args.allow_errors.split(",") if s.strip()}
     if args.update_rate > 0:
         allowed |= EXPECTED_WITH_UPDATES
-    nproc = args.processes or min(args.robots, os.cpu_count() or 1)
+    # default: half the CPUs (at least one), leaving the rest to a service on the same host
+    nproc = args.processes or max(1, (os.cpu_count() or 2) // 2)
     nproc = max(1, min(nproc, args.robots))
     with client_from_args(args) as client:
         grid, v0 = _initial_grid(client, args, say)

@@ -273,16 +273,16 @@ def test_cli_plan_update_check(service, cave_grid, tmp_path):
     with Image.open(tmp_path / "p.png") as img:
         assert img.size[0] >= 512
     bad = _run(["plan", "--map", "cave", "--start", "0,0", "--goal", f"{r1},{c1}", *ep])
-    assert bad.returncode == 1 and "START_OCCUPIED" in bad.stderr
+    assert bad.returncode == 1 and "START_OCCUPIED" in bad.stderr, (bad.returncode, bad.stderr)
     human = _run(["plan", "--map", "cave", "--start", f"{r0},{c0}", "--goal", f"{r1},{c1}", *ep])
-    assert human.returncode == 0 and f"{r0},{c0}" in human.stdout
+    assert human.returncode == 0 and f"{r0},{c0}" in human.stdout, (human.stdout, human.stderr)
     up = _run(["update", "--map", "work", "--occupy", f"{r0},{c0}", "--json", *ep])
     assert up.returncode == 0, up.stderr
     ack = json.loads(up.stdout)
-    assert ack["changed"] == 1
+    assert ack["changed"] == 1, ack
     up2 = _run(["update", "--map", "work", "--free", f"{r0},{c0}:{r0},{c0}", "--no-ack", *ep])
     assert up2.returncode == 0, up2.stderr
     chk = _run(["plan", "--check", "--map", "cave", *ep])
-    assert chk.returncode == 0 and chk.stdout.startswith("ok")
+    assert chk.returncode == 0 and chk.stdout.startswith("ok"), (chk.stdout, chk.stderr)
     none = _run(["plan", "--check", "--connect", "tcp/127.0.0.1:1", "--wait", "0.3"])
-    assert none.returncode == 3 and "NO_SERVICE" in none.stderr
+    assert none.returncode == 3 and "NO_SERVICE" in none.stderr, (none.returncode, none.stderr)
