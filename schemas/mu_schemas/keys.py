@@ -13,6 +13,21 @@ key expression                 kind         payload -> reply
 ``mu/service/{instance}``      liveliness   one token per running, ready service instance
 =============================  ===========  ==========================================
 
+Per-replica keys (scale-out, see docs/protocol.md "Replicas"): every instance also
+serves each of its maps under its own Zenoh id, so a client can address one replica.
+
+=========================================  ===========  ===============================
+``mu/replicas/{zid}/maps/{map}/plan``      queryable    as ``mu/maps/{map}/plan``
+``mu/replicas/{zid}/maps/{map}/info``      queryable    as ``mu/maps/{map}/info``
+``mu/replicas/{zid}/maps/{map}/field``     queryable    as ``mu/maps/{map}/field``
+``mu/replicas/{zid}/maps/{map}/update``    queryable    MapUpdate -> UpdateAck (the map's
+                                                        leader applies; others forward)
+``mu/replicas/{zid}/maps/{map}/grid``      queryable    (empty) -> the replica's whole grid
+                                                        (replica catch-up)
+``mu/replicas/{zid}/status``               queryable    (empty) -> Status of that instance
+``mu/replicas/{zid}/maps/{map}``           liveliness   one token per served, ready map
+=========================================  ===========  ===============================
+
 Map names follow :data:`MAP_NAME_PATTERN`: 1 to 64 characters from ``A-Z a-z 0-9 _ - .``,
 starting with a letter or digit.  They contain no ``/``, ``*``, ``$``, ``?`` or ``#``, so
 each name is exactly one chunk of a key expression.
@@ -41,6 +56,14 @@ __all__ = [
     "liveliness_key",
     "parse_map_key",
     "map_glob",
+    "REPLICAS_PREFIX",
+    "REPLICA_KINDS",
+    "REPLICA_TOKEN_GLOB",
+    "replica_key",
+    "replica_status_key",
+    "replica_token_key",
+    "replica_token_glob",
+    "parse_replica_token",
 ]
 
 PREFIX = "mu"
@@ -55,6 +78,12 @@ QUERY_KINDS = ("plan", "info", "field", "update")
 STATUS_KEY = f"{PREFIX}/status"
 SERVICE_LIVELINESS_PREFIX = f"{PREFIX}/service"
 SERVICE_LIVELINESS_GLOB = f"{SERVICE_LIVELINESS_PREFIX}/*"
+
+REPLICAS_PREFIX = f"{PREFIX}/replicas"
+#: Per-replica query kinds (``mu/replicas/{zid}/maps/{map}/{kind}``).
+REPLICA_KINDS = ("plan", "info", "field", "update", "grid")
+#: Every per-map replica liveliness token.
+REPLICA_TOKEN_GLOB = f"{REPLICAS_PREFIX}/*/maps/*"
 
 
 def is_valid_map_name(name: str) -> bool:
@@ -108,9 +137,7 @@ def events_key(name: str) -> str:
 
 def liveliness_key(instance: str) -> str:
     """``mu/service/{instance}``; ``instance`` is usually the session's Zenoh id."""
-    if not instance or any(ch in instance for ch in "/*$?#"):
-        raise ValueError(f"invalid instance id {instance!r}")
-    return f"{SERVICE_LIVELINESS_PREFIX}/{instance}"
+    return f"{SERVICE_LIVELINESS_PREFIX}/{_check_instance(instance)}"
 
 
 def parse_map_key(key: str) -> tuple[str, str] | None:
@@ -124,3 +151,40 @@ def parse_map_key(key: str) -> tuple[str, str] | None:
     if len(parts) != 4 or parts[0] != PREFIX or parts[1] != "maps" or parts[3] not in KINDS:
         return None
     return parts[2], parts[3]
+
+
+def _check_instance(instance: str) -> str:
+    if not instance or any(ch in instance for ch in "/*$?#"):
+        raise ValueError(f"invalid instance id {instance!r}")
+    return instance
+
+
+def replica_key(instance: str, name: str, kind: str) -> str:
+    """``mu/replicas/{instance}/maps/{name}/{kind}``: one replica's own queryable."""
+    if kind not in REPLICA_KINDS:
+        raise ValueError(f"unknown replica key kind {kind!r}; expected one of {REPLICA_KINDS}")
+    return f"{REPLICAS_PREFIX}/{_check_instance(instance)}/maps/{validate_map_name(name)}/{kind}"
+
+
+def replica_status_key(instance: str) -> str:
+    """``mu/replicas/{instance}/status``: the Status of one instance."""
+    return f"{REPLICAS_PREFIX}/{_check_instance(instance)}/status"
+
+
+def replica_token_key(instance: str, name: str) -> str:
+    """``mu/replicas/{instance}/maps/{name}``: liveliness of one replica of a map."""
+    return f"{REPLICAS_PREFIX}/{_check_instance(instance)}/maps/{validate_map_name(name)}"
+
+
+def replica_token_glob(name: str) -> str:
+    """``mu/replicas/*/maps/{name}``: the tokens of every replica of one map."""
+    return f"{REPLICAS_PREFIX}/*/maps/{validate_map_name(name)}"
+
+
+def parse_replica_token(key: str) -> tuple[str, str] | None:
+    """Split ``mu/replicas/{instance}/maps/{map}`` into ``(instance, map)`` (None otherwise)."""
+    parts = str(key).split("/")
+    if (len(parts) != 5 or parts[0] != PREFIX or parts[1] != "replicas" or parts[3] != "maps"
+            or not parts[2] or not is_valid_map_name(parts[4])):
+        return None
+    return parts[2], parts[4]
