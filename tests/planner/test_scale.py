@@ -81,7 +81,7 @@ def test_threaded_factor_is_bitwise_the_single_threaded_one():
     occ = random_obstacles(90, 110, 0.2, seed=8)
     a = SupernodalFactor(~occ, threads=1)
     b = SupernodalFactor(~occ, threads=2)
-    assert np.array_equal(a.Lx, b.Lx)
+    assert np.array_equal(a.entries(), b.entries())
 
 
 def test_factor_entries_keep_their_sign():
@@ -91,7 +91,7 @@ def test_factor_entries_keep_their_sign():
     for j in range(len(f.node_ptr) - 1):
         k = f.node_ptr[j + 1] - f.node_ptr[j]
         m = k + f.ring_ptr[j + 1] - f.ring_ptr[j]
-        blk = f.Lx[f.L_off[j]:f.L_off[j + 1]].reshape(k, m)  # column-major m x k
+        blk = np.asarray(f.Lb[j]).reshape(k, m)  # column-major m x k
         if k:
             assert np.all(np.diag(blk[:, :k]) > 0)
             off = blk.copy()
@@ -174,7 +174,7 @@ def test_updated_equals_fresh_planner(kind, keep_cells, monkeypatch):
     assert np.array_equal(p.field(goal).log_mu, before)
     # changing back restores the original factor bit for bit
     r = q.updated(occ)
-    assert np.array_equal(r.factor.Lx, p.factor.Lx)
+    assert np.array_equal(r.factor.entries(), p.factor.entries())
 
 
 def test_closing_the_door_cuts_the_route_exactly():

@@ -94,9 +94,9 @@ class Planner:
         self.free = ~self.occupied
         self.shape = self.occupied.shape
         t0 = time.perf_counter()
-        self.index = free_index(self.free)
         self.n_free = int(np.count_nonzero(self.free))
-        self.rows, self.cols = np.nonzero(self.free)
+        self._index: np.ndarray | None = None
+        self._rowcol: tuple[np.ndarray, np.ndarray] | None = None
         self.factor: Any = None
         if _factor is not None:
             self.factor = _factor
@@ -119,9 +119,30 @@ class Planner:
 
     def _set_positions(self, perm: np.ndarray) -> None:
         # flat grid position of each permuted unknown (plain and one-cell padded grid)
-        self._pos = np.flatnonzero(self.free.ravel())[perm]
-        fpad = np.pad(self.free, 1)
-        self._pos_pad = np.flatnonzero(fpad.ravel())[perm]
+        cells = getattr(self.factor, "cells", None)
+        self._pos = cells if cells is not None else np.flatnonzero(self.free.ravel())[perm]
+        w = self.shape[1]
+        self._pos_pad = self._pos + (self._pos // w) * 2 + w + 3
+
+    @property
+    def index(self) -> np.ndarray:
+        """(H, W) unknown index of each free cell (row-major), -1 elsewhere."""
+        if self._index is None:
+            self._index = free_index(self.free)
+        return self._index
+
+    @property
+    def rows(self) -> np.ndarray:
+        return self._cells()[0]
+
+    @property
+    def cols(self) -> np.ndarray:
+        return self._cells()[1]
+
+    def _cells(self) -> tuple[np.ndarray, np.ndarray]:
+        if self._rowcol is None:
+            self._rowcol = np.nonzero(self.free)
+        return self._rowcol
 
     # --------------------------------------------------------------- updates
     def updated(self, grid_or_occupied: Any, *, changed: Iterable[Cell] | None = None) -> "Planner":
@@ -180,7 +201,8 @@ class Planner:
     @property
     def nbytes(self) -> int:
         f = self.factor.nbytes if self.factor is not None else 0
-        return int(f + self.index.nbytes + self.rows.nbytes + self.cols.nbytes + self.occupied.nbytes * 2)
+        return int(f + self._pos.nbytes * 2 + self.occupied.nbytes * 2 if self.factor is not None
+                   else self.occupied.nbytes * 2)
 
     @property
     def distance(self) -> np.ndarray:

@@ -50,6 +50,7 @@ from typing import Callable, Sequence
 
 import numpy as np
 from numba import njit
+from numba.typed import List
 from numba.extending import get_cython_function_address
 
 from . import _kernels as K
@@ -216,6 +217,19 @@ def _symbolic(free, box, kind, line, parent):
     cpos = np.full(h * w, -1, dtype=np.int64)
     for i in range(n):
         cpos[perm[i]] = i
+    # rings in elimination order: a front's variables are then in elimination
+    # order too, and a child's ring maps monotonically into its parent's front
+    for j in range(nn):
+        q0 = ring_ptr[j]
+        q1 = ring_ptr[j + 1]
+        if q1 - q0 > 1:
+            key = np.empty(q1 - q0, dtype=np.int64)
+            for t in range(q1 - q0):
+                key[t] = cpos[ring[q0 + t]]
+            o = np.argsort(key)
+            tmp = ring[q0:q1].copy()
+            for t in range(q1 - q0):
+                ring[q0 + t] = tmp[o[t]]
     return node_ptr, perm, ring_ptr, ring, child_ptr, child, sub, L_off, cpos
 
 
@@ -243,12 +257,12 @@ def _stack_need(order, ring_ptr, child_ptr, child, has_u, keep, compute):
 
 @njit(cache=True, nogil=True)
 def _numeric(order, compute, free, node_ptr, perm, cpos, ring_ptr, ring, child_ptr, child,
-             has_u, keep, U_off, Ux, L_off, Lx, stack, scratch, where, potrf, trsm, syrk):
+             has_u, keep, Ub, Lb, stack, scratch, where, potrf, trsm, syrk):
     """Factor the fronts ``order`` (postorder) where ``compute``; returns -1 or a failed node.
 
     A front is factorized in place: its pivot columns ``[F11; F21]`` (m x k,
-    column-major) in the factor's own slot of ``Lx``, its ring block ``F22``
-    (b x b) in the node's slot of ``Ux`` when the update matrix is kept, else
+    column-major) in the node's factor block ``Lb[j]``, its ring block ``F22``
+    (b x b) in ``Ub[j]`` when the update matrix is kept, else
     in ``scratch`` and then on the ``stack`` of transient update matrices.
     Only lower triangles are used.  Children not in ``compute`` must be kept.
     """
@@ -257,6 +271,7 @@ def _numeric(order, compute, free, node_ptr, perm, cpos, ring_ptr, ring, child_p
     iv = np.zeros(4, dtype=np.int32)  # m, k, b, info
     dv = np.array([1.0, -1.0])
     cp = chars.ctypes.data
+    rel = np.empty(1 + _max_ring(ring_ptr), dtype=np.int64)
     sp = 0
     for j in order:
         if not compute[j]:
@@ -270,11 +285,10 @@ def _numeric(order, compute, free, node_ptr, perm, cpos, ring_ptr, ring, child_p
             where[perm[p0 + t]] = t
         for t in range(b):
             where[ring[q0 + t]] = k + t
-        o = L_off[j]
-        Ls = Lx[o:o + m * k]
+        Ls = Lb[j]
         Ls[:] = 0.0
         if keep[j]:
-            F22 = Ux[U_off[j]:U_off[j] + b * b]
+            F22 = Ub[j]
         else:
             F22 = scratch[:b * b]
         for jj in range(b):
@@ -307,24 +321,23 @@ def _numeric(order, compute, free, node_ptr, perm, cpos, ring_ptr, ring, child_p
             cq = ring_ptr[ch]
             bc = ring_ptr[ch + 1] - cq
             if keep[ch]:
-                U = Ux[U_off[ch]:U_off[ch] + bc * bc]
+                U = Ub[ch]
             else:
                 sp -= bc * bc
                 U = stack[sp:sp + bc * bc]
+            # the child's ring is in elimination order, so are its front positions
+            for t in range(bc):
+                rel[t] = where[ring[cq + t]]
             for jj in range(bc):
-                cj = where[ring[cq + jj]]
-                for ii in range(jj, bc):
-                    a = where[ring[cq + ii]]
-                    v = U[ii + jj * bc]
-                    lo = cj
-                    hi = a
-                    if a < cj:
-                        lo = a
-                        hi = cj
-                    if lo < k:
-                        Ls[hi + lo * m] += v
-                    else:
-                        F22[(hi - k) + (lo - k) * b] += v
+                cj = rel[jj]
+                if cj < k:
+                    base = cj * m
+                    for ii in range(jj, bc):
+                        Ls[base + rel[ii]] += U[ii + jj * bc]
+                else:
+                    base = (cj - k) * b - k
+                    for ii in range(jj, bc):
+                        F22[base + rel[ii]] += U[ii + jj * bc]
         if k > 0:
             iv[0] = m
             iv[1] = k
@@ -334,10 +347,10 @@ def _numeric(order, compute, free, node_ptr, perm, cpos, ring_ptr, ring, child_p
             if iv[3] != 0:
                 return j
             if b > 0:
-                Lb = Ls[k:]
+                Lr = Ls[k:]
                 trsm(cp + 1, cp, cp + 2, cp + 3, iv[2:].ctypes.data, iv[1:].ctypes.data, dv.ctypes.data,
-                     Ls.ctypes.data, iv.ctypes.data, Lb.ctypes.data, iv.ctypes.data)
-                syrk(cp, cp + 3, iv[2:].ctypes.data, iv[1:].ctypes.data, dv[1:].ctypes.data, Lb.ctypes.data,
+                     Ls.ctypes.data, iv.ctypes.data, Lr.ctypes.data, iv.ctypes.data)
+                syrk(cp, cp + 3, iv[2:].ctypes.data, iv[1:].ctypes.data, dv[1:].ctypes.data, Lr.ctypes.data,
                      iv.ctypes.data, dv.ctypes.data, F22.ctypes.data, iv[2:].ctypes.data)
         if has_u[j] and not keep[j]:
             D = stack[sp:sp + b * b]
@@ -348,34 +361,55 @@ def _numeric(order, compute, free, node_ptr, perm, cpos, ring_ptr, ring, child_p
 
 
 @njit(cache=True, nogil=True)
-def _count_tiny(Lx, L_off, nodes, tiny, out):
+def _max_ring(ring_ptr):
+    m = 0
+    for j in range(len(ring_ptr) - 1):
+        if ring_ptr[j + 1] - ring_ptr[j] > m:
+            m = ring_ptr[j + 1] - ring_ptr[j]
+    return m
+
+
+@njit(cache=True, nogil=True)
+def _count_tiny(Lb, nodes, tiny, out):
     """Per node: factor entries that are non-zero but below ``tiny`` in magnitude."""
     for j in nodes:
         c = 0
-        for i in range(L_off[j], L_off[j + 1]):
-            v = Lx[i]
+        for v in Lb[j]:
             if v != 0.0 and abs(v) < tiny:
                 c += 1
         out[j] = c
 
 
 @njit(cache=True, nogil=True)
-def _copy_unaffected(affected, old_L_off, old_Lx, new_L_off, new_Lx, old_keep, old_U_off, old_Ux,
-                     new_keep, new_U_off, new_Ux, ring_ptr):
-    for j in range(len(affected)):
-        if affected[j]:
-            continue
-        a = old_L_off[j]
-        n = old_L_off[j + 1] - a
-        b0 = new_L_off[j]
-        for i in range(n):
-            new_Lx[b0 + i] = old_Lx[a + i]
-        if new_keep[j]:
-            bb = ring_ptr[j + 1] - ring_ptr[j]
-            a = old_U_off[j]
-            b0 = new_U_off[j]
-            for i in range(bb * bb):
-                new_Ux[b0 + i] = old_Ux[a + i]
+def _views(flat, off, nodes, out):
+    """``out[j] = flat[off[j]:off[j + 1]]`` for the listed nodes."""
+    for j in nodes:
+        out[j] = flat[off[j]:off[j + 1]]
+
+
+@njit(cache=True, nogil=True)
+def _block_list(flat, off):
+    """Typed list of the per-node views ``flat[off[j]:off[j + 1]]``."""
+    out = List()
+    for j in range(len(off) - 1):
+        out.append(flat[off[j]:off[j + 1]])
+    return out
+
+
+@njit(cache=True, nogil=True)
+def _flatten(Lb, off):
+    out = np.empty(off[-1])
+    for j in range(len(off) - 1):
+        out[off[j]:off[j + 1]] = Lb[j]
+    return out
+
+
+@njit(cache=True, nogil=True)
+def _copy_list(src):
+    out = List()
+    for a in src:
+        out.append(a)
+    return out
 
 
 @njit(cache=True, nogil=True)
@@ -453,7 +487,7 @@ def _add_ext(X, q, t, e):
 
 
 @njit(cache=True, nogil=True)
-def _forward_ext(g, j0, node_ptr, perm, ring_ptr, ring, parent, L_off, Lx, X, path):
+def _forward_ext(g, j0, node_ptr, perm, ring_ptr, ring, parent, Lb, X, path):
     """``L w = e_g`` with w = X[:,0] * 2**X[:,1] (cell-indexed, zero on entry).
 
     Writes the nodes from g's node to the root in ``path``; returns their count.
@@ -470,7 +504,8 @@ def _forward_ext(g, j0, node_ptr, perm, ring_ptr, ring, parent, L_off, Lx, X, pa
         k = node_ptr[j + 1] - p0
         q0 = ring_ptr[j]
         m = k + ring_ptr[j + 1] - q0
-        o = L_off[j]
+        Lx = Lb[j]
+        o = 0
         c0 = 0
         if first:
             while perm[p0 + c0] != g:
@@ -496,7 +531,7 @@ def _forward_ext(g, j0, node_ptr, perm, ring_ptr, ring, parent, L_off, Lx, X, pa
 
 
 @njit(cache=True, nogil=True)
-def _backward_ext(node_ptr, perm, ring_ptr, ring, L_off, Lx, X, yP, yR, mR, eR, mP, eP):
+def _backward_ext(node_ptr, perm, ring_ptr, ring, Lb, X, yP, yR, mR, eR, mP, eP):
     """In-place ``L^T x = z`` (x, z >= 0 as mantissa/exponent, cell-indexed).
 
     Each front runs in double scaled by its largest exponent; it is redone with
@@ -513,7 +548,8 @@ def _backward_ext(node_ptr, perm, ring_ptr, ring, L_off, Lx, X, yP, yR, mR, eR, 
         q0 = ring_ptr[j]
         b = ring_ptr[j + 1] - q0
         m = k + b
-        o = L_off[j]
+        Lx = Lb[j]
+        o = 0
         E = _ZERO_EXPF
         for t in range(b):
             q = ring[q0 + t]
@@ -624,7 +660,7 @@ def _output_cells(X, perm, mg, eg, pos, logmu_flat, posu, u_flat):
 
 
 @njit(cache=True, nogil=True)
-def _solve_plain(node_ptr, perm, ring_ptr, ring, L_off, Lx, x):
+def _solve_plain(node_ptr, perm, ring_ptr, ring, Lb, x):
     """Plain double ``L L^T x = b`` in place (cell-indexed), for comparison only."""
     nn = len(node_ptr) - 1
     for j in range(nn):
@@ -632,7 +668,8 @@ def _solve_plain(node_ptr, perm, ring_ptr, ring, L_off, Lx, x):
         k = node_ptr[j + 1] - p0
         q0 = ring_ptr[j]
         m = k + ring_ptr[j + 1] - q0
-        o = L_off[j]
+        Lx = Lb[j]
+        o = 0
         for c in range(k):
             q = perm[p0 + c]
             v = x[q] / Lx[o + c * m + c]
@@ -645,7 +682,8 @@ def _solve_plain(node_ptr, perm, ring_ptr, ring, L_off, Lx, x):
         k = node_ptr[j + 1] - p0
         q0 = ring_ptr[j]
         m = k + ring_ptr[j + 1] - q0
-        o = L_off[j]
+        Lx = Lb[j]
+        o = 0
         for c in range(k - 1, -1, -1):
             s = x[perm[p0 + c]]
             for r in range(c + 1, m):
@@ -674,7 +712,7 @@ class SupernodalFactor:
     """
 
     kind = "double"
-    LEAF = 24
+    LEAF = 16
 
     def __init__(self, free: np.ndarray, *, tree: NDTree | None = None, keep_cells: int = 6000,
                  threads: int = 2, progress: Progress | None = None,
@@ -697,7 +735,6 @@ class SupernodalFactor:
         b = np.diff(self.ring_ptr)
         self.has_u = (b > 0) & (self.sub > 0)
         self.keep = self.has_u & (self.sub >= self.keep_cells)
-        self.Lx = np.empty(int(self.L_off[-1]))
         # free-cell (row-major) index of every cell, and the elimination order in it
         cidx = np.cumsum(self.free.ravel(), dtype=np.int64) - 1
         self.perm = cidx[self.cells]
@@ -706,13 +743,15 @@ class SupernodalFactor:
         self.node_of = np.repeat(np.arange(nn, dtype=np.int32), np.diff(self.node_ptr))
         self.tiny_node = np.zeros(nn, dtype=np.int64)
         if _reuse is None:
+            # the factor's blocks: views into one flat array
+            self.Lb = _block_list(np.empty(int(self.L_off[-1])), self.L_off)
             self._factor_full(threads, progress)
-            _count_tiny(self.Lx, self.L_off, np.arange(nn), TINY, self.tiny_node)
+            _count_tiny(self.Lb, np.arange(nn), TINY, self.tiny_node)
         else:
             old, affected = _reuse
             computed = self._factor_partial(old, affected)
             self.tiny_node[:] = old.tiny_node
-            _count_tiny(self.Lx, self.L_off, computed, TINY, self.tiny_node)
+            _count_tiny(self.Lb, computed, TINY, self.tiny_node)
         #: factor entries that may have lost relative accuracy to underflow
         self.tiny = int(self.tiny_node.sum())
         self.seconds = time.perf_counter() - t0
@@ -723,11 +762,11 @@ class SupernodalFactor:
     # ---------------------------------------------------------------- numeric
     def _alloc_u(self, keep: np.ndarray) -> None:
         b2 = np.diff(self.ring_ptr) ** 2
-        self.U_off = np.zeros(len(keep) + 1, dtype=np.int64)
-        np.cumsum(np.where(keep, b2, 0), out=self.U_off[1:])
-        self.Ux = np.empty(int(self.U_off[-1]))
+        U_off = np.zeros(len(keep) + 1, dtype=np.int64)
+        np.cumsum(np.where(keep, b2, 0), out=U_off[1:])
+        self.Ub = _block_list(np.empty(int(U_off[-1])), U_off)
 
-    def _run(self, order: np.ndarray, compute: np.ndarray, keep: np.ndarray) -> None:
+    def _run(self, order: np.ndarray, compute: np.ndarray, keep: np.ndarray, Lb: object = None) -> None:
         need = _stack_need(order, self.ring_ptr, self.child_ptr, self.child, self.has_u, keep, compute)
         stack = np.empty(max(int(need), 1))
         b = np.diff(self.ring_ptr)[order]
@@ -737,8 +776,8 @@ class SupernodalFactor:
         prev = _blas_threads(1)
         try:
             bad = _numeric(order, compute, self.free, self.node_ptr, self.cells, self.cpos, self.ring_ptr,
-                       self.ring, self.child_ptr, self.child, self.has_u, keep, self.U_off, self.Ux,
-                           self.L_off, self.Lx, stack, scratch, where, _DPOTRF, _DTRSM, _DSYRK)
+                           self.ring, self.child_ptr, self.child, self.has_u, keep, self.Ub,
+                           self.Lb if Lb is None else Lb, stack, scratch, where, _DPOTRF, _DTRSM, _DSYRK)
         finally:
             if prev > 0:
                 _blas_threads(prev)
@@ -813,18 +852,44 @@ class SupernodalFactor:
             self._run(np.flatnonzero(top).astype(np.int64), compute, keep)
 
     def _factor_partial(self, old: "SupernodalFactor", affected: np.ndarray) -> np.ndarray:
-        # kept updates: the same nodes as before where unaffected (they are copied)
+        """Recompute the affected fronts; share every other block with ``old``.
+
+        The new factor's block lists start as copies of ``old``'s (references,
+        no data is copied); affected nodes get new blocks.  Unaffected nodes
+        recomputed only to regenerate an update matrix write their (identical)
+        factor columns to a scratch array, so ``old``'s blocks are never
+        written: ``old`` stays valid for concurrent solves.
+        """
         keep = np.where(affected, self.keep | old.keep, old.keep) & self.has_u
         self.keep = keep
-        self._alloc_u(keep)
-        _copy_unaffected(affected, old.L_off, old.Lx, self.L_off, self.Lx, old.keep, old.U_off, old.Ux,
-                         keep, self.U_off, self.Ux, self.ring_ptr)
         compute = _compute_set(affected, keep, self.has_u, self.child_ptr, self.child)
         #: fronts recomputed by the last partial refactorization
         self.recomputed = int(compute.sum())
+        aff_nodes = np.flatnonzero(affected)
+        redo_nodes = np.flatnonzero(compute & ~affected)
+        Lsz = np.diff(self.L_off)
+        b2 = np.diff(self.ring_ptr) ** 2
+
+        def offsets(sizes: np.ndarray) -> np.ndarray:
+            off = np.zeros(len(sizes) + 1, dtype=np.int64)
+            np.cumsum(sizes, out=off[1:])
+            return off
+
+        offL = offsets(np.where(affected, Lsz, 0))
+        self.Lb = _copy_list(old.Lb)
+        _views(np.empty(int(offL[-1])), offL, aff_nodes, self.Lb)
+        offU = offsets(np.where(affected & keep, b2, 0))
+        self.Ub = _copy_list(old.Ub)
+        _views(np.empty(int(offU[-1])), offU, aff_nodes, self.Ub)
+        if redo_nodes.size:
+            work = _copy_list(self.Lb)
+            offR = offsets(np.where(compute & ~affected, Lsz, 0))
+            _views(np.empty(int(offR[-1])), offR, redo_nodes, work)
+        else:
+            work = self.Lb
         order = np.flatnonzero(compute).astype(np.int64)
-        self._run(order, compute, keep)
-        return order
+        self._run(order, compute, keep, work)
+        return aff_nodes
 
     def updated(self, free: np.ndarray, changed_rows: np.ndarray, changed_cols: np.ndarray
                 ) -> "SupernodalFactor":
@@ -845,14 +910,30 @@ class SupernodalFactor:
 
     @property
     def nnz(self) -> int:
+        """Stored factor entries (dense fronts: explicit zeros included)."""
         return int(self.L_off[-1])
 
     @property
+    def update_entries(self) -> int:
+        """Entries of the kept update matrices (for partial refactorization)."""
+        return int((np.diff(self.ring_ptr) ** 2)[self.keep].sum())
+
+    @property
     def nbytes(self) -> int:
-        arrays = (self.Lx, self.Ux, self.U_off, self.L_off, self.node_ptr, self.cells, self.ring_ptr, self.ring,
+        """Memory of the factor, kept update matrices and index arrays.
+
+        A factor made by :meth:`updated` shares its unaffected blocks with the
+        one it came from; they are counted in both.
+        """
+        arrays = (self.L_off, self.node_ptr, self.cells, self.ring_ptr, self.ring,
                   self.child_ptr, self.child, self.sub, self.cpos, self.perm, self.iperm, self.node_of,
-                  self.has_u, self.keep, self.tree.box, self.tree.kind, self.tree.line, self.tree.parent)
-        return int(sum(a.nbytes for a in arrays))
+                  self.has_u, self.keep, self.tiny_node, self.tree.box, self.tree.kind, self.tree.line,
+                  self.tree.parent)
+        return int(sum(a.nbytes for a in arrays)) + 8 * (self.nnz + self.update_entries)
+
+    def entries(self) -> np.ndarray:
+        """All factor blocks concatenated (node order; for tests and comparisons)."""
+        return _flatten(self.Lb, self.L_off)
 
     def _work(self) -> tuple[np.ndarray, ...]:
         w = getattr(self._local, "work", None)
@@ -868,7 +949,7 @@ class SupernodalFactor:
         path = np.empty(len(self.node_ptr), dtype=np.int64)
         cell = int(self.cells[g])
         npath = _forward_ext(cell, int(self.node_of[g]), self.node_ptr, self.cells, self.ring_ptr, self.ring,
-                             self.tree.parent, self.L_off, self.Lx, X, path)
+                             self.tree.parent, self.Lb, X, path)
         return path, npath
 
     def solve_into(self, sources: Sequence[int], pos: np.ndarray, logmu_flat: np.ndarray,
@@ -898,7 +979,7 @@ class SupernodalFactor:
                 if logc[a] != -np.inf:
                     z[idx] = np.logaddexp(z[idx], vals + logc[a])
             K.log_to_x(z, X)
-        self.redone = _backward_ext(self.node_ptr, self.cells, self.ring_ptr, self.ring, self.L_off, self.Lx, X,
+        self.redone = _backward_ext(self.node_ptr, self.cells, self.ring_ptr, self.ring, self.Lb, X,
                                     yP, yR, mR, eR, mP, eP)
         if len(ps) == 1:
             q = int(self.cells[ps[0]])
@@ -923,7 +1004,7 @@ class SupernodalFactor:
         x = np.zeros(self.free.size)
         x[np.flatnonzero(self.free.ravel())] = np.asarray(b, dtype=np.float64)
         with np.errstate(all="ignore"):
-            _solve_plain(self.node_ptr, self.cells, self.ring_ptr, self.ring, self.L_off, self.Lx, x)
+            _solve_plain(self.node_ptr, self.cells, self.ring_ptr, self.ring, self.Lb, x)
         return x[np.flatnonzero(self.free.ravel())]
 
 
