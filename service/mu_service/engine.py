@@ -129,7 +129,9 @@ class MapSlot:
         #: footprint variants: radius (m) -> (version, planner on the inflated grid, labels)
         self.variants: "OrderedDict[float, tuple[int, Any, np.ndarray]]" = OrderedDict()
         self.variant_lock = threading.Lock()
-        self.updates: queue.Queue[tuple[bytes, Callable[[Response], None] | None] | None] = \
+        #: (update payload, respond) items; a callable instead of a payload is a replica
+        #: sync step (mu_service.replicas), run here so it is ordered with the updates
+        self.updates: queue.Queue[tuple[bytes | Callable[[], None], Callable[[Response], None] | None] | None] = \
             queue.Queue(maxsize=update_capacity)
         self._stop = False
         self._threads = [
@@ -202,7 +204,7 @@ class MapSlot:
         return not bool(occ[arr[:, 0], arr[:, 1]].any())
 
     # -------------------------------------------------------------- updates
-    def submit(self, payload: bytes, respond: Callable[[Response], None] | None) -> bool:
+    def submit(self, payload: bytes | Callable[[], None], respond: Callable[[Response], None] | None) -> bool:
         try:
             self.updates.put_nowait((payload, respond))
             return True
@@ -215,6 +217,12 @@ class MapSlot:
             if item is None:
                 return
             payload, respond = item
+            if callable(payload):  # a replica sync step
+                try:
+                    payload()
+                except Exception:
+                    log.exception("replica sync step of %r failed", self.name)
+                continue
             resp = self.engine._apply_update(self, payload)
             if respond is not None:
                 try:

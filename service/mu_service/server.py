@@ -65,7 +65,7 @@ class Server:
     """Serve an :class:`Engine` over a Zenoh session."""
 
     def __init__(self, engine: Engine, config: zenoh.Config, *, workers: int = 2,
-                 queue_size: int = 1024) -> None:
+                 queue_size: int = 1024, replicas: bool = True) -> None:
         self.engine = engine
         self.config = config
         self.workers = workers
@@ -78,6 +78,9 @@ class Server:
         self._token: Any = None
         self._closed = threading.Event()
         self.instance = ""
+        #: per-replica keys, leader election and convergence (mu_service.replicas)
+        self.replication = replicas
+        self.replicas: Any = None
 
     # ------------------------------------------------------------ lifecycle
     def start(self) -> "Server":
@@ -89,6 +92,12 @@ class Server:
         for name in self.engine.maps:
             self._publishers[name] = s.declare_publisher(events_key(name), encoding=self.encoding)
         self.engine.on_event = self._publish_event
+        if self.replication:
+            from mu_service.replicas import ReplicaManager
+
+            # another replica of a map may be up: adopt its state before serving
+            self.replicas = ReplicaManager(self)
+            self.replicas.join()
         # One complete queryable per served map and kind; Zenoh's default BEST_MATCHING
         # target sends a concrete query to the nearest complete queryable only, so a map
         # served by one of several instances gets exactly one answer.  A catch-all
@@ -101,6 +110,8 @@ class Server:
             self._entities.append(s.declare_queryable(map_glob(kind), self._catch_all(kind)))
         self._entities.append(s.declare_queryable(STATUS_KEY, self._status_handler))  # every instance answers
         self._entities.append(s.declare_subscriber(map_glob("update"), self._on_update_put))
+        if self.replicas is not None:
+            self.replicas.serve()
         # readiness: the token appears only once every map is factorized and served
         self._token = s.liveliness().declare_token(liveliness_key(self.instance))
         return self
@@ -109,6 +120,8 @@ class Server:
         if self._closed.is_set():
             return
         self._closed.set()
+        if self.replicas is not None:
+            self.replicas.close()
         for obj in [self._token, *self._entities]:
             try:
                 if obj is not None:
@@ -150,7 +163,8 @@ class Server:
     def _publish_event(self, name: str, data: bytes) -> None:
         pub = self._publishers.get(name)
         if pub is not None:
-            pub.put(data, encoding=self.encoding)
+            # the attachment names the publishing replica (followers catch up from it)
+            pub.put(data, encoding=self.encoding, attachment=self.instance.encode())
 
     # -------------------------------------------------------------- queries
     def _map_handler(self, name: str, kind: str) -> Callable[[zenoh.Query], None]:
@@ -181,6 +195,10 @@ class Server:
     def _submit(self, query: zenoh.Query, kind: str, name: str | None, reply_key: str,
                 payload: bytes, arrived: float) -> None:
         if kind == "update":
+            if self.replicas is not None and self.replicas.route_update(
+                    query, name, reply_key, payload, lambda code, msg: self._send(
+                        query, reply_key, self.engine.error_response("update", code, msg, name, payload))):
+                return  # a follower: forwarded to the map's leader, whose answer is relayed
             ok = self.engine.submit_update(name, payload, lambda resp: self._send(query, reply_key, resp))
             if not ok:
                 self._send(query, reply_key, self.engine.error_response(
@@ -218,6 +236,8 @@ class Server:
                 return
             parsed = parse_map_key(str(sample.key_expr))
             name = parsed[0] if parsed is not None else None
+            if self.replicas is not None and not self.replicas.is_leader(name):
+                return  # the map's leader applies it; this replica follows its events
             payload = sample.payload.to_bytes()
             if not self.engine.submit_update(name, payload, None):
                 self.engine.error_response("update", ErrorCode.OVERLOADED, "update queue full", name)
