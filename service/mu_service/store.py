@@ -5,12 +5,18 @@ shape, the packed occupancy bits and their SHA-256.  Each write goes to
 ``{map}.state.tmp``, is flushed and fsynced, then ``os.replace``-d over the state
 file, and the directory is fsynced.  A crash at any point leaves either the old or
 the new complete file; a leftover ``.tmp`` is ignored (and removed at start-up).
+
+Test hook (off by default): with the environment variable
+``MU_STATE_CRASH_BEFORE_RENAME=V``, the process kills itself with SIGKILL right after
+the temporary file of version ``V`` is written and fsynced, before the rename: a crash
+between write and rename, as used by ``tests/ops/test_ops_faults.py``.
 """
 
 from __future__ import annotations
 
 import hashlib
 import os
+import signal
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -20,6 +26,9 @@ import numpy as np
 __all__ = ["StateStore", "SavedState", "StateError"]
 
 FORMAT = "mu-state/1"
+
+_crash_env = os.environ.get("MU_STATE_CRASH_BEFORE_RENAME")
+_CRASH_BEFORE_RENAME = int(_crash_env) if _crash_env else None
 
 
 class StateError(RuntimeError):
@@ -71,6 +80,8 @@ class StateStore:
             os.fsync(fd)
         finally:
             os.close(fd)
+        if _CRASH_BEFORE_RENAME is not None and int(version) == _CRASH_BEFORE_RENAME:
+            os.kill(os.getpid(), signal.SIGKILL)  # test hook, see the module docstring
         os.replace(tmp, final)
         dfd = os.open(self.dir, os.O_RDONLY)
         try:
