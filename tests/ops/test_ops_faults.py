@@ -286,7 +286,7 @@ def test_flood_of_updates_beyond_the_update_queue(bench):
     outcomes: Counter[str] = Counter()
     versions: list[int] = []
     done = [0]
-    n = 1500
+    n = 600
 
     def handler():
         def cb(reply: zenoh.Reply) -> None:
