@@ -26,8 +26,41 @@ from ._base import (
 )
 from ._transport import Presence, close_quietly, open_session, reply_bytes
 from .errors import MuError, NoService, ZenohError
+from .replicas import ReplicaSet
 
-__all__ = ["PlannerClient", "Watch"]
+__all__ = ["PlannerClient", "Watch", "BALANCED_KINDS", "route", "retryable"]
+
+#: The query kinds a balancing client spreads over the replicas of a map.
+BALANCED_KINDS = frozenset({"plan", "info", "field"})
+
+
+def route(rs: ReplicaSet, call: Call[T], exclude: Sequence[str] | tuple[()]) -> tuple[Call[T], str | None]:
+    """``call`` aimed at a replica of its map picked by ``rs`` (``(call, None)`` if none)."""
+    from dataclasses import replace
+
+    from mu_schemas import parse_map_key
+    from mu_schemas.keys import replica_key
+
+    parsed = parse_map_key(call.key)
+    if parsed is None:
+        return call, None
+    zid = rs.pick(parsed[0], exclude)
+    if zid is None:
+        return call, None
+    return replace(call, key=replica_key(zid, parsed[0], parsed[1])), zid
+
+
+def retryable(exc: MuError) -> bool:
+    """True for failures of one replica that another may not have (transport, OVERLOADED,
+    UNKNOWN)."""
+    from mu_schemas import ErrorCode
+
+    from .errors import TransportError
+
+    if isinstance(exc, TransportError):
+        return True
+    code = getattr(exc, "code", None)
+    return code in (ErrorCode.OVERLOADED, ErrorCode.UNKNOWN)
 
 log = logging.getLogger("mu_client")
 T = TypeVar("T")
@@ -91,12 +124,19 @@ class PlannerClient(BaseClient):
     close).  ``timeout`` is the default per-call timeout in seconds.  With ``wait``
     (default), a call made while no service is up waits for one within its timeout
     instead of failing at once with :class:`NoService`.
+
+    With ``balance=True``, plan, info and field queries of a map go to one of its
+    replicas (``mu/replicas/{zid}/maps/{map}/...``, discovered from liveliness tokens)
+    with the fewest outstanding queries of this client; a replica that fails a query
+    (no reply, a Zenoh error, OVERLOADED or UNKNOWN) is retried once on another
+    replica.  Without any known replica, or when both attempts fail, the call goes to
+    the shared key as without balancing.  Updates always use the shared keys.
     """
 
     def __init__(self, connect: str | Sequence[str] | None = None, *,
                  config: str | os.PathLike[str] | zenoh.Config | None = None,
                  session: zenoh.Session | None = None, timeout: float = DEFAULT_TIMEOUT,
-                 wait: bool = True, mode: str | None = None) -> None:
+                 wait: bool = True, mode: str | None = None, balance: bool = False) -> None:
         super().__init__(timeout=timeout, wait=wait)
         self._session, self._owned = open_session(connect, config, session, mode)
         try:
@@ -107,6 +147,16 @@ class PlannerClient(BaseClient):
             raise
         self._watches: set[Watch] = set()
         self._watch_lock = threading.Lock()
+        #: the replicas of each map, when balancing (None otherwise)
+        self.replica_set: ReplicaSet | None = None
+        if balance:
+            try:
+                self.replica_set = ReplicaSet(self._session)
+            except Exception:
+                self._presence.close()
+                if self._owned:
+                    close_quietly(self._session)
+                raise
 
     # ------------------------------------------------------------ lifecycle
     @property
@@ -124,6 +174,8 @@ class PlannerClient(BaseClient):
             self._watches.clear()
         for w in watches:
             w.close()
+        if self.replica_set is not None:
+            self.replica_set.close()
         self._presence.close()
         if self._owned:
             close_quietly(self._session)
@@ -153,6 +205,10 @@ class PlannerClient(BaseClient):
 
     def _execute(self, call: Call[T]) -> T:
         self._check_open()
+        if self.replica_set is not None and call.kind in BALANCED_KINDS:
+            result = self._execute_balanced(self.replica_set, call)
+            if result:
+                return result[0]
         deadline = time.monotonic() + call.budget
         while True:
             if not call.idempotent and not self._presence.matching(call.key):
@@ -171,6 +227,51 @@ class PlannerClient(BaseClient):
             remaining = deadline - time.monotonic()
             if remaining <= 0 or not self._presence.wait_sync(call.key, remaining):
                 raise err
+
+    def _execute_balanced(self, rs: ReplicaSet, call: Call[T]) -> list[T]:
+        """Send ``call`` to a replica, and once more to another on failure.
+
+        ``[result]``, or raises the replica's (non-retryable) error; ``[]`` when no
+        replica is known or both attempts failed."""
+        tried: list[str] = []
+        for _attempt in range(2):
+            rcall, zid = route(rs, call, tried)
+            if zid is None:
+                break
+            tried.append(zid)
+            failed = True
+            try:
+                first, elapsed = self._get(rcall)
+                if first is not None:
+                    try:
+                        out = rcall.finish(first[0], first[1], elapsed * 1e3)
+                        failed = False
+                        return [out]
+                    except MuError as exc:
+                        if not retryable(exc):
+                            failed = False
+                            raise
+            except ZenohError:
+                pass
+            finally:
+                rs.done(zid, failed=failed)
+        return []
+
+    def replicas(self, map: str) -> list[str]:
+        """The zids of the live replicas of ``map`` (needs ``balance=True``)."""
+        self._check_open()
+        if self.replica_set is None:
+            raise ValueError("replicas() needs PlannerClient(..., balance=True)")
+        return self.replica_set.replicas(map)
+
+    def replica_status(self, instance: str, *, timeout: float | None = None) -> Status:
+        """The Status of one service instance (``mu/replicas/{instance}/status``)."""
+        from dataclasses import replace
+
+        from mu_schemas.keys import replica_status_key
+
+        call = self._status_call(timeout)
+        return self._execute(replace(call, key=replica_status_key(instance), kind="replica status"))
 
     # ------------------------------------------------------------ services
     def wait_for_service(self, timeout: float = 10.0, *, map: str | None = None) -> list[str]:
@@ -219,23 +320,43 @@ class PlannerClient(BaseClient):
         """
         calls = [self._spec_call(r, timeout) for r in requests]
         pendings: list[_Pending | None] = []
+        rs = self.replica_set
+        routed: list[str | None] = []
         for call in calls:
             pending = _Pending()
+            zid: str | None = None
+            rcall = call
+            if rs is not None:
+                rcall, zid = route(rs, call, ())
+            routed.append(zid)
             try:
-                self._session.get(call.key, zenoh.handlers.Callback(pending.on_reply, pending.on_done,
-                                                                    indirect=False),
-                                  payload=call.payload, encoding=call.encoding, timeout=call.zenoh_timeout)
+                self._session.get(rcall.key, zenoh.handlers.Callback(pending.on_reply, pending.on_done,
+                                                                     indirect=False),
+                                  payload=rcall.payload, encoding=rcall.encoding, timeout=rcall.zenoh_timeout)
                 pendings.append(pending)
             except zenoh.ZError:
                 pendings.append(None)
         out: list[Any] = []
-        for call, p in zip(calls, pendings):
+        for call, p, zid in zip(calls, pendings, routed):
             try:
                 if p is None or not p.done.wait(call.zenoh_timeout + 1.0) or p.result is None:
+                    if rs is not None and zid is not None:
+                        rs.done(zid, failed=True)
+                        zid = None
                     # no reply (e.g. no service yet): fall back to the blocking path
                     out.append(self._execute(call))
                 else:
-                    out.append(call.finish(p.result[0], p.result[1], (p.t1 - p.t0) * 1e3))
+                    try:
+                        out.append(call.finish(p.result[0], p.result[1], (p.t1 - p.t0) * 1e3))
+                    except MuError as exc:
+                        if rs is None or zid is None or not retryable(exc):
+                            raise
+                        rs.done(zid, failed=True)
+                        zid = None
+                        out.append(self._execute(call))  # once more, on another replica
+                    finally:
+                        if rs is not None and zid is not None:
+                            rs.done(zid)
             except MuError as exc:
                 if not return_exceptions:
                     raise
