@@ -50,6 +50,11 @@ def test_plan_many_sync_and_async(service, client, cave_grid):
     async def go():
         async with AsyncPlannerClient(service.endpoint) as ac:
             await ac.wait_for_service(30, map="cave")
+            seen: list[tuple[str, bool]] = []
+            async with ac.watch_services(lambda inst, alive: seen.append((inst, alive))):
+                pass
+            assert {m.name for m in await ac.maps()} >= {"cave", "work", "split"}
+            assert ac.services() and ac.state is ClientState.OPEN
             out = await ac.plan_many(reqs)
             single = await ac.plan("cave", cells[3], cells[-1])
             info = await ac.map_info("cave")
@@ -282,6 +287,8 @@ def test_cli_plan_update_check(service, cave_grid, tmp_path):
     assert ack["changed"] == 1, ack
     up2 = _run(["update", "--map", "work", "--free", f"{r0},{c0}:{r0},{c0}", "--no-ack", *ep])
     assert up2.returncode == 0, up2.stderr
+    whole = _run(["update", "--map", "work", "--grid", str(ROOT / "maps" / "cave.png"), *ep])
+    assert whole.returncode == 0 and "version" in whole.stdout, (whole.stdout, whole.stderr)
     chk = _run(["plan", "--check", "--map", "cave", *ep])
     assert chk.returncode == 0 and chk.stdout.startswith("ok"), (chk.stdout, chk.stderr)
     none = _run(["plan", "--check", "--connect", "tcp/127.0.0.1:1", "--wait", "0.3"])
