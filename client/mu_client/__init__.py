@@ -40,6 +40,7 @@ from .errors import (
     error_for_code,
 )
 from .fleet import Fleet, RobotState
+from .replicas import ReplicaSet
 from .grids import VersionHistory, field_array, free_space_hash
 
 __version__ = "0.1.0"
@@ -51,6 +52,7 @@ __all__ = [
     "AsyncWatch",
     "Fleet",
     "RobotState",
+    "ReplicaSet",
     "Plan",
     "PlanSpec",
     "ClientState",
