@@ -733,3 +733,106 @@ def test_fuzz_counts():
                  "STALE_VERSION", "UNKNOWN_MAP"):
         assert OUTCOMES["plan"][code] > 0, (code, OUTCOMES["plan"])
     assert OUTCOMES["update"]["STALE_VERSION"] > 0
+
+
+# ------------------------------------------------------- end to end over Zenoh
+E2E_EXAMPLES = 40
+E2E_PER_EXAMPLE = 6
+
+
+@pytest.fixture(scope="module")
+def e2e(tmp_path_factory):
+    """The real service (subprocess) serving the tiny map, on a Zenoh hub of its own."""
+    from conftest import Hub
+
+    tmp = tmp_path_factory.mktemp("e2e")
+    Image.fromarray(np.where(TINY.occupied, 0, 255).astype(np.uint8)).save(tmp / "tiny.png")
+    (tmp / "tiny.yaml").write_text("image: tiny.png\nmode: trinary\nresolution: 0.5\norigin: [-1.0, 2.0, 0.0]\n"
+                                   "negate: 0\noccupied_thresh: 0.65\nfree_thresh: 0.25\n")
+    hub = Hub(tmp)
+    svc = hub.service([f"tiny={tmp / 'tiny.yaml'}"], "--workers", "2")
+    model = {"version": 0, "occ": np.array(TINY.occupied), "sent": Counter()}
+    yield hub, svc, model
+    rc = svc.stop()
+    hub.close()
+    assert rc == 0, svc.output()
+
+
+def zget(session: Any, key: str, payload: bytes | None) -> list[tuple[bool, bytes]]:
+    import zenoh
+
+    enc = zenoh.Encoding(s.MSGPACK_ENCODING)
+    out = []
+    for rep in session.get(key, payload=payload, encoding=enc if payload is not None else None, timeout=10):
+        sample = rep.ok if rep.ok is not None else rep.err
+        assert str(sample.encoding) == s.MSGPACK_ENCODING
+        out.append((rep.ok is not None, sample.payload.to_bytes()))
+    return out
+
+
+class _Resp:
+    def __init__(self, ok: bool, payload: bytes) -> None:
+        self.ok, self.payload = ok, payload
+        self.outcome = "OK" if ok else msgpack.unpackb(payload)["name"]
+
+
+STRATEGIES = {"plan": plan_dict(), "field": field_dict(), "info": empty_dict(), "status": empty_dict(),
+              "update": update_dict()}
+
+
+@settings(max_examples=E2E_EXAMPLES, deadline=None, database=None, derandomize=True,
+          suppress_health_check=list(HealthCheck))
+@given(kind=st.sampled_from(KINDS), name=st.sampled_from(["tiny"] * 8 + ["nope", "*"]), data=st.data(), seed=SEEDS)
+def test_e2e_sample_over_zenoh(e2e, kind, name, data, seed):
+    hub, svc, model = e2e
+    session = hub.session
+    d = data.draw(st.one_of(STRATEGIES[kind], STRATEGIES[kind].flatmap(mutate)), label="request")
+    key = s.STATUS_KEY if kind == "status" else f"mu/maps/{name}/{kind}"
+    rng = random.Random(seed)
+    for payload in [packb(d), *fast_mutations(rng, d, E2E_PER_EXAMPLE)]:
+        model["sent"][kind] += 1
+        replies = zget(session, key, payload)
+        if kind == "info" and name == "*":  # the glob lists every served map, one reply each
+            assert len(replies) == 1
+        assert len(replies) == 1, (key, payload, replies)  # exactly one answer, every time
+        ok, body = check_typed(kind, _Resp(*replies[0]))
+        if kind == "update" and name == "tiny":
+            expect, new = reference_update(model["occ"], model["version"], payload)
+            assert (ok and "OK" or body.name) == expect, (payload, body)
+            if ok:
+                assert body.previous_version == model["version"]
+                assert body.free_space_hash == TINY.with_grid(new).free_space_hash()
+                model["version"], model["occ"] = body.version, new
+        elif kind == "update" and not ok:
+            pass
+        elif kind == "plan" and ok:
+            check_path(body, tuple(body.start), {tuple(body.goal)}, model["occ"]) if body.version == \
+                model["version"] else None
+    if kind == "update" and name == "tiny":
+        # publications of invalid updates never change the map: published, then probed
+        # with an acknowledged compare-and-set update that changes nothing
+        for payload in fast_mutations(rng, d, 3):
+            if reference_update(model["occ"], model["version"], payload)[0] != "OK":
+                session.put("mu/maps/tiny/update", payload, encoding=__import__("zenoh").Encoding(s.MSGPACK_ENCODING))
+                model["sent"]["update-put"] += 1
+        cell = free_cells[0] if not model["occ"][tuple(free_cells[0])] else None
+        probe = {"base_version": model["version"], **({"set_free": [cell]} if cell else
+                                                       {"grid": {"height": H, "width": W,
+                                                                 "data": model["occ"].astype(np.uint8).tobytes()}})}
+        (ok, raw), = zget(session, "mu/maps/tiny/update", packb(probe))
+        assert ok, msgpack.unpackb(raw)
+        ack = msgpack.unpackb(raw)
+        assert ack["previous_version"] == model["version"] and ack["changed"] == 0
+        model["version"] = ack["version"]
+    (ok, raw), = zget(session, "mu/maps/tiny/info", None)
+    info = msgpack.unpackb(raw)
+    assert (info["version"], info["free_space_hash"]) == (model["version"],
+                                                          TINY.with_grid(model["occ"]).free_space_hash())
+
+
+def test_e2e_sample_size(e2e):
+    """A few hundred payloads went over Zenoh (when the sample above ran)."""
+    sent = e2e[2]["sent"]
+    if not sent:
+        pytest.skip("the end-to-end sample did not run")
+    assert sum(sent.values()) >= 250, sent
