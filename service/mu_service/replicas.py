@@ -94,13 +94,16 @@ class ReplicaManager:
     def join(self) -> None:
         """Before serving: follow the replica set, adopt the leader's state."""
         s = self.session
+        # the liveliness get first: right after a liveliness subscriber is declared, a get
+        # may be answered from its still incomplete local view (zenoh 1.10)
+        live = {name: self._live_replicas(name) for name in self.engine.maps}
         self._entities.append(s.liveliness().declare_subscriber(
             REPLICA_TOKEN_GLOB, zenoh.handlers.Callback(self._on_token, indirect=False), history=True))
         for name in self.engine.maps:
             self._entities.append(s.declare_subscriber(
                 events_key(name), zenoh.handlers.Callback(self._event_handler(name), indirect=False)))
         for name in self.engine.maps:
-            others = self._live_replicas(name) - {self.me}
+            others = live[name] - {self.me}
             if not others:
                 continue
             leader = min(others)
@@ -329,7 +332,9 @@ class ReplicaManager:
         """Applier thread: the new leader adopts the most advanced live replica's state."""
         best: tuple[int, str] | None = None
         _grid, own = self.engine.maps[name].snapshot()
-        for zid in sorted(self._live_replicas(name) - {self.me}):
+        with self.lock:
+            others = sorted(self.members[name] - {self.me})
+        for zid in others:
             info = self._peer_version(zid, name)
             if info is not None and info > own and (best is None or info > best[0]):
                 best = (info, zid)
