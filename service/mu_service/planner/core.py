@@ -1,4 +1,25 @@
-"""The μ-planner: one factorization per map, an exact field per goal, greedy ascent."""
+"""The μ-planner: one factorization per map, an exact field per goal, greedy ascent.
+
+Factorization (see :mod:`.supernodal`): a multifrontal Cholesky over the grid's
+nested-dissection box tree with dense BLAS-3 fronts, in double precision; every
+field from it is accepted on its residual certificate, and a map whose
+certificate fails (1-cell mazes: factor entries underflow) switches once to the
+scalar log-domain LDL^T of :mod:`.factor`.
+
+Map updates (for the service)::
+
+    new_planner = planner.updated(new_grid, changed=[(r, c), ...])   # changed is optional
+
+returns a new :class:`Planner` for the new map and leaves ``planner`` intact and
+usable from other threads meanwhile (the two share every unchanged factor
+block, read-only).  Only the fronts whose boxes contain or touch a changed cell
+and their ancestors are refactorized, so a local change of ~20 cells costs a
+fraction of a full factorization (bench/results/scale.md).  Cached fields of
+the old planner are *not* valid for the new one: recompute them with
+``new_planner.field(goal)``.  The results equal ``Planner(new_grid)``'s to
+rounding; on a log-domain planner (a maze) ``updated`` refactorizes in the log
+domain, and a map of another shape is factorized from scratch.
+"""
 
 from __future__ import annotations
 
@@ -62,6 +83,11 @@ class Planner:
     factorizes it once; :meth:`field` and :meth:`plan` then serve any goal.
     ``grid`` is a :class:`~mu_service.planner.grid.GridMap` (or any object with a
     boolean ``occupied`` array, or the array itself; True = blocked).
+
+    ``mode``: ``"auto"`` (= ``"double"``, the supernodal factor with the
+    log-domain fallback), ``"log"`` (the scalar log-domain factor from the
+    start) or ``"scalar"`` (the previous core's scalar double LDL^T, kept as a
+    reference).  :meth:`updated` builds the planner of a new map version.
 
     K1 < K2 are the paper's obstacle and goal measures.  The path does not
     depend on them (``log_mu`` is their affine normalisation), but they are kept
@@ -166,7 +192,7 @@ class Planner:
         occ = getattr(grid_or_occupied, "occupied", grid_or_occupied)
         occ = np.ascontiguousarray(np.asarray(occ), dtype=bool)
         kw: dict[str, Any] = dict(k1=self.k1, k2=self.k2)
-        if occ.shape != self.shape or self.factor is None:
+        if occ.shape != self.shape or self.factor is None or not np.any(~occ):
             return Planner(grid_or_occupied, mode=self.mode, **kw)
         diff = np.argwhere(occ != self.occupied)
         if changed is not None:

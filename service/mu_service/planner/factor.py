@@ -1,5 +1,9 @@
 """One factorization of the μ-planner operator, serving every goal exactly.
 
+This is the scalar (up-looking, Davis's LDL) factorization: the planner's
+log-domain factor and the reference for :mod:`.supernodal`, whose dense-front
+double factor the planner uses by default.
+
 ``A = L D L^T`` (after a nested-dissection permutation) is computed once per map.
 The factor is first computed in double precision.  On maps with long narrow
 corridors, and on very large maps, some fill entries of ``L`` fall below the

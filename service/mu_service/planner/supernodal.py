@@ -41,9 +41,11 @@ its unaffected children's update matrices: they are kept for large subtrees
 from __future__ import annotations
 
 import ctypes
+import ctypes.util
 import glob
 import math
 import os
+import platform
 import threading
 import time
 from typing import Callable, Sequence
@@ -109,6 +111,41 @@ def _blas_threads(n: int) -> int:
     if _SET_LOCAL_THREADS is not None:
         return int(_SET_LOCAL_THREADS(n))
     return 0  # pragma: no cover
+
+
+class _FlushSubnormals:
+    """Flush-to-zero and denormals-are-zero (x86-64 MXCSR) in this thread, restored on exit.
+
+    Factor entries below the double range's normal numbers (2.2e-308) are
+    already far below :data:`TINY` and carry no relative accuracy; computing
+    them as subnormals makes BLAS 10-100x slower (2048² maps have a million
+    of them).  Flushed to zero instead, they leave the factor's fields to the
+    residual certificate exactly as before.  No-op off x86-64 glibc.
+    """
+
+    _libm = None
+    _ok = platform.machine() in ("x86_64", "AMD64") and platform.system() == "Linux"
+    if _ok:
+        try:
+            _libm = ctypes.CDLL(ctypes.util.find_library("m") or "libm.so.6")
+        except OSError:  # pragma: no cover
+            _ok = False
+
+    def __enter__(self) -> "_FlushSubnormals":
+        self.saved = None
+        if self._ok and self._libm is not None:
+            env = (ctypes.c_uint8 * 64)()
+            if self._libm.fegetenv(env) == 0:
+                self.saved = env
+                new = (ctypes.c_uint8 * 64)(*env)
+                mx = int.from_bytes(bytes(new[28:32]), "little") | 0x8040  # FTZ | DAZ
+                new[28:32] = list(mx.to_bytes(4, "little"))
+                self._libm.fesetenv(new)
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        if self.saved is not None:
+            self._libm.fesetenv(self.saved)  # type: ignore[union-attr]
 
 
 # ------------------------------------------------------------------- symbolic
@@ -775,9 +812,10 @@ class SupernodalFactor:
         where = np.empty(self.free.size, dtype=np.int64)
         prev = _blas_threads(1)
         try:
-            bad = _numeric(order, compute, self.free, self.node_ptr, self.cells, self.cpos, self.ring_ptr,
-                           self.ring, self.child_ptr, self.child, self.has_u, keep, self.Ub,
-                           self.Lb if Lb is None else Lb, stack, scratch, where, _DPOTRF, _DTRSM, _DSYRK)
+            with _FlushSubnormals():
+                bad = _numeric(order, compute, self.free, self.node_ptr, self.cells, self.cpos, self.ring_ptr,
+                               self.ring, self.child_ptr, self.child, self.has_u, keep, self.Ub,
+                               self.Lb if Lb is None else Lb, stack, scratch, where, _DPOTRF, _DTRSM, _DSYRK)
         finally:
             if prev > 0:
                 _blas_threads(prev)
