@@ -196,7 +196,6 @@ def test_robot_cannot_impersonate_the_service(acl):
 
 
 def test_mapper_changes_the_map_by_query_and_by_publication(acl, cave, spot):
-    before = info(acl.mapper)
     got: list[dict] = []
     cond = threading.Condition()
 
@@ -207,6 +206,18 @@ def test_mapper_changes_the_map_by_query_and_by_publication(acl, cave, spot):
 
     sub = acl.robot.declare_subscriber("mu/maps/work/events", on_event)  # robots may watch events
     try:
+        # the subscription takes a moment to reach the service through the router:
+        # no-op updates until their event arrives
+        for _ in range(50):
+            (ok, _ack), = ask(acl.mapper, "mu/maps/work/update", {"set_free": [START], "id": "warm-up"})
+            assert ok
+            with cond:
+                if cond.wait_for(lambda: bool(got), timeout=0.2):
+                    break
+        assert got, "the robot never received an event"
+        before = info(acl.mapper)
+        with cond:
+            got.clear()
         (ok, ack), = ask(acl.mapper, "mu/maps/work/update", {"set_occupied": list(spot), "id": "m1"})
         assert ok, ack
         assert (ack["previous_version"], ack["version"], ack["changed"]) == (before["version"],
