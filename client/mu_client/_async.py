@@ -37,6 +37,7 @@ from mu_schemas.keys import map_glob
 from ._base import DEFAULT_TIMEOUT, XY, BaseClient, Call, ClientState, Coords, Plan, PlanSpec, decode_event
 from ._transport import Presence, close_quietly, open_session, reply_bytes
 from .errors import ClientClosed, MuError, NoService, ZenohError
+from .replicas import BALANCED_KINDS, ReplicaSet, retryable, route
 
 __all__ = ["AsyncPlannerClient", "AsyncWatch"]
 
@@ -185,11 +186,15 @@ class AsyncPlannerClient(BaseClient):
     def __init__(self, connect: str | Sequence[str] | None = None, *,
                  config: str | os.PathLike[str] | zenoh.Config | None = None,
                  session: zenoh.Session | None = None, timeout: float = DEFAULT_TIMEOUT,
-                 wait: bool = True, mode: str | None = None) -> None:
+                 wait: bool = True, mode: str | None = None, balance: bool = False) -> None:
         super().__init__(timeout=timeout, wait=wait)
         self._session, self._owned = open_session(connect, config, session, mode)
+        #: the replicas of each map, with ``balance=True`` (see PlannerClient)
+        self.replica_set: ReplicaSet | None = None
         try:
             self._presence = Presence(self._session)
+            if balance:
+                self.replica_set = ReplicaSet(self._session)
         except Exception:
             if self._owned:
                 close_quietly(self._session)
@@ -217,6 +222,8 @@ class AsyncPlannerClient(BaseClient):
             self._watches.clear()
         for w in watches:
             w.close()
+        if self.replica_set is not None:
+            self.replica_set.close()
         self._presence.close()
         if self._owned:
             close_quietly(self._session)
@@ -270,6 +277,10 @@ class AsyncPlannerClient(BaseClient):
 
     async def _execute(self, call: Call[T]) -> T:
         self._check_open()
+        if self.replica_set is not None and call.kind in BALANCED_KINDS:
+            result = await self._execute_balanced(self.replica_set, call)
+            if result:
+                return result[0]
         deadline = time.monotonic() + call.budget
         while True:
             if not call.idempotent and not self._presence.matching(call.key):
@@ -289,6 +300,50 @@ class AsyncPlannerClient(BaseClient):
             remaining = deadline - time.monotonic()
             if remaining <= 0 or not await self._wait_ready(call.key, remaining):
                 raise err
+
+    async def _execute_balanced(self, rs: ReplicaSet, call: Call[T]) -> list[T]:
+        """See :meth:`mu_client.PlannerClient._execute_balanced`."""
+        tried: list[str] = []
+        for _attempt in range(2):
+            rcall, zid = route(rs, call, tried)
+            if zid is None:
+                break
+            tried.append(zid)
+            failed = True
+            try:
+                first, elapsed = await self._get(rcall)
+                if first is not None:
+                    try:
+                        out = rcall.finish(first[0], first[1], elapsed * 1e3)
+                        failed = False
+                        return [out]
+                    except MuError as exc:
+                        if not retryable(exc):
+                            failed = False
+                            raise
+            except ZenohError:
+                pass
+            finally:
+                rs.done(zid, failed=failed)
+            if self.state is not ClientState.OPEN:
+                raise ClientClosed("the client was closed during the call")
+        return []
+
+    def replicas(self, map: str) -> list[str]:
+        """The zids of the live replicas of ``map`` (needs ``balance=True``)."""
+        self._check_open()
+        if self.replica_set is None:
+            raise ValueError("replicas() needs AsyncPlannerClient(..., balance=True)")
+        return self.replica_set.replicas(map)
+
+    async def replica_status(self, instance: str, *, timeout: float | None = None) -> Status:
+        """The Status of one service instance (``mu/replicas/{instance}/status``)."""
+        from dataclasses import replace
+
+        from mu_schemas.keys import replica_status_key
+
+        call = self._status_call(timeout)
+        return await self._execute(replace(call, key=replica_status_key(instance), kind="replica status"))
 
     # ------------------------------------------------------------ services
     async def wait_for_service(self, timeout: float = 10.0, *, map: str | None = None) -> list[str]:

@@ -26,41 +26,10 @@ from ._base import (
 )
 from ._transport import Presence, close_quietly, open_session, reply_bytes
 from .errors import MuError, NoService, ZenohError
-from .replicas import ReplicaSet
+from .replicas import BALANCED_KINDS, ReplicaSet, retryable, route
 
-__all__ = ["PlannerClient", "Watch", "BALANCED_KINDS", "route", "retryable"]
+__all__ = ["PlannerClient", "Watch"]
 
-#: The query kinds a balancing client spreads over the replicas of a map.
-BALANCED_KINDS = frozenset({"plan", "info", "field"})
-
-
-def route(rs: ReplicaSet, call: Call[T], exclude: Sequence[str] | tuple[()]) -> tuple[Call[T], str | None]:
-    """``call`` aimed at a replica of its map picked by ``rs`` (``(call, None)`` if none)."""
-    from dataclasses import replace
-
-    from mu_schemas import parse_map_key
-    from mu_schemas.keys import replica_key
-
-    parsed = parse_map_key(call.key)
-    if parsed is None:
-        return call, None
-    zid = rs.pick(parsed[0], exclude)
-    if zid is None:
-        return call, None
-    return replace(call, key=replica_key(zid, parsed[0], parsed[1])), zid
-
-
-def retryable(exc: MuError) -> bool:
-    """True for failures of one replica that another may not have (transport, OVERLOADED,
-    UNKNOWN)."""
-    from mu_schemas import ErrorCode
-
-    from .errors import TransportError
-
-    if isinstance(exc, TransportError):
-        return True
-    code = getattr(exc, "code", None)
-    return code in (ErrorCode.OVERLOADED, ErrorCode.UNKNOWN)
 
 log = logging.getLogger("mu_client")
 T = TypeVar("T")

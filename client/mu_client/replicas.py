@@ -18,16 +18,53 @@ from __future__ import annotations
 import threading
 import time
 from collections import Counter
-from typing import Any, Iterable
+from typing import Any, Iterable, Sequence, TypeVar
 
 import zenoh
 
 from mu_schemas.keys import REPLICA_TOKEN_GLOB, parse_replica_token
 
-__all__ = ["ReplicaSet", "SUSPECT_SECONDS"]
+from ._base import Call
+from .errors import MuError
+
+__all__ = ["ReplicaSet", "SUSPECT_SECONDS", "BALANCED_KINDS", "route", "retryable"]
+
+T = TypeVar("T")
 
 #: How long a replica that failed a query is avoided (seconds).
 SUSPECT_SECONDS = 3.0
+
+#: The query kinds a balancing client spreads over the replicas of a map.
+BALANCED_KINDS = frozenset({"plan", "info", "field"})
+
+
+def route(rs: ReplicaSet, call: Call[T], exclude: Sequence[str] | tuple[()]) -> tuple[Call[T], str | None]:
+    """``call`` aimed at a replica of its map picked by ``rs`` (``(call, None)`` if none)."""
+    from dataclasses import replace
+
+    from mu_schemas import parse_map_key
+    from mu_schemas.keys import replica_key
+
+    parsed = parse_map_key(call.key)
+    if parsed is None:
+        return call, None
+    zid = rs.pick(parsed[0], exclude)
+    if zid is None:
+        return call, None
+    return replace(call, key=replica_key(zid, parsed[0], parsed[1])), zid
+
+
+def retryable(exc: MuError) -> bool:
+    """True for failures of one replica that another may not have (transport, OVERLOADED,
+    UNKNOWN)."""
+    from mu_schemas import ErrorCode
+
+    from .errors import TransportError
+
+    if isinstance(exc, TransportError):
+        return True
+    code = getattr(exc, "code", None)
+    return code in (ErrorCode.OVERLOADED, ErrorCode.UNKNOWN)
 
 
 class ReplicaSet:

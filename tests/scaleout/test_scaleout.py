@@ -6,6 +6,7 @@ moves its traffic to the survivor with no failed plan, which then takes the upda
 
 from __future__ import annotations
 
+import asyncio
 import sys
 import threading
 import time
@@ -84,6 +85,18 @@ def test_balance_update_and_failover(cluster):
         served = {z: after[z] - before[z] for z in zids}
         assert sum(served.values()) == len(pairs), served
         assert min(served.values()) >= len(pairs) // 4, served  # both get a fair share
+
+        # the async client balances the same way
+        async def go():
+            async with mc.AsyncPlannerClient(router.endpoint, mode="client", balance=True) as ac:
+                assert ac.replica_set is not None
+                await asyncio.to_thread(ac.replica_set.wait, "cave", 2, 20)
+                plans = await ac.plan_many([("cave", a, b) for a, b in pairs], return_exceptions=False)
+                assert len(plans) == len(pairs)
+                return dict(ac.replica_set.sent), (await ac.replica_status(zids[0])).instance
+        sent, inst = asyncio.run(go())
+        assert sorted(sent) == zids and min(sent.values()) >= len(pairs) // 4, sent
+        assert inst == zids[0]
 
         # --- updates reach both replicas, in one order; they converge
         leader, follower = zids[0], zids[1]  # smallest zid leads
