@@ -80,6 +80,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                    help="bounded request queue; beyond it queries get OVERLOADED")
     p.add_argument("--deadline-ms", type=float, default=5000.0,
                    help="deadline of requests that give none (ms)")
+    p.add_argument("--no-replicas", action="store_true",
+                   help="serve only the shared keys: no per-replica keys, no leader election or "
+                        "replica sync (an instance that must never take part in a replica set)")
     p.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
     args = p.parse_args(argv)
     if args.workers < 1 or args.queue_size < 1 or args.cache_mb < 0 or args.deadline_ms <= 0:
@@ -163,7 +166,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         config = build_config(args.zenoh_config, args.listen, args.connect,
                               multicast=True if args.multicast else None)
-        server = Server(engine, config, workers=args.workers, queue_size=args.queue_size).start()
+        server = Server(engine, config, workers=args.workers, queue_size=args.queue_size,
+                        replicas=not args.no_replicas).start()
     except Exception as exc:
         console.print(f"mu-service: error: cannot start Zenoh: {exc}")
         engine.close()
@@ -179,7 +183,8 @@ def main(argv: list[str] | None = None) -> int:
     out.print(f"mu-service: zenoh {config.get_json('mode')} {server.instance} listening on {listen}, "
               f"connecting to {connect}; {args.workers} workers, cache {args.cache_mb:g} MiB")
     out.print(f"mu-service: ready; serving {', '.join(names)} on mu/maps/{{map}}/(plan|info|field|update), "
-              f"status on mu/status")
+              f"status on mu/status"
+              + ("" if args.no_replicas else f"; as replica {server.instance} on mu/replicas/{server.instance}/..."))
     sys.stdout.flush()
     try:
         while not stop.wait(0.5):
