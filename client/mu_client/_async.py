@@ -37,7 +37,7 @@ from mu_schemas.keys import map_glob
 from ._base import DEFAULT_TIMEOUT, XY, BaseClient, Call, ClientState, Coords, Plan, PlanSpec, decode_event
 from ._transport import Presence, close_quietly, open_session, reply_bytes
 from .errors import ClientClosed, MuError, NoService, ZenohError
-from .replicas import BALANCED_KINDS, ReplicaSet, retryable, route
+from .replicas import BALANCED_KINDS, ReplicaSet, newest_per_map, retryable, route
 
 __all__ = ["AsyncPlannerClient", "AsyncWatch"]
 
@@ -410,7 +410,7 @@ class AsyncPlannerClient(BaseClient):
         except zenoh.ZError as exc:
             raise ZenohError(f"Zenoh failed: {exc}") from None
         out = [call.finish(True, data, 0.0) for ok, data in await q.future if ok]
-        return sorted(out, key=lambda m: m.name)
+        return newest_per_map(out)
 
     async def status(self, *, timeout: float | None = None) -> Status:
         return await self._execute(self._status_call(timeout))

@@ -26,7 +26,7 @@ from ._base import (
 )
 from ._transport import Presence, close_quietly, open_session, reply_bytes
 from .errors import MuError, NoService, ZenohError
-from .replicas import BALANCED_KINDS, ReplicaSet, retryable, route
+from .replicas import BALANCED_KINDS, ReplicaSet, newest_per_map, retryable, route
 
 __all__ = ["PlannerClient", "Watch"]
 
@@ -348,7 +348,7 @@ class PlannerClient(BaseClient):
                     out.append(call.finish(True, data, 0.0))
         except zenoh.ZError as exc:
             raise ZenohError(f"Zenoh failed: {exc}") from None
-        return sorted(out, key=lambda m: m.name)
+        return newest_per_map(out)
 
     def status(self, *, timeout: float | None = None) -> Status:
         """The service's status (uptime, maps, cache, queue, counters, latency)."""

@@ -22,12 +22,13 @@ from typing import Any, Iterable, Sequence, TypeVar
 
 import zenoh
 
+from mu_schemas import MapInfo
 from mu_schemas.keys import REPLICA_TOKEN_GLOB, parse_replica_token
 
 from ._base import Call
 from .errors import MuError
 
-__all__ = ["ReplicaSet", "SUSPECT_SECONDS", "BALANCED_KINDS", "route", "retryable"]
+__all__ = ["ReplicaSet", "SUSPECT_SECONDS", "BALANCED_KINDS", "route", "retryable", "newest_per_map"]
 
 T = TypeVar("T")
 
@@ -65,6 +66,17 @@ def retryable(exc: MuError) -> bool:
         return True
     code = getattr(exc, "code", None)
     return code in (ErrorCode.OVERLOADED, ErrorCode.UNKNOWN)
+
+
+def newest_per_map(infos: Iterable[MapInfo]) -> list[MapInfo]:
+    """One MapInfo per map name (the newest version when several replicas answered),
+    sorted by name."""
+    best: dict[str, MapInfo] = {}
+    for info in infos:
+        have = best.get(info.name)
+        if have is None or info.version > have.version:
+            best[info.name] = info
+    return [best[n] for n in sorted(best)]
 
 
 class ReplicaSet:

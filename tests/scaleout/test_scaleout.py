@@ -74,6 +74,7 @@ def test_balance_update_and_failover(cluster):
     with PlannerClient(router.endpoint, mode="client", balance=True, timeout=5.0) as client:
         assert client.replica_set is not None
         assert client.replica_set.wait("cave", 2, timeout=20) == zids
+        assert [m.name for m in client.maps()] == ["cave"]  # one entry per map, not per replica
 
         # --- balancing: both replicas serve plans (their own status counters say so)
         before = {z: client.replica_status(z).requests.get("plan", {}).get("OK", 0) for z in zids}
