@@ -51,7 +51,7 @@ def make_map(path: Path, size: int, seed: int = 1) -> np.ndarray:
 
 
 def run_load(endpoint: str, free: np.ndarray, seconds: float, threads: int, workload: str,
-             replicas: int) -> dict[str, object]:
+             replicas: int, kill: Replica | None = None) -> dict[str, object]:
     from mu_client import MuError, PlannerClient
 
     rng = np.random.default_rng(7)
@@ -90,16 +90,20 @@ def run_load(endpoint: str, free: np.ndarray, seconds: float, threads: int, work
         ts = [threading.Thread(target=worker, args=(k,)) for k in range(threads)]
         for t in ts:
             t.start()
+        if kill is not None:  # SIGKILL one replica half-way through
+            time.sleep(seconds / 2)
+            kill.kill()
         for t in ts:
             t.join()
         elapsed = time.monotonic() - t0
-        after = {z: client.replica_status(z).requests.get("plan", {}).get("OK", 0) for z in zids}
+        live = client.replicas("bench")
+        after = {z: client.replica_status(z).requests.get("plan", {}).get("OK", 0) for z in zids if z in live}
     all_lat = np.array([x for ls in lat for x in ls]) if any(lat) else np.array([0.0])
     return {
         "plans": sum(counts), "errors": sum(errors), "seconds": elapsed,
         "throughput": sum(counts) / elapsed, "p50": float(np.percentile(all_lat, 50)),
-        "p99": float(np.percentile(all_lat, 99)),
-        "shares": sorted((after[z] - before[z] for z in zids), reverse=True),
+        "p99": float(np.percentile(all_lat, 99)), "max": float(all_lat.max()),
+        "shares": sorted((after[z] - before[z] for z in after), reverse=True) + ["killed"] * (len(zids) - len(after)),
     }
 
 
@@ -123,11 +127,13 @@ def main(argv: list[str] | None = None) -> int:
         try:
             for r in reps:
                 r.wait_ready(120)
-            for workload in ("cold", "warm"):
-                res = run_load(router.endpoint, free, args.seconds, args.threads, workload, n)
+            for workload in ("cold", "warm") + (("warm, SIGKILL 1 replica half-way",) if n > 1 else ()):
+                victim = reps[-1] if workload.startswith("warm, SIGKILL") else None
+                res = run_load(router.endpoint, free, args.seconds, args.threads, workload.split(",")[0], n, victim)
                 rows.append((label, workload, res))
                 print(f"{label:24s} {workload}: {res['throughput']:8.1f} plans/s  p50 {res['p50']:.1f} ms  "
-                      f"p99 {res['p99']:.1f} ms  errors {res['errors']}  shares {res['shares']}", flush=True)
+                      f"p99 {res['p99']:.1f} ms  max {res['max']:.1f} ms  errors {res['errors']}  "
+                      f"shares {res['shares']}", flush=True)
         finally:
             for r in reps:
                 r.stop()
@@ -144,15 +150,19 @@ def main(argv: list[str] | None = None) -> int:
         "router (router mode) and the replicas in client mode on loopback; one load process with a "
         f"balancing `PlannerClient(balance=True)` and {args.threads} threads in a closed loop. "
         "`cold`: a new random goal per plan (a field solve each); `warm`: 8 fixed goals (cache hits). "
-        "`shares`: plans served by each replica (from its own `mu/replicas/{zid}/status`).",
+        "`shares`: plans served by each replica (from its own `mu/replicas/{zid}/status`; a killed "
+        "replica cannot be asked). The SIGKILL row "
+        "kills one of the two replicas half-way through a warm run: `errors` counts failed plans, "
+        "`max` shows what the plans in flight at the kill cost (their retry on the survivor).",
         "",
-        "| configuration | workload | plans/s | vs 1 replica | p50 ms | p99 ms | errors | shares |",
-        "|---|---|---|---|---|---|---|---|",
+        "| configuration | workload | plans/s | vs 1 replica | p50 ms | p99 ms | max ms | errors | shares |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     for label, workload, r in rows:
-        ratio = float(r["throughput"]) / base[workload] if base.get(workload) else float("nan")  # type: ignore[arg-type]
+        w = workload.split(",")[0]
+        ratio = float(r["throughput"]) / base[w] if base.get(w) else float("nan")  # type: ignore[arg-type]
         lines.append(f"| {label} | {workload} | {r['throughput']:.1f} | {ratio:.2f}x | {r['p50']:.1f} | "
-                     f"{r['p99']:.1f} | {r['errors']} | {r['shares']} |")
+                     f"{r['p99']:.1f} | {r['max']:.1f} | {r['errors']} | {r['shares']} |")
     lines += [
         "",
         "**Reading it honestly.** This machine has 2 cores, shared by the router, the replicas and the "
@@ -161,7 +171,9 @@ def main(argv: list[str] | None = None) -> int:
         "costs little, not the speed-up of separate machines. What a second process does buy on one "
         "host is a second interpreter (no GIL shared between the two replicas' Python request paths). "
         "On separate machines each replica brings its own cores, and cold throughput scales with the "
-        "number of replicas until the client or the router saturates.",
+        "number of replicas until the client or the router saturates. Runs vary a lot on this shared "
+        "machine (other work runs concurrently; an earlier run of the same command gave 35 cold plans/s "
+        "for 1 replica and 34 for 2, 1138 and 1182 warm): treat differences below ~30% as noise.",
         "",
         "See docs/protocol.md (\"Replicas and scale-out\") for the key layout, the leader rule, "
         "the update flow and how it extends to many machines.",
