@@ -743,7 +743,16 @@ E2E_PER_EXAMPLE = 6
 @pytest.fixture(scope="module")
 def e2e(tmp_path_factory):
     """The real service (subprocess) serving the tiny map, on a Zenoh hub of its own."""
-    from conftest import Hub
+    # the suite-wide helpers live in tests/conftest.py; import that file by path (a bare
+    # "from conftest import" picks whichever conftest module pytest imported last)
+    import importlib.util
+    from pathlib import Path
+
+    spec = importlib.util.spec_from_file_location("_mu_root_conftest", Path(__file__).resolve().parents[1] / "conftest.py")
+    assert spec is not None and spec.loader is not None
+    root_conftest = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(root_conftest)
+    Hub = root_conftest.Hub
 
     tmp = tmp_path_factory.mktemp("e2e")
     Image.fromarray(np.where(TINY.occupied, 0, 255).astype(np.uint8)).save(tmp / "tiny.png")

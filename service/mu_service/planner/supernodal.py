@@ -307,7 +307,10 @@ def _numeric(order, compute, free, node_ptr, perm, cpos, ring_ptr, ring, child_p
     chars = np.array([ord('L'), ord('R'), ord('T'), ord('N')], dtype=np.uint8)
     iv = np.zeros(4, dtype=np.int32)  # m, k, b, info
     dv = np.array([1.0, -1.0])
-    cp = chars.ctypes.data
+    # the BLAS/LAPACK character arguments are read through chars.ctypes.data at each
+    # call: a pointer taken once up front would let numba free ``chars`` after its last
+    # use, and LAPACK then read freed memory ("DPOTRF parameter number 1 had an
+    # illegal value", seen intermittently on small maps)
     rel = np.empty(1 + _max_ring(ring_ptr), dtype=np.int64)
     sp = 0
     for j in order:
@@ -380,6 +383,7 @@ def _numeric(order, compute, free, node_ptr, perm, cpos, ring_ptr, ring, child_p
             iv[1] = k
             iv[2] = b
             iv[3] = 0
+            cp = chars.ctypes.data
             potrf(cp, iv[1:].ctypes.data, Ls.ctypes.data, iv.ctypes.data, iv[3:].ctypes.data)
             if iv[3] != 0:
                 return j
@@ -389,6 +393,7 @@ def _numeric(order, compute, free, node_ptr, perm, cpos, ring_ptr, ring, child_p
                      Ls.ctypes.data, iv.ctypes.data, Lr.ctypes.data, iv.ctypes.data)
                 syrk(cp, cp + 3, iv[2:].ctypes.data, iv[1:].ctypes.data, dv[1:].ctypes.data, Lr.ctypes.data,
                      iv.ctypes.data, dv.ctypes.data, F22.ctypes.data, iv[2:].ctypes.data)
+            chars[0] = ord('L')  # keeps ``chars`` alive past the calls above
         if has_u[j] and not keep[j]:
             D = stack[sp:sp + b * b]
             for jj in range(b):
