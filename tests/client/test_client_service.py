@@ -119,7 +119,16 @@ def test_overloaded_and_query_timeout(tmp_path, cave_grid):
             assert isinstance(info.value, mc.TransportError) and info.value.sent
         finally:
             svc.resume()
-        assert c.plan("ovl", cells[0], cells[1]).n_steps >= 1
+        # the paused request may still occupy the one-slot queue for a moment: a plan
+        # after resume() is answered, OVERLOADED at worst, until the queue drains
+        for _attempt in range(50):
+            try:
+                assert c.plan("ovl", cells[0], cells[1]).n_steps >= 1
+                break
+            except mc.Overloaded:
+                continue
+        else:
+            pytest.fail("the service stayed OVERLOADED after resuming")
         c.close()
     finally:
         svc.stop()
