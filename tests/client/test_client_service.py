@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import time
+
 import asyncio
 import json
 import threading
@@ -126,7 +128,7 @@ def test_overloaded_and_query_timeout(tmp_path, cave_grid):
                 assert c.plan("ovl", cells[0], cells[1]).n_steps >= 1
                 break
             except mc.Overloaded:
-                continue
+                time.sleep(0.05)  # back off while the stale request drains
         else:
             pytest.fail("the service stayed OVERLOADED after resuming")
         c.close()
