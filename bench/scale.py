@@ -2,7 +2,8 @@
 large maps, beside scipy SuperLU (MMD and our nested dissection) and the previous
 core's scalar LDL^T; paths against the previous core.
 
-Maps: ``random_obstacles(N, N, 0.2, seed=0)``.  Times are wall-clock, best of
+Maps: ``random_obstacles(N, N, 0.2, seed=0)``.  SuperLU runs in symmetric
+mode with diagonal pivots (see ``SUPERLU_SPD``).  Times are wall-clock, best of
 ``--repeat`` (the machine is shared: other processes' load inflates single
 runs); ``cpu`` columns are the process CPU time of the best run.
 
@@ -32,6 +33,12 @@ ROOT = Path(__file__).resolve().parents[1]
 MOVINGAI = ROOT.parent / "shared" / "benchmarks" / "movingai"
 PATH_MAPS = ["random512-20-0.map", "Berlin_0_512.map", "den520d.map", "maze512-8-0.map", "warehouse-20-40-10-2-2.map",
              "AR0011SR.map"]
+
+
+#: SuperLU on a symmetric positive definite matrix: diagonal pivots, symmetric
+#: mode.  (With the default threshold pivoting, MMD_AT_PLUS_A takes 1.4 s at
+#: 128² and 227 s at 256² on this machine, for the same fill.)
+SUPERLU_SPD = dict(options=dict(SymmetricMode=True), diag_pivot_thresh=0.0)
 
 
 def timed(fn, repeat):
@@ -87,14 +94,14 @@ def factor_row(N, repeat, superlu, scalar):
         A, _ = build_operator(~occ)
         A = A.tocsc()
         t0 = time.perf_counter()
-        lu = spla.splu(A, permc_spec="MMD_AT_PLUS_A")
+        lu = spla.splu(A, permc_spec="MMD_AT_PLUS_A", **SUPERLU_SPD)
         row["mmd"] = time.perf_counter() - t0
         row["mmd_fill"] = (lu.L.nnz + lu.U.nnz) / 1e6
         del lu
         perm = nested_dissection(~occ)
         t0 = time.perf_counter()
         B = A[perm][:, perm].tocsc()
-        lu = spla.splu(B, permc_spec="NATURAL")
+        lu = spla.splu(B, permc_spec="NATURAL", **SUPERLU_SPD)
         row["nd"] = time.perf_counter() - t0
         row["nd_fill"] = (lu.L.nnz + lu.U.nnz) / 1e6
         del lu, B
@@ -106,7 +113,7 @@ def field_row(p, occ, repeat):
     for g in goal_cells(occ):
         t, cpu, f = timed(lambda g=g: p.field(g), repeat)
         worst = max(worst, t)
-        fields.append((g, t, cpu, f, p.factor.redone))
+        fields.append((g, t, cpu, f, getattr(p.factor, "redone", "– (log factor)")))
     return worst, fields
 
 
@@ -220,7 +227,9 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--sizes", type=int, nargs="*", default=[512, 1024, 2048])
     ap.add_argument("--repeat", type=int, default=3)
-    ap.add_argument("--no-superlu", action="store_true")
+    ap.add_argument("--no-superlu", action="store_true", help="skip SuperLU and the previous scalar LDL^T")
+    ap.add_argument("--no-updates", action="store_true")
+    ap.add_argument("--no-paths", action="store_true")
     ap.add_argument("--starts", type=int, default=100)
     ap.add_argument("--out", type=Path, default=None)
     args = ap.parse_args()
@@ -246,7 +255,7 @@ def main() -> int:
     planners = {}
     for N in args.sizes:
         superlu = not args.no_superlu and N <= 1024
-        row, p, occ = factor_row(N, args.repeat if N < 2048 else 1, superlu, scalar=N <= 1024)
+        row, p, occ = factor_row(N, args.repeat if N < 2048 else 1, superlu, scalar=superlu)
         planners[N] = (p, occ)
         sc = f"{row['scalar']:.2f}" if "scalar" in row else "–"
         mmd = f"{row['mmd']:.1f} ({row['mmd_fill']:.0f})" if "mmd" in row else "–"
@@ -263,6 +272,9 @@ def main() -> int:
         for g, t, cpu, f, red in fields:
             lm = f.log_mu[np.isfinite(f.log_mu)]
             emit(f"| {N}² | {g} | **{t:.3f}** | {cpu:.3f} | {red} | {f.residual:.1e} | {lm.min():.0f} | {f.method} |")
+        if p.factor_kind == "log":
+            emit(f"| {N}² | | | | | | | a field failed its certificate: switched to the log-domain factor "
+                 f"(planner total factor time now {p.factor_seconds:.1f} s) |")
     emit()
     emit("### 3. Update latency: `updated()` + the cached goal's new field + plan")
     emit()
@@ -273,7 +285,7 @@ def main() -> int:
          "| same support as fresh | max rel. Δ log u | same path | start reachable |")
     emit("|" + "---|" * 13)
     for N in args.sizes:
-        if N > 1024:
+        if N > 1024 or args.no_updates:
             continue
         for r in update_rows(N, args.repeat):
             emit(f"| {N}² | {r['name']} | {r['changed']} | **{r['t']:.3f}** | {r['cpu']:.3f} | {r['tu']:.3f} "
@@ -284,7 +296,7 @@ def main() -> int:
     emit()
     emit("| map | size | identical paths | factor (new / previous) |")
     emit("|---|---|---|---|")
-    for name, shape, same, total, kn, ko in path_rows(args.starts):
+    for name, shape, same, total, kn, ko in ([] if args.no_paths else path_rows(args.starts)):
         emit(f"| {name} | {shape[0]}x{shape[1]} | {same}/{total} | {kn} / {ko} |")
     emit()
     emit(f"load average at end: {os.getloadavg()[0]:.1f}")
