@@ -63,12 +63,15 @@ class FieldCache:
         self._bytes = 0
         self.hits = self.misses = self.coalesced = self.computed = self.evictions = 0
 
-    def get(self, key: Hashable) -> Any | None:
+    def get(self, key: Hashable, *, count: bool = False) -> Any | None:
+        """The cached value or None (never computes); ``count`` records a hit."""
         with self._lock:
             item = self._items.get(key)
             if item is None:
                 return None
             self._items.move_to_end(key)
+            if count:
+                self.hits += 1
             return item[0]
 
     def get_or_compute(self, key: Hashable, compute: Callable[[], Any],

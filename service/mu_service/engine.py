@@ -111,6 +111,10 @@ def _peek_id(payload: bytes | None) -> Any:
     return None
 
 
+class _NotCached(Exception):
+    """Internal: a cached_only request needs work that may take long."""
+
+
 class MapSlot:
     """One served map: its newest grid and version, its ready factor, its threads."""
 
@@ -197,7 +201,7 @@ class MapSlot:
                 self.variants.popitem(last=False)
             return planner, labels
 
-    def path_clear(self, cells: Sequence[tuple[int, int]]) -> bool:
+    def path_clear(self, cells: Sequence[tuple[int, int]] | np.ndarray) -> bool:
         """True when no path cell is occupied in the newest installed grid."""
         arr = np.asarray(cells, dtype=np.int64).reshape(-1, 2)
         occ = self.grid.occupied
@@ -284,6 +288,9 @@ class Engine:
                  update_capacity: int = 256, robots: dict[str, float] | None = None) -> None:
         #: named robot profiles: name -> radius (metres)
         self.robots: dict[str, float] = dict(robots or {})
+        #: per-thread: the current request must not wait or compute (see handle())
+        self._cached_only = threading.local()
+        self._cached_only.flag = False
         self.cache = FieldCache(int(cache_mb * 1024 * 1024))
         self.stats = Stats()
         self.store = StateStore(state_dir) if state_dir else None
@@ -332,14 +339,24 @@ class Engine:
 
     # --------------------------------------------------------------- entry
     def handle(self, kind: str, map_name: str | None, payload: bytes | None,
-               arrived: float | None = None) -> Response:
-        """Answer one query (plan, info, field, status, update); never raises."""
+               arrived: float | None = None, *, cached_only: bool = False) -> Response | None:
+        """Answer one query (plan, info, field, status, update); never raises.
+
+        With ``cached_only`` (plans only), returns None instead of doing anything
+        that could take long: when the goal's field is not cached or the map's
+        newest version is not factorized yet.  The server uses it to answer
+        cached plans straight from Zenoh's callback thread.
+        """
         arrived = time.monotonic() if arrived is None else arrived
         if kind == "update":
             return self._update_sync(map_name, payload)
         try:
+            if cached_only:
+                self._cached_only.flag = True
             data = self._dispatch(kind, map_name, payload or b"", arrived)
             resp = Response(True, data, "OK")
+        except _NotCached:
+            return None
         except ServiceError as exc:
             resp = Response(False, _error_bytes(exc.code, exc.message, details=exc.details,
                                                 req_id=_peek_id(payload), map_name=map_name,
@@ -348,6 +365,8 @@ class Engine:
             log.error("internal error on %s %r:\n%s", kind, map_name, traceback.format_exc())
             resp = Response(False, _error_bytes(ErrorCode.UNKNOWN, f"internal error: {type(exc).__name__}: {exc}",
                                                 req_id=_peek_id(payload), map_name=map_name), "UNKNOWN")
+        finally:
+            self._cached_only.flag = False
         latency = (time.monotonic() - arrived) * 1e3 if kind == "plan" else None
         self.stats.record(kind, resp.outcome, latency)
         return resp
@@ -519,16 +538,27 @@ class Engine:
             self._check_cells(slot, grid, version, start, [])
         else:
             self._check_cells(slot, grid, version, start, goals)
+        fast = getattr(self._cached_only, "flag", False)
+        if fast and slot.ready_version < version:
+            raise _NotCached()
         planner, rv = slot.wait_ready(version, deadline)
         labels = None
+        if fast and radius > 0:
+            raise _NotCached()  # footprint variants may need building
         if radius > 0:
             planner, labels = slot.variant(radius, planner, rv)
         if radius > 0 or tol_cells > 0:
             goals = self._footprint_goals(slot, grid, planner, labels, start, goals, radius, tol_cells, rv)
         key = (slot.name, rv, tuple(goals), radius)
         t0 = time.perf_counter()
+        cached = self.cache.get(key, count=True) if fast else None
+        if fast and cached is None:
+            raise _NotCached()
         try:
-            field, hit = self.cache.get_or_compute(key, lambda: planner.field(goals), deadline)
+            if cached is not None:
+                field, hit = cached, True
+            else:
+                field, hit = self.cache.get_or_compute(key, lambda: planner.field(goals), deadline)
         except CacheTimeout as exc:
             raise ServiceError(ErrorCode.TIMEOUT, str(exc), version=rv) from None
         except PlannerError as exc:
@@ -548,7 +578,7 @@ class Engine:
             except PlannerError as exc:
                 raise ServiceError(ErrorCode.from_name(exc.code), str(exc), version=rv) from None
             solve_ms += (time.perf_counter() - t1) * 1e3
-            if slot.path_clear(plan.cells):
+            if slot.path_clear(plan.array):
                 break
             hit = False  # a newer version occupied a path cell: plan again on it
         else:
@@ -556,7 +586,7 @@ class Engine:
                                version=rv)
         queued_ms = (started - arrived) * 1e3
         total_ms = (time.monotonic() - arrived) * 1e3
-        world = _world_points(grid, plan.cells)
+        world = _world_points(grid, plan.array)
         smooth_world = None
         if req.smooth:
             from mu_service.planner.smooth import smooth_path
@@ -700,12 +730,12 @@ class Engine:
             log.exception("failed to publish the event of %r version %d", name, version)
 
 
-def _world_points(grid: Any, cells: Sequence[tuple[int, int]]) -> list[tuple[float, float]]:
+def _world_points(grid: Any, cells: Sequence[tuple[int, int]] | np.ndarray) -> list[tuple[float, float]]:
     """``grid.cell_to_world`` of every cell, vectorized for the common yaw-0 case."""
     ox, oy, yaw = grid.origin
     if yaw != 0.0:
-        return [grid.cell_to_world(r, c) for r, c in cells]
-    arr = np.asarray(cells, dtype=np.float64).reshape(-1, 2)
+        return [grid.cell_to_world(int(r), int(c)) for r, c in cells]
+    arr = np.asarray(cells).reshape(-1, 2)
     res = grid.resolution
     xs = ox + (arr[:, 1] + 0.5) * res
     ys = oy + (grid.occupied.shape[0] - 1 - arr[:, 0] + 0.5) * res

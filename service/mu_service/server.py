@@ -205,6 +205,13 @@ class Server:
                     "update", ErrorCode.OVERLOADED, f"the update queue of map {name!r} is full", name, payload))
             return
         assert self.dispatcher is not None
+        if kind == "plan":
+            # a plan whose goal field is cached takes tens of microseconds: answer it
+            # here, on Zenoh's callback thread, rather than hand it to a worker
+            resp = self.engine.handle(kind, name, payload, arrived, cached_only=True)
+            if resp is not None:
+                self._send(query, reply_key, resp)
+                return
         job = Job(kind, name, payload, lambda resp: self._send(query, reply_key, resp), arrived)
         if not self.dispatcher.submit(job):
             self._send(query, reply_key, self.engine.error_response(

@@ -45,7 +45,7 @@ from .supernodal import SupernodalFactor, TreeOutgrown
 from .metrics import obstacle_distance
 from .operator import build_operator, free_index
 from .ordering import nested_dissection
-from .path import Plan, ascend, make_plan
+from .path import Plan, ascend_array, make_plan
 
 Cell = tuple[int, int]
 
@@ -250,6 +250,8 @@ class Planner:
         return r, c
 
     def _goals(self, goal: Any) -> list[Cell]:
+        if isinstance(goal, tuple) and len(goal) == 2 and not isinstance(goal[0], (tuple, list)):
+            return [self._check(goal, GoalOutsideMap, GoalOccupied, "goal")]  # the common case, fast
         g = np.asarray(goal, dtype=object) if not isinstance(goal, np.ndarray) else goal
         if g.ndim == 1:
             cells = [goal]
@@ -356,7 +358,7 @@ class Planner:
                 raise InvalidRequest(f"field is for goals {field.goals}, not {tuple(goals)}")
         if not np.isfinite(field.log_mu[s]):
             raise NoValidPath(f"start {s} is not connected to the goal {self._goal_text(field)}")
-        cells = ascend(field, self.free, s)
+        cells = ascend_array(field, self.free, s)
         if cells is None:  # pragma: no cover - excluded by the maximum principle
             raise NoValidPath(f"greedy ascent from {s} stalled (field residual {field.residual:.3g})")
         return make_plan(cells, field, self.distance)

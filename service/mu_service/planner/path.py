@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from dataclasses import field as dc_field
 
 import numpy as np
 
@@ -23,6 +24,8 @@ class Plan:
     d_min: float
     d_avg: float
     log_mu: list[float]
+    #: ``cells`` as an (n, 2) int64 array (read-only)
+    array: np.ndarray = dc_field(default=None, repr=False)  # type: ignore[assignment]
 
     def world_points(self, grid) -> list[tuple[float, float]]:  # type: ignore[no-untyped-def]
         return [grid.cell_to_world(r, c) for r, c in self.cells]
@@ -51,10 +54,11 @@ def ascend_array(field: Field, free: np.ndarray, start: tuple[int, int]) -> np.n
     return out[:m]
 
 
-def make_plan(cells: list[tuple[int, int]] | np.ndarray, field: Field, distance: np.ndarray) -> Plan:
-    arr = np.asarray(cells, dtype=np.int64).reshape(-1, 2)
+def make_plan(cells: list[tuple[int, int]] | np.ndarray, fld: Field, distance: np.ndarray) -> Plan:
+    arr = np.array(cells, dtype=np.int64).reshape(-1, 2)
+    arr.setflags(write=False)
     pm = path_metrics(arr, distance)
-    lm = field.log_mu[arr[:, 0], arr[:, 1]].tolist()
+    lm = fld.log_mu[arr[:, 0], arr[:, 1]].tolist()
     cells = list(map(tuple, arr.tolist()))
     return Plan(
         start=cells[0],
@@ -65,7 +69,8 @@ def make_plan(cells: list[tuple[int, int]] | np.ndarray, field: Field, distance:
         d_min=pm.d_min,
         d_avg=pm.d_avg,
         log_mu=lm,
+        array=arr,
     )
 
 
-__all__ = ["Plan", "ascend", "make_plan"]
+__all__ = ["Plan", "ascend", "ascend_array", "make_plan"]
