@@ -32,18 +32,23 @@ def dense_mu(occ: np.ndarray, goal, k1=-1.0, k2=1.0) -> np.ndarray:
     return out
 
 
-def dense_ascent(mu: np.ndarray, occ: np.ndarray, start, goal):
-    """Greedy ascent on a dense mu grid with the documented tie rule."""
+def dense_ascent(mu: np.ndarray, occ: np.ndarray, start, goal, k1=-1.0, k2=1.0):
+    """Greedy ascent on a dense mu grid with the documented tie rule: the best
+    neighbour by log u = log((mu - K1)/(K2 - K1)); values within 1e-11 of it
+    (relative) are ties, taken in the order N, E, S, W, NE, SE, SW, NW."""
     h, w = occ.shape
+    with np.errstate(divide="ignore"):
+        lu = np.log(np.maximum((mu - k1) / (k2 - k1), 0.0))
     path = [tuple(start)]
     r, c = start
     while (r, c) != tuple(goal):
-        best, nxt = mu[r, c], None
-        for dr, dc in NEIGHBOURS:
-            rr, cc = r + dr, c + dc
-            if 0 <= rr < h and 0 <= cc < w and not occ[rr, cc] and mu[rr, cc] > best:
-                best, nxt = mu[rr, cc], (rr, cc)
-        assert nxt is not None, "dense ascent stalled"
+        cur = lu[r, c]
+        nbrs = [(rr, cc) for dr, dc in NEIGHBOURS
+                if 0 <= (rr := r + dr) < h and 0 <= (cc := c + dc) < w and not occ[rr, cc]]
+        best = max(lu[n] for n in nbrs)
+        assert best > cur, "dense ascent stalled"
+        tol = 1e-11 * max(1.0, abs(best))
+        nxt = next(n for n in nbrs if lu[n] > cur and lu[n] >= best - tol)
         r, c = nxt
         path.append(nxt)
     return path
@@ -138,7 +143,7 @@ def test_any_k2_above_k1_gives_the_same_path(k1, k2):
     mu = dense_mu(occ, goal, k1, k2)
     if not np.isfinite(p.field(goal).log_mu[start]):
         pytest.skip("start not connected")  # pragma: no cover - seed chosen connected
-    assert p.plan(start, goal).cells == dense_ascent(mu, occ, start, goal)
+    assert p.plan(start, goal).cells == dense_ascent(mu, occ, start, goal, k1, k2)
     assert p.plan(start, goal).cells == Planner(occ).plan(start, goal).cells
     # the field's mu() recovers the paper's measure
     np.testing.assert_allclose(p.field(goal).mu(k1, k2)[~occ], mu[~occ], atol=1e-10 * (abs(k1) + abs(k2)))

@@ -600,14 +600,48 @@ def harmonic_residual(logu, free, goalmask):
     return worst
 
 
+#: Relative tolerance under which two neighbours' log u count as tied.
+TIE_REL = 1e-11
+
+
+@njit(cache=True, nogil=True)
+def best_step(logu, free, r, c):
+    """Index (0..7, order N, E, S, W, NE, SE, SW, NW) of the greedy step from
+    (r, c), or -1 when no free neighbour is strictly higher; see :func:`ascend`."""
+    h, w = logu.shape
+    cur = logu[r, c]
+    best = cur
+    for k in range(8):
+        rr = r + _DR[k]
+        cc = c + _DC[k]
+        if 0 <= rr < h and 0 <= cc < w and free[rr, cc]:
+            v = logu[rr, cc]
+            if v > best:
+                best = v
+    if not best > cur:
+        return -1
+    tol = TIE_REL * max(1.0, abs(best))
+    for k in range(8):
+        rr = r + _DR[k]
+        cc = c + _DC[k]
+        if 0 <= rr < h and 0 <= cc < w and free[rr, cc]:
+            v = logu[rr, cc]
+            if v > cur and v >= best - tol:
+                return k
+    return -1  # pragma: no cover - the best neighbour always qualifies
+
+
 @njit(cache=True, nogil=True)
 def ascend(logu, free, goalmask, r, c, maxsteps, out):
     """Greedy ascent from (r, c): step to the free neighbour of highest log u.
 
-    Exact ties keep the first neighbour in the order N, E, S, W, NE, SE, SW, NW.
-    Stops at a goal cell.  Returns the number of cells written to ``out``
-    (shape (maxsteps, 2)); a negative count -m means the ascent stalled (no
-    strictly higher neighbour) after m cells.
+    Neighbours within ``TIE_REL * max(1, |best|)`` of the best value are ties
+    (values that close are rounding apart: two exact solvers may order them
+    either way); ties go to the first neighbour in the order N, E, S, W, NE,
+    SE, SW, NW.  The step must be strictly uphill.  Stops at a goal cell.
+    Returns the number of cells written to ``out`` (shape (maxsteps, 2)); a
+    negative count -m means the ascent stalled (no strictly higher neighbour)
+    after m cells.
     """
     h, w = logu.shape
     m = 0
@@ -617,22 +651,11 @@ def ascend(logu, free, goalmask, r, c, maxsteps, out):
     while not goalmask[r, c]:
         if m >= maxsteps:
             return -m
-        best = logu[r, c]
-        br = -1
-        bc = -1
-        for k in range(8):
-            rr = r + _DR[k]
-            cc = c + _DC[k]
-            if 0 <= rr < h and 0 <= cc < w and free[rr, cc]:
-                v = logu[rr, cc]
-                if v > best:
-                    best = v
-                    br = rr
-                    bc = cc
-        if br < 0:
+        k = best_step(logu, free, r, c)
+        if k < 0:
             return -m
-        r = br
-        c = bc
+        r = r + _DR[k]
+        c = c + _DC[k]
         out[m, 0] = r
         out[m, 1] = c
         m += 1

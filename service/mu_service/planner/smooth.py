@@ -18,6 +18,7 @@ from typing import Sequence
 
 import numpy as np
 
+from . import _kernels as K
 from .operator import NEIGHBOURS
 from .path import ascend
 
@@ -43,13 +44,11 @@ def _bilinear(lm: np.ndarray, free: np.ndarray, y: float, x: float):  # type: ig
 
 def _best_neighbour(lm: np.ndarray, free: np.ndarray, r: int, c: int) -> tuple[int, int] | None:
     """The discrete greedy step (same rule and tie order as :func:`path.ascend`)."""
-    h, w = lm.shape
-    best, out = lm[r, c], None
-    for dr, dc in NEIGHBOURS:
-        rr, cc = r + dr, c + dc
-        if 0 <= rr < h and 0 <= cc < w and free[rr, cc] and lm[rr, cc] > best:
-            best, out = lm[rr, cc], (rr, cc)
-    return out
+    k = int(K.best_step(lm, free, r, c))
+    if k < 0:
+        return None
+    dr, dc = NEIGHBOURS[k]
+    return r + dr, c + dc
 
 
 def segment_cells(p: tuple[float, float], q: tuple[float, float]) -> list[tuple[int, int]]:
