@@ -390,3 +390,52 @@ def test_movingai_maps_every_connected_start_reaches_the_goal(name):
     for s in starts[rng.choice(len(starts), min(60, len(starts)), replace=False)]:
         plan = p.plan(tuple(map(int, s)), goal, field=f)
         check_invariants(p, plan, [goal])
+
+
+# ------------------------------------------------------------------- stencils
+
+@pytest.mark.parametrize("seed", range(3))
+def test_isotropic_stencil_matches_dense_reference(seed):
+    occ = random_obstacles(9, 13, 0.2, seed=seed)
+    free = np.argwhere(~occ)
+    goal = tuple(map(int, free[len(free) // 2]))
+    p = Planner(occ, stencil="isotropic")
+    f = p.field(goal)
+    Pi, chi, _ = paper_system(~occ, goal, -1.0, 1.0, stencil="isotropic")
+    mu = np.linalg.solve(np.eye(len(chi)) - Pi, chi)
+    np.testing.assert_allclose(np.exp(f.log_mu)[~occ], (mu + 1) / 2, atol=1e-12)
+    assert f.residual < 1e-12
+    # and it is a different field from the uniform stencil's
+    assert not np.allclose(f.log_mu[~occ], Planner(occ).field(goal).log_mu[~occ])
+
+
+def test_isotropic_stencil_prefers_straight_moves():
+    occ = np.zeros((15, 15), dtype=bool)
+    start, goal = (7, 0), (7, 14)
+    assert Planner(occ, stencil="isotropic").plan(start, goal).cells == [(7, c) for c in range(15)]
+
+
+def test_isotropic_stencil_exact_on_one_cell_maze_and_kept_by_updates():
+    occ = maze(40, 1, seed=3)
+    p = Planner(occ, stencil="isotropic")
+    f = p.field((1, 1))
+    assert np.all(np.isfinite(f.log_mu[~occ])) and f.residual < 1e-9
+    assert_no_local_maximum(p, f)
+    ref = Planner(occ, stencil="isotropic", mode="log").field((1, 1))
+    np.testing.assert_allclose(f.log_mu[~occ], ref.log_mu[~occ], rtol=1e-12, atol=1e-9)
+    occ2 = random_obstacles(40, 40, 0.1, seed=1)
+    q = Planner(occ2, stencil="isotropic")
+    free = np.argwhere(~occ2)
+    cell = tuple(map(int, free[100]))
+    occ3 = occ2.copy()
+    occ3[cell] = True
+    g = tuple(map(int, free[-1]))
+    up = q.updated(occ3)
+    assert up.stencil == "isotropic"
+    np.testing.assert_allclose(up.field(g).log_mu[~occ3],
+                               Planner(occ3, stencil="isotropic").field(g).log_mu[~occ3], rtol=1e-11, atol=1e-11)
+
+
+def test_unknown_stencil_rejected():
+    with pytest.raises(InvalidRequest, match="stencil"):
+        Planner(np.zeros((3, 3), bool), stencil="hexagonal")

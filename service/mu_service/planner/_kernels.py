@@ -22,6 +22,8 @@ NEG_INF = -np.inf
 _ZERO_EXP = -(1 << 40)
 _ZERO_EXPF = -1e18
 _LN2 = math.log(2.0)
+#: 2**-k for k = 0..1075 (the last entries are subnormal, then 0)
+POW2NEG = np.ldexp(1.0, -np.arange(1077)).astype(np.float64)
 
 # moves in the planner's fixed order: N, E, S, W, NE, SE, SW, NW
 _DR = np.array([-1, 0, 1, 0, -1, 1, 1, -1], dtype=np.int64)
@@ -155,13 +157,6 @@ def ldl_numeric_log(k0, k1, Ap, Ai, Ax, Lp, parent, lnz, Li, Lx, D, logD, Y, pat
 
 
 @njit(cache=True, nogil=True)
-def log_abs(x, out):
-    for i in range(len(x)):
-        v = x[i]
-        out[i] = math.log(-v) if v < 0.0 else NEG_INF
-
-
-@njit(cache=True, nogil=True)
 def forward_log(Lp, Li, Lx, Le, parent, g, y, touched, ext):
     """Sparse forward solve ``L y = e_g`` in the log domain.
 
@@ -187,86 +182,6 @@ def forward_log(Lp, Li, Lx, Le, parent, g, y, touched, ext):
                 y[r] = _lae(y[r], lv + yj)
         j = parent[j]
     return m
-
-
-@njit(cache=True, nogil=True)
-def backward_log(Lp, Li, Lx, x):
-    """In-place back solve ``L^T x = z`` in the log domain (x holds log z)."""
-    n = len(Lp) - 1
-    for j in range(n - 1, -1, -1):
-        p0 = Lp[j]
-        p1 = Lp[j + 1]
-        m = x[j]
-        for p in range(p0, p1):
-            t = Lx[p] + x[Li[p]]
-            if t > m:
-                m = t
-        if m == NEG_INF:
-            continue
-        s = 0.0
-        for p in range(p0, p1):
-            s += math.exp(Lx[p] + x[Li[p]] - m)
-        if x[j] != NEG_INF:
-            s += math.exp(x[j] - m)
-        x[j] = m + math.log(s)
-
-
-#: 2**-k for k = 0..1075 (the last entries are subnormal, then 0)
-POW2NEG = np.ldexp(1.0, -np.arange(1077)).astype(np.float64)
-
-
-@njit(cache=True, nogil=True)
-def log_to_ext(logv, mant, expo):
-    """Split log values into mantissa in [0.5, 1) and a binary exponent."""
-    for i in range(len(logv)):
-        v = logv[i]
-        if v == NEG_INF:
-            mant[i] = 0.0
-            expo[i] = _ZERO_EXP
-        else:
-            e = int(math.floor(v / _LN2)) + 1
-            m, e2 = math.frexp(math.exp(v - e * _LN2))
-            mant[i] = m
-            expo[i] = e + e2
-
-
-@njit(cache=True, nogil=True)
-def ext_to_log(mant, expo, logv):
-    for i in range(len(mant)):
-        m = mant[i]
-        logv[i] = math.log(m) + expo[i] * _LN2 if m > 0.0 else NEG_INF
-
-
-@njit(cache=True, nogil=True)
-def backward_ext(Lp, Li, Lx, mant, expo, pow2neg):
-    """In-place back solve ``L^T x = z`` with x = mant * 2**expo.
-
-    ``Lx`` holds the (double, <= 0) entries of L; every term added is
-    non-negative, and each column's terms are scaled to the column's largest
-    binary exponent before summing, so no term over- or underflows that
-    matters.  This is the double-factor twin of :func:`backward_log`.
-    """
-    n = len(Lp) - 1
-    kmax = len(pow2neg) - 1
-    for j in range(n - 1, -1, -1):
-        p0 = Lp[j]
-        p1 = Lp[j + 1]
-        E = expo[j]
-        for p in range(p0, p1):
-            e = expo[Li[p]]
-            if e > E:
-                E = e
-        if E == _ZERO_EXP:
-            continue
-        k = E - expo[j]
-        s = mant[j] * pow2neg[k if k < kmax else kmax]
-        for p in range(p0, p1):
-            i = Li[p]
-            k = E - expo[i]
-            s -= Lx[p] * mant[i] * pow2neg[k if k < kmax else kmax]
-        m, e2 = math.frexp(s)
-        mant[j] = m
-        expo[j] = E + e2
 
 
 @njit(cache=True, nogil=True)
@@ -440,7 +355,7 @@ def output_double(x, xg, pos, logmu_flat, posu, u_flat):
 
 
 @njit(cache=True, nogil=True)
-def residual_padded(logu, upad, free, goalmask):
+def residual_padded(logu, upad, free, goalmask, ws=0.125, wd=0.125):
     """The harmonic residual certificate (see :func:`harmonic_residual`).
 
     ``upad`` is u on the grid padded by one ring of zeros (blocked cells 0).
@@ -450,16 +365,15 @@ def residual_padded(logu, upad, free, goalmask):
     """
     h, w = logu.shape
     worst = 0.0
-    log8 = math.log(8.0)
     for r in range(h):
         for c in range(w):
             if not free[r, c] or goalmask[r, c]:
                 continue
             ui = upad[r + 1, c + 1]
-            s = (upad[r, c] + upad[r, c + 1] + upad[r, c + 2] + upad[r + 1, c]
-                 + upad[r + 1, c + 2] + upad[r + 2, c] + upad[r + 2, c + 1] + upad[r + 2, c + 2])
+            s = (ws * (upad[r, c + 1] + upad[r + 1, c] + upad[r + 1, c + 2] + upad[r + 2, c + 1])
+                 + wd * (upad[r, c] + upad[r, c + 2] + upad[r + 2, c] + upad[r + 2, c + 2]))
             if ui > 1e-290 and s > 1e-290:
-                res = abs(math.log(s / (8.0 * ui)))
+                res = abs(math.log(s / ui))
             else:
                 m = NEG_INF
                 for k in range(8):
@@ -479,90 +393,15 @@ def residual_padded(logu, upad, free, goalmask):
                     rr = r + _DR[k]
                     cc = c + _DC[k]
                     if 0 <= rr < h and 0 <= cc < w and free[rr, cc]:
-                        sl += math.exp(logu[rr, cc] - m)
-                res = abs(m + math.log(sl) - log8 - li)
+                        sl += (ws if k < 4 else wd) * math.exp(logu[rr, cc] - m)
+                res = abs(m + math.log(sl) - li)
             if res > worst:
                 worst = res
     return worst
 
 
 @njit(cache=True, nogil=True)
-def output_ext(mant, expo, mg, eg, pos, logmu_flat, u_flat):
-    """Write x / x_g (x = mant * 2**expo, permuted order) into flat grids of
-    log u and of u itself (u underflows to 0 where log u < -745)."""
-    for k in range(len(mant)):
-        q = pos[k]
-        m = mant[k]
-        if m == 0.0:
-            logmu_flat[q] = NEG_INF
-            u_flat[q] = 0.0
-            continue
-        m = m / mg
-        e = expo[k] - eg
-        logmu_flat[q] = math.log(m) + e * _LN2
-        u_flat[q] = math.ldexp(m, e) if e > -1100 else 0.0
-
-
-@njit(cache=True, nogil=True)
-def output_log(x, lg, pos, logmu_flat, u_flat):
-    """Write log x - lg (permuted order) into flat grids of log u and u."""
-    for k in range(len(x)):
-        q = pos[k]
-        v = x[k] - lg
-        logmu_flat[q] = v
-        u_flat[q] = math.exp(v) if v > -745.0 else 0.0
-
-
-@njit(cache=True, nogil=True)
-def harmonic_residual_fast(logu, u, free, goalmask):
-    """:func:`harmonic_residual`, using the double ``u`` where it is in range.
-
-    Where a cell and its largest neighbour are above exp(-650), the neighbours
-    are summed in double (anything lost to underflow is below 1e-26 of the
-    sum); elsewhere the log-sum-exp is used.
-    """
-    h, w = logu.shape
-    worst = 0.0
-    log8 = math.log(8.0)
-    for r in range(h):
-        for c in range(w):
-            if not free[r, c] or goalmask[r, c]:
-                continue
-            m = NEG_INF
-            for k in range(8):
-                rr = r + _DR[k]
-                cc = c + _DC[k]
-                if 0 <= rr < h and 0 <= cc < w and free[rr, cc]:
-                    v = logu[rr, cc]
-                    if v > m:
-                        m = v
-            li = logu[r, c]
-            if m == NEG_INF and li == NEG_INF:
-                continue
-            if m == NEG_INF or li == NEG_INF:
-                return np.inf
-            s = 0.0
-            if m > -650.0 and li > -650.0:
-                for k in range(8):
-                    rr = r + _DR[k]
-                    cc = c + _DC[k]
-                    if 0 <= rr < h and 0 <= cc < w and free[rr, cc]:
-                        s += u[rr, cc]
-                res = abs(math.log(s) - log8 - li)
-            else:
-                for k in range(8):
-                    rr = r + _DR[k]
-                    cc = c + _DC[k]
-                    if 0 <= rr < h and 0 <= cc < w and free[rr, cc]:
-                        s += math.exp(logu[rr, cc] - m)
-                res = abs(m + math.log(s) - log8 - li)
-            if res > worst:
-                worst = res
-    return worst
-
-
-@njit(cache=True, nogil=True)
-def harmonic_residual(logu, free, goalmask):
+def harmonic_residual(logu, free, goalmask, ws=0.125, wd=0.125):
     """max |logsumexp(neighbours) - log 8 - log u_i| over free non-goal cells.
 
     Blocked and outside cells count as -inf.  A free cell at -inf with a finite
@@ -570,7 +409,6 @@ def harmonic_residual(logu, free, goalmask):
     """
     h, w = logu.shape
     worst = 0.0
-    log8 = math.log(8.0)
     for r in range(h):
         for c in range(w):
             if not free[r, c] or goalmask[r, c]:
@@ -593,8 +431,8 @@ def harmonic_residual(logu, free, goalmask):
                 rr = r + _DR[k]
                 cc = c + _DC[k]
                 if 0 <= rr < h and 0 <= cc < w and free[rr, cc]:
-                    s += math.exp(logu[rr, cc] - m)
-            res = abs(m + math.log(s) - log8 - li)
+                    s += (ws if k < 4 else wd) * math.exp(logu[rr, cc] - m)
+            res = abs(m + math.log(s) - li)
             if res > worst:
                 worst = res
     return worst

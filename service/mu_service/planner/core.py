@@ -43,7 +43,7 @@ from .factor import Factorization
 from .field import Field
 from .supernodal import SupernodalFactor, TreeOutgrown
 from .metrics import obstacle_distance
-from .operator import build_operator, free_index
+from .operator import STENCILS, build_operator, free_index
 from .ordering import nested_dissection
 from .path import Plan, ascend_array, make_plan
 
@@ -102,8 +102,11 @@ class Planner:
         k2: float = 1.0,
         mode: str = "auto",
         progress: Callable[[float], None] | None = None,
+        stencil: str = "uniform",
         _factor: Any = None,
     ) -> None:
+        if stencil not in STENCILS:
+            raise InvalidRequest(f"unknown stencil {stencil!r}; expected one of {sorted(STENCILS)}")
         if not (np.isfinite(k1) and np.isfinite(k2)) or not k2 > k1:
             raise InvalidRequest(f"need finite K1 < K2, got K1={k1!r}, K2={k2!r}")
         if mode not in ("auto", "double", "log", "scalar"):
@@ -116,6 +119,10 @@ class Planner:
         self.k1 = float(k1)
         self.k2 = float(k2)
         self.mode = mode
+        #: event weights: "uniform" (the paper's 1/8) or "isotropic" (4/20 straight,
+        #: 1/20 diagonal); see operator.STENCILS
+        self.stencil = stencil
+        self.weights = STENCILS[stencil]
         self.occupied = np.ascontiguousarray(occ, dtype=bool)
         self.free = ~self.occupied
         self.shape = self.occupied.shape
@@ -129,11 +136,11 @@ class Planner:
         elif self.n_free:
             if mode in ("auto", "double"):
                 # multifrontal Cholesky by dense fronts (see .supernodal)
-                self.factor = SupernodalFactor(self.free, progress=progress)
+                self.factor = SupernodalFactor(self.free, progress=progress, stencil=stencil)
             else:
                 # the scalar up-looking LDL^T: the log-domain factor ("log") and
                 # its double-precision twin kept as a reference ("scalar")
-                A, _ = build_operator(self.free)
+                A, _ = build_operator(self.free, stencil)
                 perm = nested_dissection(self.free)
                 self.factor = Factorization(A, perm, mode="log" if mode == "log" else "double",
                                             progress=progress)
@@ -191,7 +198,7 @@ class Planner:
         """
         occ = getattr(grid_or_occupied, "occupied", grid_or_occupied)
         occ = np.ascontiguousarray(np.asarray(occ), dtype=bool)
-        kw: dict[str, Any] = dict(k1=self.k1, k2=self.k2)
+        kw: dict[str, Any] = dict(k1=self.k1, k2=self.k2, stencil=self.stencil)
         if occ.shape != self.shape or self.factor is None or not np.any(~occ):
             return Planner(grid_or_occupied, mode=self.mode, **kw)
         diff = np.argwhere(occ != self.occupied)
@@ -210,7 +217,7 @@ class Planner:
             except TreeOutgrown:
                 factor = None
         elif self.factor.kind == "log":
-            A, _ = build_operator(~occ)
+            A, _ = build_operator(~occ, self.stencil)
             factor = Factorization(A, nested_dissection(~occ), mode="log") if np.any(~occ) else None
         if factor is None:
             return Planner(grid_or_occupied, mode=self.mode, **kw)
@@ -286,7 +293,7 @@ class Planner:
     def _switch_to_log(self, failed: Factorization) -> None:
         with self._lock:
             if self.factor is failed:
-                A, _ = build_operator(self.free)
+                A, _ = build_operator(self.free, self.stencil)
                 # same elimination order, so the unknowns' grid positions stay valid
                 factor = Factorization(A, failed.perm, mode="log")
                 self.factor = factor
@@ -317,7 +324,7 @@ class Planner:
         # goal cells are exactly u = 1 (goal-region interiors included)
         log_mu[gmask] = 0.0
         upad[1:-1, 1:-1][gmask] = 1.0
-        residual = float(K.residual_padded(log_mu, upad, self.free, gmask))
+        residual = float(K.residual_padded(log_mu, upad, self.free, gmask, *self.weights))
         log_mu.setflags(write=False)
         gmask.setflags(write=False)
         return Field(

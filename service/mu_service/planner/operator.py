@@ -61,7 +61,7 @@ def neighbour_pairs(free: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 @njit(cache=True, nogil=True)
-def _operator_csr(free):
+def _operator_csr(free, ws, wd):
     """CSR arrays of ``A = I - P`` over the free cells (row-major, sorted columns)."""
     h, w = free.shape
     idx = np.full((h, w), -1, dtype=np.int64)
@@ -99,19 +99,40 @@ def _operator_csr(free):
                         cc = c + dc
                         if 0 <= cc < w and free[rr, cc]:
                             indices[p] = idx[rr, cc]
-                            data[p] = 1.0 if (dr == 0 and dc == 0) else -0.125
+                            if dr == 0 and dc == 0:
+                                data[p] = 1.0
+                            elif dr != 0 and dc != 0:
+                                data[p] = -wd
+                            else:
+                                data[p] = -ws
                             p += 1
             indptr[i + 1] = p
     return indptr, indices, data, idx
 
 
-def build_operator(free: np.ndarray) -> tuple[sp.csr_matrix, np.ndarray]:
+#: Event weights (straight, diagonal) of each stencil.  ``uniform`` is the
+#: paper's 1/8 to each of the 8 neighbours; ``isotropic`` is the 9-point
+#: Laplacian's 4/20 straight and 1/20 diagonal, which penalises needless
+#: diagonals.  Both sum to 1 over the 8 neighbours and are positive, so
+#: ``A = I - P`` stays a symmetric M-matrix and every exactness argument holds.
+STENCILS: dict[str, tuple[float, float]] = {"uniform": (0.125, 0.125), "isotropic": (0.2, 0.05)}
+
+
+def stencil_weights(stencil: str) -> tuple[float, float]:
+    try:
+        return STENCILS[stencil]
+    except KeyError:
+        raise ValueError(f"unknown stencil {stencil!r}; expected one of {sorted(STENCILS)}") from None
+
+
+def build_operator(free: np.ndarray, stencil: str = "uniform") -> tuple[sp.csr_matrix, np.ndarray]:
     """``A = I - P`` over the free cells (row-major order) and the index map.
 
     Returns ``(A, idx)`` with ``idx`` from :func:`free_index`.
     """
+    ws, wd = stencil_weights(stencil)
     free = np.ascontiguousarray(free, dtype=np.bool_)
-    indptr, indices, data, idx = _operator_csr(free)
+    indptr, indices, data, idx = _operator_csr(free, ws, wd)
     n = len(indptr) - 1
     A = sp.csr_matrix((data, indices, indptr), shape=(n, n))
     A.has_sorted_indices = True
@@ -134,7 +155,7 @@ def _build_operator_reference(free: np.ndarray) -> tuple[sp.csr_matrix, np.ndarr
 
 
 def paper_system(
-    free: np.ndarray, goal: tuple[int, int], k1: float = -1.0, k2: float = 1.0
+    free: np.ndarray, goal: tuple[int, int], k1: float = -1.0, k2: float = 1.0, stencil: str = "uniform"
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The paper's system (eqs. 25-27) built densely, for reference checks.
 
@@ -150,6 +171,7 @@ def paper_system(
     Pi = np.zeros((n, n))
     chi = np.zeros(n)
     gr, gc = goal
+    ws, wd = stencil_weights(stencil)
     for r in range(h):
         for c in range(w):
             i = idx[r, c]
@@ -160,13 +182,14 @@ def paper_system(
                 continue
             for dr, dc in NEIGHBOURS:
                 rr, cc = r + dr, c + dc
+                wt = wd if (dr and dc) else ws
                 if not (0 <= rr < h and 0 <= cc < w) or not free[rr, cc]:
-                    chi[i] += k1 / 8.0
+                    chi[i] += k1 * wt
                 elif (rr, cc) == (gr, gc):
-                    chi[i] += k2 / 8.0
+                    chi[i] += k2 * wt
                 else:
-                    Pi[i, idx[rr, cc]] += 1.0 / 8.0
+                    Pi[i, idx[rr, cc]] += wt
     return Pi, chi, idx
 
 
-__all__ = ["NEIGHBOURS", "free_index", "neighbour_pairs", "build_operator", "paper_system"]
+__all__ = ["NEIGHBOURS", "STENCILS", "stencil_weights", "free_index", "neighbour_pairs", "build_operator", "paper_system"]

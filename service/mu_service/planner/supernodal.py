@@ -294,7 +294,7 @@ def _stack_need(order, ring_ptr, child_ptr, child, has_u, keep, compute):
 
 @njit(cache=True, nogil=True)
 def _numeric(order, compute, free, node_ptr, perm, cpos, ring_ptr, ring, child_ptr, child,
-             has_u, keep, Ub, Lb, stack, scratch, where, potrf, trsm, syrk):
+             has_u, keep, Ub, Lb, stack, scratch, where, potrf, trsm, syrk, ws, wd):
     """Factor the fronts ``order`` (postorder) where ``compute``; returns -1 or a failed node.
 
     A front is factorized in place: its pivot columns ``[F11; F21]`` (m x k,
@@ -352,7 +352,7 @@ def _numeric(order, compute, free, node_ptr, perm, cpos, ring_ptr, ring, child_p
                         continue  # eliminated in a descendant: assembled there
                     u = where[q2]
                     if u > t:
-                        Ls[u + t * m] -= 0.125
+                        Ls[u + t * m] -= wd if (dr != 0 and dc != 0) else ws
         # children's update matrices (extend-add); transient ones are on the stack
         for ci in range(child_ptr[j + 1] - 1, child_ptr[j] - 1, -1):
             ch = child[ci]
@@ -757,9 +757,14 @@ class SupernodalFactor:
     LEAF = 16
 
     def __init__(self, free: np.ndarray, *, tree: NDTree | None = None, keep_cells: int = 6000,
-                 threads: int = 2, progress: Progress | None = None,
+                 threads: int = 2, progress: Progress | None = None, stencil: str = "uniform",
                  _reuse: "tuple[SupernodalFactor, np.ndarray] | None" = None) -> None:
+        from .operator import stencil_weights
+
         t0 = time.perf_counter()
+        self.stencil = stencil
+        #: event weights (straight, diagonal) of the operator (see operator.STENCILS)
+        self.weights = stencil_weights(stencil)
         self.free = np.ascontiguousarray(free, dtype=np.bool_)
         h, w = self.free.shape
         if tree is None:
@@ -820,7 +825,8 @@ class SupernodalFactor:
             with _FlushSubnormals():
                 bad = _numeric(order, compute, self.free, self.node_ptr, self.cells, self.cpos, self.ring_ptr,
                                self.ring, self.child_ptr, self.child, self.has_u, keep, self.Ub,
-                               self.Lb if Lb is None else Lb, stack, scratch, where, _DPOTRF, _DTRSM, _DSYRK)
+                               self.Lb if Lb is None else Lb, stack, scratch, where, _DPOTRF, _DTRSM, _DSYRK,
+                               self.weights[0], self.weights[1])
         finally:
             if prev > 0:
                 _blas_threads(prev)
@@ -943,7 +949,8 @@ class SupernodalFactor:
         """
         aff = _affected_nodes(self.tree.box, self.tree.parent, np.asarray(changed_rows, dtype=np.int64),
                               np.asarray(changed_cols, dtype=np.int64))
-        return SupernodalFactor(free, tree=self.tree, keep_cells=self.keep_cells, _reuse=(self, aff))
+        return SupernodalFactor(free, tree=self.tree, keep_cells=self.keep_cells, stencil=self.stencil,
+                                _reuse=(self, aff))
 
     # ------------------------------------------------------------------ info
     @property
