@@ -130,6 +130,9 @@ class _GoalsMixin(Message):
     #: Goal tolerance (metres): a blocked goal is replaced by the nearest free cell
     #: reachable from the start within this distance (as NavFn's tolerance).
     tolerance: Annotated[float, Field(ge=0, le=MAX_TOLERANCE_M, allow_inf_nan=False)] | None = None
+    #: Event weights: the paper's "uniform" 1/8, or "isotropic" (9-point Laplacian:
+    #: 4/20 straight, 1/20 diagonal), which avoids needless diagonal moves.
+    stencil: Literal["uniform", "isotropic"] = "uniform"
 
     @model_validator(mode="after")
     def _check_goals(self) -> "_GoalsMixin":
@@ -206,6 +209,8 @@ class PlanReply(Message):
     robot_radius: float = 0.0
     #: With ``smooth``: world points (metres) of the smooth path, start to goal.
     smooth_world: list[Point] | None = None
+    #: The stencil the field was computed with.
+    stencil: str = "uniform"
 
 
 class InfoRequest(Message):

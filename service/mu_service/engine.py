@@ -130,8 +130,9 @@ class MapSlot:
         self.ready_version = version
         self.failed_version = -1
         self.updates_applied = 0
-        #: footprint variants: radius (m) -> (version, planner on the inflated grid, labels)
-        self.variants: "OrderedDict[float, tuple[int, Any, np.ndarray]]" = OrderedDict()
+        #: planner variants: (robot radius (m), stencil) -> (version, planner on the
+        #: inflated grid with that stencil, component labels)
+        self.variants: "OrderedDict[tuple[float, str], tuple[int, Any, np.ndarray]]" = OrderedDict()
         self.variant_lock = threading.Lock()
         #: (update payload, respond) items; a callable instead of a payload is a replica
         #: sync step (mu_service.replicas), run here so it is ordered with the updates
@@ -179,24 +180,27 @@ class MapSlot:
                 self.cond.wait(remaining)
             return self.planner, self.ready_version
 
-    def variant(self, radius_m: float, base: Any, version: int) -> tuple[Any, np.ndarray]:
-        """(planner, component labels) of the grid inflated by ``radius_m``, at
-        ``version``; built on first use (incrementally from an older version
-        when there is one) and kept for at most MAX_ROBOT_VARIANTS radii."""
+    def variant(self, radius_m: float, base: Any, version: int,
+                stencil: str = "uniform") -> tuple[Any, np.ndarray]:
+        """(planner, component labels) of the grid inflated by ``radius_m``, with
+        ``stencil``, at ``version``; built on first use (incrementally from an
+        older version when there is one) and kept for at most
+        MAX_ROBOT_VARIANTS (radius, stencil) pairs."""
         from mu_service.planner import Planner
         from mu_service.planner.footprint import components, inflate, radius_to_cells
 
+        key = (radius_m, stencil)
         with self.variant_lock:
-            have = self.variants.get(radius_m)
+            have = self.variants.get(key)
             if have is not None and have[0] == version:
-                self.variants.move_to_end(radius_m)
+                self.variants.move_to_end(key)
                 return have[1], have[2]
             grid = base.grid
             occ = inflate(grid.occupied, radius_to_cells(radius_m, float(grid.resolution)))
-            planner = have[1].updated(occ) if have is not None else Planner(occ)
+            planner = have[1].updated(occ) if have is not None else Planner(occ, stencil=stencil)
             labels = components(~occ)
-            self.variants[radius_m] = (version, planner, labels)
-            self.variants.move_to_end(radius_m)
+            self.variants[key] = (version, planner, labels)
+            self.variants.move_to_end(key)
             while len(self.variants) > limits.MAX_ROBOT_VARIANTS:
                 self.variants.popitem(last=False)
             return planner, labels
@@ -270,12 +274,12 @@ class MapSlot:
                 self.ready_version = version
                 self.cond.notify_all()
             self.engine.cache.purge(lambda k: k[0] == self.name and k[1] < version)
-            # map updates apply to every footprint variant in use
-            for radius in list(self.variants):
+            # map updates apply to every variant in use (robot radii, stencils)
+            for radius, stencil in list(self.variants):
                 try:
-                    self.variant(radius, planner, version)
+                    self.variant(radius, planner, version, stencil)
                 except Exception:
-                    log.exception("refreshing the %g m variant of %r failed", radius, self.name)
+                    log.exception("refreshing the %g m %s variant of %r failed", radius, stencil, self.name)
             log.info("map %r version %d factorized in %.3fs", self.name, version,
                      time.perf_counter() - t0)
 
@@ -543,13 +547,14 @@ class Engine:
             raise _NotCached()
         planner, rv = slot.wait_ready(version, deadline)
         labels = None
-        if fast and radius > 0:
-            raise _NotCached()  # footprint variants may need building
-        if radius > 0:
-            planner, labels = slot.variant(radius, planner, rv)
+        stencil = getattr(req, "stencil", "uniform")
+        if fast and (radius > 0 or stencil != "uniform"):
+            raise _NotCached()  # variants may need building
+        if radius > 0 or stencil != "uniform":
+            planner, labels = slot.variant(radius, planner, rv, stencil)
         if radius > 0 or tol_cells > 0:
             goals = self._footprint_goals(slot, grid, planner, labels, start, goals, radius, tol_cells, rv)
-        key = (slot.name, rv, tuple(goals), radius)
+        key = (slot.name, rv, tuple(goals), radius, stencil)
         t0 = time.perf_counter()
         cached = self.cache.get(key, count=True) if fast else None
         if fast and cached is None:
@@ -599,7 +604,7 @@ class Engine:
             "n_steps": int(plan.n_steps), "length": float(plan.length), "d_min": float(plan.d_min),
             "d_avg": float(plan.d_avg), "resolution": float(grid.resolution), "cache_hit": bool(hit),
             "timings": {"queued_ms": queued_ms, "solve_ms": solve_ms, "total_ms": total_ms},
-            "robot_radius": self._radius(req), "smooth_world": smooth_world,
+            "robot_radius": self._radius(req), "smooth_world": smooth_world, "stencil": req.stencil,
         })
 
     def _field(self, slot: MapSlot, req: FieldRequest, arrived: float) -> bytes:

@@ -122,3 +122,15 @@ def test_updates_apply_to_footprint_variants(engine, scattered):
     assert all(not new_infl[r, c] for r, c in rep2.cells)
     ref = Planner(new_infl).plan(start, goal)
     assert [tuple(c) for c in rep2.cells] == ref.cells
+
+
+def test_isotropic_stencil_through_the_service(engine, scattered):
+    start, goal = (25, 4), (24, 55)
+    rep = ok(call(engine, start=list(start), goal=list(goal), stencil="isotropic"))
+    ref = Planner(scattered, stencil="isotropic").plan(start, goal)
+    assert [tuple(c) for c in rep.cells] == ref.cells and rep.stencil == "isotropic"
+    uni = ok(call(engine, start=list(start), goal=list(goal)))
+    assert uni.stencil == "uniform"
+    assert [tuple(c) for c in uni.cells] == Planner(scattered).plan(start, goal).cells
+    e = err(call(engine, start=list(start), goal=list(goal), stencil="hex"))
+    assert e.code == s.ErrorCode.INVALID_REQUEST
