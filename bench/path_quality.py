@@ -52,11 +52,13 @@ def main() -> int:
         grid = GridMap.load(path)
         free = np.argwhere(grid.free)
         goal = tuple(map(int, free[rng.integers(len(free))]))
+        starts = None
         for st in stencils():
             p = Planner(grid, stencil=st) if st != "uniform" else Planner(grid)
             f = p.field(goal)
-            fin = np.argwhere(np.isfinite(f.log_mu) & grid.free)
-            starts = fin[rng.choice(len(fin), args.starts)]
+            if starts is None:  # the same starts for every stencil (same free graph)
+                fin = np.argwhere(np.isfinite(f.log_mu) & grid.free)
+                starts = fin[rng.choice(len(fin), args.starts)]
             rows = {"discrete": [], "smooth": []}
             for s in starts:
                 plan = p.plan(tuple(map(int, s)), goal, field=f)
@@ -70,7 +72,12 @@ def main() -> int:
                 print(line, flush=True)
                 lines.append(line)
     if args.out:
-        args.out.write_text("Means over random connected starts to one goal per map.\n\n" + "\n".join(lines) + "\n")
+        args.out.write_text(
+            "Means over the same random connected starts, to one goal per map, for each stencil "
+            "(uniform: the paper's 1/8; isotropic: 4/20 straight, 1/20 diagonal) and each path kind "
+            "(discrete greedy ascent; smooth gradient-following, see mu_service.planner.smooth). "
+            "Lengths and obstacle distances in cells, turning = total absolute heading change.\n\n"
+            + "\n".join(lines) + "\n")
     return 0
 
 
