@@ -617,9 +617,13 @@ def _backward_ext(node_ptr, perm, ring_ptr, ring, Lb, X, yP, yR, mR, eR, mP, eP)
         for c in range(k - 1, -1, -1):
             base = o + c * m
             s = 0.0
-            for r in range(c + 1, m):
-                yr = yP[r] if r < k else yR[r - k]
-                s += Lx[base + r] * yr
+            # two branch-free dot products (pivot rows, then ring rows) so the
+            # contiguous column vectorizes
+            for r in range(c + 1, k):
+                s += Lx[base + r] * yP[r]
+            bk = base + k
+            for r in range(b):
+                s += Lx[bk + r] * yR[r]
             v = (yP[c] - s) / Lx[base + c]
             yP[c] = v
             if not v >= _SAFE:
