@@ -355,6 +355,34 @@ def output_double(x, xg, pos, logmu_flat, posu, u_flat):
 
 
 @njit(cache=True, nogil=True)
+def _log_residual_at(logu, free, r, c, ws, wd):
+    """|log(weighted mean of the neighbours' u) - log u| at (r, c), in the log
+    domain; 0 for a cell with itself and all neighbours at -inf, +inf where
+    exactly one side is -inf."""
+    h, w = logu.shape
+    m = NEG_INF
+    for k in range(8):
+        rr = r + _DR[k]
+        cc = c + _DC[k]
+        if 0 <= rr < h and 0 <= cc < w and free[rr, cc]:
+            v = logu[rr, cc]
+            if v > m:
+                m = v
+    li = logu[r, c]
+    if m == NEG_INF and li == NEG_INF:
+        return 0.0
+    if m == NEG_INF or li == NEG_INF:
+        return np.inf
+    s = 0.0
+    for k in range(8):
+        rr = r + _DR[k]
+        cc = c + _DC[k]
+        if 0 <= rr < h and 0 <= cc < w and free[rr, cc]:
+            s += (ws if k < 4 else wd) * math.exp(logu[rr, cc] - m)
+    return abs(m + math.log(s) - li)
+
+
+@njit(cache=True, nogil=True)
 def residual_padded(logu, upad, free, goalmask, ws=0.125, wd=0.125):
     """The harmonic residual certificate (see :func:`harmonic_residual`).
 
@@ -375,34 +403,19 @@ def residual_padded(logu, upad, free, goalmask, ws=0.125, wd=0.125):
             if ui > 1e-290 and s > 1e-290:
                 res = abs(math.log(s / ui))
             else:
-                m = NEG_INF
-                for k in range(8):
-                    rr = r + _DR[k]
-                    cc = c + _DC[k]
-                    if 0 <= rr < h and 0 <= cc < w and free[rr, cc]:
-                        v = logu[rr, cc]
-                        if v > m:
-                            m = v
-                li = logu[r, c]
-                if m == NEG_INF and li == NEG_INF:
-                    continue
-                if m == NEG_INF or li == NEG_INF:
-                    return np.inf
-                sl = 0.0
-                for k in range(8):
-                    rr = r + _DR[k]
-                    cc = c + _DC[k]
-                    if 0 <= rr < h and 0 <= cc < w and free[rr, cc]:
-                        sl += (ws if k < 4 else wd) * math.exp(logu[rr, cc] - m)
-                res = abs(m + math.log(sl) - li)
+                res = _log_residual_at(logu, free, r, c, ws, wd)
             if res > worst:
                 worst = res
+                if worst == np.inf:
+                    return worst
     return worst
 
 
 @njit(cache=True, nogil=True)
 def harmonic_residual(logu, free, goalmask, ws=0.125, wd=0.125):
-    """max |logsumexp(neighbours) - log 8 - log u_i| over free non-goal cells.
+    """max over free non-goal cells of |log(sum_j w_j u_j) - log u_i|, the
+    neighbours weighted by the stencil (1/8 each for the paper's), entirely in
+    the log domain (the reference for :func:`residual_padded`).
 
     Blocked and outside cells count as -inf.  A free cell at -inf with a finite
     neighbour, or a finite cell with only -inf neighbours, gives +inf.
@@ -411,30 +424,12 @@ def harmonic_residual(logu, free, goalmask, ws=0.125, wd=0.125):
     worst = 0.0
     for r in range(h):
         for c in range(w):
-            if not free[r, c] or goalmask[r, c]:
-                continue
-            m = NEG_INF
-            for k in range(8):
-                rr = r + _DR[k]
-                cc = c + _DC[k]
-                if 0 <= rr < h and 0 <= cc < w and free[rr, cc]:
-                    v = logu[rr, cc]
-                    if v > m:
-                        m = v
-            li = logu[r, c]
-            if m == NEG_INF and li == NEG_INF:
-                continue
-            if m == NEG_INF or li == NEG_INF:
-                return np.inf
-            s = 0.0
-            for k in range(8):
-                rr = r + _DR[k]
-                cc = c + _DC[k]
-                if 0 <= rr < h and 0 <= cc < w and free[rr, cc]:
-                    s += (ws if k < 4 else wd) * math.exp(logu[rr, cc] - m)
-            res = abs(m + math.log(s) - li)
-            if res > worst:
-                worst = res
+            if free[r, c] and not goalmask[r, c]:
+                res = _log_residual_at(logu, free, r, c, ws, wd)
+                if res > worst:
+                    worst = res
+                    if worst == np.inf:
+                        return worst
     return worst
 
 
