@@ -24,7 +24,7 @@ import msgpack
 import numpy as np
 import pytest
 from collections import Counter
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 from PIL import Image
 
@@ -603,6 +603,15 @@ SEEDS = st.integers(0, 2**32 - 1)
 @FUZZ
 @given(name=MAP_NAMES, d=st.one_of(plan_dict(), plan_dict().flatmap(mutate)), raw=RAW,
        seed=SEEDS)
+# explicit examples reaching every plan outcome that test_fuzz_counts requires, so its
+# coverage check does not hinge on what the generators happen to draw in a given run
+@example(name="nope", d={"start": [0, 0], "goal": [0, 1]}, raw=None, seed=0)
+@example(name="tiny", d={"start": [-1, 0], "goal": [0, 1]}, raw=None, seed=1)
+@example(name="tiny", d={"start": [0, 0], "goal": [0, 99]}, raw=None, seed=2)
+@example(name="tiny", d={"start": [0, 4], "goal": [0, 0]}, raw=None, seed=3)
+@example(name="tiny", d={"start": [0, 0], "goal": [0, 4]}, raw=None, seed=4)
+@example(name="tiny", d={"start": [0, 0], "goal": [0, 6]}, raw=None, seed=5)
+@example(name="tiny", d={"start": [0, 0], "goal": [0, 1], "min_version": 3}, raw=None, seed=6)
 def test_fuzz_plan(engine, reach, name, d, raw, seed):
     before = grid_state(engine)
     exact = packb(d)
