@@ -54,14 +54,20 @@ def packb(obj: Any) -> bytes:
     return out
 
 
-def unpackb(data: bytes, *, max_bytes: int = MAX_PAYLOAD_BYTES) -> Any:
-    """msgpack-decode ``data`` with size limits; raises :class:`DecodeError`."""
+def unpackb(data: bytes, *, max_bytes: int = MAX_PAYLOAD_BYTES, max_array_len: int | None = None) -> Any:
+    """msgpack-decode ``data`` with size limits; raises :class:`DecodeError`.
+
+    ``max_array_len`` bounds every array in the payload (msgpack refuses a longer
+    one before building it), which caps how many Python objects a payload of
+    many tiny arrays can turn into.
+    """
     if len(data) > max_bytes:
         raise DecodeError(
             f"payload of {len(data)} bytes exceeds the limit of {max_bytes} bytes",
             {"size": len(data), "limit": max_bytes},
         )
     try:
+        extra: dict[str, int] = {} if max_array_len is None else {"max_array_len": int(max_array_len)}
         return msgpack.unpackb(
             data,
             raw=False,
@@ -69,6 +75,7 @@ def unpackb(data: bytes, *, max_bytes: int = MAX_PAYLOAD_BYTES) -> Any:
             strict_map_key=True,
             ext_hook=_no_ext,
             timestamp=0,
+            **extra,
         )
     except DecodeError:
         raise
@@ -93,7 +100,7 @@ def _format_validation(exc: ValidationError) -> tuple[str, dict[str, Any]]:
 
 
 def decode(model: type[M], data: bytes | None, *, max_bytes: int = MAX_PAYLOAD_BYTES,
-           allow_empty: bool = False) -> M:
+           allow_empty: bool = False, max_array_len: int | None = None) -> M:
     """Decode and validate a payload into ``model``; raises :class:`DecodeError`.
 
     With ``allow_empty``, an empty payload decodes to the model's defaults.
@@ -102,7 +109,7 @@ def decode(model: type[M], data: bytes | None, *, max_bytes: int = MAX_PAYLOAD_B
         if allow_empty:
             return model()
         raise DecodeError(f"empty payload; expected a msgpack map for {model.__name__}")
-    obj = unpackb(data, max_bytes=max_bytes)
+    obj = unpackb(data, max_bytes=max_bytes, max_array_len=max_array_len)
     if not isinstance(obj, dict):
         raise DecodeError(f"expected a msgpack map for {model.__name__}, got {type(obj).__name__}")
     try:

@@ -672,7 +672,10 @@ class Engine:
         req_id = None
         try:
             try:
-                upd = decode(MapUpdate, payload, max_bytes=limits.MAX_UPDATE_PAYLOAD_BYTES)
+                # no array may be longer than the longest list an update allows: caps
+                # the Python objects a payload of many tiny arrays decodes into
+                upd = decode(MapUpdate, payload, max_bytes=limits.MAX_UPDATE_PAYLOAD_BYTES,
+                             max_array_len=limits.MAX_UPDATE_CELLS)
             except DecodeError as exc:
                 raise ServiceError(exc.code, exc.message, exc.details) from None
             req_id = upd.id
