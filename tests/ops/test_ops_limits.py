@@ -10,6 +10,7 @@ objects, up to ~30-60x its size for arrays of tiny arrays.  A 16 MiB update of
 
 from __future__ import annotations
 
+import time
 import tracemalloc
 
 import msgpack
@@ -43,12 +44,25 @@ def engine(cave):
     e.close()
 
 
+def quiesce(engine):
+    """Wait until no map is being refactorized.
+
+    tracemalloc.start()/stop() while another thread allocates without the GIL (the
+    refactorer's numba kernels do) can crash CPython 3.11, so tracing only starts
+    once the background refactorizations are done.
+    """
+    for slot in engine.maps.values():
+        slot.wait_ready(slot.version, time.monotonic() + 60)
+
+
 def handle(engine, kind, name, payload):
     """(response, decoded body, peak bytes traced while handling it)."""
+    quiesce(engine)
     tracemalloc.start()
     try:
         resp = engine.handle(kind, name, payload)
         peak = tracemalloc.get_traced_memory()[1]
+        quiesce(engine)  # an accepted update starts a refactorization: let it finish
     finally:
         tracemalloc.stop()
     return resp, msgpack.unpackb(resp.payload, strict_map_key=False), peak
