@@ -48,8 +48,12 @@ from mu_schemas import (
     decode,
     is_valid_map_name,
     packb,
+    unpackb,
 )
 from mu_schemas import limits
+from mu_schemas.fastpath import simple_plan_request
+from mu_service import _hot
+from mu_service.planner import _kernels
 from mu_service.cache import CacheTimeout, FieldCache
 from mu_service.stats import Stats
 from mu_service.store import StateStore
@@ -60,6 +64,7 @@ __all__ = ["Engine", "MapSlot", "Response", "ServiceError", "DEFAULT_DEADLINE_MS
 log = logging.getLogger("mu_service")
 
 DEFAULT_DEADLINE_MS = 5000.0
+_SQRT2 = float(np.sqrt(2.0))
 _MAX_REPLAN = 8
 
 
@@ -307,6 +312,9 @@ class Engine:
         self.on_event: Callable[[str, bytes], None] | None = None
         #: Returns (depth, capacity, workers, busy) of the request queue.
         self.queue_info: Callable[[], tuple[int, int, int, int]] = lambda: (0, 0, 0, 0)
+        #: Answer simple cached plans by :meth:`_plan_fast` (equal replies, less work).
+        self.fast_path = True
+        _hot.warm()
 
     # ------------------------------------------------------------ lifecycle
     def add_map(self, name: str, grid: Any, *, progress: Callable[[float], None] | None = None,
@@ -354,6 +362,14 @@ class Engine:
         arrived = time.monotonic() if arrived is None else arrived
         if kind == "update":
             return self._update_sync(map_name, payload)
+        if cached_only and kind == "plan" and self.fast_path:
+            try:
+                fast = self._plan_fast(map_name, payload, arrived)
+            except Exception:  # a bug in the shortcut must not cost the answer
+                log.exception("fast plan path failed; answering on the model path")
+                fast = None
+            if fast is not None:
+                return fast
         try:
             if cached_only:
                 self._cached_only.flag = True
@@ -606,6 +622,73 @@ class Engine:
             "timings": {"queued_ms": queued_ms, "solve_ms": solve_ms, "total_ms": total_ms},
             "robot_radius": self._radius(req), "smooth_world": smooth_world, "stencil": req.stencil,
         })
+
+    def _plan_fast(self, map_name: str | None, payload: bytes | None, arrived: float) -> Response | None:
+        """The reply of a simple plan request whose goal field is cached, or None.
+
+        The shortcut of ``handle(kind="plan", cached_only=True)`` for requests of the
+        form :func:`mu_schemas.fastpath.simple_plan_request` accepts, whose newest
+        map version is factorized, whose goal field is cached and whose plan
+        succeeds on the first attempt.  Everything else (every error included)
+        returns None and takes the model path, which answers it as before.  When it
+        answers, the reply is the one :meth:`_plan` builds (same fields, values and
+        order; tests/service/test_fastpath.py), and the same counters are updated.
+        """
+        started = time.monotonic()
+        slot = self.maps.get(map_name) if map_name is not None else None
+        if slot is None or not payload or len(payload) > limits.MAX_PAYLOAD_BYTES:
+            return None
+        try:
+            obj = unpackb(payload)
+        except DecodeError:
+            return None
+        req = simple_plan_request(obj)
+        if req is None or (req.map is not None and req.map != slot.name):
+            return None
+        ms = self.default_deadline_ms if req.deadline_ms is None else req.deadline_ms
+        if started > arrived + ms / 1e3:
+            return None  # TIMEOUT: the model path says so
+        with slot.lock:
+            grid, version, planner, rv = slot.grid, slot.version, slot.planner, slot.ready_version
+        if rv != version or (req.min_version is not None and version < req.min_version):
+            return None
+        occ = grid.occupied
+        h, w = occ.shape
+        (sr, sc), (gr, gc) = req.start, req.goal
+        if not (0 <= sr < h and 0 <= sc < w and 0 <= gr < h and 0 <= gc < w) or occ[sr, sc] or occ[gr, gc]:
+            return None
+        ox, oy, yaw = grid.origin
+        if yaw != 0.0:
+            return None
+        t0 = time.perf_counter()
+        field = self.cache.get((slot.name, rv, ((gr, gc),), 0.0, "uniform"), count=False)
+        if field is None or not math.isfinite(field.log_mu[sr, sc]):
+            return None
+        n = planner.n_free + 1
+        cells = np.empty((n, 2), dtype=np.int64)
+        m = _kernels.ascend(field.log_mu, planner.free, field.goal_mask, sr, sc, n, cells)
+        if m < 1:
+            return None  # stalled: the model path reports it
+        world = np.empty((m, 2))
+        n_steps, n_diag, d_min, d_sum, connected, clear = _hot.path_reply_arrays(
+            cells, m, planner.distance, slot.grid.occupied, ox, oy, grid.resolution, h, world)
+        if not (connected and clear):
+            return None  # a newer version occupies the path: the model path plans again
+        self.cache.get((slot.name, rv, ((gr, gc),), 0.0, "uniform"), count=True)  # the hit, counted once
+        solve_ms = (time.perf_counter() - t0) * 1e3
+        cl = cells[:m].tolist()
+        data = packb({
+            "protocol": PROTOCOL_VERSION, "map": slot.name, "id": req.id, "version": rv,
+            "cells": cl, "world": world.tolist(), "start": cl[0], "goal": cl[-1],
+            "n_steps": int(n_steps), "length": float((n_steps - n_diag) + _SQRT2 * n_diag),
+            "d_min": float(d_min), "d_avg": float(d_sum / m), "resolution": float(grid.resolution),
+            "cache_hit": True,
+            "timings": {"queued_ms": (started - arrived) * 1e3, "solve_ms": solve_ms,
+                        "total_ms": (time.monotonic() - arrived) * 1e3},
+            "robot_radius": 0.0, "smooth_world": None, "stencil": "uniform",
+        })
+        self.stats.record("plan", "OK", (time.monotonic() - arrived) * 1e3)
+        return Response(True, data, "OK")
 
     def _field(self, slot: MapSlot, req: FieldRequest, arrived: float) -> bytes:
         started = time.monotonic()
