@@ -272,6 +272,65 @@ def test_residual_certificate_detects_a_wrong_field():
     assert K.harmonic_residual(bad, p.free, f.goal_mask) == pytest.approx(1e-3, rel=0.2)
 
 
+def _certificate(p, log_mu, gmask):
+    """``K.residual_padded`` on inputs rebuilt from a log field alone: u on the
+    padded grid, and u as mantissa/exponent in row-major free-cell order."""
+    from mu_service.planner import _kernels as K
+
+    h, w = log_mu.shape
+    upad = np.zeros((h + 2, w + 2))
+    with np.errstate(under="ignore"):
+        upad[1:-1, 1:-1] = np.where(p.free, np.exp(log_mu), 0.0)
+    pos = np.flatnonzero(p.free.ravel())
+    lv = log_mu.ravel()[pos]
+    fin = np.isfinite(lv)
+    e = np.where(fin, np.floor(np.where(fin, lv, 0.0) / np.log(2.0)), 0.0)
+    m = np.where(fin, np.exp(np.where(fin, lv, 0.0) - e * np.log(2.0)), 0.0)
+    posu = pos + (pos // w) * 2 + w + 3
+    return K.residual_padded(log_mu, upad, p.free, gmask, posu, m, e.astype(np.int64),
+                             p._free_rows, p._free_cols, *p.weights)
+
+
+@pytest.mark.parametrize("cells, width, kind", [(64, 1, "log"), (30, 3, "double")])
+def test_certificate_in_extended_range_matches_the_log_domain_reference(cells, width, kind):
+    # narrow corridors: most cells underflow double, so most of the certificate
+    # runs in extended exponent range (on the 1-cell maze, past the switch to
+    # extended range for everything)
+    occ = maze(cells, width, seed=3)
+    p = Planner(occ)
+    g = (1, 1)
+    f = p.field(g)
+    assert p.factor_kind == kind
+    from mu_service.planner import _kernels as K
+
+    deep = np.isfinite(f.log_mu) & (f.log_mu < -800)
+    assert deep.sum() > (0.8 if width == 1 else 0.3) * (~occ).sum()
+    assert width > 1 or deep.sum() > 4096
+    ref = K.harmonic_residual(f.log_mu, p.free, f.goal_mask)
+    assert f.residual < 1e-9 and ref < 1e-9
+    assert _certificate(p, f.log_mu, f.goal_mask) < 1e-9
+    # an error of 1e-3 in one cell shows up as a residual of about 1e-3, deep
+    # in the underflow range and near the goal alike
+    for cell in (tuple(np.argwhere(deep)[len(np.argwhere(deep)) // 2]),
+                 tuple(np.argwhere(np.isfinite(f.log_mu) & (f.log_mu > -50) & ~f.goal_mask)[0])):
+        bad = f.log_mu.copy()
+        bad[cell] += 1e-3
+        assert _certificate(p, bad, f.goal_mask) == pytest.approx(1e-3, rel=0.2)
+        assert K.harmonic_residual(bad, p.free, f.goal_mask) == pytest.approx(1e-3, rel=0.2)
+
+
+def test_certificate_flags_a_cell_cut_off_wrongly():
+    occ = random_obstacles(30, 30, 0.2, seed=4)
+    p = Planner(occ)
+    g = tuple(np.argwhere(~occ)[0])
+    f = p.field(g)
+    assert _certificate(p, f.log_mu, f.goal_mask) < 1e-12
+    bad = f.log_mu.copy()
+    cell = tuple(np.argwhere(np.isfinite(bad) & ~f.goal_mask)[10])
+    bad[cell] = -np.inf  # a reachable cell at u = 0
+    assert _certificate(p, bad, f.goal_mask) == np.inf
+
+
 # ------------------------------------------------------------------ components
 
 def test_disconnected_start_is_no_valid_path():

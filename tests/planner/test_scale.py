@@ -106,8 +106,29 @@ def test_scaled_back_substitution_redoes_wide_range_fronts_exactly():
     p = Planner(occ)
     f = p.field((1, 1))
     assert p.factor.redone > 0
+    assert p.factor.redone_forward > 0  # the goal's path to the root spans that range too
     assert f.log_mu[~occ].min() < -1000
     assert_same_field(f, Planner(occ, mode="log").field((1, 1)), rtol=1e-12)
+
+
+def test_cells_cut_off_from_the_goal_are_exact_zeros_without_a_redo():
+    # walled-off pockets put exact zeros into fronts on both sides of the solve;
+    # they are accepted as exact (every term has a zero factor), not redone
+    occ = random_obstacles(60, 70, 0.15, seed=12)
+    occ[20:23, :] = True            # a full wall: two components
+    occ[40:46, 30:36] = True
+    occ[42:44, 32:34] = False       # and a 2x2 pocket inside a block
+    p = Planner(occ)
+    ref = Planner(occ, mode="log")
+    for goal in [(5, 5), (50, 60), (42, 32)]:
+        assert not occ[goal]
+        f = p.field(goal)
+        assert p.factor.redone == 0 and p.factor.redone_forward == 0
+        assert_same_field(f, ref.field(goal), rtol=1e-12)
+        other = np.isinf(f.log_mu) & ~occ
+        assert other.any()
+        if goal == (42, 32):
+            assert np.isfinite(f.log_mu[~occ]).sum() == 4
 
 
 # ------------------------------------------------------------------ updates

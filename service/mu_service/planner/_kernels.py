@@ -342,7 +342,12 @@ def output_x(X, mg, eg, pos, logmu_flat, posu, u_flat):
         m = m / mg
         e = X[k, 1] - eg
         logmu_flat[q] = math.log(m) + e * _LN2
-        u_flat[posu[k]] = math.ldexp(m, int(e)) if e > -1100.0 else 0.0
+        if e >= 0.0:
+            u_flat[posu[k]] = math.ldexp(m, int(e))
+        elif e > -1076.0:
+            u_flat[posu[k]] = m * POW2NEG[int(-e)]
+        else:
+            u_flat[posu[k]] = 0.0
 
 
 @njit(cache=True, nogil=True)
@@ -382,33 +387,126 @@ def _log_residual_at(logu, free, r, c, ws, wd):
     return abs(m + math.log(s) - li)
 
 
+#: 2**(i - 1100) for i = 0..1900 (exponent differences of neighbours), then
+#: +inf: a neighbour 2^800 times larger than the cell is a failed certificate
+_P2 = np.concatenate([np.ldexp(1.0, np.arange(-1100, 801)), np.full(100, np.inf)])
+#: exponent of zero in the residual's padded exponent grid
+_ZERO_E = -(1 << 40)
+
+
 @njit(cache=True, nogil=True)
-def residual_padded(logu, upad, free, goalmask, ws=0.125, wd=0.125):
+def _ratio_ext(mpad, epad, r, c, ws, wd):
+    """(sum_j w_j u_j) / u_i at grid cell (r, c) with u_i > 0, u given as
+    mantissa and binary exponent on the one-cell padded grid (zero and blocked
+    cells: mantissa 0 and exponent ``_ZERO_E``); branch-free."""
+    ei = epad[r + 1, c + 1]
+    s = 0.0
+    for k in range(8):
+        d = epad[r + 1 + _DR[k], c + 1 + _DC[k]] - ei + 1100
+        d = min(max(d, 0), 1999)
+        s += (ws if k < 4 else wd) * mpad[r + 1 + _DR[k], c + 1 + _DC[k]] * _P2[d]
+    return s / mpad[r + 1, c + 1]
+
+
+@njit(cache=True, nogil=True)
+def residual_padded(logu, upad, free, goalmask, posu, Xm, Xe, row_ptr, cols, ws=0.125, wd=0.125):
     """The harmonic residual certificate (see :func:`harmonic_residual`).
 
     ``upad`` is u on the grid padded by one ring of zeros (blocked cells 0).
+    ``Xm``/``Xe`` hold u (up to a common factor) as mantissa and binary
+    exponent per solve-vector position, and ``posu`` maps a position to its
+    flat index in the padded grid.  The free cells of row r are
+    ``cols[row_ptr[r]:row_ptr[r + 1]]``.
+
     Where a cell and its neighbour sum are above 1e-290 the double sum is used
-    (anything lost to underflow is below 1e-18 of it); elsewhere the exact
-    log-sum-exp over ``logu``.
+    (anything lost to underflow is below 1e-18 of it).  The other cells are
+    taken again in extended exponent range once the whole field has been
+    scanned (or, when most cells need it, as on mazes, straight away).  Either
+    way only the ratio s/u is formed, in relative terms, and |log| of the
+    extreme ratios is taken at the end, so the certificate of an exact field
+    is a few ulps however small u is.  Cells at u = 0 use the exact log-domain
+    rule.
     """
     h, w = logu.shape
     worst = 0.0
+    # |log(s / u)| is monotone in the ratio: track its range, take two logs at the end
+    rmax = 1.0
+    rmin = 1.0
+    slow_r = np.empty(0, dtype=np.int64)
+    slow_c = np.empty(0, dtype=np.int64)
+    nslow = 0
+    seen = 0
+    rest = h  # rows from here on go straight to the extended range
     for r in range(h):
-        for c in range(w):
-            if not free[r, c] or goalmask[r, c]:
+        if nslow >= 4096 and 2 * nslow > seen:  # mostly underflowed (a maze): stop sorting
+            rest = r
+            break
+        for t in range(row_ptr[r], row_ptr[r + 1]):
+            c = cols[t]
+            if goalmask[r, c]:
                 continue
+            seen += 1
             ui = upad[r + 1, c + 1]
             s = (ws * (upad[r, c + 1] + upad[r + 1, c] + upad[r + 1, c + 2] + upad[r + 2, c + 1])
                  + wd * (upad[r, c] + upad[r, c + 2] + upad[r + 2, c] + upad[r + 2, c + 2]))
             if ui > 1e-290 and s > 1e-290:
-                res = abs(math.log(s / ui))
-            else:
+                q = s / ui
+                if q > rmax:
+                    rmax = q
+                elif q < rmin:
+                    rmin = q
+            elif logu[r, c] == NEG_INF:  # u = 0: fine only if every neighbour is 0 too
                 res = _log_residual_at(logu, free, r, c, ws, wd)
-            if res > worst:
-                worst = res
-                if worst == np.inf:
-                    return worst
-    return worst
+                if res > worst:
+                    worst = res
+                    if worst == np.inf:
+                        return worst
+            else:  # near or below underflow: redone in extended range below
+                if nslow == len(slow_r):
+                    m2 = max(1024, 2 * nslow)
+                    g1 = np.empty(m2, dtype=np.int64)
+                    g2 = np.empty(m2, dtype=np.int64)
+                    g1[:nslow] = slow_r[:nslow]
+                    g2[:nslow] = slow_c[:nslow]
+                    slow_r = g1
+                    slow_c = g2
+                slow_r[nslow] = r
+                slow_c[nslow] = c
+                nslow += 1
+    if nslow or rest < h:
+        mpad = np.zeros(upad.shape)
+        epad = np.full(upad.shape, _ZERO_E, dtype=np.int64)
+        mf = mpad.reshape(-1)
+        ef = epad.reshape(-1)
+        for k in range(len(Xm)):
+            mf[posu[k]] = Xm[k]
+            ef[posu[k]] = int(Xe[k]) if Xm[k] != 0.0 else _ZERO_E
+        for t in range(nslow):
+            q = _ratio_ext(mpad, epad, slow_r[t], slow_c[t], ws, wd)
+            if q > rmax:
+                rmax = q
+            elif q < rmin:
+                rmin = q
+        for r in range(rest, h):
+            for t in range(row_ptr[r], row_ptr[r + 1]):
+                c = cols[t]
+                if goalmask[r, c]:
+                    continue
+                if mpad[r + 1, c + 1] == 0.0:
+                    res = _log_residual_at(logu, free, r, c, ws, wd)
+                    if res > worst:
+                        worst = res
+                        if worst == np.inf:
+                            return worst
+                    continue
+                q = _ratio_ext(mpad, epad, r, c, ws, wd)
+                if q > rmax:
+                    rmax = q
+                elif q < rmin:
+                    rmin = q
+    if rmin == 0.0 or rmax == np.inf:
+        return np.inf
+    return max(worst, math.log(rmax), -math.log(rmin))
 
 
 @njit(cache=True, nogil=True)

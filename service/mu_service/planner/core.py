@@ -156,6 +156,11 @@ class Planner:
         self._pos = cells if cells is not None else np.flatnonzero(self.free.ravel())[perm]
         w = self.shape[1]
         self._pos_pad = self._pos + (self._pos // w) * 2 + w + 3
+        # the free cells row by row (the certificate's scan): columns and row pointers
+        flat = np.sort(self._pos)
+        self._free_cols = (flat % w).astype(np.int32)
+        self._free_rows = np.searchsorted(flat, np.arange(self.shape[0] + 1) * w).astype(np.int64)
+        self._scratch = threading.local()
 
     @property
     def index(self) -> np.ndarray:
@@ -234,8 +239,10 @@ class Planner:
     @property
     def nbytes(self) -> int:
         f = self.factor.nbytes if self.factor is not None else 0
-        return int(f + self._pos.nbytes * 2 + self.occupied.nbytes * 2 if self.factor is not None
-                   else self.occupied.nbytes * 2)
+        h, w = self.shape
+        # positions (plain, padded, row-major) and one thread's padded u scratch
+        return int(f + self._pos.nbytes * 2 + self._free_cols.nbytes + 8 * (h + 2) * (w + 2) + self.occupied.nbytes * 2
+                   if self.factor is not None else self.occupied.nbytes * 2)
 
     @property
     def distance(self) -> np.ndarray:
@@ -284,7 +291,7 @@ class Planner:
         factor = self.factor
         assert factor is not None  # a valid goal means a free cell exists
         f = self._field(goals, factor, t0)
-        if factor.kind == "double" and not f.residual <= residual_tolerance(f.log_mu):
+        if factor.kind == "double" and not (f.residual <= 1e-9 or f.residual <= residual_tolerance(f.log_mu)):
             self._switch_to_log(factor)
             assert self.factor is not None
             f = self._field(goals, self.factor, t0)
@@ -319,12 +326,18 @@ class Planner:
         if not src:  # cannot happen on a finite grid, kept for safety
             src = [int(self.index[r, c]) for r, c in goals]
         log_mu = np.full(self.shape, -np.inf)
-        upad = np.zeros((h + 2, w + 2))
-        how = factor.solve_into(src, self._pos, log_mu.reshape(-1), self._pos_pad, upad.reshape(-1))
+        # u on the padded grid, reused per thread: the solve writes every free
+        # cell, the blocked cells and the padding stay 0
+        upad = getattr(self._scratch, "upad", None)
+        if upad is None:
+            upad = self._scratch.upad = np.zeros((h + 2, w + 2))
+        how, xm, xe = factor.solve_into(src, self._pos, log_mu.reshape(-1), self._pos_pad, upad.reshape(-1))
         # goal cells are exactly u = 1 (goal-region interiors included)
-        log_mu[gmask] = 0.0
-        upad[1:-1, 1:-1][gmask] = 1.0
-        residual = float(K.residual_padded(log_mu, upad, self.free, gmask, *self.weights))
+        for r, c in goals:
+            log_mu[r, c] = 0.0
+            upad[r + 1, c + 1] = 1.0
+        residual = float(K.residual_padded(log_mu, upad, self.free, gmask, self._pos_pad, xm, xe, self._free_rows,
+                                            self._free_cols, *self.weights))
         log_mu.setflags(write=False)
         gmask.setflags(write=False)
         return Field(

@@ -227,13 +227,15 @@ class Factorization:
             return np.log(c)
 
     def solve_into(self, sources: Sequence[int], pos: np.ndarray, logmu_flat: np.ndarray,
-                   posu: np.ndarray, u_flat: np.ndarray) -> str:
+                   posu: np.ndarray, u_flat: np.ndarray) -> tuple[str, np.ndarray, np.ndarray]:
         """Solve for the harmonic measure of ``sources`` and scatter it.
 
         ``u`` solves ``A u = f`` with ``f >= 0`` supported on the source rows and
         chosen so that ``u = 1`` at every source.  The k-th *permuted* unknown's
         ``log u`` goes to ``logmu_flat[pos[k]]`` and its ``u`` (underflowing to
-        0) to ``u_flat[posu[k]]``.  Returns the method used.
+        0) to ``u_flat[posu[k]]``.  Returns the method used and u in permuted
+        order as mantissa and binary exponent (zero: mantissa 0), unnormalized
+        by the goal (the residual certificate only needs ratios).
         """
         src = np.unique(np.asarray(sources, dtype=np.int64))
         if src.size == 0:
@@ -247,9 +249,10 @@ class Factorization:
             # then otherwise; a failed attempt costs one extra back substitution
             self._attempts += 1
             if self._fast_ok >= self._fast_fail or self._attempts % 16 == 0:
-                if self._solve_double_fast(ps, pos, logmu_flat, posu, u_flat):
+                x = self._solve_double_fast(ps, pos, logmu_flat, posu, u_flat)
+                if x is not None:
                     self._fast_ok += 1
-                    return "double"
+                    return "double", x, np.zeros(self.n, dtype=np.int64)
                 self._fast_fail += 1
         fw = [self._forward(int(g)) for g in ps]
         z = np.full(self.n, -np.inf)
@@ -274,17 +277,17 @@ class Factorization:
         if len(ps) > 1:
             logmu_flat[pos[ps]] = 0.0
             u_flat[posu[ps]] = 1.0
-        return "extended"
+        return "extended", X[:, 0], X[:, 1]
 
     def _solve_double_fast(self, ps: np.ndarray, pos: np.ndarray, logmu_flat: np.ndarray,
-                           posu: np.ndarray, u_flat: np.ndarray) -> bool:
+                           posu: np.ndarray, u_flat: np.ndarray) -> np.ndarray | None:
         """Plain double solve, accepted only when provably exact.
 
         All terms are non-negative, so double arithmetic is relatively accurate
         as long as nothing approaches underflow: the solve is accepted when
         every unknown of the goals' components is positive and none is below
         :data:`TINY_SOLVE`.  Otherwise the caller runs the extended-exponent
-        solve.  Returns True when accepted.
+        solve.  Returns the solution (permuted order) when accepted, else None.
         """
         _, touched = self._work()
         n = self.n
@@ -296,7 +299,7 @@ class Factorization:
             idx = touched[:m].copy()
             vals = yy[idx]
             if np.any((vals > 0) & (vals < TINY_SOLVE)):
-                return False
+                return None
             fw.append((idx, vals))
             roots.add(int(idx[-1]))
         expected = int(sum(self.subtree[r] for r in roots))
@@ -313,13 +316,13 @@ class Factorization:
                 x[idx] += c[a] * vals / self.D[idx]
         small = K.backward_double(self.Lp, self.Li, self.Lx, x, TINY_SOLVE)
         if small or K.count_positive(x) != expected:
-            return False
+            return None
         xg = float(x[ps[0]]) if len(ps) == 1 else 1.0
         K.output_double(x, xg, pos, logmu_flat, posu, u_flat)
         if len(ps) > 1:
             logmu_flat[pos[ps]] = 0.0
             u_flat[posu[ps]] = 1.0
-        return True
+        return x
 
     def solve_log_sources(self, sources: Sequence[int]) -> np.ndarray:
         """``log u`` over the unknowns (original order) for a set of sources."""

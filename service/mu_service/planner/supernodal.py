@@ -22,12 +22,16 @@ every field's residual certificate (and falls back to the log-domain factor
 when one fails, as before).
 
 Solves are exact at any magnitude: vectors are kept as mantissa and binary
-exponent per cell.  The forward substitution (along the goal's path to the
-root) adds terms with exponent alignment; the back substitution scales each
-front by its largest exponent and runs in plain double, which is provably
-exact when every output of the front is above 2^-900 of that scale (anything
-lost to underflow is then below 2^-140 relative); a front that fails the test
-is redone term by term with per-entry exponents.
+exponent per unknown, indexed by elimination position (a front's pivots are
+contiguous; its ring is read through ``rpos``).  Both substitutions run front
+by front in plain double, scaled by the front's largest input exponent, with
+the dense column loops vectorized (every term has one sign, so any summation
+order keeps full relative accuracy).  A front is accepted when every output is
+at least 2^-900 of that scale (anything lost to underflow is then below 2^-140
+relative) or an exact zero, i.e. every one of its terms has a zero factor (the
+cells cut off from the goal); a front that fails the test is redone term by
+term with per-entry exponents.  The forward substitution only visits the
+goal's node and its ancestors.
 
 Partial refactorization (:meth:`SupernodalFactor.updated`): the tree geometry
 (boxes, separator lines) is kept across map versions and every cell of the grid
@@ -496,89 +500,177 @@ def _compute_set(affected, keep, has_u, child_ptr, child):
 
 
 # --------------------------------------------------------------------- solves
+#: zero's exponent in the (mantissa, exponent) vectors of the solves
+_ZE = -(1 << 60)
+#: 2**-i for i = 0..1100 (0.0 past the subnormal range)
+_P2N = np.array([math.ldexp(1.0, -i) for i in range(1101)])
+_HI = 2.0 ** 64
+_LO = 2.0 ** -64
+
+
 @njit(cache=True, nogil=True)
-def _norm(X, q):
-    m = X[q, 0]
-    if m == 0.0:
-        X[q, 1] = _ZERO_EXPF
+def _put(Xm, Xe, q, v, E):
+    """Store ``v * 2**E`` (v >= 0) at q, the mantissa kept within [2^-64, 2^64]."""
+    if v == 0.0:
+        Xm[q] = 0.0
+        Xe[q] = _ZE
+    elif v > _HI or v < _LO:
+        mm, e2 = math.frexp(v)
+        Xm[q] = mm
+        Xe[q] = E + e2
     else:
-        mm, e = math.frexp(m)
-        X[q, 0] = mm
-        X[q, 1] += e
+        Xm[q] = v
+        Xe[q] = E
 
 
 @njit(cache=True, nogil=True)
-def _add_ext(X, q, t, e):
-    """X[q] += t * 2**e (t > 0), X[q] = X[q,0] * 2**X[q,1]."""
-    m = X[q, 0]
+def _acc(Xm, Xe, q, t, e):
+    """``x[q] += t * 2**e`` (t > 0) with exponent alignment."""
+    m = Xm[q]
     if m == 0.0:
-        X[q, 0] = t
-        X[q, 1] = e
+        _put(Xm, Xe, q, t, e)
         return
-    E = X[q, 1]
+    E = Xe[q]
     if e > E:
-        d = E - e
-        X[q, 0] = (m * 2.0 ** d if d > -1100.0 else 0.0) + t
-        X[q, 1] = e
-    else:
         d = e - E
-        if d > -1100.0:
-            X[q, 0] = m + t * 2.0 ** d
-    if X[q, 0] > 1e200:
-        _norm(X, q)
+        m = (m * _P2N[d] if d <= 1100 else 0.0) + t
+        E = e
+    else:
+        d = E - e
+        if d <= 1100:
+            m += t * _P2N[d]
+    _put(Xm, Xe, q, m, E)
+
+
+@njit(cache=True, nogil=True, fastmath={"reassoc", "contract"})
+def _dot(a, o, y, n):
+    """``sum_r a[o + r] * y[r]`` for r < n, reassociated so that it vectorizes.
+
+    Any order is exact to a few ulps: every term has the same sign (L's
+    off-diagonals are <= 0 and y >= 0), so nothing cancels.
+    """
+    s = 0.0
+    for r in range(n):
+        s += a[o + r] * y[r]
+    return s
+
+
+@njit(cache=True, nogil=True, fastmath={"contract"})
+def _axpy(a, o, v, y, n):
+    """``y[r] -= a[o + r] * v`` for r < n."""
+    for r in range(n):
+        y[r] -= a[o + r] * v
 
 
 @njit(cache=True, nogil=True)
-def _forward_ext(g, j0, node_ptr, perm, ring_ptr, ring, parent, Lb, X, path):
-    """``L w = e_g`` with w = X[:,0] * 2**X[:,1] (cell-indexed, zero on entry).
+def _forward_node_exact(j, c0, node_ptr, ring_ptr, rpos, Lb, Xm, Xe):
+    """Node j of ``L w = e_g`` term by term, every entry with its own exponent."""
+    p0 = node_ptr[j]
+    k = node_ptr[j + 1] - p0
+    q0 = ring_ptr[j]
+    m = k + ring_ptr[j + 1] - q0
+    Lx = Lb[j]
+    for c in range(c0, k):
+        q = p0 + c
+        if Xm[q] == 0.0:
+            continue
+        base = c * m
+        _put(Xm, Xe, q, Xm[q] / Lx[base + c], Xe[q])
+        mq = Xm[q]
+        eq = Xe[q]
+        for r in range(c + 1, m):
+            lv = Lx[base + r]
+            if lv != 0.0:
+                _acc(Xm, Xe, p0 + r if r < k else rpos[q0 + r - k], -lv * mq, eq)
 
-    Writes the nodes from g's node to the root in ``path``; returns their count.
+
+@njit(cache=True, nogil=True)
+def _forward_pos(gp, j0, node_ptr, ring_ptr, rpos, parent, Lb, Xm, Xe, path, yP, yR):
+    """``L w = e_gp`` along gp's node and its ancestors (w zero on entry).
+
+    Vectors are position-indexed mantissa ``Xm`` and binary exponent ``Xe``.
+    Each front runs in double scaled by its largest input exponent and is
+    accepted when every output is at least ``_SAFE`` of that scale, or is an
+    exact zero (all its terms have a zero factor); otherwise it is redone term
+    by term.  Writes the path's nodes to ``path``; returns (count, fronts redone).
     """
-    X[g, 0] = 1.0
-    X[g, 1] = 0.0
+    Xm[gp] = 1.0
+    Xe[gp] = 0
     j = j0
     npath = 0
-    first = True
+    redone = 0
+    c0 = gp - node_ptr[j0]
     while j != -1:
         path[npath] = j
         npath += 1
         p0 = node_ptr[j]
         k = node_ptr[j + 1] - p0
         q0 = ring_ptr[j]
-        m = k + ring_ptr[j + 1] - q0
+        b = ring_ptr[j + 1] - q0
+        m = k + b
         Lx = Lb[j]
-        o = 0
-        c0 = 0
-        if first:
-            while perm[p0 + c0] != g:
-                c0 += 1
-            first = False
-        for c in range(c0, k):
-            q = perm[p0 + c]
-            if X[q, 0] == 0.0:
-                continue
-            X[q, 0] /= Lx[o + c * m + c]
-            _norm(X, q)
-            mq = X[q, 0]
-            eq = X[q, 1]
-            base = o + c * m
-            for r in range(c + 1, m):
-                lv = Lx[base + r]
-                if lv == 0.0:
+        E = _ZE
+        for t in range(c0, k):
+            if Xm[p0 + t] != 0.0 and Xe[p0 + t] > E:
+                E = Xe[p0 + t]
+        if E != _ZE:
+            for t in range(c0, k):
+                d = E - Xe[p0 + t]
+                yP[t] = Xm[p0 + t] * _P2N[d] if d <= 1100 else 0.0
+            for t in range(b):
+                yR[t] = 0.0
+            ok = True
+            for c in range(c0, k):
+                base = c * m
+                v = yP[c] / Lx[base + c]
+                yP[c] = v
+                if not v >= _SAFE:
+                    if v != 0.0 or Xm[p0 + c] != 0.0:
+                        ok = False
+                        break
+                    for r in range(c0, c):  # an exact zero only if every term has a zero factor
+                        if Lx[r * m + c] != 0.0 and yP[r] != 0.0:
+                            ok = False
+                    if not ok:
+                        break
                     continue
-                qq = perm[p0 + r] if r < k else ring[q0 + r - k]
-                _add_ext(X, qq, -lv * mq, eq)
+                _axpy(Lx, base + c + 1, v, yP[c + 1:], k - c - 1)
+                _axpy(Lx, base + k, v, yR, b)
+            if ok:
+                for r in range(b):
+                    v = yR[r]
+                    if not v >= _SAFE:
+                        if v != 0.0:
+                            ok = False
+                            break
+                        for c in range(c0, k):
+                            if Lx[c * m + k + r] != 0.0 and yP[c] != 0.0:
+                                ok = False
+                        if not ok:
+                            break
+            if ok:
+                for t in range(c0, k):
+                    _put(Xm, Xe, p0 + t, yP[t], E)
+                for r in range(b):
+                    if yR[r] > 0.0:
+                        _acc(Xm, Xe, rpos[q0 + r], yR[r], E)
+            else:
+                redone += 1
+                _forward_node_exact(j, c0, node_ptr, ring_ptr, rpos, Lb, Xm, Xe)
+        c0 = 0
         j = parent[j]
-    return npath
+    return npath, redone
 
 
 @njit(cache=True, nogil=True)
-def _backward_ext(node_ptr, perm, ring_ptr, ring, Lb, X, yP, yR, mR, eR, mP, eP):
-    """In-place ``L^T x = z`` (x, z >= 0 as mantissa/exponent, cell-indexed).
+def _backward_pos(node_ptr, ring_ptr, rpos, Lb, Xm, Xe, yP, yR, mR, eR, mP, eP):
+    """In-place ``L^T x = z`` (x, z >= 0, position-indexed mantissa/exponent).
 
-    Each front runs in double scaled by its largest exponent; it is redone with
-    per-entry exponents when an output falls below ``_SAFE`` of that scale.
-    Returns the number of fronts redone.
+    Each front runs in double scaled by its largest input exponent; it is
+    accepted when every output is at least ``_SAFE`` of that scale (anything
+    lost to underflow is then below 2^-140 relative) or an exact zero (every
+    term has a zero factor), and redone term by term with per-entry exponents
+    otherwise.  Returns the number of fronts redone.
     """
     nn = len(node_ptr) - 1
     redone = 0
@@ -591,56 +683,55 @@ def _backward_ext(node_ptr, perm, ring_ptr, ring, Lb, X, yP, yR, mR, eR, mP, eP)
         b = ring_ptr[j + 1] - q0
         m = k + b
         Lx = Lb[j]
-        o = 0
-        E = _ZERO_EXPF
+        E = _ZE
         for t in range(b):
-            q = ring[q0 + t]
-            mR[t] = X[q, 0]
-            eR[t] = X[q, 1]
-            if mR[t] != 0.0 and eR[t] > E:
+            q = rpos[q0 + t]
+            mm = Xm[q]
+            mR[t] = mm
+            eR[t] = Xe[q]
+            if mm != 0.0 and eR[t] > E:
                 E = eR[t]
         for t in range(k):
-            q = perm[p0 + t]
-            mP[t] = X[q, 0]
-            eP[t] = X[q, 1]
-            if mP[t] != 0.0 and eP[t] > E:
+            mm = Xm[p0 + t]
+            mP[t] = mm
+            eP[t] = Xe[p0 + t]
+            if mm != 0.0 and eP[t] > E:
                 E = eP[t]
-        if E == _ZERO_EXPF:
-            continue  # all zero: the outputs are exactly zero
+        if E == _ZE:
+            continue  # all inputs zero: the outputs are exactly zero
         for t in range(b):
-            d = eR[t] - E
-            yR[t] = math.ldexp(mR[t], int(d)) if d > -1100.0 else 0.0
+            d = E - eR[t]
+            yR[t] = mR[t] * _P2N[d] if d <= 1100 else 0.0
         for t in range(k):
-            d = eP[t] - E
-            yP[t] = math.ldexp(mP[t], int(d)) if d > -1100.0 else 0.0
+            d = E - eP[t]
+            yP[t] = mP[t] * _P2N[d] if d <= 1100 else 0.0
         ok = True
         for c in range(k - 1, -1, -1):
-            base = o + c * m
-            s = 0.0
-            # two branch-free dot products (pivot rows, then ring rows) so the
-            # contiguous column vectorizes
-            for r in range(c + 1, k):
-                s += Lx[base + r] * yP[r]
-            bk = base + k
-            for r in range(b):
-                s += Lx[bk + r] * yR[r]
+            base = c * m
+            # two vectorized dot products (pivot rows, then ring rows)
+            s = _dot(Lx, base + c + 1, yP[c + 1:], k - c - 1) + _dot(Lx, base + k, yR, b)
             v = (yP[c] - s) / Lx[base + c]
             yP[c] = v
             if not v >= _SAFE:
-                ok = False
+                if v != 0.0 or mP[c] != 0.0:
+                    ok = False
+                    break
+                for r in range(c + 1, m):  # an exact zero only if every term has a zero factor
+                    if Lx[base + r] != 0.0 and (yP[r] if r < k else mR[r - k]) != 0.0:
+                        ok = False
+                        break
+                if not ok:
+                    break
         if ok:
             for t in range(k):
-                q = perm[p0 + t]
-                mm, e2 = math.frexp(yP[t])
-                X[q, 0] = mm
-                X[q, 1] = E + e2
+                _put(Xm, Xe, p0 + t, yP[t], E)
             continue
         # exact redo with per-entry exponents (mP/eP hold z)
         redone += 1
         for c in range(k - 1, -1, -1):
-            base = o + c * m
+            base = c * m
             s = mP[c]
-            Ec = eP[c] if s != 0.0 else _ZERO_EXPF
+            Ec = eP[c] if s != 0.0 else _ZE
             for r in range(c + 1, m):
                 lv = Lx[base + r]
                 if r < k:
@@ -653,56 +744,75 @@ def _backward_ext(node_ptr, perm, ring_ptr, ring, Lb, X, yP, yR, mR, eR, mP, eP)
                     continue
                 t = -lv * mr
                 if er > Ec:
-                    d = Ec - er
-                    s = (s * 2.0 ** d if d > -1100.0 else 0.0) + t
+                    d = er - Ec
+                    s = (s * _P2N[d] if d <= 1100 else 0.0) + t
                     Ec = er
                 else:
-                    d = er - Ec
-                    if d > -1100.0:
-                        s += t * 2.0 ** d
+                    d = Ec - er
+                    if d <= 1100:
+                        s += t * _P2N[d]
+                if s > 1e200:
+                    s, e2 = math.frexp(s)
+                    Ec += e2
             if s == 0.0:
                 mP[c] = 0.0
-                eP[c] = _ZERO_EXPF
+                eP[c] = _ZE
             else:
                 mm, e2 = math.frexp(s / Lx[base + c])
                 mP[c] = mm
                 eP[c] = Ec + e2
         for t in range(k):
-            q = perm[p0 + t]
-            X[q, 0] = mP[t]
-            X[q, 1] = eP[t]
+            Xm[p0 + t] = mP[t]
+            Xe[p0 + t] = eP[t]
     return redone
 
 
 @njit(cache=True, nogil=True)
-def _path_cells(path, npath, node_ptr, perm, X, cells, logv):
-    """Normalize and extract log w on the pivots of the path nodes; returns the count."""
+def _path_cells(path, npath, node_ptr, Xm, Xe, cells, logv):
+    """Positions and log w of the pivots of the path nodes; returns the count."""
     n = 0
     for i in range(npath):
         j = path[i]
         for p in range(node_ptr[j], node_ptr[j + 1]):
-            q = perm[p]
-            _norm(X, q)
-            cells[n] = q
-            m = X[q, 0]
-            logv[n] = math.log(m) + X[q, 1] * _LN2 if m > 0.0 else -np.inf
+            cells[n] = p
+            m = Xm[p]
+            logv[n] = math.log(m) + Xe[p] * _LN2 if m > 0.0 else -np.inf
             n += 1
     return n
 
 
 @njit(cache=True, nogil=True)
-def _output_cells(X, perm, mg, eg, pos, logmu_flat, posu, u_flat):
-    for k in range(len(perm)):
-        q = perm[k]
-        m = X[q, 0]
+def _log_to_pos(logv, Xm, Xe):
+    """log values -> mantissa in [0.5, 1) and binary exponent."""
+    for i in range(len(logv)):
+        v = logv[i]
+        if v == -np.inf:
+            Xm[i] = 0.0
+            Xe[i] = _ZE
+        else:
+            e = math.floor(v / _LN2) + 1.0
+            mm, e2 = math.frexp(math.exp(v - e * _LN2))
+            Xm[i] = mm
+            Xe[i] = int(e) + e2
+
+
+@njit(cache=True, nogil=True)
+def _output_pos(Xm, Xe, mg, eg, pos, logmu_flat, posu, u_flat):
+    lmg = math.log(mg)
+    for k in range(len(Xm)):
+        m = Xm[k]
         if m == 0.0:
             logmu_flat[pos[k]] = -np.inf
             u_flat[posu[k]] = 0.0
             continue
-        m = m / mg
-        e = X[q, 1] - eg
-        logmu_flat[pos[k]] = math.log(m) + e * _LN2
-        u_flat[posu[k]] = math.ldexp(m, int(e)) if e > -1100.0 else 0.0
+        e = Xe[k] - eg
+        logmu_flat[pos[k]] = math.log(m) - lmg + e * _LN2
+        if e >= 0:
+            u_flat[posu[k]] = math.ldexp(m / mg, e)
+        elif e > -1100:
+            u_flat[posu[k]] = (m / mg) * _P2N[-e]
+        else:
+            u_flat[posu[k]] = 0.0
 
 
 @njit(cache=True, nogil=True)
@@ -792,6 +902,10 @@ class SupernodalFactor:
         self.iperm = np.empty(n, dtype=np.int64)
         self.iperm[self.perm] = np.arange(n)
         self.node_of = np.repeat(np.arange(nn, dtype=np.int32), np.diff(self.node_ptr))
+        # elimination position of every ring cell (the solves' vectors are position-indexed)
+        where = np.empty(self.free.size, dtype=np.int64)
+        where[self.cells] = np.arange(n)
+        self.rpos = where[self.ring]
         self.tiny_node = np.zeros(nn, dtype=np.int64)
         if _reuse is None:
             # the factor's blocks: views into one flat array
@@ -980,7 +1094,7 @@ class SupernodalFactor:
         one it came from; they are counted in both.
         """
         arrays = (self.L_off, self.node_ptr, self.cells, self.ring_ptr, self.ring,
-                  self.child_ptr, self.child, self.sub, self.cpos, self.perm, self.iperm, self.node_of,
+                  self.child_ptr, self.child, self.sub, self.cpos, self.rpos, self.perm, self.iperm, self.node_of,
                   self.has_u, self.keep, self.tiny_node, self.tree.box, self.tree.kind, self.tree.line,
                   self.tree.parent)
         return int(sum(a.nbytes for a in arrays)) + 8 * (self.nnz + self.update_entries)
@@ -993,21 +1107,22 @@ class SupernodalFactor:
         w = getattr(self._local, "work", None)
         if w is None:
             mx = int(max(np.diff(self.node_ptr).max(initial=1), np.diff(self.ring_ptr).max(initial=1)))
-            w = (np.empty(len(self.node_ptr)), np.empty(mx), np.empty(mx), np.empty(mx), np.empty(mx),
-                 np.empty(mx), np.empty(mx), np.empty(self.n, dtype=np.int64), np.empty(self.n))
+            w = (np.empty(len(self.node_ptr), dtype=np.int64), np.empty(mx), np.empty(mx), np.empty(mx),
+                 np.empty(mx, dtype=np.int64), np.empty(mx), np.empty(mx, dtype=np.int64),
+                 np.empty(self.n, dtype=np.int64), np.empty(self.n))
             self._local.work = w
         return w
 
     # ----------------------------------------------------------------- solves
-    def _forward(self, g: int, X: np.ndarray) -> tuple[np.ndarray, int]:
-        path = np.empty(len(self.node_ptr), dtype=np.int64)
-        cell = int(self.cells[g])
-        npath = _forward_ext(cell, int(self.node_of[g]), self.node_ptr, self.cells, self.ring_ptr, self.ring,
-                             self.tree.parent, self.Lb, X, path)
+    def _forward(self, gp: int, Xm: np.ndarray, Xe: np.ndarray) -> tuple[np.ndarray, int]:
+        path, yP, yR = self._work()[:3]
+        npath, redone = _forward_pos(gp, int(self.node_of[gp]), self.node_ptr, self.ring_ptr, self.rpos,
+                                     self.tree.parent, self.Lb, Xm, Xe, path, yP, yR)
+        self.redone_forward = redone
         return path, npath
 
     def solve_into(self, sources: Sequence[int], pos: np.ndarray, logmu_flat: np.ndarray,
-                   posu: np.ndarray, u_flat: np.ndarray) -> str:
+                   posu: np.ndarray, u_flat: np.ndarray) -> tuple[str, np.ndarray, np.ndarray]:
         """As :meth:`~.factor.Factorization.solve_into` (sources are free-cell indices)."""
         src = np.unique(np.asarray(sources, dtype=np.int64))
         if src.size == 0:
@@ -1016,35 +1131,38 @@ class SupernodalFactor:
             raise ValueError(f"source index out of range 0..{self.n - 1}")
         ps = self.iperm[src]
         _, yP, yR, mR, eR, mP, eP, cells_buf, log_buf = self._work()
-        X = np.zeros((self.free.size, 2))
+        # position-indexed vectors: mantissa and binary exponent
+        Xm = np.zeros(self.n)
+        Xe = np.full(self.n, _ZE, dtype=np.int64)
         if len(ps) == 1:
-            self._forward(int(ps[0]), X)
+            self._forward(int(ps[0]), Xm, Xe)
         else:
             fw = []
             for g in ps:
-                X[:] = 0.0
-                path, npath = self._forward(int(g), X)
-                m = _path_cells(path, npath, self.node_ptr, self.cells, X, cells_buf, log_buf)
+                Xm[:] = 0.0
+                Xe[:] = _ZE
+                path, npath = self._forward(int(g), Xm, Xe)
+                m = _path_cells(path, npath, self.node_ptr, Xm, Xe, cells_buf, log_buf)
                 fw.append((cells_buf[:m].copy(), log_buf[:m].copy()))
             logc = _combine(fw)
-            z = np.full(self.free.size, -np.inf)
+            z = np.full(self.n, -np.inf)
             for a in range(len(ps)):
                 idx, vals = fw[a]
                 if logc[a] != -np.inf:
                     z[idx] = np.logaddexp(z[idx], vals + logc[a])
-            K.log_to_x(z, X)
-        self.redone = _backward_ext(self.node_ptr, self.cells, self.ring_ptr, self.ring, self.Lb, X,
+            _log_to_pos(z, Xm, Xe)
+        self.redone = _backward_pos(self.node_ptr, self.ring_ptr, self.rpos, self.Lb, Xm, Xe,
                                     yP, yR, mR, eR, mP, eP)
         if len(ps) == 1:
-            q = int(self.cells[ps[0]])
-            mg, eg = float(X[q, 0]), float(X[q, 1])
+            g = int(ps[0])
+            mg, eg = float(Xm[g]), int(Xe[g])
         else:
-            mg, eg = 1.0, 0.0
-        _output_cells(X, self.cells, mg, eg, pos, logmu_flat, posu, u_flat)
+            mg, eg = 1.0, 0
+        _output_pos(Xm, Xe, mg, eg, pos, logmu_flat, posu, u_flat)
         if len(ps) > 1:
             logmu_flat[pos[ps]] = 0.0
             u_flat[posu[ps]] = 1.0
-        return "extended"
+        return "extended", Xm, Xe
 
     def solve_log_sources(self, sources: Sequence[int]) -> np.ndarray:
         """``log u`` over the unknowns (original order) for a set of sources."""
