@@ -36,7 +36,11 @@ STREET = ["Berlin_0_512.map", "Boston_0_512.map", "Paris_0_512.map", "Moscow_0_5
           "NewYork_0_512.map", "Sydney_0_512.map"]
 
 
-def best_of(fn, repeat: int = 3) -> float:
+#: timing repetitions per map (the best is kept)
+REPEAT = 7
+
+
+def best_of(fn, repeat: int = REPEAT) -> float:
     best = np.inf
     for _ in range(repeat):
         t = time.perf_counter()
@@ -80,14 +84,17 @@ def run_map(path: Path, n_starts: int, rng: np.random.Generator) -> dict:
         f = p.field(goal)
         fin = np.argwhere(np.isfinite(f.log_mu) & p.free)
     starts = fin[rng.choice(len(fin), n_starts, replace=len(fin) < n_starts)]
-    t_exact = best_of(lambda: p.field(goal))
     b = np.zeros(p.n_free)
     b[p.index[goal]] = 1.0
     assert p.factor is not None
-    t_double = best_of(lambda: p.factor.solve_double(b))
     G = graph(p.free)
     gi = int(p.index[goal])
-    t_dij = best_of(lambda: dijkstra(G, directed=False, indices=gi))
+    # interleaved, so that the three see the same machine conditions
+    t_exact = t_double = t_dij = np.inf
+    for _ in range(REPEAT):
+        t_exact = min(t_exact, best_of(lambda: p.field(goal), 1))
+        t_double = min(t_double, best_of(lambda: p.factor.solve_double(b), 1))
+        t_dij = min(t_dij, best_of(lambda: dijkstra(G, directed=False, indices=gi), 1))
     with np.errstate(divide="ignore"):
         logu_d = np.log(p.field_double(goal))
     logu_d[~p.free] = -np.inf

@@ -816,36 +816,42 @@ def _output_pos(Xm, Xe, mg, eg, pos, logmu_flat, posu, u_flat):
 
 
 @njit(cache=True, nogil=True)
-def _solve_plain(node_ptr, perm, ring_ptr, ring, Lb, x):
-    """Plain double ``L L^T x = b`` in place (cell-indexed), for comparison only."""
+def _solve_plain(node_ptr, ring_ptr, rpos, Lb, x, yR):
+    """Plain double ``L L^T x = b`` in place (position-indexed), for comparison:
+    the same front loops as the exact solves, without exponents or checks."""
     nn = len(node_ptr) - 1
     for j in range(nn):
         p0 = node_ptr[j]
         k = node_ptr[j + 1] - p0
         q0 = ring_ptr[j]
-        m = k + ring_ptr[j + 1] - q0
+        b = ring_ptr[j + 1] - q0
+        m = k + b
         Lx = Lb[j]
-        o = 0
+        yP = x[p0:p0 + k]
+        for t in range(b):
+            yR[t] = 0.0
         for c in range(k):
-            q = perm[p0 + c]
-            v = x[q] / Lx[o + c * m + c]
-            x[q] = v
-            for r in range(c + 1, m):
-                qq = perm[p0 + r] if r < k else ring[q0 + r - k]
-                x[qq] -= Lx[o + c * m + r] * v
+            base = c * m
+            v = yP[c] / Lx[base + c]
+            yP[c] = v
+            _axpy(Lx, base + c + 1, v, yP[c + 1:], k - c - 1)
+            _axpy(Lx, base + k, v, yR, b)
+        for t in range(b):
+            x[rpos[q0 + t]] += yR[t]
     for j in range(nn - 1, -1, -1):
         p0 = node_ptr[j]
         k = node_ptr[j + 1] - p0
         q0 = ring_ptr[j]
-        m = k + ring_ptr[j + 1] - q0
+        b = ring_ptr[j + 1] - q0
+        m = k + b
         Lx = Lb[j]
-        o = 0
+        yP = x[p0:p0 + k]
+        for t in range(b):
+            yR[t] = x[rpos[q0 + t]]
         for c in range(k - 1, -1, -1):
-            s = x[perm[p0 + c]]
-            for r in range(c + 1, m):
-                qq = perm[p0 + r] if r < k else ring[q0 + r - k]
-                s -= Lx[o + c * m + r] * x[qq]
-            x[perm[p0 + c]] = s / Lx[o + c * m + c]
+            base = c * m
+            s = _dot(Lx, base + c + 1, yP[c + 1:], k - c - 1) + _dot(Lx, base + k, yR, b)
+            yP[c] = (yP[c] - s) / Lx[base + c]
 
 
 # ---------------------------------------------------------------------- class
@@ -1173,11 +1179,12 @@ class SupernodalFactor:
 
     def solve_double(self, b: np.ndarray) -> np.ndarray:
         """Plain double-precision ``A^-1 b`` with the same factor (comparison only)."""
-        x = np.zeros(self.free.size)
-        x[np.flatnonzero(self.free.ravel())] = np.asarray(b, dtype=np.float64)
+        x = np.asarray(b, dtype=np.float64)[self.perm].copy()  # position order
         with np.errstate(all="ignore"):
-            _solve_plain(self.node_ptr, self.cells, self.ring_ptr, self.ring, self.Lb, x)
-        return x[np.flatnonzero(self.free.ravel())]
+            _solve_plain(self.node_ptr, self.ring_ptr, self.rpos, self.Lb, x, self._work()[2])
+        out = np.empty(self.n)
+        out[self.perm] = x
+        return out
 
 
 def _combine(fw: list[tuple[np.ndarray, np.ndarray]]) -> np.ndarray:
