@@ -523,22 +523,21 @@ def _put(Xm, Xe, q, v, E):
         Xe[q] = E
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _add_aligned(m, E, t, e):
+    """``m * 2**E + t * 2**e`` (m, t >= 0) as (mantissa, exponent), at the larger
+    exponent; a zero ``m`` carries exponent ``_ZE``."""
+    if e > E:
+        d = e - E
+        return (m * _P2N[d] if d <= 1100 else 0.0) + t, e
+    d = E - e
+    return (m + t * _P2N[d] if d <= 1100 else m), E
+
+
 @njit(cache=True, nogil=True)
 def _acc(Xm, Xe, q, t, e):
     """``x[q] += t * 2**e`` (t > 0) with exponent alignment."""
-    m = Xm[q]
-    if m == 0.0:
-        _put(Xm, Xe, q, t, e)
-        return
-    E = Xe[q]
-    if e > E:
-        d = e - E
-        m = (m * _P2N[d] if d <= 1100 else 0.0) + t
-        E = e
-    else:
-        d = E - e
-        if d <= 1100:
-            m += t * _P2N[d]
+    m, E = _add_aligned(Xm[q], Xe[q], t, e)
     _put(Xm, Xe, q, m, E)
 
 
@@ -742,15 +741,7 @@ def _backward_pos(node_ptr, ring_ptr, rpos, Lb, Xm, Xe, yP, yR, mR, eR, mP, eP):
                     er = eR[r - k]
                 if lv == 0.0 or mr == 0.0:
                     continue
-                t = -lv * mr
-                if er > Ec:
-                    d = er - Ec
-                    s = (s * _P2N[d] if d <= 1100 else 0.0) + t
-                    Ec = er
-                else:
-                    d = Ec - er
-                    if d <= 1100:
-                        s += t * _P2N[d]
+                s, Ec = _add_aligned(s, Ec, -lv * mr, er)
                 if s > 1e200:
                     s, e2 = math.frexp(s)
                     Ec += e2
