@@ -248,3 +248,43 @@ def test_updated_on_a_log_factor_maze():
     q = p.updated(new)
     assert q.factor_kind == "log"
     assert_same_field(q.field((1, 1)), Planner(new, mode="log").field((1, 1)))
+
+
+# ------------------------------------------------------- obstacle distance
+
+from hypothesis import given, settings  # noqa: E402
+from hypothesis import strategies as st  # noqa: E402
+
+from mu_service.planner.metrics import obstacle_distance, obstacle_distance_updated  # noqa: E402
+
+
+@settings(max_examples=150, deadline=None)
+@given(h=st.integers(3, 90), w=st.integers(3, 90), density=st.sampled_from([0.0, 0.05, 0.2, 0.4]),
+       seed=st.integers(0, 2**31 - 1), r=st.floats(0, 1), c=st.floats(0, 1),
+       size=st.tuples(st.integers(1, 25), st.integers(1, 25)), block=st.booleans(), flips=st.integers(0, 3))
+def test_incremental_obstacle_distance_equals_the_full_transform(h, w, density, seed, r, c, size, block, flips):
+    occ = random_obstacles(h, w, density, seed=seed) if density else np.zeros((h, w), bool)
+    new = occ.copy()
+    r0, c0 = int(r * (h - 1)), int(c * (w - 1))
+    new[r0:r0 + size[0], c0:c0 + size[1]] = block
+    rng = np.random.default_rng(seed)
+    for _ in range(flips):  # a few far-apart single cells too
+        i, j = rng.integers(h), rng.integers(w)
+        new[i, j] = ~new[i, j]
+    diff = np.argwhere(new != occ)
+    got = obstacle_distance_updated(obstacle_distance(occ), new, diff[:, 0], diff[:, 1])
+    assert np.array_equal(got, obstacle_distance(new))
+
+
+def test_updated_planner_carries_the_obstacle_distance_forward():
+    occ = random_obstacles(80, 90, 0.15, seed=13)
+    p = Planner(occ)
+    free = np.argwhere(~occ)
+    p.plan(tuple(free[0]), tuple(free[-1]))  # computes the distance
+    assert p._distance is not None
+    new = occ.copy()
+    new[30:34, 40:47] = True
+    q = p.updated(new)
+    assert q._distance is not None  # already there, not recomputed lazily
+    assert np.array_equal(q.distance, obstacle_distance(new))
+    assert np.array_equal(p.distance, obstacle_distance(occ))  # the old planner keeps its own

@@ -42,7 +42,7 @@ from .errors import (
 from .factor import Factorization
 from .field import Field
 from .supernodal import SupernodalFactor, TreeOutgrown
-from .metrics import obstacle_distance
+from .metrics import obstacle_distance, obstacle_distance_updated
 from .operator import STENCILS, build_operator, free_index
 from .ordering import nested_dissection
 from .path import Plan, ascend_array, make_plan
@@ -225,9 +225,13 @@ class Planner:
             A, _ = build_operator(~occ, self.stencil)
             factor = Factorization(A, nested_dissection(~occ), mode="log") if np.any(~occ) else None
         if factor is None:
-            return Planner(grid_or_occupied, mode=self.mode, **kw)
-        p = Planner(grid_or_occupied, mode=self.mode, _factor=factor, **kw)
-        p.factor_seconds = time.perf_counter() - t0
+            p = Planner(grid_or_occupied, mode=self.mode, **kw)
+        else:
+            p = Planner(grid_or_occupied, mode=self.mode, _factor=factor, **kw)
+            p.factor_seconds = time.perf_counter() - t0
+        old = self._distance
+        if old is not None:  # the obstacle distance, recomputed around the change only
+            p._distance = obstacle_distance_updated(old, occ, diff[:, 0], diff[:, 1]) if diff.size else old
         return p
 
     # ------------------------------------------------------------------ info

@@ -35,6 +35,54 @@ def obstacle_distance(occupied: np.ndarray) -> np.ndarray:
     return np.asarray(dist[1:-1, 1:-1], dtype=np.float64)
 
 
+def obstacle_distance_updated(distance: np.ndarray, occupied: np.ndarray, rows: np.ndarray,
+                              cols: np.ndarray) -> np.ndarray:
+    """:func:`obstacle_distance` of ``occupied``, given ``distance`` of the
+    previous version, which differed only at the cells ``(rows, cols)``.
+
+    Recomputes a window around the changed cells' bounding box B, equal to the
+    full transform cell for cell.  With B grown by M as the window W and W grown
+    by M again as its context E: a cell outside W whose old distance is below its
+    distance to B has its nearest obstacle outside B and no changed cell nearer,
+    so it keeps its distance; a cell of W whose distance within E is at most M
+    has its nearest obstacle inside E.  M doubles until both hold (checked), or
+    the context covers most of the map, which is then transformed whole.
+    """
+    occ = np.asarray(occupied, dtype=bool)
+    rows = np.asarray(rows, dtype=np.int64)
+    cols = np.asarray(cols, dtype=np.int64)
+    h, w = occ.shape
+    if rows.size == 0:
+        return distance
+    r0, r1, c0, c1 = int(rows.min()), int(rows.max()) + 1, int(cols.min()), int(cols.max()) + 1
+    M = 8
+    while True:
+        wr0, wr1, wc0, wc1 = max(r0 - M, 0), min(r1 + M, h), max(c0 - M, 0), min(c1 + M, w)
+        er0, er1, ec0, ec1 = max(wr0 - M, 0), min(wr1 + M, h), max(wc0 - M, 0), min(wc1 + M, w)
+        if (er1 - er0) * (ec1 - ec0) > 0.5 * h * w:
+            return obstacle_distance(occ)
+        # cells outside W keep their distance if it is below their distance to B
+        # (their nearest obstacle is then outside B, and no changed cell is nearer);
+        # every cell outside W is more than M from B, so only distances >= M need a look
+        rr, cc = np.nonzero(distance >= M)
+        out_w = (rr < wr0) | (rr >= wr1) | (cc < wc0) | (cc >= wc1)
+        rr, cc = rr[out_w], cc[out_w]
+        dr = np.maximum(np.maximum(r0 - rr, rr - (r1 - 1)), 0)
+        dc = np.maximum(np.maximum(c0 - cc, cc - (c1 - 1)), 0)
+        if np.all(distance[rr, cc] < np.sqrt(dr * dr + dc * dc)):
+            # the context, padded with blocked cells only where it meets the map border
+            pad = ((1 if er0 == 0 else 0, 1 if er1 == h else 0), (1 if ec0 == 0 else 0, 1 if ec1 == w else 0))
+            sub = np.pad(~occ[er0:er1, ec0:ec1], pad, mode="constant", constant_values=False)
+            d = ndimage.distance_transform_edt(sub)
+            d = d[pad[0][0]:d.shape[0] - pad[0][1], pad[1][0]:d.shape[1] - pad[1][1]]
+            win = d[wr0 - er0:wr1 - er0, wc0 - ec0:wc1 - ec0]
+            if win.size == 0 or float(win.max()) <= M:
+                out = distance.copy()
+                out[wr0:wr1, wc0:wc1] = win
+                return out
+        M *= 2
+
+
 @dataclass(frozen=True)
 class PathMetrics:
     n_steps: int
