@@ -12,7 +12,7 @@ warmed first), then with ``--update-rate`` acknowledged updates per second (rand
 small obstacles added and removed; every new version invalidates the cached fields,
 so plans include field solves and refactorizations).  Robots ask as fast as they can
 (one request in flight each) from mu-loadtest's default number of processes (half the
-CPUs: service and load share the machine); the largest
+CPUs, at least two: service and load share the machine); the largest
 fleet also runs paced at ``--paced-rate`` requests per robot per second (the target's
 setting: 100 robots x 30 Hz offer 3,000 plans/s; 100 closed-loop robots cannot have
 p99 <= 5 ms at 3,000 plans/s, by Little's law).  The large map

@@ -9,11 +9,13 @@ Nothing blocks the loop and no executor thread is used per call.
 from __future__ import annotations
 
 import asyncio
+import collections
 import inspect
 import logging
 import os
 import threading
 import time
+import weakref
 from typing import Any, AsyncIterator, Awaitable, Callable, Iterable, Literal, Mapping, Sequence, TypeVar
 
 import zenoh
@@ -47,13 +49,71 @@ T = TypeVar("T")
 _Result = tuple[tuple[bool, bytes] | None, float]
 
 
-class _Query:
-    """Bridges one Zenoh query's callbacks to an asyncio future."""
+class _Inbox:
+    """Hands results from Zenoh threads to one event loop in batches.
 
-    __slots__ = ("loop", "future", "t0", "got")
+    ``post`` appends to a deque and wakes the loop (``call_soon_threadsafe``, one
+    write to its self-pipe) only when no drain is pending, so a burst of replies
+    costs one wake-up instead of one per reply.
+    """
+
+    __slots__ = ("loop", "items", "lock", "scheduled")
 
     def __init__(self, loop: asyncio.AbstractEventLoop) -> None:
         self.loop = loop
+        self.items: collections.deque[tuple[Callable[[Any], None], Any]] = collections.deque()
+        self.lock = threading.Lock()
+        self.scheduled = False
+
+    def post(self, fn: Callable[[Any], None], value: Any) -> None:  # any thread
+        with self.lock:
+            self.items.append((fn, value))
+            if self.scheduled:
+                return
+            self.scheduled = True
+        try:
+            self.loop.call_soon_threadsafe(self._drain)
+        except RuntimeError:  # the loop is closed; nobody is waiting any more
+            with self.lock:
+                self.items.clear()
+                self.scheduled = False
+
+    def _drain(self) -> None:  # on the loop
+        while True:
+            with self.lock:
+                if not self.items:
+                    self.scheduled = False
+                    return
+                batch = list(self.items)
+                self.items.clear()
+            for fn, value in batch:
+                try:
+                    fn(value)
+                except Exception:  # pragma: no cover - _Query._resolve does not raise
+                    log.exception("delivering a reply failed")
+
+
+_inboxes: "weakref.WeakKeyDictionary[asyncio.AbstractEventLoop, _Inbox]" = weakref.WeakKeyDictionary()
+_inboxes_lock = threading.Lock()
+
+
+def _inbox(loop: asyncio.AbstractEventLoop) -> _Inbox:
+    box = _inboxes.get(loop)
+    if box is None:
+        with _inboxes_lock:
+            box = _inboxes.get(loop)
+            if box is None:
+                box = _inboxes[loop] = _Inbox(loop)
+    return box
+
+
+class _Query:
+    """Bridges one Zenoh query's callbacks to an asyncio future."""
+
+    __slots__ = ("inbox", "future", "t0", "got")
+
+    def __init__(self, loop: asyncio.AbstractEventLoop) -> None:
+        self.inbox = _inbox(loop)
         self.future: asyncio.Future[_Result] = loop.create_future()
         self.t0 = time.perf_counter()
         self.got = False
@@ -63,10 +123,7 @@ class _Query:
             self.future.set_result(value)
 
     def _post(self, value: _Result) -> None:
-        try:
-            self.loop.call_soon_threadsafe(self._resolve, value)
-        except RuntimeError:  # the loop is closed; nobody is waiting any more
-            pass
+        self.inbox.post(self._resolve, value)
 
     def on_reply(self, reply: zenoh.Reply) -> None:  # Zenoh thread
         if not self.got:

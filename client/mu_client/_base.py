@@ -49,6 +49,8 @@ from mu_schemas import (
     update_key,
 )
 
+from mu_schemas.fastpath import SimplePlan, pack_plan_request, plan_reply_fields, simple_plan_request
+
 from .errors import (
     ClientClosed,
     InvalidRequest,
@@ -241,6 +243,21 @@ def as_grid(value: Any) -> GridData:
     return GridData(height=int(arr.shape[0]), width=int(arr.shape[1]), data=data)
 
 
+def _simple_plan(start: Any, goal: Any, rid: Any, deadline_ms: float, min_version: Any) -> SimplePlan | None:
+    """The values of a cell request of the simple form (packed by pack_plan_request
+    into the bytes of ``encode(PlanRequest(...))``), else None (then the model
+    validates it and reports what is wrong)."""
+    try:
+        if len(start) != 2 or len(goal) != 2:
+            return None
+        obj = {"start": [_int_like(start[0]), _int_like(start[1])],
+               "goal": [_int_like(goal[0]), _int_like(goal[1])],
+               "id": rid, "deadline_ms": deadline_ms, "min_version": min_version}
+    except (TypeError, IndexError, KeyError):
+        return None
+    return simple_plan_request(obj)
+
+
 def _invalid(exc: Exception, what: str) -> InvalidRequest:
     if isinstance(exc, ValidationError):
         parts = []
@@ -313,6 +330,25 @@ def decode_error_reply(payload: bytes, key: str | None = None) -> Exception:
 
 
 def _decode_plan(data: bytes, latency_ms: float) -> Plan:
+    """The Plan of a PlanReply payload.
+
+    A reply of the service's plain form (see :func:`mu_schemas.fastpath.plan_reply_fields`)
+    is checked by hand; anything else goes through the PlanReply model.  Both give
+    equal Plans (tests/client/test_client_fastpath.py).
+    """
+    try:
+        obj = unpackb(data)  # the limits of decode(PlanReply, data)
+    except DecodeError:
+        obj = None  # the model path raises the same error
+    if obj is not None:
+        f = plan_reply_fields(obj)
+        if f is not None:
+            return Plan(
+                map=f["map"], version=f["version"], cells=tuple(f["cells"]), world=tuple(f["world"]),
+                start=f["start"], goal=f["goal"], n_steps=f["n_steps"], length=f["length"],
+                d_min=f["d_min"], d_avg=f["d_avg"], resolution=f["resolution"], cache_hit=f["cache_hit"],
+                timings=Timings.model_construct(**f["timings"]), id=f["id"], latency_ms=latency_ms,
+            )
     return Plan.from_reply(decode(PlanReply, data), latency_ms)
 
 
@@ -363,14 +399,25 @@ class BaseClient:
                    id: RequestId | None = None) -> Call[Plan]:
         self._check_open()
         t, zt = self._timeouts(timeout)
+        deadline_ms = min(t * 1e3, limits.MAX_DEADLINE_MS)
+        if coords == "cell" and goals is None and goal is not None:
+            # the common request: packed without the model when it is valid as is
+            simple = _simple_plan(start, goal, id, deadline_ms, min_version)
+            if simple is not None:
+                try:
+                    key = plan_key(map)
+                except ValueError as exc:
+                    raise _invalid(exc, "plan request") from None
+                payload = pack_plan_request(simple.start, simple.goal, id=simple.id,
+                                            deadline_ms=simple.deadline_ms, min_version=simple.min_version)
+                return Call("plan", key, payload, zt, t, True, _decode_plan)
         try:
             key = plan_key(map)
             req = PlanRequest(
                 start=_xy(start, coords),
                 goal=None if goal is None else _xy(goal, coords),
                 goals=None if goals is None else [_xy(g, coords) for g in goals],
-                coords=coords, id=id, min_version=min_version,
-                deadline_ms=min(t * 1e3, limits.MAX_DEADLINE_MS),
+                coords=coords, id=id, min_version=min_version, deadline_ms=deadline_ms,
             )
         except (ValidationError, ValueError, TypeError, IndexError) as exc:
             raise _invalid(exc, "plan request") from None

@@ -6,7 +6,9 @@
 **Robots.**  ``--robots`` robots are spread over ``--processes`` worker processes
 (``spawn``; each with its own Zenoh session and an :class:`AsyncPlannerClient`, one
 asyncio task per robot), so the client's GIL is not the bottleneck.  The default is
-half the CPUs (at least one), leaving the other half to a service on the same host;
+half the CPUs but at least two (one process's GIL caps the load at about 3,000
+plans/s: the Zenoh calls, not the robots, take most of a worker's time), leaving the
+rest to a service on the same host;
 give more when the service runs elsewhere.  A robot drives
 from goal station to goal station: each request's goal is one of ``--goals`` K stations
 (free cells drawn once), its start is the robot's previous goal or, half of the time, a
@@ -121,7 +123,7 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     p.add_argument("--obstacle-size", type=int, default=3, help="largest obstacle side in cells (default 3)")
     p.add_argument("--max-obstacles", type=int, default=4, help="obstacles present at once at most (default 4)")
     p.add_argument("--processes", type=int, default=0,
-                   help="worker processes (default: half the CPU count, at least 1)")
+                   help="worker processes (default: half the CPU count, at least 2)")
     p.add_argument("--grid-file", help="the map file the service loaded (default: the map's reported source)")
     p.add_argument("--reset-grid", action="store_true",
                    help="if the service's grid differs from the file's, replace it by the file's (acknowledged)")
@@ -137,6 +139,40 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     if args.processes < 0 or args.obstacle_size < 1 or args.max_obstacles < 1:
         p.error("--processes >= 0, --obstacle-size and --max-obstacles >= 1")
     return args
+
+
+# ------------------------------------------------------------------ checks
+def _shape_error(cells: Sequence[tuple[int, int]], start: tuple[int, int], goal: tuple[int, int]) -> str | None:
+    """Why the path is not a chain of 8-neighbour moves from start to goal, if it is not."""
+    if not cells or cells[0] != start or cells[-1] != goal:
+        return "does not run from the start to the goal"
+    if len(cells) > 1:
+        arr = np.asarray(cells, dtype=np.int64)
+        steps = np.abs(np.diff(arr, axis=0)).max(axis=1)
+        if not (steps == 1).all():
+            return "has a move that is not to an 8-neighbour"
+    return None
+
+
+def _path_ok(cells: Sequence[tuple[int, int]], start: tuple[int, int], goal: tuple[int, int],
+             blocked: frozenset[tuple[int, int]], h: int, w: int) -> bool:
+    """The per-plan check of the hot loop: True only when ``_shape_error`` finds
+    nothing and no cell is blocked in (or outside) the ``h`` x ``w`` grid whose
+    blocked cells are ``blocked``; False means "look closer" (the full checks,
+    ``_shape_error`` and ``VersionHistory.blocked_cells``, then decide and report)."""
+    if not cells or cells[0] != start or cells[-1] != goal:
+        return False
+    pr, pc = start
+    if start in blocked or not (0 <= pr < h and 0 <= pc < w):
+        return False
+    for rc in cells[1:]:
+        r, c = rc
+        dr, dc = r - pr, c - pc
+        if not (-1 <= dr <= 1 and -1 <= dc <= 1) or (dr == 0 and dc == 0) or rc in blocked \
+                or not (0 <= r < h and 0 <= c < w):
+            return False
+        pr, pc = r, c
+    return True
 
 
 # ------------------------------------------------------------------ worker
@@ -167,15 +203,21 @@ async def _worker(cfg: LoadConfig, inbox: Any, outbox: Any) -> None:
                 res.invalid_examples.append({"version": version, "blocked": bad[:10], "n_cells": len(cells)})
 
     def shape_error(plan: Plan, start: tuple[int, int], goal: tuple[int, int]) -> str | None:
-        """Why the path is not a chain of 8-neighbour moves from start to goal, if it is not."""
-        if not plan.cells or plan.cells[0] != start or plan.cells[-1] != goal:
-            return "does not run from the start to the goal"
-        if len(plan.cells) > 1:
-            arr = np.asarray(plan.cells, dtype=np.int64)
-            steps = np.abs(np.diff(arr, axis=0)).max(axis=1)
-            if not (steps == 1).all():
-                return "has a move that is not to an 8-neighbour"
-        return None
+        return _shape_error(plan.cells, start, goal)
+
+    h, w = history.shape
+    blocked_cache: list[Any] = [frozenset(), None]
+
+    def latest_blocked() -> frozenset[tuple[int, int]]:
+        """The blocked cells of the latest known version (rebuilt when it changes)."""
+        if blocked_cache[1] != history.latest:
+            blocked_cache[0] = frozenset(map(tuple, np.argwhere(history.current()).tolist()))
+            blocked_cache[1] = history.latest
+        return blocked_cache[0]  # type: ignore[no-any-return]
+
+    def fast_valid(cells: tuple[tuple[int, int], ...], start: tuple[int, int], goal: tuple[int, int],
+                   blocked: frozenset[tuple[int, int]]) -> bool:
+        return _path_ok(cells, start, goal, blocked, h, w)
 
     def on_message(msg: tuple[Any, ...]) -> None:  # on the loop
         kind = msg[0]
@@ -229,9 +271,9 @@ async def _worker(cfg: LoadConfig, inbox: Any, outbox: Any) -> None:
                     return
                 goal = rng.choice(cfg.stations)
                 start = here if rng.random() < 0.5 else rng.choice(pool)
-                cur = history.current()
+                blocked = latest_blocked()
                 for _ in range(8):
-                    if start != goal and not cur[start]:
+                    if start != goal and start not in blocked:
                         break
                     start = rng.choice(pool)
                 res.requests += 1
@@ -241,12 +283,15 @@ async def _worker(cfg: LoadConfig, inbox: Any, outbox: Any) -> None:
                 except MuError as exc:
                     name = error_name(exc)
                     res.errors[name] = res.errors.get(name, 0) + 1
-                    here = start if not cur[start] else rng.choice(pool)
+                    here = start if start not in blocked else rng.choice(pool)
                     continue
                 latencies.append((time.perf_counter() - t) * 1e3)
                 service_ms.append(plan.timings.total_ms)
                 res.plans += 1
                 res.cache_hits += plan.cache_hit
+                if plan.version == history.latest and fast_valid(plan.cells, start, goal, latest_blocked()):
+                    here = plan.goal
+                    continue
                 why = shape_error(plan, start, goal)
                 if why is not None:
                     res.invalid += 1
@@ -464,8 +509,9 @@ def run(args: argparse.Namespace) -> tuple[dict[str, Any], int]:
     allowed = {s.strip().upper() for s in args.allow_errors.split(",") if s.strip()}
     if args.update_rate > 0:
         allowed |= EXPECTED_WITH_UPDATES
-    # default: half the CPUs (at least one), leaving the rest to a service on the same host
-    nproc = args.processes or max(1, (os.cpu_count() or 2) // 2)
+    # default: half the CPUs (at least two: one worker's GIL caps it at ~3k plans/s),
+    # leaving the rest to a service on the same host
+    nproc = args.processes or max(2, (os.cpu_count() or 2) // 2)
     nproc = max(1, min(nproc, args.robots))
     with client_from_args(args) as client:
         grid, v0 = _initial_grid(client, args, say)

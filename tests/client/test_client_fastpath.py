@@ -1,0 +1,169 @@
+"""The client's shortcuts for plan requests and replies equal the model path.
+
+* ``BaseClient._plan_call`` packs simple cell requests without the PlanRequest model:
+  the same bytes as ``encode(PlanRequest(...))``, and the same InvalidRequest (type
+  and message) for every argument the model rejects.
+* ``_decode_plan`` checks plain replies by hand: the same Plan as
+  ``Plan.from_reply(decode(PlanReply, ...))``, and the same error for every payload
+  the model rejects.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+import mu_client._base as B
+from mu_client import errors as E
+from mu_schemas import PlanReply, PlanRequest, decode, encode, limits, packb, plan_key
+
+SMALL = st.one_of(st.integers(-3, 80), st.sampled_from([2**63, -(2**63), 2**63 + 1, 2**64]))
+coord_item = st.one_of(SMALL, st.floats(allow_nan=True), st.booleans(), st.none(), st.text(max_size=2),
+                       st.builds(np.int64, st.integers(-5, 80)), st.builds(np.float64, st.floats(0, 5)))
+coord = st.one_of(st.tuples(SMALL, SMALL), st.lists(coord_item, max_size=3), st.tuples(coord_item, coord_item),
+                  st.builds(lambda a, b: np.array([a, b]), st.integers(0, 60), st.integers(0, 60)))
+ids = st.one_of(st.none(), st.integers(-(2**65), 2**65), st.text(max_size=130), st.booleans(), st.floats())
+versions = st.one_of(st.none(), st.integers(-2, 2**64), st.booleans(), st.floats(0, 3))
+timeouts = st.one_of(st.none(), st.floats(1e-3, 100.0), st.sampled_from([1e-320, 60.0, 61.0]))
+
+
+def reference_call(client, map, start, goal, id, min_version, timeout):
+    """_plan_call as it was before the shortcut: always through the model."""
+    t, zt = client._timeouts(timeout)
+    try:
+        key = plan_key(map)
+        req = PlanRequest(start=B._xy(start, "cell"), goal=B._xy(goal, "cell"), goals=None, coords="cell",
+                          id=id, min_version=min_version, deadline_ms=min(t * 1e3, limits.MAX_DEADLINE_MS))
+    except (Exception,) as exc:  # the same classes _plan_call catches
+        if isinstance(exc, (ValueError, TypeError, IndexError)):
+            raise B._invalid(exc, "plan request") from None
+        raise
+    return key, encode(req), zt, t
+
+
+def outcome(fn):
+    try:
+        return ("ok", fn())
+    except Exception as exc:  # noqa: BLE001 - compared by type and text (an id beyond msgpack's
+        return ("err", type(exc), str(exc))  # ints is an OverflowError on both paths)
+
+
+@settings(max_examples=2000, deadline=None)
+@given(st.sampled_from(["cave", "bad name", "*", "m-2"]), coord, coord, ids, versions, timeouts)
+def test_plan_call_equals_the_model_path(map, start, goal, rid, minv, timeout):
+    client = B.BaseClient()
+    got = outcome(lambda: (lambda c: (c.key, c.payload, c.zenoh_timeout, c.budget, c.decoder))(
+        client._plan_call(map, start, goal, id=rid, min_version=minv, timeout=timeout)))
+    want = outcome(lambda: reference_call(client, map, start, goal, rid, minv, timeout))
+    if want[0] == "ok":
+        assert got[0] == "ok", got
+        assert got[1][:4] == want[1]
+        assert got[1][4] is B._decode_plan
+    else:
+        assert got == want
+
+
+def reply_dict(**over):
+    base = {
+        "protocol": 1, "map": "cave", "id": 7, "version": 3,
+        "cells": [[1, 1], [1, 2], [2, 3]], "world": [[0.1, 0.2], [0.1, 0.3], [0.2, 0.4]],
+        "start": [1, 1], "goal": [2, 3], "n_steps": 2, "length": 2.0, "d_min": 1.0, "d_avg": 1.5,
+        "resolution": 0.05, "cache_hit": True,
+        "timings": {"queued_ms": 0.1, "solve_ms": 0.2, "total_ms": 0.4},
+        "robot_radius": 0.0, "smooth_world": None, "stencil": "uniform",
+    }
+    base.update(over)
+    return base
+
+
+def reference_plan(data, latency):
+    return B.Plan.from_reply(decode(PlanReply, data), latency)
+
+
+def decode_outcome(fn, data):
+    try:
+        plan = fn(data, 1.5)
+        return ("ok", repr(plan), [type(v) for v in vars(plan).values()])  # repr: NaN-safe, exact floats
+    except Exception as exc:  # noqa: BLE001 - compared by type and text
+        return ("err", type(exc), str(exc))
+
+
+scalar = st.one_of(st.none(), st.integers(-2, 2**64 - 1), st.floats(), st.booleans(), st.text(max_size=3))
+MUT = {
+    "protocol": st.one_of(st.just(2), scalar), "map": scalar, "id": st.one_of(scalar, st.text(max_size=130)),
+    "version": st.one_of(st.just(3.0), scalar), "n_steps": scalar, "length": scalar, "d_min": scalar,
+    "d_avg": scalar, "resolution": scalar, "cache_hit": scalar, "robot_radius": scalar, "stencil": scalar,
+    "smooth_world": st.one_of(st.none(), st.just([[0.0, 1.0]]), scalar),
+    "cells": st.one_of(st.lists(st.lists(st.one_of(st.integers(-3, 5), scalar), max_size=3), max_size=3), scalar),
+    "world": st.one_of(st.lists(st.lists(st.one_of(st.floats(), scalar), max_size=3), max_size=3), scalar),
+    "start": st.one_of(st.lists(st.integers(-3, 5), min_size=2, max_size=2), scalar),
+    "goal": st.one_of(st.lists(st.integers(-3, 5), min_size=2, max_size=2), scalar),
+    "timings": st.one_of(scalar, st.dictionaries(st.sampled_from(["queued_ms", "solve_ms", "total_ms", "x"]),
+                                                 st.one_of(st.floats(), scalar), max_size=4)),
+}
+
+
+@st.composite
+def replies(draw):
+    obj = reply_dict()
+    for k in draw(st.sets(st.sampled_from(sorted(MUT)), max_size=3)):
+        obj[k] = draw(MUT[k])
+    if draw(st.integers(0, 5)) == 0:
+        del obj[draw(st.sampled_from(sorted(obj)))]
+    if draw(st.integers(0, 9)) == 0:
+        obj["extra"] = 1
+    return obj
+
+
+@settings(max_examples=2000, deadline=None)
+@given(replies())
+def test_decode_plan_equals_the_model_path(obj):
+    try:
+        data = packb(obj)
+    except (OverflowError, TypeError, ValueError):
+        return
+    assert decode_outcome(B._decode_plan, data) == decode_outcome(reference_plan, data)
+
+
+@pytest.mark.parametrize("data", [b"", b"\xc1", packb([1]), packb(reply_dict())[:-3], b"\xc4" + b"x" * 5,
+                                  packb(reply_dict(cells=[[0, 0]] * 9000))])
+def test_bad_or_oversized_replies_fail_alike(data):
+    assert decode_outcome(B._decode_plan, data) == decode_outcome(reference_plan, data)
+
+
+def test_plain_reply_plan_is_equal_and_typed():
+    data = packb(reply_dict())
+    a, b = B._decode_plan(data, 2.0), reference_plan(data, 2.0)
+    assert a == b
+    assert a.cells == ((1, 1), (1, 2), (2, 3)) and type(a.cells[0][0]) is int
+    assert a.world == ((0.1, 0.2), (0.1, 0.3), (0.2, 0.4)) and type(a.length) is float
+    assert a.timings.total_ms == 0.4
+
+
+# ------------------------------------------------------------ load test check
+@settings(max_examples=1500, deadline=None)
+@given(st.integers(0, 2**32), st.integers(1, 12), st.sampled_from(["walk", "jump", "stay", "wrong_end", "empty"]))
+def test_loadtest_fast_check_agrees_with_the_full_checks(seed, m, kind):
+    from mu_client.grids import VersionHistory
+    from mu_client.loadtest import _path_ok, _shape_error
+
+    rng = np.random.default_rng(seed)
+    h, w = 6, 7
+    occ = rng.random((h, w)) < 0.2
+    hist = VersionHistory(occ, 0)
+    blocked = frozenset(map(tuple, np.argwhere(occ).tolist()))
+    path = [(int(rng.integers(-1, h + 1)), int(rng.integers(-1, w + 1)))]
+    for _ in range(m - 1):
+        r, c = path[-1]
+        path.append((r + int(rng.integers(-1, 2)), c + int(rng.integers(-1, 2))))
+    if kind == "jump":
+        path.insert(int(rng.integers(1, len(path) + 1)), (path[-1][0] + 2, path[-1][1]))
+    elif kind == "stay":
+        path.append(path[-1])
+    cells = tuple(path) if kind != "empty" else ()
+    start = path[0]
+    goal = path[-1] if kind != "wrong_end" else (path[-1][0], path[-1][1] + 1)
+    full_ok = _shape_error(cells, start, goal) is None and not hist.blocked_cells(cells, 0)
+    assert _path_ok(cells, start, goal, blocked, h, w) == full_ok
