@@ -102,7 +102,9 @@ def run_map(path: Path, n_starts: int, rng: np.random.Generator) -> dict:
     s_exact = success(np.asarray(f.log_mu), p, f.goal_mask, starts)
     return dict(
         map=path.name, shape=f"{grid.shape[0]}x{grid.shape[1]}", n=p.n_free, kind=p.factor_kind,
-        t_fact=t_fact, mem=p.factor.nbytes / p.n_free, t_exact=t_exact, t_double=t_double, t_dij=t_dij,
+        # factorization time including a switch to the log-domain factor, which
+        # happens at the first field of a map whose double factor fails the certificate
+        t_fact=max(t_fact, p.factor_seconds), mem=p.factor.nbytes / p.n_free, t_exact=t_exact, t_double=t_double, t_dij=t_dij,
         s_double=s_double, s_exact=s_exact, residual=f.residual,
         min_log=float(np.min(f.log_mu[np.isfinite(f.log_mu)])),
     )
