@@ -105,12 +105,49 @@ def ldl_numeric_double(k0, k1, Ap, Ai, Ax, Lp, parent, lnz, Li, Lx, D, Y, patter
     return -1
 
 
-@njit(cache=True, nogil=True)
-def ldl_numeric_log(k0, k1, Ap, Ai, Ax, Lp, parent, lnz, Li, Lx, D, logD, Y, pattern, flag):
-    """Rows k0..k1-1 of log|L| and D, subtraction-free on the off-diagonals.
+#: exponent of a zero entry of the extended-range factor: so negative that a
+#: zero term never sets the scale of a sum
+ZERO_LE = -(1 << 30)
+_ZERO_YE = -(1 << 60)
+_BIG_M = 2.0 ** 64
 
-    ``Y`` must hold -inf on entry (it is left so).  Off-diagonals of ``A`` must
-    be negative; ``Lx`` receives ``log|L_ij|``.
+
+@njit(cache=True, nogil=True, inline="always")
+def _xadd(Ym, Ye, r, t, te):
+    """``Y[r] += t * 2**te`` (t > 0) with Y = Ym * 2**Ye; mantissas stay in
+    [0.25, 2^64) (renormalized outside)."""
+    m = Ym[r]
+    if m == 0.0:
+        mm, e2 = math.frexp(t)
+        Ym[r] = mm
+        Ye[r] = te + e2
+        return
+    E = Ye[r]
+    if te > E:
+        d = te - E
+        m = (m * POW2NEG[d] if d < 1077 else 0.0) + t
+        E = te
+    else:
+        d = E - te
+        if d < 1077:
+            m += t * POW2NEG[d]
+    if m >= _BIG_M or m < 0.25:
+        m, e2 = math.frexp(m)
+        E += e2
+    Ym[r] = m
+    Ye[r] = E
+
+
+@njit(cache=True, nogil=True)
+def ldl_numeric_ext(k0, k1, Ap, Ai, Ax, Lp, parent, lnz, Li, Lm, Le, D, logD, Ym, Ye, pattern, flag):
+    """Rows k0..k1-1 of |L| (mantissa ``Lm`` in [0.5, 1), int32 exponent ``Le``)
+    and D, subtraction-free on the off-diagonals, in extended exponent range.
+
+    Every off-diagonal recurrence of the up-looking LDL^T of an M-matrix adds
+    terms of one sign, so carrying each value as mantissa and binary exponent
+    keeps full relative accuracy at any magnitude (and more of it than log-add-
+    exp, whose rounding is relative to |log|).  ``Ym`` must hold 0 on entry (it
+    is left so); ``Ye`` is scratch.  Off-diagonals of ``A`` must be negative.
     """
     n = len(Lp) - 1
     for k in range(k0, k1):
@@ -123,7 +160,7 @@ def ldl_numeric_log(k0, k1, Ap, Ai, Ax, Lp, parent, lnz, Li, Lx, D, logD, Y, pat
             if i == k:
                 dk += Ax[p]
             elif i < k:
-                Y[i] = _lae(Y[i], math.log(-Ax[p]))
+                _xadd(Ym, Ye, i, -Ax[p], 0)
                 ln = 0
                 while flag[i] != k:
                     pattern[ln] = i
@@ -137,17 +174,22 @@ def ldl_numeric_log(k0, k1, Ap, Ai, Ax, Lp, parent, lnz, Li, Lx, D, logD, Y, pat
         while top < n:
             i = pattern[top]
             top += 1
-            yi = Y[i]
-            Y[i] = NEG_INF
+            yim = Ym[i]
+            yie = Ye[i]
+            Ym[i] = 0.0
+            Ye[i] = _ZERO_YE
             p2 = Lp[i] + lnz[i]
-            if yi != NEG_INF:
+            if yim != 0.0:
                 for p in range(Lp[i], p2):
-                    r = Li[p]
-                    Y[r] = _lae(Y[r], Lx[p] + yi)
-            lki = yi - logD[i]
-            dk -= math.exp(lki + yi)
+                    _xadd(Ym, Ye, Li[p], Lm[p] * yim, Le[p] + yie)
+                lm, e2 = math.frexp(yim / D[i])  # |L_ki| = y_i / D_i
+                Lm[p2] = lm
+                Le[p2] = yie + e2
+                dk -= math.ldexp(lm * yim, max(yie + e2 + yie, -2000))
+            else:
+                Lm[p2] = 0.0
+                Le[p2] = ZERO_LE
             Li[p2] = k
-            Lx[p2] = lki
             lnz[i] += 1
         D[k] = dk
         if not dk > 0.0:
@@ -250,21 +292,6 @@ def solve_double(Lp, Li, Lx, D, b):
         for p in range(Lp[j], Lp[j + 1]):
             s -= Lx[p] * b[Li[p]]
         b[j] = s
-
-
-@njit(cache=True, nogil=True)
-def log_to_mant_exp(logv, mant, expo):
-    """log|L| -> mantissa in [0.5, 1) and int32 exponent (in place allowed)."""
-    for i in range(len(logv)):
-        v = logv[i]
-        if v == NEG_INF:
-            mant[i] = 0.0
-            expo[i] = 0
-        else:
-            e = int(math.floor(v / _LN2)) + 1
-            m, e2 = math.frexp(math.exp(v - e * _LN2))
-            mant[i] = m
-            expo[i] = e + e2
 
 
 @njit(cache=True, nogil=True)

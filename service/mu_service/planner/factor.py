@@ -9,13 +9,15 @@ The factor is first computed in double precision.  On maps with long narrow
 corridors, and on very large maps, some fill entries of ``L`` fall below the
 double range (transfer probabilities decay like exp(-c * distance)).  Such a
 factor is flagged inexact; its fields are accepted only when their residual
-certificate passes, and otherwise the factor is recomputed in the log domain,
-where every off-diagonal is accumulated with log-add-exp and no relative
-accuracy is lost (see :mod:`._kernels`).  On open maps the underflowed entries
-are negligible and the certificate passes; on mazes the log factor is needed,
-and cheap, since mazes have little fill.  A double factor is kept
-as double entries; a log-domain factor as mantissa and binary exponent per
-entry.
+certificate passes, and otherwise the factor is recomputed in extended
+exponent range (the "log" factor): every value carries a mantissa and a binary
+exponent, every off-diagonal recurrence adds terms of one sign, and no relative
+accuracy is lost (:func:`._kernels.ldl_numeric_ext`; it replaced a log-add-exp
+kernel that was 2-6x slower and rounded relative to |log|).  On open maps the
+underflowed entries are negligible and the certificate passes; on mazes the
+log factor is needed, and cheap, since mazes have little fill.  A double factor
+is kept as double entries; a log-domain factor as mantissa and binary exponent
+per entry.
 
 Solves run entirely in the log domain: for a non-negative right-hand side,
 forward and back substitution on an M-matrix factor only add non-negative
@@ -112,19 +114,20 @@ class Factorization:
         Y = np.empty(n, dtype=np.float64)
         pattern = np.empty(n, dtype=np.int64)
 
-        def run(kernel_log: bool, share: tuple[float, float]) -> None:
+        #: |L| of a log-domain (extended-range) factor is mantissa * 2**exponent
+        self.Le = np.empty(nnz if mode == "log" else 0, dtype=np.int32)
+        Ye = np.empty(n if mode == "log" else 0, dtype=np.int64)
+
+        def run(kernel_ext: bool, share: tuple[float, float]) -> None:
             flag[:] = -1
             lnz[:] = 0
-            if kernel_log:
-                Y[:] = -np.inf
-            else:
-                Y[:] = 0.0
+            Y[:] = 0.0
             chunk = max(1, n // 50)
             for k0 in range(0, n, chunk):
                 k1 = min(n, k0 + chunk)
-                if kernel_log:
-                    bad = K.ldl_numeric_log(k0, k1, Ap, Ai, Ax, Lp, parent, lnz,
-                                            self.Li, self.Lx, self.D, self.logD, Y, pattern, flag)
+                if kernel_ext:
+                    bad = K.ldl_numeric_ext(k0, k1, Ap, Ai, Ax, Lp, parent, lnz, self.Li, self.Lx, self.Le,
+                                            self.D, self.logD, Y, Ye, pattern, flag)
                 else:
                     bad = K.ldl_numeric_double(k0, k1, Ap, Ai, Ax, Lp, parent, lnz,
                                                self.Li, self.Lx, self.D, Y, pattern, flag)
@@ -150,13 +153,6 @@ class Factorization:
             progress(1.0)
         self.kind = kind
         self.nnz = nnz
-        if kind == "log":
-            # keep |L| as mantissa * 2**exponent: the log-domain factor's entries
-            # are far outside double range, the mantissas are not
-            self.Le = np.empty(nnz, dtype=np.int32)
-            K.log_to_mant_exp(self.Lx, self.Lx, self.Le)
-        else:
-            self.Le = np.zeros(0, dtype=np.int32)
         # subtree sizes of the elimination forest: one tree per connected
         # component, so the root's size is the component's size
         size = np.ones(n, dtype=np.int64)
