@@ -288,3 +288,15 @@ def test_updated_planner_carries_the_obstacle_distance_forward():
     assert q._distance is not None  # already there, not recomputed lazily
     assert np.array_equal(q.distance, obstacle_distance(new))
     assert np.array_equal(p.distance, obstacle_distance(occ))  # the old planner keeps its own
+
+
+def test_verify_settles_the_factor_before_any_query():
+    # 1-cell corridors: the double factor's entries underflow and fail the certificate
+    occ = maze(64, 1, seed=7)
+    p = Planner(occ)
+    assert p.factor_kind == "double" and p.factor.tiny > 0
+    assert p.verify() == "log"
+    assert p.factor_kind == "log"
+    # an open map's double factor has nothing to check
+    q = Planner(random_obstacles(30, 30, 0.1, seed=1))
+    assert q.factor.tiny == 0 and q.verify() == "double"

@@ -301,6 +301,27 @@ class Planner:
             f = self._field(goals, self.factor, t0)
         return f
 
+    def verify(self) -> str:
+        """Settle the factor now rather than at some later query.
+
+        A double factor with entries near underflow (``factor.tiny > 0``: very
+        large open maps, narrow mazes) is checked on the fields of two far-apart
+        goals, the first and the last free cell in row-major order, whose fields
+        span the widest range; if either fails its certificate the planner
+        switches to the log-domain factor here (see :meth:`field`), instead of
+        inside the first plan query that needs it.  Other fields are still
+        checked one by one as always.  Returns :attr:`factor_kind`.
+        """
+        f = self.factor
+        if f is not None and f.kind == "double" and getattr(f, "tiny", 0) > 0:
+            cells = np.flatnonzero(self.free.ravel())
+            w = self.shape[1]
+            for q in (int(cells[0]), int(cells[-1])):
+                self.field((q // w, q % w))
+                if self.factor_kind != "double":
+                    break
+        return self.factor_kind
+
     def _switch_to_log(self, failed: Factorization) -> None:
         with self._lock:
             if self.factor is failed:
