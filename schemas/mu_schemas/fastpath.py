@@ -63,8 +63,8 @@ def simple_plan_request(obj: Any) -> SimplePlan | None:
 
     The simple form: only PlanRequest keys; ``protocol`` (if present) is the int
     :data:`PROTOCOL_VERSION`; ``start`` and ``goal`` are lists of two ints of at most
-    2**63 in magnitude; ``map`` None or a str; ``id`` None, an int or a str of at most
-    MAX_ID_LENGTH characters; ``deadline_ms`` None or a finite int/float in
+    2**63 in magnitude; ``map`` None or a str; ``id`` None, an int msgpack can carry
+    (-2**63 <= id < 2**64) or a str of at most MAX_ID_LENGTH characters; ``deadline_ms`` None or a finite int/float in
     (0, MAX_DEADLINE_MS]; ``min_version`` None or an int >= 0; ``goals``, ``robot``,
     ``robot_radius`` and ``tolerance`` absent or None; ``coords`` absent or "cell";
     ``stencil`` absent or "uniform"; ``smooth`` absent or False.
@@ -96,7 +96,8 @@ def simple_plan_request(obj: Any) -> SimplePlan | None:
     rid = get("id")
     if rid is not None:
         t = type(rid)
-        if not (t is int or (t is str and len(rid) <= MAX_ID_LENGTH)):
+        # ints only within msgpack's range, so that a reply can carry the id back
+        if not ((t is int and -_BIG <= rid < 2 * _BIG) or (t is str and len(rid) <= MAX_ID_LENGTH)):
             return None
     dl = get("deadline_ms")
     if dl is not None:

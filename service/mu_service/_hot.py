@@ -13,7 +13,12 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-__all__ = ["path_reply_arrays"]
+__all__ = ["path_reply_arrays", "pack_path", "path_buffer_size"]
+
+
+def path_buffer_size(m: int) -> int:
+    """Bytes :func:`pack_path` may write for a path of ``m`` cells."""
+    return 10 + m * 30
 
 
 @njit(cache=True, nogil=True)
@@ -57,3 +62,69 @@ def warm() -> None:
     cells[1, 1] = 1
     world = np.empty((2, 2))
     path_reply_arrays(cells, 2, np.ones((2, 2)), np.zeros((2, 2), dtype=np.bool_), 0.0, 0.0, 1.0, 2, world)
+    pack_path(cells, 2, world.view(np.int64), np.empty(64, dtype=np.uint8))
+
+
+@njit(cache=True, nogil=True)
+def _pack_uint(buf, p, v):  # type: ignore[no-untyped-def]
+    """msgpack's smallest encoding of a non-negative int (as msgpack-python packs it)."""
+    if v < 128:
+        buf[p] = v
+        return p + 1
+    if v < 256:
+        buf[p] = 0xCC
+        buf[p + 1] = v
+        return p + 2
+    if v < 65536:
+        buf[p] = 0xCD
+        buf[p + 1] = v >> 8
+        buf[p + 2] = v & 0xFF
+        return p + 3
+    buf[p] = 0xCE
+    for i in range(4):
+        buf[p + 1 + i] = (v >> (24 - 8 * i)) & 0xFF
+    return p + 5
+
+
+@njit(cache=True, nogil=True)
+def _pack_array_header(buf, p, n):  # type: ignore[no-untyped-def]
+    if n < 16:
+        buf[p] = 0x90 | n
+        return p + 1
+    if n < 65536:
+        buf[p] = 0xDC
+        buf[p + 1] = n >> 8
+        buf[p + 2] = n & 0xFF
+        return p + 3
+    buf[p] = 0xDD
+    for i in range(4):
+        buf[p + 1 + i] = (n >> (24 - 8 * i)) & 0xFF
+    return p + 5
+
+
+@njit(cache=True, nogil=True)
+def _pack_double(buf, p, bits):  # type: ignore[no-untyped-def]
+    buf[p] = 0xCB
+    for i in range(8):
+        buf[p + 1 + i] = (bits >> (56 - 8 * i)) & 0xFF
+    return p + 9
+
+
+@njit(cache=True, nogil=True)
+def pack_path(cells, m, world_bits, buf):  # type: ignore[no-untyped-def]
+    """msgpack of ``cells[:m]`` (non-negative ints) then of the world points whose
+    float64 bit patterns are ``world_bits[:m]`` (int64 view), as two arrays of pairs,
+    into ``buf``; returns the end of each: ``(end_cells, end_world)``.  The bytes are
+    those ``msgpack.packb`` writes for ``cells.tolist()`` and ``world.tolist()``."""
+    p = _pack_array_header(buf, 0, m)
+    for k in range(m):
+        buf[p] = 0x92
+        p = _pack_uint(buf, p + 1, cells[k, 0])
+        p = _pack_uint(buf, p, cells[k, 1])
+    end_cells = p
+    p = _pack_array_header(buf, p, m)
+    for k in range(m):
+        buf[p] = 0x92
+        p = _pack_double(buf, p + 1, world_bits[k, 0])
+        p = _pack_double(buf, p, world_bits[k, 1])
+    return end_cells, p

@@ -74,6 +74,13 @@ class FieldCache:
                 self.hits += 1
             return item[0]
 
+    def peek(self, key: Hashable) -> Any | None:
+        """The cached value or None, without taking the lock, counting or touching
+        the LRU order (a single dict read, atomic under the GIL); follow a useful
+        peek with ``get(key, count=True)``."""
+        item = self._items.get(key)
+        return None if item is None else item[0]
+
     def get_or_compute(self, key: Hashable, compute: Callable[[], Any],
                        deadline: float | None = None) -> tuple[Any, bool]:
         """``(value, hit)``; ``hit`` is True when no computation was needed by this call.

@@ -65,6 +65,10 @@ log = logging.getLogger("mu_service")
 
 DEFAULT_DEADLINE_MS = 5000.0
 _SQRT2 = float(np.sqrt(2.0))
+#: msgpack map16 header of a PlanReply's 18 entries, and two of its keys (see _plan_fast)
+_REPLY_MAP18 = b"\xde\x00\x12"
+_K_CELLS = packb("cells")
+_K_WORLD = packb("world")
 _MAX_REPLAN = 8
 
 
@@ -661,7 +665,8 @@ class Engine:
         if yaw != 0.0:
             return None
         t0 = time.perf_counter()
-        field = self.cache.get((slot.name, rv, ((gr, gc),), 0.0, "uniform"), count=False)
+        key = (slot.name, rv, ((gr, gc),), 0.0, "uniform")
+        field = self.cache.peek(key)
         if field is None or not math.isfinite(field.log_mu[sr, sc]):
             return None
         n = planner.n_free + 1
@@ -674,12 +679,18 @@ class Engine:
             cells, m, planner.distance, slot.grid.occupied, ox, oy, grid.resolution, h, world)
         if not (connected and clear):
             return None  # a newer version occupies the path: the model path plans again
-        self.cache.get((slot.name, rv, ((gr, gc),), 0.0, "uniform"), count=True)  # the hit, counted once
+        if self.cache.get(key, count=True) is None:  # the hit, counted once (as the model path does)
+            return None  # evicted meanwhile: the model path decides
+        buf = np.empty(_hot.path_buffer_size(m), dtype=np.uint8)
+        end_cells, end_world = _hot.pack_path(cells, m, world.view(np.int64), buf)
         solve_ms = (time.perf_counter() - t0) * 1e3
-        cl = cells[:m].tolist()
-        data = packb({
-            "protocol": PROTOCOL_VERSION, "map": slot.name, "id": req.id, "version": rv,
-            "cells": cl, "world": world.tolist(), "start": cl[0], "goal": cl[-1],
+        view = memoryview(buf)
+        # the bytes of packb() of _plan's reply dict, built in three parts: maps are
+        # packed entry by entry, so the entries of a smaller dict (its 1-byte fixmap
+        # header dropped) are the same bytes; cells and world come from pack_path
+        head = packb({"protocol": PROTOCOL_VERSION, "map": slot.name, "id": req.id, "version": rv})
+        tail = packb({
+            "start": (sr, sc), "goal": (int(cells[m - 1, 0]), int(cells[m - 1, 1])),
             "n_steps": int(n_steps), "length": float((n_steps - n_diag) + _SQRT2 * n_diag),
             "d_min": float(d_min), "d_avg": float(d_sum / m), "resolution": float(grid.resolution),
             "cache_hit": True,
@@ -687,6 +698,8 @@ class Engine:
                         "total_ms": (time.monotonic() - arrived) * 1e3},
             "robot_radius": 0.0, "smooth_world": None, "stencil": "uniform",
         })
+        data = b"".join((_REPLY_MAP18, head[1:], _K_CELLS, view[:end_cells], _K_WORLD,
+                         view[end_cells:end_world], tail[1:]))
         self.stats.record("plan", "OK", (time.monotonic() - arrived) * 1e3)
         return Response(True, data, "OK")
 

@@ -146,7 +146,7 @@ class Server:
         self.close()
 
     # -------------------------------------------------------------- replies
-    def _send(self, query: zenoh.Query, key: str | None, resp: Response) -> None:
+    def _send(self, query: zenoh.Query, key: str | zenoh.KeyExpr | None, resp: Response) -> None:
         try:
             if resp.ok and key is not None:
                 query.reply(key, resp.payload, encoding=self.encoding)
@@ -169,6 +169,9 @@ class Server:
     # -------------------------------------------------------------- queries
     def _map_handler(self, name: str, kind: str) -> Callable[[zenoh.Query], None]:
         own_key = map_key(name, kind)
+        own_ke = zenoh.KeyExpr(own_key)  # replies reuse it (no key parsing per reply)
+        handle = self.engine.handle
+        send = self._send
 
         def on_query(query: zenoh.Query) -> None:
             arrived = time.monotonic()
@@ -178,9 +181,16 @@ class Server:
                     return
                 payload = query.payload.to_bytes() if query.payload is not None else b""
             except Exception as exc:
-                self._send(query, None, self.engine.error_response(kind, ErrorCode.UNKNOWN, f"bad query: {exc}"))
+                send(query, None, self.engine.error_response(kind, ErrorCode.UNKNOWN, f"bad query: {exc}"))
                 return
-            self._submit(query, kind, name, own_key, payload, arrived)
+            if kind == "plan":
+                # a plan whose goal field is cached takes tens of microseconds: answer it
+                # here, on Zenoh's callback thread, rather than hand it to a worker
+                resp = handle(kind, name, payload, arrived, cached_only=True)
+                if resp is not None:
+                    send(query, own_ke, resp)
+                    return
+            self._submit(query, kind, name, own_key, payload, arrived, try_cached=False)
         return on_query
 
     def _status_handler(self, query: zenoh.Query) -> None:
@@ -193,7 +203,7 @@ class Server:
         self._submit(query, "status", None, STATUS_KEY, payload, arrived)
 
     def _submit(self, query: zenoh.Query, kind: str, name: str | None, reply_key: str,
-                payload: bytes, arrived: float) -> None:
+                payload: bytes, arrived: float, *, try_cached: bool = True) -> None:
         if kind == "update":
             if self.replicas is not None and self.replicas.route_update(
                     query, name, reply_key, payload, lambda code, msg: self._send(
@@ -205,7 +215,7 @@ class Server:
                     "update", ErrorCode.OVERLOADED, f"the update queue of map {name!r} is full", name, payload))
             return
         assert self.dispatcher is not None
-        if kind == "plan":
+        if kind == "plan" and try_cached:
             # a plan whose goal field is cached takes tens of microseconds: answer it
             # here, on Zenoh's callback thread, rather than hand it to a worker
             resp = self.engine.handle(kind, name, payload, arrived, cached_only=True)

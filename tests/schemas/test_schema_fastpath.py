@@ -114,7 +114,7 @@ simple = st.fixed_dictionaries(
     {"start": st.lists(st.integers(-BIG, BIG), min_size=2, max_size=2),
      "goal": st.lists(st.integers(-BIG, BIG), min_size=2, max_size=2)},
     optional={"protocol": st.just(1), "map": st.one_of(st.none(), st.text(max_size=8)),
-              "id": st.one_of(st.none(), st.integers(-(2**64), 2**64), st.text(max_size=128)),
+              "id": st.one_of(st.none(), st.integers(-(2**63), 2**64 - 1), st.text(max_size=128)),
               "deadline_ms": st.one_of(st.none(), st.integers(1, 60_000),
                                        st.floats(min_value=5e-324, max_value=60_000.0)),
               "min_version": st.one_of(st.none(), st.integers(0, 2**64 - 1)),

@@ -97,6 +97,9 @@ def assert_same(fast, slow):
         assert fast.payload == slow.payload
         return
     a, b = s.unpackb(fast.payload), s.unpackb(slow.payload)
+    # canonical msgpack: the fast bytes are what packb() of the decoded reply writes, so
+    # with equal fields, types and key order they are the model path's bytes
+    assert s.packb(a) == fast.payload
     ta, tb = a.pop("timings"), b.pop("timings")
     assert list(ta) == list(tb) == ["queued_ms", "solve_ms", "total_ms"]
     assert all(type(v) is float for v in list(ta.values()) + list(tb.values()))
