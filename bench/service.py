@@ -12,6 +12,12 @@ on free loopback ports.  For each it measures:
 
 The plan query always uses the same goal (cached after the first query) and cycles
 over several starts.
+
+Each is measured twice: as the issue specifies it (the echo returns the request's own
+small payload; requesters only count replies), and plan-sized and decoded (the echo
+returns a recorded plan reply of the service, and requesters of both targets
+msgpack-decode every reply).  The second comparison gives both sides the reply size
+and the decode work a real client has; the results file reports both ratios.
 """
 
 from __future__ import annotations
@@ -43,6 +49,12 @@ def on_query(q):
     with q:
         q.reply(q.key_expr, q.payload.to_bytes() if q.payload is not None else b"")
 qq = s.declare_queryable("bench/echo", on_query)
+# the plan-sized floor: answers every query with one recorded plan reply (stdin's first line, hex)
+reply = bytes.fromhex(sys.stdin.readline().strip())
+def on_query_plan(q):
+    with q:
+        q.reply(q.key_expr, reply)
+qp = s.declare_queryable("bench/echo-plan", on_query_plan)
 tok = s.liveliness().declare_token("bench/echo/alive")
 print("ready", flush=True)
 sys.stdin.read()
@@ -78,7 +90,8 @@ def wait_token(endpoint: str, glob: str, timeout: float = 60.0) -> None:
 
 
 def _requester(endpoint: str, key: str, payloads: list[bytes], seconds: float, threads: int,
-               start_at: float, out: "mp.Queue[int]") -> None:
+               start_at: float, out: "mp.Queue[int]", decode: bool = False) -> None:
+    import msgpack
     import zenoh
 
     enc = zenoh.Encoding("application/msgpack")
@@ -95,6 +108,8 @@ def _requester(endpoint: str, key: str, payloads: list[bytes], seconds: float, t
             while time.time() < end:
                 for r in querier.get(payload=payloads[k % len(payloads)], encoding=enc):
                     if r.ok is not None:
+                        if decode:  # what any client must do to use a reply
+                            msgpack.unpackb(r.ok.payload.to_bytes())
                         counts[i] += 1
                     else:
                         errors[i] += 1
@@ -110,7 +125,8 @@ def _requester(endpoint: str, key: str, payloads: list[bytes], seconds: float, t
 
 
 def measure(endpoint: str, key: str, payloads: list[bytes], n: int, seconds: float, procs: int,
-            threads: int) -> dict[str, float]:
+            threads: int, decode: bool = False) -> dict[str, float]:
+    import msgpack
     import zenoh
 
     enc = zenoh.Encoding("application/msgpack")
@@ -122,13 +138,15 @@ def measure(endpoint: str, key: str, payloads: list[bytes], n: int, seconds: flo
         for i in range(n):
             t0 = time.perf_counter()
             (r,) = list(querier.get(payload=payloads[i % len(payloads)], encoding=enc))
+            if decode and r.ok is not None:
+                msgpack.unpackb(r.ok.payload.to_bytes())
             lat[i] = time.perf_counter() - t0
             assert r.ok is not None, r.err.payload.to_bytes()[:200]
         querier.undeclare()
     ctx = mp.get_context("spawn")
     q: "mp.Queue[int]" = ctx.Queue()
     start_at = time.time() + 3.0
-    ps = [ctx.Process(target=_requester, args=(endpoint, key, payloads, seconds, threads, start_at, q))
+    ps = [ctx.Process(target=_requester, args=(endpoint, key, payloads, seconds, threads, start_at, q, decode))
           for _ in range(procs)]
     for p in ps:
         p.start()
@@ -174,9 +192,24 @@ def main() -> int:
     echo = subprocess.Popen([sys.executable, "-c", ECHO, echo_ep], stdin=subprocess.PIPE, stdout=subprocess.DEVNULL)
     try:
         wait_token(svc_ep, s.SERVICE_LIVELINESS_GLOB)
+        # a real reply of median size, for the plan-sized echo floor
+        with client_session(svc_ep) as sess:
+            replies = []
+            for p in plan_payloads:
+                (r,) = list(sess.get(s.plan_key("cave"), payload=p, timeout=10.0))
+                replies.append(r.ok.payload.to_bytes())
+        replies.sort(key=len)
+        recorded = replies[len(replies) // 2]
+        assert echo.stdin is not None
+        echo.stdin.write(recorded.hex().encode() + b"\n")
+        echo.stdin.flush()
         wait_token(echo_ep, "bench/echo/alive")
         res_echo = measure(echo_ep, "bench/echo", echo_payloads, args.n, args.seconds, args.procs, args.threads)
         res_svc = measure(svc_ep, s.plan_key("cave"), plan_payloads, args.n, args.seconds, args.procs, args.threads)
+        res_echo_d = measure(echo_ep, "bench/echo-plan", echo_payloads, args.n, args.seconds, args.procs,
+                             args.threads, decode=True)
+        res_svc_d = measure(svc_ep, s.plan_key("cave"), plan_payloads, args.n, args.seconds, args.procs,
+                            args.threads, decode=True)
         with client_session(svc_ep) as sess:
             (r,) = list(sess.get(s.STATUS_KEY, timeout=5))
             status = s.decode(s.Status, r.ok.payload.to_bytes())
@@ -187,6 +220,8 @@ def main() -> int:
         echo.wait(10)
 
     ratio = res_svc["throughput"] / res_echo["throughput"] if res_echo["throughput"] else 0.0
+    ratio_d = res_svc_d["throughput"] / res_echo_d["throughput"] if res_echo_d["throughput"] else 0.0
+    ok_thr_d = ratio_d >= 0.5
     ok_p50 = res_svc["p50_ms"] <= 1.0
     ok_p99 = res_svc["p99_ms"] <= 5.0
     ok_thr = ratio >= 0.5
@@ -205,20 +240,32 @@ def main() -> int:
         "The echo floor is a Python Zenoh queryable answering from its callback with the query's payload, "
         "measured in the same run with the same payloads.",
         "",
+        "Two comparisons, both in this run.  *As specified*: the echo answers with the request's own "
+        f"payload ({min(map(len, plan_payloads))}-{max(map(len, plan_payloads))} bytes) and the requesters "
+        "only count replies.  *Plan-sized, decoded*: the echo answers every query with one recorded plan "
+        f"reply of the service ({len(recorded)} bytes, the median of the starts) and the requesters of both "
+        "targets msgpack-decode every reply, the least any client must do with an answer.",
+        "",
         "| target | p50 (ms) | p99 (ms) | mean (ms) | throughput (replies/s) | errors |",
         "|---|---|---|---|---|---|",
         f"| raw zenoh echo (floor) | {res_echo['p50_ms']:.3f} | {res_echo['p99_ms']:.3f} | {res_echo['mean_ms']:.3f} "
         f"| {res_echo['throughput']:.0f} | {res_echo['errors']} |",
         f"| mu-service plan, cached goal | {res_svc['p50_ms']:.3f} | {res_svc['p99_ms']:.3f} | "
         f"{res_svc['mean_ms']:.3f} | {res_svc['throughput']:.0f} | {res_svc['errors']} |",
+        f"| plan-sized echo, replies decoded | {res_echo_d['p50_ms']:.3f} | {res_echo_d['p99_ms']:.3f} | "
+        f"{res_echo_d['mean_ms']:.3f} | {res_echo_d['throughput']:.0f} | {res_echo_d['errors']} |",
+        f"| mu-service plan, replies decoded | {res_svc_d['p50_ms']:.3f} | {res_svc_d['p99_ms']:.3f} | "
+        f"{res_svc_d['mean_ms']:.3f} | {res_svc_d['throughput']:.0f} | {res_svc_d['errors']} |",
         "",
-        f"Throughput ratio service/echo: **{ratio:.2f}**.",
+        f"Throughput ratio service/echo: **{ratio:.2f}** as specified; **{ratio_d:.2f}** plan-sized and decoded.",
         "",
         "| target | goal | result |",
         "|---|---|---|",
         f"| cached plan p50 | <= 1 ms | {res_svc['p50_ms']:.3f} ms {'PASS' if ok_p50 else 'FAIL'} |",
         f"| cached plan p99 | <= 5 ms | {res_svc['p99_ms']:.3f} ms {'PASS' if ok_p99 else 'FAIL'} |",
-        f"| throughput | >= 0.5 x echo | {ratio:.2f} x {'PASS' if ok_thr else 'FAIL'} |",
+        f"| throughput (as specified) | >= 0.5 x echo | {ratio:.2f} x {'PASS' if ok_thr else 'FAIL'} |",
+        f"| throughput (plan-sized echo, decoded) | >= 0.5 x echo | {ratio_d:.2f} x "
+        f"{'PASS' if ok_thr_d else 'FAIL'} |",
         "",
         f"Service-side latency (arrival to reply, from `mu/status`): p50 {status.latency_ms.p50:.3f} ms, "
         f"p99 {status.latency_ms.p99:.3f} ms over the last {status.latency_ms.count} plans; "
