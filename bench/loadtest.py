@@ -82,17 +82,21 @@ def run_one(ep: str, name: str, robots: int, duration: float, update_rate: float
 
 
 def table(rows: list[dict[str, Any]]) -> str:
-    head = ("| map | robots | rate/robot | updates | plans/s | p50 ms | p95 ms | p99 ms | max ms | cache hits | "
-            "errors | invalid | ok |\n|---|---:|---|---|---:|---:|---:|---:|---:|---:|---|---:|---|")
+    head = ("| map | robots | procs | rate/robot | updates | plans/s | p50 ms | p95 ms | p99 ms | max ms | "
+            "service p50 / p99 ms | cache hits | errors | invalid | ok |\n"
+            "|---|---:|---:|---|---|---:|---:|---:|---:|---:|---|---:|---|---:|---|")
     out = [head]
     for r in rows:
         lat = r["latency_ms"]
         errs = ", ".join(f"{k} {v}" for k, v in r["errors"].items()) or "0"
         upd = f"{r['update_rate_hz']:g} Hz ({r['updates']['applied']})" if r["updates"] else "none"
         rate = f"{r['rate_hz']:g} Hz" if r["rate_hz"] else "max"
-        out.append(f"| {r['map']} {r['map_shape'][0]}x{r['map_shape'][1]} | {r['robots']} | {rate} | {upd} | "
+        svc = r["service_latency_ms"]
+        out.append(f"| {r['map']} {r['map_shape'][0]}x{r['map_shape'][1]} | {r['robots']} | {r['processes']} | "
+                   f"{rate} | {upd} | "
                    f"{r['throughput']:,.0f} | {lat['p50']:.2f} | {lat['p95']:.2f} | {lat['p99']:.2f} | "
-                   f"{lat['max']:.1f} | {r['cache_hit_rate']:.0%} | {errs} | {r['invalid_plans']} | "
+                   f"{lat['max']:.1f} | {svc['p50']:.2f} / {svc['p99']:.2f} | {r['cache_hit_rate']:.0%} | {errs} | "
+                   f"{r['invalid_plans']} | "
                    f"{'yes' if r['exit_status'] == 0 else 'NO'} |")
     return "\n".join(out)
 
@@ -143,9 +147,10 @@ def main() -> int:
         "*rate/robot* max: robots ask as fast as they can (one request in flight each; by Little's law "
         "latency = robots / throughput, so 100 closed-loop robots cannot see 5 ms at 3,000 plans/s); a rate: "
         "each robot asks that often (open loop), so the largest fleet offers robots x rate plans/s.  "
-        "Load comes from mu-loadtest's default of half the CPUs in processes, "
+        "Load comes from mu-loadtest's default number of processes (*procs*: half the CPUs, at least two), "
         "goals from 8 stations (warmed before the clock starts), starts from the previous goal or a random "
-        "free cell.  Latency is the client's round trip.  *updates*: acknowledged updates per second "
+        "free cell.  Latency is the client's round trip; *service* the service's own time (arrival to "
+        "reply, from each reply's timings).  *updates*: acknowledged updates per second "
         "(count applied), random obstacles of up to 3x3 cells added and removed; each new version "
         "invalidates the cached fields.  Every returned path was checked against the grid of the version "
         "it claims (*invalid*); *ok* is mu-loadtest's exit status.  Expected errors with updates: "
