@@ -21,6 +21,8 @@ from numba import njit
 NEG_INF = -np.inf
 _ZERO_EXP = -(1 << 40)
 _ZERO_EXPF = -1e18
+#: exponent of zero in the (mantissa, exponent) rows of the scalar solves
+ZERO_EXPF = _ZERO_EXPF
 _LN2 = math.log(2.0)
 #: 2**-k for k = 0..1075 (the last entries are subnormal, then 0)
 POW2NEG = np.ldexp(1.0, -np.arange(1077)).astype(np.float64)
@@ -199,30 +201,50 @@ def ldl_numeric_ext(k0, k1, Ap, Ai, Ax, Lp, parent, lnz, Li, Lm, Le, D, logD, Ym
 
 
 @njit(cache=True, nogil=True)
-def forward_log(Lp, Li, Lx, Le, parent, g, y, touched, ext):
-    """Sparse forward solve ``L y = e_g`` in the log domain.
+def forward_log(Lp, Li, Lx, Le, parent, g, y, touched, ext, Ym, Ye, D, X):
+    """Sparse forward solve ``L y = e_g``; writes ``log y`` on its support, and
+    ``z = D^-1 y`` as mantissa/exponent rows of ``X`` when X has rows (the
+    right-hand side of the back substitution, with no rounding through logs).
 
-    ``y`` must be -inf on entry.  Fills ``touched`` with the etree path from
-    ``g`` (the support of y) and returns its length.  When ``ext``, |L| is
-    ``Lx * 2**Le`` (mantissa and exponent), else ``Lx`` holds the double
-    entries of L (<= 0) and ``Le`` is ignored.
+    The etree path from ``g`` (the support of y) goes to ``touched``; returns
+    its length.  Values are accumulated as mantissa ``Ym`` and binary exponent
+    ``Ye`` (work arrays; ``Ym`` zero on entry and on return), every term of one
+    sign, so nothing is lost at any magnitude; ``y`` receives their logs on the
+    path.  When ``ext``, |L| is ``Lx * 2**Le`` (mantissa and exponent), else
+    ``Lx`` holds the double entries of L (<= 0) and ``Le`` is ignored.
     """
-    y[g] = 0.0
+    Ym[g] = 0.5
+    Ye[g] = 1
     m = 0
     j = g
     while j != -1:
         touched[m] = j
         m += 1
-        yj = y[j]
-        if yj != NEG_INF:
+        yjm = Ym[j]
+        if yjm != 0.0:
+            yje = Ye[j]
             for p in range(Lp[j], Lp[j + 1]):
-                r = Li[p]
                 if ext:
-                    lv = math.log(Lx[p]) + Le[p] * _LN2
+                    lm = Lx[p]
+                    le = Le[p]
                 else:
-                    lv = math.log(-Lx[p])
-                y[r] = _lae(y[r], lv + yj)
+                    lm = -Lx[p]
+                    le = 0
+                t = lm * yjm
+                if t > 0.0:
+                    _xadd(Ym, Ye, Li[p], t, le + yje)
         j = parent[j]
+    for i in range(m):
+        j = touched[i]
+        y[j] = math.log(Ym[j]) + Ye[j] * _LN2 if Ym[j] != 0.0 else NEG_INF
+        if X.shape[0]:
+            if Ym[j] != 0.0:
+                X[j, 0] = Ym[j] / D[j]
+                X[j, 1] = Ye[j]
+            else:
+                X[j, 0] = 0.0
+                X[j, 1] = _ZERO_EXPF
+        Ym[j] = 0.0
     return m
 
 

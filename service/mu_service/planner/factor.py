@@ -40,6 +40,8 @@ from . import _kernels as K
 #: somewhere in its accumulation.
 TINY = 1e-280
 
+_NO_X = np.empty((0, 2))
+
 #: A plain double solve is accepted only if no value falls below this.
 TINY_SOLVE = 1e-290
 
@@ -176,20 +178,21 @@ class Factorization:
                    + self.logD.nbytes + self.parent.nbytes + self.perm.nbytes + self.iperm.nbytes
                    + self.subtree.nbytes)
 
-    def _work(self) -> tuple[np.ndarray, np.ndarray]:
+    def _work(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         w = getattr(self._local, "work", None)
         if w is None:
-            w = (np.empty(self.n, dtype=np.float64), np.empty(self.n, dtype=np.int64))
+            w = (np.empty(self.n, dtype=np.float64), np.empty(self.n, dtype=np.int64),
+                 np.zeros(self.n), np.zeros(self.n, dtype=np.int64))
             self._local.work = w
         return w
 
     # ----------------------------------------------------------------- solves
-    def _forward(self, g: int) -> tuple[np.ndarray, np.ndarray]:
-        """log of ``L^-1 e_g`` on its support: (indices, values), permuted order."""
-        y, touched = self._work()
-        y[:] = -np.inf
+    def _forward(self, g: int, X: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """log of ``L^-1 e_g`` on its support: (indices, values), permuted order;
+        also ``D^-1 L^-1 e_g`` into the mantissa/exponent rows of ``X`` if given."""
+        y, touched, ym, ye = self._work()
         m = K.forward_log(self.Lp, self.Li, self.Lx, self.Le, self.parent, g, y, touched,
-                          self.kind == "log")
+                          self.kind == "log", ym, ye, self.D, _NO_X if X is None else X)
         idx = touched[:m].copy()
         return idx, y[idx].copy()
 
@@ -250,19 +253,20 @@ class Factorization:
                     self._fast_ok += 1
                     return "double", x, np.zeros(self.n, dtype=np.int64)
                 self._fast_fail += 1
-        fw = [self._forward(int(g)) for g in ps]
-        z = np.full(self.n, -np.inf)
+        X = np.empty((self.n, 2))
         if len(ps) == 1:
-            idx, vals = fw[0]
-            z[idx] = vals - self.logD[idx]
+            X[:, 0] = 0.0
+            X[:, 1] = K.ZERO_EXPF
+            self._forward(int(ps[0]), X)  # z = D^-1 L^-1 e_g, straight into X
         else:
+            fw = [self._forward(int(g)) for g in ps]
+            z = np.full(self.n, -np.inf)
             logc = self._combine(fw, self.logD)
             for a in range(len(ps)):
                 idx, vals = fw[a]
                 if logc[a] != -np.inf:
                     z[idx] = np.logaddexp(z[idx], vals - self.logD[idx] + logc[a])
-        X = np.empty((self.n, 2))
-        K.log_to_x(z, X)
+            K.log_to_x(z, X)
         bx = K.backward_x_ext if self.kind == "log" else K.backward_x_double
         bx(self.Lp, self.Li, self.Lx, self.Le, X, K.POW2NEG)
         if len(ps) == 1:
@@ -285,7 +289,7 @@ class Factorization:
         :data:`TINY_SOLVE`.  Otherwise the caller runs the extended-exponent
         solve.  Returns the solution (permuted order) when accepted, else None.
         """
-        _, touched = self._work()
+        touched = self._work()[1]
         n = self.n
         fw = []
         roots = set()
