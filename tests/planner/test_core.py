@@ -308,6 +308,8 @@ def test_certificate_in_extended_range_matches_the_log_domain_reference(cells, w
     assert width > 1 or deep.sum() > 4096
     ref = K.harmonic_residual(f.log_mu, p.free, f.goal_mask)
     assert f.residual < 1e-9 and ref < 1e-9
+    # extended range throughout (factor, both substitutions, certificate): a few ulps
+    assert f.residual < 1e-13
     assert _certificate(p, f.log_mu, f.goal_mask) < 1e-9
     # an error of 1e-3 in one cell shows up as a residual of about 1e-3, deep
     # in the underflow range and near the goal alike
