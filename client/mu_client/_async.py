@@ -57,10 +57,11 @@ class _Inbox:
     costs one wake-up instead of one per reply.
     """
 
-    __slots__ = ("loop", "items", "lock", "scheduled")
+    __slots__ = ("loop", "items", "lock", "scheduled", "__weakref__")
 
     def __init__(self, loop: asyncio.AbstractEventLoop) -> None:
-        self.loop = loop
+        #: weak, so that the inbox (a value of ``_inboxes``) does not keep its loop alive
+        self.loop = weakref.ref(loop)
         self.items: collections.deque[tuple[Callable[[Any], None], Any]] = collections.deque()
         self.lock = threading.Lock()
         self.scheduled = False
@@ -71,8 +72,11 @@ class _Inbox:
             if self.scheduled:
                 return
             self.scheduled = True
+        loop = self.loop()
         try:
-            self.loop.call_soon_threadsafe(self._drain)
+            if loop is None:
+                raise RuntimeError("the event loop is gone")
+            loop.call_soon_threadsafe(self._drain)
         except RuntimeError:  # the loop is closed; nobody is waiting any more
             with self.lock:
                 self.items.clear()

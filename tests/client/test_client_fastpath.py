@@ -167,3 +167,42 @@ def test_loadtest_fast_check_agrees_with_the_full_checks(seed, m, kind):
     goal = path[-1] if kind != "wrong_end" else (path[-1][0], path[-1][1] + 1)
     full_ok = _shape_error(cells, start, goal) is None and not hist.blocked_cells(cells, 0)
     assert _path_ok(cells, start, goal, blocked, h, w) == full_ok
+
+
+# ------------------------------------------------------------ reply inbox
+def test_reply_inbox_batches_delivers_in_order_and_lets_loops_go():
+    import asyncio
+    import gc
+    import threading
+    import weakref
+
+    from mu_client import _async as A
+
+    got = []
+
+    async def main():
+        box = A._inbox(asyncio.get_running_loop())
+        assert A._inbox(asyncio.get_running_loop()) is box
+        done = asyncio.Event()
+
+        def put(i):
+            got.append(i)
+            if i == 999:
+                done.set()
+        ts = [threading.Thread(target=lambda k=k: [box.post(put, k * 100 + j) for j in range(100)]) for k in range(10)]
+        for t in ts:
+            t.start()
+        for t in ts:
+            t.join()
+        await asyncio.wait_for(done.wait(), 5)
+        return weakref.ref(asyncio.get_running_loop()), box
+
+    ref, box = asyncio.run(main())
+    assert sorted(got) == list(range(1000))
+    for k in range(10):  # each thread's posts arrive in its order
+        mine = [v for v in got if v // 100 == k]
+        assert mine == sorted(mine)
+    gc.collect()
+    assert ref() is None  # the inbox does not keep the loop alive
+    box.post(lambda v: None, 1)  # posting after the loop is gone is a no-op
+    assert not box.items and not box.scheduled
