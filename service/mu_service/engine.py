@@ -344,6 +344,10 @@ class Engine:
                 self.store.save(name, 0, grid.occupied)
         if planner is None:
             planner = Planner(grid, progress=progress)
+            # a double factor near underflow (very large open maps, narrow mazes) is
+            # checked now, so that a switch to the log-domain factor happens at load
+            # time rather than inside the first plan query that needs it
+            planner.verify()
         slot = MapSlot(self, name, grid, version, planner, self.update_capacity)
         self.maps[name] = slot
         slot.start()

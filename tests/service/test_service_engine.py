@@ -338,3 +338,20 @@ def test_fuzzed_payloads_get_typed_answers_and_never_corrupt_the_map(engine, kin
         assert after == before
     else:
         assert after[0] == before[0] + 1
+
+
+def test_a_map_whose_double_factor_fails_is_settled_at_load_time():
+    # 1-cell corridors: the double factor's fields fail their certificate; the
+    # switch to the log-domain factor happens in add_map, before any query
+    from mu_service.planner.generate import maze
+
+    occ = maze(64, 1, seed=7)
+    e = Engine(cache_mb=16)
+    try:
+        slot = e.add_map("maze", GridMap.from_array(occ))
+        assert slot.planner.factor_kind == "log"
+        free = [tuple(map(int, c)) for c in np.argwhere(~occ)]
+        rep = ok(e.handle("plan", "maze", s.packb({"start": list(free[0]), "goal": list(free[-1])})), s.PlanReply)
+        assert rep.cells[0] == free[0] and rep.cells[-1] == free[-1]
+    finally:
+        e.close()
