@@ -169,10 +169,18 @@ def main() -> int:
     ap.add_argument("--threads", type=int, default=8)
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--out", default=str(ROOT / "bench" / "results" / "service.md"))
+    ap.add_argument("--zenoh-threads", type=int, default=1,
+                    help="Zenoh runtime of every process of the run (service, echo, requesters): one "
+                         "runtime of N threads, the service's default (0: Zenoh's default pools)")
     args = ap.parse_args()
 
     sys.path.insert(0, str(ROOT / "schemas"))
     import mu_schemas as s
+    from mu_schemas.runtime import apply_runtime
+
+    # the same Zenoh runtime for every process of the run, set before any session
+    # opens; the children (service, echo, requesters) inherit it
+    runtime = apply_runtime(args.zenoh_threads)
     from mu_service.planner import GridMap, Planner
 
     grid = GridMap.load(ROOT / "maps" / "cave.yaml")
@@ -187,7 +195,8 @@ def main() -> int:
     svc_ep = f"tcp/127.0.0.1:{free_port()}"
     echo_ep = f"tcp/127.0.0.1:{free_port()}"
     svc = subprocess.Popen([sys.executable, "-m", "mu_service", "--map", str(ROOT / "maps" / "cave.png"),
-                            "--listen", svc_ep, "--workers", str(args.workers), "--log-level", "WARNING"],
+                            "--listen", svc_ep, "--workers", str(args.workers), "--log-level", "WARNING",
+                            "--zenoh-threads", str(args.zenoh_threads)],
                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     echo = subprocess.Popen([sys.executable, "-c", ECHO, echo_ep], stdin=subprocess.PIPE, stdout=subprocess.DEVNULL)
     try:
@@ -229,7 +238,8 @@ def main() -> int:
         "# Service benchmark: cached-goal plans over Zenoh loopback",
         "",
         f"`python bench/service.py --seconds {args.seconds:g} --procs {args.procs} --threads {args.threads} "
-        f"--workers {args.workers}` on {platform.machine()} / {os.cpu_count()} CPUs, Python "
+        f"--workers {args.workers} --zenoh-threads {args.zenoh_threads}` on {platform.machine()} / "
+        f"{os.cpu_count()} CPUs, Python "
         f"{platform.python_version()}, map `maps/cave.png` ({grid.height}x{grid.width}), "
         f"one cached goal, {len(starts)} starts (paths of "
         f"{min(len(planner.plan(st, goal, field=f).cells) for st in starts)}-"
@@ -238,7 +248,9 @@ def main() -> int:
         "Latency: one requester, sequential queries; throughput: "
         f"{args.procs} processes x {args.threads} threads, closed loop, {args.seconds:g} s. "
         "The echo floor is a Python Zenoh queryable answering from its callback with the query's payload, "
-        "measured in the same run with the same payloads.",
+        "measured in the same run with the same payloads.  Every process of the run (service, echo, "
+        "requesters) uses the same Zenoh runtime: "
+        + (f"`ZENOH_RUNTIME={runtime}`" if runtime else "Zenoh's default thread pools") + ".",
         "",
         "Two comparisons, both in this run.  *As specified*: the echo answers with the request's own "
         f"payload ({min(map(len, plan_payloads))}-{max(map(len, plan_payloads))} bytes) and the requesters "

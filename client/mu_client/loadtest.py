@@ -132,8 +132,14 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     p.add_argument("--seed", type=int, default=1, help="random seed (default 1)")
     p.add_argument("--json", metavar="OUT", help="write the report as JSON here")
     p.add_argument("--quiet", action="store_true", help="no progress line")
+    p.add_argument("--zenoh-threads", type=int, default=1, metavar="N",
+                   help="Zenoh thread pools of this process and its workers on one runtime of N threads "
+                        "(default 1; 0: Zenoh's defaults; ZENOH_RUNTIME in the environment wins); see "
+                        "mu_schemas.runtime")
     add_connection_args(p)
     args = p.parse_args(argv)
+    if args.zenoh_threads < 0:
+        p.error("--zenoh-threads must be >= 0")
     if args.robots < 1 or args.duration <= 0 or args.goals < 1 or args.rate < 0 or args.update_rate < 0:
         p.error("--robots and --goals must be >= 1, --duration > 0, rates >= 0")
     if args.processes < 0 or args.obstacle_size < 1 or args.max_obstacles < 1:
@@ -502,6 +508,11 @@ def _initial_grid(client: PlannerClient, args: argparse.Namespace, say: Any) -> 
 
 def run(args: argparse.Namespace) -> tuple[dict[str, Any], int]:
     """Run the load test; returns (report, exit status)."""
+    from mu_schemas.runtime import apply_runtime
+
+    # before this process's first Zenoh session; the spawned workers inherit it
+    apply_runtime(getattr(args, "zenoh_threads", 1))
+
     def say(message: str) -> None:
         if not args.quiet:
             print(message, file=sys.stderr, flush=True)

@@ -83,6 +83,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--no-replicas", action="store_true",
                    help="serve only the shared keys: no per-replica keys, no leader election or "
                         "replica sync (an instance that must never take part in a replica set)")
+    p.add_argument("--zenoh-threads", type=int, default=1, metavar="N",
+                   help="run all of Zenoh's thread pools on one runtime of N threads (default 1, "
+                        "the fastest on small hosts; 0: Zenoh's default pools; an explicit "
+                        "ZENOH_RUNTIME environment variable wins)")
     p.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
     args = p.parse_args(argv)
     if args.workers < 1 or args.queue_size < 1 or args.cache_mb < 0 or args.deadline_ms <= 0:
@@ -110,6 +114,13 @@ def main(argv: list[str] | None = None) -> int:
 
     console = Console(stderr=True, highlight=False, soft_wrap=True)
     out = Console(highlight=False, soft_wrap=True)
+
+    from mu_schemas.runtime import apply_runtime
+
+    if args.zenoh_threads < 0:
+        console.print(f"mu-service: error: --zenoh-threads must be >= 0, got {args.zenoh_threads}")
+        return 2
+    apply_runtime(args.zenoh_threads)  # before the first Zenoh session of this process
 
     from mu_service.engine import Engine
     from mu_service.planner import GridMap, MapLoadError
