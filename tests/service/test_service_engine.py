@@ -18,17 +18,7 @@ from mu_service.engine import Engine
 from mu_service.planner import GridMap, Planner
 from mu_service.store import StateError, StateStore
 
-from svc_helpers import CAVE, free_cells, reachable_pairs
-
-
-@pytest.fixture(scope="module")
-def cave():
-    return GridMap.load(CAVE)
-
-
-@pytest.fixture(scope="module")
-def cave_planner(cave):
-    return Planner(cave)
+from svc_helpers import free_cells, reachable_pairs
 
 
 @pytest.fixture

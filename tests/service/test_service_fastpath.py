@@ -20,20 +20,10 @@ from hypothesis import strategies as st
 import mu_schemas as s
 from mu_service import _hot
 from mu_service.engine import Engine, _world_points
-from mu_service.planner import GridMap, Planner
+from mu_service.planner import GridMap
 from mu_service.planner.metrics import obstacle_distance, path_metrics
 
-from svc_helpers import CAVE, free_cells
-
-
-@pytest.fixture(scope="module")
-def cave():
-    return GridMap.load(CAVE)
-
-
-@pytest.fixture(scope="module")
-def cave_planner(cave):
-    return Planner(cave)
+from svc_helpers import free_cells
 
 
 @pytest.fixture(scope="module")

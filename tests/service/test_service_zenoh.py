@@ -12,7 +12,7 @@ import zenoh
 from PIL import Image
 
 import mu_schemas as s
-from mu_service.planner import GridMap, Planner
+from mu_service.planner import Planner
 
 from svc_helpers import CAVE, ROOT, free_cells, reachable_pairs
 
@@ -37,16 +37,6 @@ def svc(zenoh_hub, split_map):
                               f"fresh={CAVE}", f"split={split_map}"], "--workers", "2")
     yield proc
     assert proc.stop() == 0, proc.output()
-
-
-@pytest.fixture(scope="module")
-def cave():
-    return GridMap.load(CAVE)
-
-
-@pytest.fixture(scope="module")
-def cave_planner(cave):
-    return Planner(cave)
 
 
 def get(session, key, payload=None, timeout=10.0):
