@@ -19,6 +19,7 @@ import numpy as np
 from numba import njit
 
 NEG_INF = -np.inf
+#: exponent of zero in the residual's padded exponent grid
 _ZERO_EXP = -(1 << 40)
 _ZERO_EXPF = -1e18
 #: exponent of zero in the (mantissa, exponent) rows of the scalar solves
@@ -110,7 +111,8 @@ def ldl_numeric_double(k0, k1, Ap, Ai, Ax, Lp, parent, lnz, Li, Lx, D, Y, patter
 #: exponent of a zero entry of the extended-range factor: so negative that a
 #: zero term never sets the scale of a sum
 ZERO_LE = -(1 << 30)
-_ZERO_YE = -(1 << 60)
+#: exponent of zero in the (mantissa, int exponent) vectors of the extended-range kernels
+ZERO_YE = -(1 << 60)
 _BIG_M = 2.0 ** 64
 
 
@@ -179,7 +181,7 @@ def ldl_numeric_ext(k0, k1, Ap, Ai, Ax, Lp, parent, lnz, Li, Lm, Le, D, logD, Ym
             yim = Ym[i]
             yie = Ye[i]
             Ym[i] = 0.0
-            Ye[i] = _ZERO_YE
+            Ye[i] = ZERO_YE
             p2 = Lp[i] + lnz[i]
             if yim != 0.0:
                 for p in range(Lp[i], p2):
@@ -439,15 +441,13 @@ def _log_residual_at(logu, free, r, c, ws, wd):
 #: 2**(i - 1100) for i = 0..1900 (exponent differences of neighbours), then
 #: +inf: a neighbour 2^800 times larger than the cell is a failed certificate
 _P2 = np.concatenate([np.ldexp(1.0, np.arange(-1100, 801)), np.full(100, np.inf)])
-#: exponent of zero in the residual's padded exponent grid
-_ZERO_E = -(1 << 40)
 
 
 @njit(cache=True, nogil=True)
 def _ratio_ext(mpad, epad, r, c, ws, wd):
     """(sum_j w_j u_j) / u_i at grid cell (r, c) with u_i > 0, u given as
     mantissa and binary exponent on the one-cell padded grid (zero and blocked
-    cells: mantissa 0 and exponent ``_ZERO_E``); branch-free."""
+    cells: mantissa 0 and exponent ``_ZERO_EXP``); branch-free."""
     ei = epad[r + 1, c + 1]
     s = 0.0
     for k in range(8):
@@ -524,12 +524,12 @@ def residual_padded(logu, upad, free, goalmask, posu, Xm, Xe, row_ptr, cols, ws=
                 nslow += 1
     if nslow or rest < h:
         mpad = np.zeros(upad.shape)
-        epad = np.full(upad.shape, _ZERO_E, dtype=np.int64)
+        epad = np.full(upad.shape, _ZERO_EXP, dtype=np.int64)
         mf = mpad.reshape(-1)
         ef = epad.reshape(-1)
         for k in range(len(Xm)):
             mf[posu[k]] = Xm[k]
-            ef[posu[k]] = int(Xe[k]) if Xm[k] != 0.0 else _ZERO_E
+            ef[posu[k]] = int(Xe[k]) if Xm[k] != 0.0 else _ZERO_EXP
         for t in range(nslow):
             q = _ratio_ext(mpad, epad, slow_r[t], slow_c[t], ws, wd)
             if q > rmax:

@@ -63,7 +63,6 @@ from . import _kernels as K
 from .ordering import COL_SEP, LEAF, ROW_SEP, NDTree, nd_tree
 
 TINY = 1e-280
-_ZERO_EXPF = -1e18
 _LN2 = math.log(2.0)
 #: a front solved in scaled double is accepted when every output is at least
 #: this fraction of the front's scale (see the module docstring)
@@ -501,7 +500,7 @@ def _compute_set(affected, keep, has_u, child_ptr, child):
 
 # --------------------------------------------------------------------- solves
 #: zero's exponent in the (mantissa, exponent) vectors of the solves
-_ZE = -(1 << 60)
+_ZE = K.ZERO_YE
 #: 2**-i for i = 0..1100 (0.0 past the subnormal range)
 _P2N = np.array([math.ldexp(1.0, -i) for i in range(1101)])
 _HI = 2.0 ** 64
