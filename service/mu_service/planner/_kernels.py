@@ -204,15 +204,14 @@ def ldl_numeric_ext(k0, k1, Ap, Ai, Ax, Lp, parent, lnz, Li, Lm, Le, D, logD, Ym
 
 @njit(cache=True, nogil=True)
 def forward_log(Lp, Li, Lx, Le, parent, g, y, touched, ext, Ym, Ye, D, X):
-    """Sparse forward solve ``L y = e_g``; writes ``log y`` on its support, and
-    ``z = D^-1 y`` as mantissa/exponent rows of ``X`` when X has rows (the
-    right-hand side of the back substitution, with no rounding through logs).
+    """Sparse forward solve ``L y = e_g``; writes ``z = D^-1 y`` as
+    mantissa/exponent rows of ``X`` when X has rows (the right-hand side of the
+    back substitution, with no rounding through logs), else ``log y``.
 
     The etree path from ``g`` (the support of y) goes to ``touched``; returns
     its length.  Values are accumulated as mantissa ``Ym`` and binary exponent
     ``Ye`` (work arrays; ``Ym`` zero on entry and on return), every term of one
-    sign, so nothing is lost at any magnitude; ``y`` receives their logs on the
-    path.  When ``ext``, |L| is ``Lx * 2**Le`` (mantissa and exponent), else
+    sign, so nothing is lost at any magnitude.  When ``ext``, |L| is ``Lx * 2**Le`` (mantissa and exponent), else
     ``Lx`` holds the double entries of L (<= 0) and ``Le`` is ignored.
     """
     Ym[g] = 0.5
@@ -238,8 +237,9 @@ def forward_log(Lp, Li, Lx, Le, parent, g, y, touched, ext, Ym, Ye, D, X):
         j = parent[j]
     for i in range(m):
         j = touched[i]
-        y[j] = math.log(Ym[j]) + Ye[j] * _LN2 if Ym[j] != 0.0 else NEG_INF
-        if X.shape[0]:
+        if not X.shape[0]:
+            y[j] = math.log(Ym[j]) + Ye[j] * _LN2 if Ym[j] != 0.0 else NEG_INF
+        else:
             if Ym[j] != 0.0:
                 X[j, 0] = Ym[j] / D[j]
                 X[j, 1] = Ye[j]

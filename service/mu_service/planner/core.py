@@ -157,7 +157,7 @@ class Planner:
         w = self.shape[1]
         self._pos_pad = self._pos + (self._pos // w) * 2 + w + 3
         # the free cells row by row (the certificate's scan): columns and row pointers
-        flat = np.sort(self._pos)
+        flat = np.flatnonzero(self.free.ravel())
         self._free_cols = (flat % w).astype(np.int32)
         self._free_rows = np.searchsorted(flat, np.arange(self.shape[0] + 1) * w).astype(np.int64)
         self._scratch = threading.local()

@@ -19,9 +19,10 @@ log factor is needed, and cheap, since mazes have little fill.  A double factor
 is kept as double entries; a log-domain factor as mantissa and binary exponent
 per entry.
 
-Solves run entirely in the log domain: for a non-negative right-hand side,
+Solves run in extended exponent range: for a non-negative right-hand side,
 forward and back substitution on an M-matrix factor only add non-negative
-terms, so ``log x`` keeps full relative accuracy at any magnitude.
+terms, so ``x`` as mantissa and binary exponent keeps full relative accuracy at
+any magnitude.
 """
 
 from __future__ import annotations
@@ -189,7 +190,8 @@ class Factorization:
     # ----------------------------------------------------------------- solves
     def _forward(self, g: int, X: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """log of ``L^-1 e_g`` on its support: (indices, values), permuted order;
-        also ``D^-1 L^-1 e_g`` into the mantissa/exponent rows of ``X`` if given."""
+        with ``X``, ``D^-1 L^-1 e_g`` goes into its mantissa/exponent rows instead
+        (the values returned are then not computed)."""
         y, touched, ym, ye = self._work()
         m = K.forward_log(self.Lp, self.Li, self.Lx, self.Le, self.parent, g, y, touched,
                           self.kind == "log", ym, ye, self.D, _NO_X if X is None else X)
