@@ -237,8 +237,10 @@ class ReplicaManager:
 
         self.forwarded += 1
         try:
+            # indirect: the relay replies to the follower's requester, which must not
+            # run (and possibly wait on a congested link) on one of Zenoh's threads
             self.session.get(replica_key(leader, name, "update"),
-                             zenoh.handlers.Callback(on_reply, on_done, indirect=False),
+                             zenoh.handlers.Callback(on_reply, on_done),
                              payload=payload, encoding=self.server.encoding, attachment=FORWARDED,
                              timeout=PEER_TIMEOUT_S)
         except zenoh.ZError as exc:

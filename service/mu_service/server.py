@@ -5,6 +5,21 @@ do no work beyond reading the key and payload: plan, info and field queries beco
 :class:`~mu_service.dispatch.Job` s on the bounded request queue (OVERLOADED at once
 when it is full); updates go straight onto their map's ordered update queue.  Every
 query is answered exactly once and dropped, on every path.
+
+The catch-all queryables (``mu/maps/*/{kind}``, UNKNOWN_MAP for maps not served here)
+see every query of their kind, including each served map's, because Zenoh hands a query
+to every matching queryable of a session.  So they take no Python callback: their
+queries wait in a Zenoh ring channel.  A served map's callback drains that ring before
+and after it answers, which drops its own query's copy without waking another thread
+(Zenoh ends a query for the requester once every copy is dropped).  A poller drains the
+rings every ``CATCH_ALL_POLL_S`` for what no served map's callback saw: unknown maps,
+glob keys, and the copies that came after their map's callback had looked (the order in
+which Zenoh hands a query to a session's queryables is fixed per session, not known).
+
+No queryable callback runs on Zenoh's own threads (``indirect=False``): a reply held
+back by a congested link would stall Zenoh's runtime, and with it the transmission that
+would release it.  Measured: a client that stops reading its socket while 1 MB fields
+are sent to it froze such a service for every other client.
 """
 
 from __future__ import annotations
@@ -37,6 +52,13 @@ log = logging.getLogger("mu_service")
 
 #: Where the embedded peer listens by default.
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+#: Seconds between two drains of the catch-all rings by the poller: the longest an
+#: UNKNOWN_MAP answer, or the end of a query whose catch-all copy came after its map's
+#: callback had looked, waits for it.
+CATCH_ALL_POLL_S = 0.002
+#: Queries a catch-all ring holds; beyond it the oldest is dropped unanswered (Zenoh
+#: sends the query's final), which for a served map's copy is what draining does anyway.
+CATCH_ALL_RING = 4096
 
 
 def build_config(config_file: str | None = None, listen: list[str] | None = None,
@@ -77,6 +99,11 @@ class Server:
         self._publishers: dict[str, Any] = {}
         self._token: Any = None
         self._closed = threading.Event()
+        #: the catch-all queryable of each kind (a ring channel, see _drainer)
+        self._catch_qabls: dict[str, Any] = {}
+        #: the concrete keys of the served maps' queryables (their copies are dropped)
+        self._served_keys: frozenset[str] = frozenset()
+        self._poller: threading.Thread | None = None
         self.instance = ""
         #: per-replica keys, leader election and convergence (mu_service.replicas)
         self.replication = replicas
@@ -101,13 +128,20 @@ class Server:
         # One complete queryable per served map and kind; Zenoh's default BEST_MATCHING
         # target sends a concrete query to the nearest complete queryable only, so a map
         # served by one of several instances gets exactly one answer.  A catch-all
-        # (incomplete) queryable per kind answers UNKNOWN_MAP for maps nobody here serves.
+        # (incomplete) queryable per kind answers UNKNOWN_MAP for maps nobody here serves;
+        # its queries wait in a ring channel (see the module docstring).
+        self._served_keys = frozenset(map_key(name, kind) for name in self.engine.maps
+                                      for kind in ("plan", "info", "field", "update"))
         for name in self.engine.maps:
             for kind in ("plan", "info", "field", "update"):
                 self._entities.append(s.declare_queryable(
                     map_key(name, kind), self._map_handler(name, kind), complete=True))
         for kind in ("plan", "info", "field", "update"):
-            self._entities.append(s.declare_queryable(map_glob(kind), self._catch_all(kind)))
+            qabl = s.declare_queryable(map_glob(kind), zenoh.handlers.RingChannel(CATCH_ALL_RING))
+            self._catch_qabls[kind] = qabl
+            self._entities.append(qabl)
+        self._poller = threading.Thread(target=self._poll_catch_all, name="mu-catch-all", daemon=True)
+        self._poller.start()
         self._entities.append(s.declare_queryable(STATUS_KEY, self._status_handler))  # every instance answers
         self._entities.append(s.declare_subscriber(map_glob("update"), self._on_update_put))
         if self.replicas is not None:
@@ -120,6 +154,8 @@ class Server:
         if self._closed.is_set():
             return
         self._closed.set()
+        if self._poller is not None:
+            self._poller.join(timeout=1.0)
         if self.replicas is not None:
             self.replicas.close()
         for obj in [self._token, *self._entities]:
@@ -172,8 +208,9 @@ class Server:
         own_ke = zenoh.KeyExpr(own_key)  # replies reuse it (no key parsing per reply)
         handle = self.engine.handle
         send = self._send
+        drain = self._drainer(kind)
 
-        def on_query(query: zenoh.Query) -> None:
+        def answer(query: zenoh.Query) -> None:
             arrived = time.monotonic()
             try:
                 if str(query.key_expr) != own_key and kind != "info":
@@ -191,6 +228,17 @@ class Server:
                     send(query, own_ke, resp)
                     return
             self._submit(query, kind, name, own_key, payload, arrived, try_cached=False)
+
+        def on_query(query: zenoh.Query) -> None:
+            # this query's catch-all copy: dropped here, before or after the answer, or
+            # by the poller when it comes later (see the module docstring)
+            if drain():
+                answer(query)
+                return
+            try:
+                answer(query)
+            finally:
+                drain()
         return on_query
 
     def _status_handler(self, query: zenoh.Query) -> None:
@@ -228,23 +276,56 @@ class Server:
                 kind, ErrorCode.OVERLOADED, f"the request queue is full ({self.queue_size} queued); retry later",
                 name, payload))
 
-    def _catch_all(self, kind: str) -> Callable[[zenoh.Query], None]:
-        def on_query(query: zenoh.Query) -> None:
+    def _drainer(self, kind: str) -> Callable[[], int]:
+        """Empty the catch-all ring of ``kind``: drop served maps' copies, answer the rest.
+
+        Returns the number of served maps' copies dropped."""
+        rings = self._catch_qabls  # filled once the catch-alls are declared
+        maps = self.engine.maps
+        catch_all = self._catch_all
+
+        def drain() -> int:
+            qabl = rings.get(kind)
+            if qabl is None:
+                return 0
+            dropped = 0
             try:
-                key = str(query.key_expr)
-                parsed = parse_map_key(key)
-                name = parsed[0] if parsed is not None and parsed[1] == kind else None
-                concrete = name is not None and is_valid_map_name(name)
-                if (concrete and name in self.engine.maps) or (not concrete and kind == "info"):
-                    query.drop()  # a served map's own queryable answers (info: one per map)
-                    return
-                payload = query.payload.to_bytes() if query.payload is not None else b""
-            except Exception as exc:
-                self._send(query, None, self.engine.error_response(kind, ErrorCode.UNKNOWN, f"bad query: {exc}"))
-                return
-            # unknown map (UNKNOWN_MAP) or a glob key (INVALID_REQUEST): the engine says which
-            self._send(query, None, self.engine.handle(kind, name if concrete else key, payload))
-        return on_query
+                while (query := qabl.try_recv()) is not None:
+                    dropped += catch_all(kind, query, maps)
+            except zenoh.ZError:
+                pass  # undeclared while closing
+            return dropped
+        return drain
+
+    def _poll_catch_all(self) -> None:
+        drains = [self._drainer(kind) for kind in self._catch_qabls]
+        while not self._closed.wait(CATCH_ALL_POLL_S):
+            for drain in drains:
+                try:
+                    drain()
+                except Exception:
+                    log.exception("the catch-all poller failed")
+
+    def _catch_all(self, kind: str, query: zenoh.Query, maps: dict[str, Any]) -> bool:
+        """Answer one catch-all query; True when it was a served map's copy (dropped)."""
+        try:
+            key = str(query.key_expr)
+            if key in self._served_keys:
+                query.drop()  # the served map's own queryable answers
+                return True
+            parsed = parse_map_key(key)
+            name = parsed[0] if parsed is not None and parsed[1] == kind else None
+            concrete = name is not None and is_valid_map_name(name)
+            if (concrete and name in maps) or (not concrete and kind == "info"):
+                query.drop()  # a served map's own queryable answers (info: one per map)
+                return concrete
+            payload = query.payload.to_bytes() if query.payload is not None else b""
+        except Exception as exc:
+            self._send(query, None, self.engine.error_response(kind, ErrorCode.UNKNOWN, f"bad query: {exc}"))
+            return False
+        # unknown map (UNKNOWN_MAP) or a glob key (INVALID_REQUEST): the engine says which
+        self._send(query, None, self.engine.handle(kind, name if concrete else key, payload))
+        return False
 
     # -------------------------------------------------------------- updates
     def _on_update_put(self, sample: zenoh.Sample) -> None:

@@ -264,6 +264,45 @@ def test_info_glob_lists_every_map(zenoh_hub, svc):
     assert sorted(b["name"] for k, b, _ in replies if k == "ok") == ["cave", "fresh", "split", "work"]
 
 
+def test_every_query_ends_with_exactly_its_answer(zenoh_hub, svc, cave, cave_planner):
+    """Served maps' queries also reach the catch-all queryables (UNKNOWN_MAP); their copies
+    must be dropped so that Zenoh ends each query with the one answer.  A copy left over
+    would end the query by its timeout, with an extra "Timeout" error reply."""
+    sess = zenoh_hub.session
+    (start, goal), = reachable_pairs(cave, cave_planner, 1, seed=21)
+    plan = s.packb({"start": list(start), "goal": list(goal)})
+    expect = {  # key -> the one answer: ("ok", None) or ("err", code)
+        s.plan_key("cave"): ("ok", None),
+        s.info_key("fresh"): ("ok", None),
+        s.plan_key("atlantis"): ("err", s.ErrorCode.UNKNOWN_MAP),
+        s.field_key("atlantis"): ("err", s.ErrorCode.UNKNOWN_MAP),
+        s.plan_key("split"): ("err", s.ErrorCode.START_OUTSIDE_MAP),
+    }
+
+    outside = s.packb({"start": [50, 50], "goal": [1, 1]})  # split is 12x20
+
+    def payload(key):
+        return None if key.endswith("/info") else outside if "/split/" in key else plan
+
+    for i in range(60):  # one at a time: each query's copy is dropped before it ends
+        key = list(expect)[i % len(expect)]
+        replies = get(sess, key, payload(key), timeout=5.0)
+        kind, code = expect[key]
+        assert [k for k, _, _ in replies] == [kind], (key, replies)
+        if code is not None:
+            assert replies[0][1]["code"] == code, (key, replies)
+    # a burst, all in flight together
+    keys = [list(expect)[i % len(expect)] for i in range(300)]
+    handlers = [sess.get(k, payload=payload(k), encoding=ENC, timeout=10.0) for k in keys]
+    for key, hnd in zip(keys, handlers):
+        replies = list(hnd)
+        kind, code = expect[key]
+        assert len(replies) == 1, (key, [str(r.err.payload.to_bytes()) for r in replies if r.err])
+        assert (replies[0].ok is not None) == (kind == "ok"), key
+        if code is not None:
+            assert s.unpackb(replies[0].err.payload.to_bytes())["code"] == code
+
+
 def test_raw_zenoh_client_with_only_msgpack(svc):
     """What a robot programmer writes from docs/protocol.md: zenoh + msgpack, no mu_* imports."""
     import json
