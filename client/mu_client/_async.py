@@ -112,15 +112,19 @@ def _inbox(loop: asyncio.AbstractEventLoop) -> _Inbox:
 
 
 class _Query:
-    """Bridges one Zenoh query's callbacks to an asyncio future."""
+    """Bridges one Zenoh query's callbacks to an asyncio future.
 
-    __slots__ = ("inbox", "future", "t0", "got")
+    The first successful reply resolves it at once; an error reply resolves it only
+    when Zenoh ends the query without a successful one (see :mod:`mu_client._base`)."""
+
+    __slots__ = ("inbox", "future", "t0", "got", "error")
 
     def __init__(self, loop: asyncio.AbstractEventLoop) -> None:
         self.inbox = _inbox(loop)
         self.future: asyncio.Future[_Result] = loop.create_future()
         self.t0 = time.perf_counter()
         self.got = False
+        self.error: _Result | None = None
 
     def _resolve(self, value: _Result) -> None:
         if not self.future.done():
@@ -130,13 +134,19 @@ class _Query:
         self.inbox.post(self._resolve, value)
 
     def on_reply(self, reply: zenoh.Reply) -> None:  # Zenoh thread
-        if not self.got:
+        if self.got:
+            return
+        got = reply_bytes(reply)
+        if got[0]:
             self.got = True
-            self._post((reply_bytes(reply), time.perf_counter() - self.t0))
+            self._post((got, time.perf_counter() - self.t0))
+        elif self.error is None:
+            self.error = (got, time.perf_counter() - self.t0)
 
     def on_done(self) -> None:  # Zenoh thread
         if not self.got:
-            self._post((None, time.perf_counter() - self.t0))
+            self.got = True
+            self._post(self.error if self.error is not None else (None, time.perf_counter() - self.t0))
 
 
 class _QueryAll:

@@ -3,9 +3,13 @@
 Nothing here touches Zenoh.  Each public operation of the clients is first turned into
 a :class:`Call` (key expression, msgpack payload, timeouts, whether a retry is safe,
 and how to decode the answer).  The sync and async clients only move the bytes of a
-:class:`Call` over Zenoh and hand the first reply back to :meth:`Call.finish` (or call
+:class:`Call` over Zenoh and hand one reply back to :meth:`Call.finish` (or call
 :meth:`Call.no_reply` when none came), which returns the typed result or raises the
 typed exception.
+
+Which reply: the first successful one, as soon as it arrives; an error reply only when
+the query ends without a success.  Where several instances serve different maps, one
+that does not serve the map may answer UNKNOWN_MAP beside the plan of the one that does.
 """
 
 from __future__ import annotations

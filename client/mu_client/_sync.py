@@ -164,10 +164,13 @@ class PlannerClient(BaseClient):
         try:
             replies = self._session.get(call.key, payload=call.payload, encoding=call.encoding,
                                         timeout=call.zenoh_timeout)
-            for reply in replies:
-                if first is None:
+            for reply in replies:  # the first success ends it, else the first error (see _base)
+                got = reply_bytes(reply)
+                if got[0] or first is None:
                     t1 = time.perf_counter()
-                    first = reply_bytes(reply)
+                    first = got
+                if got[0]:
+                    break
         except zenoh.ZError as exc:
             raise ZenohError(f"Zenoh failed on {call.key}: {exc}", key=call.key) from None
         return first, ((t1 if first is not None else time.perf_counter()) - t0)
