@@ -11,10 +11,11 @@ see every query of their kind, including each served map's, because Zenoh hands 
 to every matching queryable of a session.  So they take no Python callback: their
 queries wait in a Zenoh ring channel.  A served map's callback drains that ring before
 and after it answers, which drops its own query's copy without waking another thread
-(Zenoh ends a query for the requester once every copy is dropped).  A poller drains the
-rings every ``CATCH_ALL_POLL_S`` for what no served map's callback saw: unknown maps,
-glob keys, and the copies that came after their map's callback had looked (the order in
-which Zenoh hands a query to a session's queryables is fixed per session, not known).
+(Zenoh ends a query for the requester once every copy is dropped).  A poller per ring
+takes what no served map's callback does: unknown maps, glob keys, and the copies that
+came after their map's callback had looked.  It waits on its ring while queries are
+sparse (no CPU when idle) and drains it every ``CATCH_ALL_POLL_S`` while they are dense,
+so under load a late copy ends its query at most that much later.
 
 No queryable callback runs on Zenoh's own threads (``indirect=False``): a reply held
 back by a congested link would stall Zenoh's runtime, and with it the transmission that
@@ -52,10 +53,15 @@ log = logging.getLogger("mu_service")
 
 #: Where the embedded peer listens by default.
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
-#: Seconds between two drains of the catch-all rings by the poller: the longest an
-#: UNKNOWN_MAP answer, or the end of a query whose catch-all copy came after its map's
-#: callback had looked, waits for it.
+#: Seconds between two drains of a catch-all ring by its poller under dense traffic:
+#: the longest an UNKNOWN_MAP answer, or the end of a query whose catch-all copy came
+#: after its map's callback had looked, waits then ...
 CATCH_ALL_POLL_S = 0.002
+#: ... until served maps' queries pause for this long (the poller then waits on its ring).
+CATCH_ALL_IDLE_S = 0.01
+#: The map name of the queries that wake the pollers when the server closes (not a
+#: valid map name, so never a served map's).
+STOP_NAME = "_mu_stop_"
 #: Queries a catch-all ring holds; beyond it the oldest is dropped unanswered (Zenoh
 #: sends the query's final), which for a served map's copy is what draining does anyway.
 CATCH_ALL_RING = 4096
@@ -103,7 +109,9 @@ class Server:
         self._catch_qabls: dict[str, Any] = {}
         #: the concrete keys of the served maps' queryables (their copies are dropped)
         self._served_keys: frozenset[str] = frozenset()
-        self._poller: threading.Thread | None = None
+        self._pollers: list[threading.Thread] = []
+        #: when a served map's callback last took a query (monotonic seconds)
+        self._last_query = 0.0
         self.instance = ""
         #: per-replica keys, leader election and convergence (mu_service.replicas)
         self.replication = replicas
@@ -140,8 +148,11 @@ class Server:
             qabl = s.declare_queryable(map_glob(kind), zenoh.handlers.RingChannel(CATCH_ALL_RING))
             self._catch_qabls[kind] = qabl
             self._entities.append(qabl)
-        self._poller = threading.Thread(target=self._poll_catch_all, name="mu-catch-all", daemon=True)
-        self._poller.start()
+        for kind in self._catch_qabls:
+            t = threading.Thread(target=self._poll_catch_all, args=(kind,), name=f"mu-catch-all-{kind}",
+                                 daemon=True)
+            t.start()
+            self._pollers.append(t)
         self._entities.append(s.declare_queryable(STATUS_KEY, self._status_handler))  # every instance answers
         self._entities.append(s.declare_subscriber(map_glob("update"), self._on_update_put))
         if self.replicas is not None:
@@ -154,8 +165,15 @@ class Server:
         if self._closed.is_set():
             return
         self._closed.set()
-        if self._poller is not None:
-            self._poller.join(timeout=1.0)
+        if self.session is not None:  # wake the pollers waiting on their rings
+            for kind in self._catch_qabls:
+                try:
+                    self.session.get(map_glob(kind).replace("*", STOP_NAME),
+                                     zenoh.handlers.Callback(lambda _reply: None))
+                except Exception:
+                    log.exception("could not wake the %s catch-all poller", kind)
+        for t in self._pollers:
+            t.join(timeout=2.0)
         if self.replicas is not None:
             self.replicas.close()
         for obj in [self._token, *self._entities]:
@@ -210,8 +228,7 @@ class Server:
         send = self._send
         drain = self._drainer(kind)
 
-        def answer(query: zenoh.Query) -> None:
-            arrived = time.monotonic()
+        def answer(query: zenoh.Query, arrived: float) -> None:
             try:
                 if str(query.key_expr) != own_key and kind != "info":
                     query.drop()  # a glob query: the catch-all answers it
@@ -232,11 +249,12 @@ class Server:
         def on_query(query: zenoh.Query) -> None:
             # this query's catch-all copy: dropped here, before or after the answer, or
             # by the poller when it comes later (see the module docstring)
+            self._last_query = arrived = time.monotonic()
             if drain():
-                answer(query)
+                answer(query, arrived)
                 return
             try:
-                answer(query)
+                answer(query, arrived)
             finally:
                 drain()
         return on_query
@@ -297,14 +315,36 @@ class Server:
             return dropped
         return drain
 
-    def _poll_catch_all(self) -> None:
-        drains = [self._drainer(kind) for kind in self._catch_qabls]
-        while not self._closed.wait(CATCH_ALL_POLL_S):
-            for drain in drains:
-                try:
-                    drain()
-                except Exception:
-                    log.exception("the catch-all poller failed")
+    def _poll_catch_all(self, kind: str) -> None:
+        """Answer what no served map's callback takes from the ring of ``kind``.
+
+        While queries are sparse it waits on the ring (no CPU when idle) and is woken by
+        each arrival.  Once arrivals come closer than ``CATCH_ALL_POLL_S``, it drains on
+        that period instead, until served maps' queries stop for a few periods: at high
+        rates a wake-up per query would cost more than the callbacks save."""
+        ring = self._catch_qabls[kind]
+        drain = self._drainer(kind)
+        maps = self.engine.maps
+        last_wake = 0.0
+        while not self._closed.is_set():
+            try:
+                query = ring.recv()
+            except zenoh.ZError:
+                return
+            if self._closed.is_set():
+                query.drop()  # close()'s wake-up call (or a query that came with it)
+                return
+            try:
+                self._catch_all(kind, query, maps)
+                now = time.monotonic()
+                if now - last_wake < CATCH_ALL_POLL_S:
+                    while not self._closed.wait(CATCH_ALL_POLL_S):
+                        drain()
+                        if time.monotonic() - self._last_query > CATCH_ALL_IDLE_S:
+                            break
+                last_wake = now
+            except Exception:
+                log.exception("the catch-all poller failed")
 
     def _catch_all(self, kind: str, query: zenoh.Query, maps: dict[str, Any]) -> bool:
         """Answer one catch-all query; True when it was a served map's copy (dropped)."""
