@@ -6,10 +6,16 @@ do no work beyond reading the key and payload: plan, info and field queries beco
 when it is full); updates go straight onto their map's ordered update queue.  Every
 query is answered exactly once and dropped, on every path.
 
-The catch-all queryables (``mu/maps/*/{kind}``, UNKNOWN_MAP for maps not served here)
-see every query of their kind, including each served map's, because Zenoh hands a query
-to every matching queryable of a session.  So they take no Python callback: their
-queries wait in a Zenoh ring channel.  A served map's callback drains that ring before
+Two layouts of queryables.  **Alone** on the network (no other instance's liveliness
+token), one queryable per kind (``mu/maps/*/{kind}``) answers every map, unknown names
+included: one callback per query.  Once another instance is up, for good, the
+**shared** layout: one complete queryable per served map and kind, so that Zenoh's
+best-matching routing sends a map's queries to the instance that serves it only, and a
+catch-all per kind for UNKNOWN_MAP.
+
+The shared layout's catch-alls see every query of their kind, including each served
+map's, because Zenoh hands a query to every matching queryable of a session.  So they
+take no Python callback: their queries wait in a Zenoh ring channel.  A served map's callback drains that ring before
 and after it answers, which drops its own query's copy without waking another thread
 (Zenoh ends a query for the requester once every copy is dropped).  A poller per ring
 takes what no served map's callback does: unknown maps, glob keys, and the copies that
@@ -35,6 +41,7 @@ import zenoh
 
 from mu_schemas import (
     MSGPACK_ENCODING,
+    SERVICE_LIVELINESS_GLOB,
     STATUS_KEY,
     ErrorCode,
     events_key,
@@ -51,6 +58,8 @@ __all__ = ["Server", "build_config", "DEFAULT_ENDPOINT"]
 
 log = logging.getLogger("mu_service")
 
+#: The query kinds of a map's keys.
+KINDS = ("plan", "info", "field", "update")
 #: Where the embedded peer listens by default.
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 #: Seconds between two drains of a catch-all ring by its poller under dense traffic:
@@ -110,6 +119,10 @@ class Server:
         #: the concrete keys of the served maps' queryables (their copies are dropped)
         self._served_keys: frozenset[str] = frozenset()
         self._pollers: list[threading.Thread] = []
+        #: "alone" (one queryable per kind for every map) or "shared" (see _go_shared)
+        self.mode = ""
+        self._alone_qabls: list[Any] = []
+        self._layout_lock = threading.Lock()
         #: when a served map's callback last took a query (monotonic seconds)
         self._last_query = 0.0
         self.instance = ""
@@ -133,26 +146,18 @@ class Server:
             # another replica of a map may be up: adopt its state before serving
             self.replicas = ReplicaManager(self)
             self.replicas.join()
-        # One complete queryable per served map and kind; Zenoh's default BEST_MATCHING
-        # target sends a concrete query to the nearest complete queryable only, so a map
-        # served by one of several instances gets exactly one answer.  A catch-all
-        # (incomplete) queryable per kind answers UNKNOWN_MAP for maps nobody here serves;
-        # its queries wait in a ring channel (see the module docstring).
-        self._served_keys = frozenset(map_key(name, kind) for name in self.engine.maps
-                                      for kind in ("plan", "info", "field", "update"))
-        for name in self.engine.maps:
-            for kind in ("plan", "info", "field", "update"):
-                self._entities.append(s.declare_queryable(
-                    map_key(name, kind), self._map_handler(name, kind), complete=True))
-        for kind in ("plan", "info", "field", "update"):
-            qabl = s.declare_queryable(map_glob(kind), zenoh.handlers.RingChannel(CATCH_ALL_RING))
-            self._catch_qabls[kind] = qabl
-            self._entities.append(qabl)
-        for kind in self._catch_qabls:
-            t = threading.Thread(target=self._poll_catch_all, args=(kind,), name=f"mu-catch-all-{kind}",
-                                 daemon=True)
-            t.start()
-            self._pollers.append(t)
+        # Alone on the network, one queryable per kind serves every map (one callback
+        # per query); once another instance is up, the shared layout (see _go_shared).
+        others = {str(r.ok.key_expr) for r in s.liveliness().get(SERVICE_LIVELINESS_GLOB, timeout=1.0)
+                  if r.ok is not None} - {liveliness_key(self.instance)}
+        if others:
+            self._go_shared()
+        else:
+            for kind in KINDS:
+                self._alone_qabls.append(s.declare_queryable(map_glob(kind), self._alone_handler(kind)))
+            self.mode = "alone"
+        self._entities.append(s.liveliness().declare_subscriber(SERVICE_LIVELINESS_GLOB, self._on_instance,
+                                                                history=True))
         self._entities.append(s.declare_queryable(STATUS_KEY, self._status_handler))  # every instance answers
         self._entities.append(s.declare_subscriber(map_glob("update"), self._on_update_put))
         if self.replicas is not None:
@@ -176,7 +181,9 @@ class Server:
             t.join(timeout=2.0)
         if self.replicas is not None:
             self.replicas.close()
-        for obj in [self._token, *self._entities]:
+        with self._layout_lock:  # no switch of layout from here on
+            layout = [*self._alone_qabls, *self._catch_qabls.values()]
+        for obj in [self._token, *self._entities, *layout]:
             try:
                 if obj is not None:
                     obj.undeclare()
@@ -220,17 +227,129 @@ class Server:
             # the attachment names the publishing replica (followers catch up from it)
             pub.put(data, encoding=self.encoding, attachment=self.instance.encode())
 
+    # ---------------------------------------------------------------- layout
+    def _on_instance(self, sample: zenoh.Sample) -> None:
+        """Another instance's liveliness token: leave the alone layout for good."""
+        try:
+            if sample.kind == zenoh.SampleKind.PUT and str(sample.key_expr) != liveliness_key(self.instance):
+                self._go_shared()
+        except Exception:
+            log.exception("could not switch to the shared layout")
+
+    def _go_shared(self) -> None:
+        """Declare the layout for several instances; then drop the alone one, if any.
+
+        One complete queryable per served map and kind: Zenoh's default BEST_MATCHING
+        target sends a concrete query to the nearest complete queryable only, so a map
+        served by one of several instances gets exactly one answer.  A catch-all
+        (incomplete) queryable per kind answers UNKNOWN_MAP for maps nobody here serves;
+        its queries wait in a ring channel (see the module docstring).  While both
+        layouts are up (a moment), a query may get two answers."""
+        with self._layout_lock:
+            if self.mode == "shared" or self._closed.is_set():
+                return
+            s = self.session
+            assert s is not None
+            self._served_keys = frozenset(map_key(name, kind) for name in self.engine.maps for kind in KINDS)
+            for name in self.engine.maps:
+                for kind in KINDS:
+                    self._entities.append(s.declare_queryable(
+                        map_key(name, kind), self._map_handler(name, kind), complete=True))
+            for kind in KINDS:
+                self._catch_qabls[kind] = s.declare_queryable(map_glob(kind), zenoh.handlers.RingChannel(CATCH_ALL_RING))
+            for kind in KINDS:
+                t = threading.Thread(target=self._poll_catch_all, args=(kind,), name=f"mu-catch-all-{kind}",
+                                     daemon=True)
+                t.start()
+                self._pollers.append(t)
+            for q in self._alone_qabls:
+                try:
+                    q.undeclare()
+                except Exception:
+                    pass
+            self._alone_qabls.clear()
+            if self.mode == "alone":
+                log.info("another instance is up: serving with one queryable per map")
+            self.mode = "shared"
+
+    def _alone_handler(self, kind: str) -> Callable[[zenoh.Query], None]:
+        """The one queryable of ``kind`` while this is the only instance: every map's."""
+        answers = {map_key(name, kind): self._answerer(name, kind) for name in self.engine.maps}
+        maps = self.engine.maps
+
+        def on_query(query: zenoh.Query) -> None:
+            arrived = time.monotonic()
+            try:
+                key = str(query.key_expr)
+                answer = answers.get(key)
+                if answer is not None:
+                    answer(query, arrived, key)
+                    return
+                parsed = parse_map_key(key)
+                name = parsed[0] if parsed is not None and parsed[1] == kind else None
+                concrete = name is not None and is_valid_map_name(name)
+                payload = query.payload.to_bytes() if query.payload is not None else b""
+            except Exception as exc:
+                self._send(query, None, self.engine.error_response(kind, ErrorCode.UNKNOWN, f"bad query: {exc}"))
+                return
+            if not concrete and kind == "info":
+                self._answer_info_glob(query, payload, arrived)
+            elif concrete and name in maps:  # another spelling of a served key
+                answers[map_key(name, kind)](query, arrived, map_key(name, kind))
+            else:
+                # unknown map (UNKNOWN_MAP) or a glob key (INVALID_REQUEST): the engine says which
+                self._send(query, None, self.engine.handle(kind, name if concrete else key, payload))
+        return on_query
+
+    def _answer_info_glob(self, query: zenoh.Query, payload: bytes, arrived: float) -> None:
+        """A glob info query: one reply per served map (as their own queryables give)."""
+        try:
+            for name in self.engine.maps:
+                resp = self.engine.handle("info", name, payload, arrived)
+                if resp.ok:
+                    query.reply(map_key(name, "info"), resp.payload, encoding=self.encoding)
+                else:
+                    query.reply_err(resp.payload, encoding=self.encoding)
+        except Exception:
+            log.exception("failed to answer a glob info query")
+        finally:
+            try:
+                query.drop()
+            except Exception:
+                pass
+
     # -------------------------------------------------------------- queries
     def _map_handler(self, name: str, kind: str) -> Callable[[zenoh.Query], None]:
+        answer = self._answerer(name, kind)
+        drain = self._drainer(kind)
+
+        def on_query(query: zenoh.Query) -> None:
+            # this query's catch-all copy: dropped here, before or after the answer, or
+            # by the poller when it comes later (see the module docstring)
+            self._last_query = arrived = time.monotonic()
+            try:
+                key = str(query.key_expr)
+            except Exception:
+                key = ""
+            if drain():
+                answer(query, arrived, key)
+                return
+            try:
+                answer(query, arrived, key)
+            finally:
+                drain()
+        return on_query
+
+    def _answerer(self, name: str, kind: str) -> Callable[[zenoh.Query, float, str], None]:
+        """Answer a query that reached map ``name``'s ``kind``, with the query's key."""
         own_key = map_key(name, kind)
         own_ke = zenoh.KeyExpr(own_key)  # replies reuse it (no key parsing per reply)
         handle = self.engine.handle
         send = self._send
-        drain = self._drainer(kind)
 
-        def answer(query: zenoh.Query, arrived: float) -> None:
+        def answer(query: zenoh.Query, arrived: float, key: str) -> None:
             try:
-                if str(query.key_expr) != own_key and kind != "info":
+                if key != own_key and kind != "info":
                     query.drop()  # a glob query: the catch-all answers it
                     return
                 payload = query.payload.to_bytes() if query.payload is not None else b""
@@ -245,19 +364,7 @@ class Server:
                     send(query, own_ke, resp)
                     return
             self._submit(query, kind, name, own_key, payload, arrived, try_cached=False)
-
-        def on_query(query: zenoh.Query) -> None:
-            # this query's catch-all copy: dropped here, before or after the answer, or
-            # by the poller when it comes later (see the module docstring)
-            self._last_query = arrived = time.monotonic()
-            if drain():
-                answer(query, arrived)
-                return
-            try:
-                answer(query, arrived)
-            finally:
-                drain()
-        return on_query
+        return answer
 
     def _status_handler(self, query: zenoh.Query) -> None:
         arrived = time.monotonic()
