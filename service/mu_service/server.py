@@ -8,7 +8,8 @@ query is answered exactly once and dropped, on every path.
 
 Two layouts of queryables.  **Alone** on the network (no other instance's liveliness
 token), one queryable per kind (``mu/maps/*/{kind}``) answers every map, unknown names
-included: one callback per query.  Once another instance is up, for good, the
+included: one callback per query (plan, info and field; updates always take the shared
+layout, which never applies one twice).  Once another instance is up, for good, the
 **shared** layout: one complete queryable per served map and kind, so that Zenoh's
 best-matching routing sends a map's queries to the instance that serves it only, and a
 catch-all per kind for UNKNOWN_MAP.
@@ -58,8 +59,12 @@ __all__ = ["Server", "build_config", "DEFAULT_ENDPOINT"]
 
 log = logging.getLogger("mu_service")
 
-#: The query kinds of a map's keys.
+#: The query kinds of a map's keys ...
 KINDS = ("plan", "info", "field", "update")
+#: ... and those an instance alone serves with one queryable for every map.  Not
+#: updates: while a second instance comes up, a query may reach both layouts, and an
+#: update must never be applied twice (reads may be answered twice, for a moment).
+ALONE_KINDS = ("plan", "info", "field")
 #: Where the embedded peer listens by default.
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 #: Seconds between two drains of a catch-all ring by its poller under dense traffic:
@@ -150,10 +155,12 @@ class Server:
         # per query); once another instance is up, the shared layout (see _go_shared).
         others = {str(r.ok.key_expr) for r in s.liveliness().get(SERVICE_LIVELINESS_GLOB, timeout=1.0)
                   if r.ok is not None} - {liveliness_key(self.instance)}
+        self._served_keys = frozenset(map_key(name, kind) for name in self.engine.maps for kind in KINDS)
+        self._declare_shared(("update",))
         if others:
             self._go_shared()
         else:
-            for kind in KINDS:
+            for kind in ALONE_KINDS:
                 self._alone_qabls.append(s.declare_queryable(map_glob(kind), self._alone_handler(kind)))
             self.mode = "alone"
         self._entities.append(s.liveliness().declare_subscriber(SERVICE_LIVELINESS_GLOB, self._on_instance,
@@ -248,20 +255,7 @@ class Server:
         with self._layout_lock:
             if self.mode == "shared" or self._closed.is_set():
                 return
-            s = self.session
-            assert s is not None
-            self._served_keys = frozenset(map_key(name, kind) for name in self.engine.maps for kind in KINDS)
-            for name in self.engine.maps:
-                for kind in KINDS:
-                    self._entities.append(s.declare_queryable(
-                        map_key(name, kind), self._map_handler(name, kind), complete=True))
-            for kind in KINDS:
-                self._catch_qabls[kind] = s.declare_queryable(map_glob(kind), zenoh.handlers.RingChannel(CATCH_ALL_RING))
-            for kind in KINDS:
-                t = threading.Thread(target=self._poll_catch_all, args=(kind,), name=f"mu-catch-all-{kind}",
-                                     daemon=True)
-                t.start()
-                self._pollers.append(t)
+            self._declare_shared(ALONE_KINDS)
             for q in self._alone_qabls:
                 try:
                     q.undeclare()
@@ -271,6 +265,21 @@ class Server:
             if self.mode == "alone":
                 log.info("another instance is up: serving with one queryable per map")
             self.mode = "shared"
+
+    def _declare_shared(self, kinds: tuple[str, ...]) -> None:
+        s = self.session
+        assert s is not None
+        for name in self.engine.maps:
+            for kind in kinds:
+                self._entities.append(s.declare_queryable(
+                    map_key(name, kind), self._map_handler(name, kind), complete=True))
+        for kind in kinds:
+            self._catch_qabls[kind] = s.declare_queryable(map_glob(kind), zenoh.handlers.RingChannel(CATCH_ALL_RING))
+        for kind in kinds:
+            t = threading.Thread(target=self._poll_catch_all, args=(kind,), name=f"mu-catch-all-{kind}",
+                                 daemon=True)
+            t.start()
+            self._pollers.append(t)
 
     def _alone_handler(self, kind: str) -> Callable[[zenoh.Query], None]:
         """The one queryable of ``kind`` while this is the only instance: every map's."""
