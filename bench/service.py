@@ -124,8 +124,15 @@ def _requester(endpoint: str, key: str, payloads: list[bytes], seconds: float, t
     out.put(sum(counts) * 1_000_000 + sum(errors))
 
 
+def cpu_seconds(pid: int) -> float:
+    """User + system CPU time of process ``pid`` so far (Linux /proc)."""
+    with open(f"/proc/{pid}/stat") as f:
+        fields = f.read().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
 def measure(endpoint: str, key: str, payloads: list[bytes], n: int, seconds: float, procs: int,
-            threads: int, decode: bool = False) -> dict[str, float]:
+            threads: int, decode: bool = False, server_pid: int | None = None) -> dict[str, float]:
     import msgpack
     import zenoh
 
@@ -150,15 +157,20 @@ def measure(endpoint: str, key: str, payloads: list[bytes], n: int, seconds: flo
           for _ in range(procs)]
     for p in ps:
         p.start()
+    while time.time() < start_at:
+        time.sleep(0.005)
+    cpu0 = cpu_seconds(server_pid) if server_pid else 0.0
     total = errors = 0
     for _ in ps:
         v = q.get()
         total += v // 1_000_000
         errors += v % 1_000_000
+    cpu1 = cpu_seconds(server_pid) if server_pid else 0.0
     for p in ps:
         p.join()
     return {"p50_ms": float(np.percentile(lat, 50) * 1e3), "p99_ms": float(np.percentile(lat, 99) * 1e3),
-            "mean_ms": float(lat.mean() * 1e3), "throughput": total / seconds, "errors": errors}
+            "mean_ms": float(lat.mean() * 1e3), "throughput": total / seconds, "errors": errors,
+            "cpu_us": 1e6 * (cpu1 - cpu0) / max(total, 1)}
 
 
 def main() -> int:
@@ -213,12 +225,14 @@ def main() -> int:
         echo.stdin.write(recorded.hex().encode() + b"\n")
         echo.stdin.flush()
         wait_token(echo_ep, "bench/echo/alive")
-        res_echo = measure(echo_ep, "bench/echo", echo_payloads, args.n, args.seconds, args.procs, args.threads)
-        res_svc = measure(svc_ep, s.plan_key("cave"), plan_payloads, args.n, args.seconds, args.procs, args.threads)
+        res_echo = measure(echo_ep, "bench/echo", echo_payloads, args.n, args.seconds, args.procs, args.threads,
+                           server_pid=echo.pid)
+        res_svc = measure(svc_ep, s.plan_key("cave"), plan_payloads, args.n, args.seconds, args.procs, args.threads,
+                          server_pid=svc.pid)
         res_echo_d = measure(echo_ep, "bench/echo-plan", echo_payloads, args.n, args.seconds, args.procs,
-                             args.threads, decode=True)
+                             args.threads, decode=True, server_pid=echo.pid)
         res_svc_d = measure(svc_ep, s.plan_key("cave"), plan_payloads, args.n, args.seconds, args.procs,
-                            args.threads, decode=True)
+                            args.threads, decode=True, server_pid=svc.pid)
         with client_session(svc_ep) as sess:
             (r,) = list(sess.get(s.STATUS_KEY, timeout=5))
             status = s.decode(s.Status, r.ok.payload.to_bytes())
@@ -246,7 +260,8 @@ def main() -> int:
         f"{max(len(planner.plan(st, goal, field=f).cells) for st in starts)} cells).",
         "",
         "Latency: one requester, sequential queries; throughput: "
-        f"{args.procs} processes x {args.threads} threads, closed loop, {args.seconds:g} s. "
+        f"{args.procs} processes x {args.threads} threads, closed loop, {args.seconds:g} s; *server CPU*: the "
+        "answering process's CPU time over the throughput phase per reply. "
         "The echo floor is a Python Zenoh queryable answering from its callback with the query's payload, "
         "measured in the same run with the same payloads.  Every process of the run (service, echo, "
         "requesters) uses the same Zenoh runtime: "
@@ -258,16 +273,18 @@ def main() -> int:
         f"reply of the service ({len(recorded)} bytes, the median of the starts) and the requesters of both "
         "targets msgpack-decode every reply, the least any client must do with an answer.",
         "",
-        "| target | p50 (ms) | p99 (ms) | mean (ms) | throughput (replies/s) | errors |",
-        "|---|---|---|---|---|---|",
+        "| target | p50 (ms) | p99 (ms) | mean (ms) | throughput (replies/s) | server CPU (us/reply) | errors |",
+        "|---|---|---|---|---|---|---|",
         f"| raw zenoh echo (floor) | {res_echo['p50_ms']:.3f} | {res_echo['p99_ms']:.3f} | {res_echo['mean_ms']:.3f} "
-        f"| {res_echo['throughput']:.0f} | {res_echo['errors']} |",
+        f"| {res_echo['throughput']:.0f} | {res_echo['cpu_us']:.0f} | {res_echo['errors']} |",
         f"| mu-service plan, cached goal | {res_svc['p50_ms']:.3f} | {res_svc['p99_ms']:.3f} | "
-        f"{res_svc['mean_ms']:.3f} | {res_svc['throughput']:.0f} | {res_svc['errors']} |",
+        f"{res_svc['mean_ms']:.3f} | {res_svc['throughput']:.0f} | {res_svc['cpu_us']:.0f} | {res_svc['errors']} |",
         f"| plan-sized echo, replies decoded | {res_echo_d['p50_ms']:.3f} | {res_echo_d['p99_ms']:.3f} | "
-        f"{res_echo_d['mean_ms']:.3f} | {res_echo_d['throughput']:.0f} | {res_echo_d['errors']} |",
+        f"{res_echo_d['mean_ms']:.3f} | {res_echo_d['throughput']:.0f} | {res_echo_d['cpu_us']:.0f} | "
+        f"{res_echo_d['errors']} |",
         f"| mu-service plan, replies decoded | {res_svc_d['p50_ms']:.3f} | {res_svc_d['p99_ms']:.3f} | "
-        f"{res_svc_d['mean_ms']:.3f} | {res_svc_d['throughput']:.0f} | {res_svc_d['errors']} |",
+        f"{res_svc_d['mean_ms']:.3f} | {res_svc_d['throughput']:.0f} | {res_svc_d['cpu_us']:.0f} | "
+        f"{res_svc_d['errors']} |",
         "",
         f"Throughput ratio service/echo: **{ratio:.2f}** as specified; **{ratio_d:.2f}** plan-sized and decoded.",
         "",
