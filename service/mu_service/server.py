@@ -151,8 +151,9 @@ class Server:
             # another replica of a map may be up: adopt its state before serving
             self.replicas = ReplicaManager(self)
             self.replicas.join()
-        # Alone on the network, one queryable per kind serves every map (one callback
-        # per query); once another instance is up, the shared layout (see _go_shared).
+        # Alone on the network, one queryable per kind serves every map's plan, info and
+        # field queries (one callback per query); updates, and everything once another
+        # instance is up, take the shared layout (see _go_shared and ALONE_KINDS).
         others = {str(r.ok.key_expr) for r in s.liveliness().get(SERVICE_LIVELINESS_GLOB, timeout=1.0)
                   if r.ok is not None} - {liveliness_key(self.instance)}
         self._served_keys = frozenset(map_key(name, kind) for name in self.engine.maps for kind in KINDS)
@@ -177,8 +178,11 @@ class Server:
         if self._closed.is_set():
             return
         self._closed.set()
+        with self._layout_lock:  # a switch of layout under way ends first; none starts now
+            kinds = list(self._catch_qabls)
+            layout = [*self._alone_qabls, *self._catch_qabls.values()]
         if self.session is not None:  # wake the pollers waiting on their rings
-            for kind in self._catch_qabls:
+            for kind in kinds:
                 try:
                     self.session.get(map_glob(kind).replace("*", STOP_NAME),
                                      zenoh.handlers.Callback(lambda _reply: None))
@@ -188,8 +192,6 @@ class Server:
             t.join(timeout=2.0)
         if self.replicas is not None:
             self.replicas.close()
-        with self._layout_lock:  # no switch of layout from here on
-            layout = [*self._alone_qabls, *self._catch_qabls.values()]
         for obj in [self._token, *self._entities, *layout]:
             try:
                 if obj is not None:
