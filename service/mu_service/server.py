@@ -216,7 +216,9 @@ class Server:
         self.close()
 
     # -------------------------------------------------------------- replies
-    def _send(self, query: zenoh.Query, key: str | zenoh.KeyExpr | None, resp: Response) -> None:
+    def _send(self, query: zenoh.Query, key: str | zenoh.KeyExpr | None, resp: Response, *,
+              last: bool = True) -> None:
+        """Reply (``resp``'s payload: ok on ``key``, else an error) and, if ``last``, drop."""
         try:
             if resp.ok and key is not None:
                 query.reply(key, resp.payload, encoding=self.encoding)
@@ -225,10 +227,11 @@ class Server:
         except Exception:
             log.exception("failed to send a reply")
         finally:
-            try:
-                query.drop()
-            except Exception:
-                pass
+            if last:
+                try:
+                    query.drop()
+                except Exception:
+                    pass
 
     def _publish_event(self, name: str, data: bytes) -> None:
         pub = self._publishers.get(name)
@@ -314,20 +317,15 @@ class Server:
 
     def _answer_info_glob(self, query: zenoh.Query, payload: bytes, arrived: float) -> None:
         """A glob info query: one reply per served map (as their own queryables give)."""
-        try:
-            for name in self.engine.maps:
-                resp = self.engine.handle("info", name, payload, arrived)
-                if resp.ok:
-                    query.reply(map_key(name, "info"), resp.payload, encoding=self.encoding)
-                else:
-                    query.reply_err(resp.payload, encoding=self.encoding)
-        except Exception:
-            log.exception("failed to answer a glob info query")
-        finally:
+        names = list(self.engine.maps)
+        if not names:
+            query.drop()
+        for i, name in enumerate(names):
             try:
-                query.drop()
-            except Exception:
-                pass
+                resp = self.engine.handle("info", name, payload, arrived)
+            except Exception as exc:
+                resp = self.engine.error_response("info", ErrorCode.UNKNOWN, f"info of {name!r} failed: {exc}")
+            self._send(query, map_key(name, "info"), resp, last=i == len(names) - 1)
 
     # -------------------------------------------------------------- queries
     def _map_handler(self, name: str, kind: str) -> Callable[[zenoh.Query], None]:
