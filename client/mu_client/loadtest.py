@@ -511,7 +511,7 @@ def run(args: argparse.Namespace) -> tuple[dict[str, Any], int]:
     from mu_schemas.runtime import apply_runtime
 
     # before this process's first Zenoh session; the spawned workers inherit it
-    apply_runtime(getattr(args, "zenoh_threads", 1))
+    apply_runtime(args.zenoh_threads)
 
     def say(message: str) -> None:
         if not args.quiet:

@@ -16,9 +16,10 @@ catch-all per kind for UNKNOWN_MAP.
 
 The shared layout's catch-alls see every query of their kind, including each served
 map's, because Zenoh hands a query to every matching queryable of a session.  So they
-take no Python callback: their queries wait in a Zenoh ring channel.  A served map's callback drains that ring before
-and after it answers, which drops its own query's copy without waking another thread
-(Zenoh ends a query for the requester once every copy is dropped).  A poller per ring
+take no Python callback: their queries wait in a Zenoh ring channel.  A served map's
+callback drains that ring before and after it answers, which drops its own query's copy
+without waking another thread (Zenoh ends a query for the requester once every copy is
+dropped).  A poller per ring
 takes what no served map's callback does: unknown maps, glob keys, and the copies that
 came after their map's callback had looked.  It waits on its ring while queries are
 sparse (no CPU when idle) and drains it every ``CATCH_ALL_POLL_S`` while they are dense,
@@ -289,34 +290,32 @@ class Server:
     def _alone_handler(self, kind: str) -> Callable[[zenoh.Query], None]:
         """The one queryable of ``kind`` while this is the only instance: every map's."""
         answers = {map_key(name, kind): self._answerer(name, kind) for name in self.engine.maps}
-        maps = self.engine.maps
 
         def on_query(query: zenoh.Query) -> None:
             arrived = time.monotonic()
             try:
                 key = str(query.key_expr)
-                answer = answers.get(key)
-                if answer is not None:
-                    answer(query, arrived, key)
-                    return
-                parsed = parse_map_key(key)
-                name = parsed[0] if parsed is not None and parsed[1] == kind else None
-                concrete = name is not None and is_valid_map_name(name)
-                payload = query.payload.to_bytes() if query.payload is not None else b""
             except Exception as exc:
                 self._send(query, None, self.engine.error_response(kind, ErrorCode.UNKNOWN, f"bad query: {exc}"))
                 return
-            if not concrete and kind == "info":
-                self._answer_info_glob(query, payload, arrived)
-            elif concrete and name in maps:  # another spelling of a served key
-                answers[map_key(name, kind)](query, arrived, map_key(name, kind))
+            answer = answers.get(key)
+            if answer is not None:
+                answer(query, arrived, key)
+                return
+            name = self._concrete_name(key, kind)
+            if name is None and kind == "info":
+                self._answer_info_glob(query, arrived)
             else:
-                # unknown map (UNKNOWN_MAP) or a glob key (INVALID_REQUEST): the engine says which
-                self._send(query, None, self.engine.handle(kind, name if concrete else key, payload))
+                self._answer_unserved(kind, query, key, name)
         return on_query
 
-    def _answer_info_glob(self, query: zenoh.Query, payload: bytes, arrived: float) -> None:
+    def _answer_info_glob(self, query: zenoh.Query, arrived: float) -> None:
         """A glob info query: one reply per served map (as their own queryables give)."""
+        try:
+            payload = query.payload.to_bytes() if query.payload is not None else b""
+        except Exception as exc:
+            self._send(query, None, self.engine.error_response("info", ErrorCode.UNKNOWN, f"bad query: {exc}"))
+            return
         names = list(self.engine.maps)
         if not names:
             query.drop()
@@ -326,6 +325,23 @@ class Server:
             except Exception as exc:
                 resp = self.engine.error_response("info", ErrorCode.UNKNOWN, f"info of {name!r} failed: {exc}")
             self._send(query, map_key(name, "info"), resp, last=i == len(names) - 1)
+
+    @staticmethod
+    def _concrete_name(key: str, kind: str) -> str | None:
+        """The map name in ``key`` when it is a concrete key of ``kind`` (not a glob)."""
+        parsed = parse_map_key(key)
+        name = parsed[0] if parsed is not None and parsed[1] == kind else None
+        return name if name is not None and is_valid_map_name(name) else None
+
+    def _answer_unserved(self, kind: str, query: zenoh.Query, key: str, name: str | None) -> None:
+        """A query for no map served here: an unknown ``name`` (UNKNOWN_MAP) or a glob key
+        (``name`` None: INVALID_REQUEST); the engine says which."""
+        try:
+            payload = query.payload.to_bytes() if query.payload is not None else b""
+        except Exception as exc:
+            self._send(query, None, self.engine.error_response(kind, ErrorCode.UNKNOWN, f"bad query: {exc}"))
+            return
+        self._send(query, None, self.engine.handle(kind, key if name is None else name, payload))
 
     # -------------------------------------------------------------- queries
     def _map_handler(self, name: str, kind: str) -> Callable[[zenoh.Query], None]:
@@ -415,7 +431,6 @@ class Server:
 
         Returns the number of served maps' copies dropped."""
         rings = self._catch_qabls  # filled once the catch-alls are declared
-        maps = self.engine.maps
         catch_all = self._catch_all
 
         def drain() -> int:
@@ -425,7 +440,7 @@ class Server:
             dropped = 0
             try:
                 while (query := qabl.try_recv()) is not None:
-                    dropped += catch_all(kind, query, maps)
+                    dropped += catch_all(kind, query)
             except zenoh.ZError:
                 pass  # undeclared while closing
             return dropped
@@ -440,7 +455,6 @@ class Server:
         rates a wake-up per query would cost more than the callbacks save."""
         ring = self._catch_qabls[kind]
         drain = self._drainer(kind)
-        maps = self.engine.maps
         last_wake = 0.0
         while not self._closed.is_set():
             try:
@@ -451,7 +465,7 @@ class Server:
                 query.drop()  # close()'s wake-up call (or a query that came with it)
                 return
             try:
-                self._catch_all(kind, query, maps)
+                self._catch_all(kind, query)
                 now = time.monotonic()
                 if now - last_wake < CATCH_ALL_POLL_S:
                     while not self._closed.wait(CATCH_ALL_POLL_S):
@@ -462,25 +476,21 @@ class Server:
             except Exception:
                 log.exception("the catch-all poller failed")
 
-    def _catch_all(self, kind: str, query: zenoh.Query, maps: dict[str, Any]) -> bool:
+    def _catch_all(self, kind: str, query: zenoh.Query) -> bool:
         """Answer one catch-all query; True when it was a served map's copy (dropped)."""
         try:
             key = str(query.key_expr)
-            if key in self._served_keys:
-                query.drop()  # the served map's own queryable answers
-                return True
-            parsed = parse_map_key(key)
-            name = parsed[0] if parsed is not None and parsed[1] == kind else None
-            concrete = name is not None and is_valid_map_name(name)
-            if (concrete and name in maps) or (not concrete and kind == "info"):
-                query.drop()  # a served map's own queryable answers (info: one per map)
-                return concrete
-            payload = query.payload.to_bytes() if query.payload is not None else b""
         except Exception as exc:
             self._send(query, None, self.engine.error_response(kind, ErrorCode.UNKNOWN, f"bad query: {exc}"))
             return False
-        # unknown map (UNKNOWN_MAP) or a glob key (INVALID_REQUEST): the engine says which
-        self._send(query, None, self.engine.handle(kind, name if concrete else key, payload))
+        if key in self._served_keys:
+            query.drop()  # the served map's own queryable answers
+            return True
+        name = self._concrete_name(key, kind)
+        if name is None and kind == "info":
+            query.drop()  # a glob info query: each served map's info queryable answers
+            return False
+        self._answer_unserved(kind, query, key, name)
         return False
 
     # -------------------------------------------------------------- updates
