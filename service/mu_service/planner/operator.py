@@ -118,6 +118,56 @@ def _operator_csr(free, ws, wd):
 STENCILS: dict[str, tuple[float, float]] = {"uniform": (0.125, 0.125), "isotropic": (0.2, 0.05)}
 
 
+_DR = np.array([d[0] for d in NEIGHBOURS], dtype=np.int64)
+_DC = np.array([d[1] for d in NEIGHBOURS], dtype=np.int64)
+
+
+#: Rules for diagonal moves (see :func:`move_mask`).
+CORNER_RULES: tuple[str, ...] = ("allow", "no-squeeze", "forbid")
+
+
+@njit(cache=True, nogil=True)
+def _move_mask(free, rule):
+    h, w = free.shape
+    out = np.zeros((h, w), dtype=np.uint8)
+    for r in range(h):
+        for c in range(w):
+            if not free[r, c]:
+                continue
+            m = 0
+            for d in range(8):
+                dr = _DR[d]
+                dc = _DC[d]
+                rr = r + dr
+                cc = c + dc
+                if rr < 0 or rr >= h or cc < 0 or cc >= w or not free[rr, cc]:
+                    continue
+                if d >= 4 and rule > 0:
+                    a = free[r + dr, c]
+                    b = free[r, c + dc]
+                    if rule == 1 and not (a or b):
+                        continue  # no-squeeze: both orthogonal cells blocked
+                    if rule == 2 and not (a and b):
+                        continue  # forbid: either orthogonal cell blocked
+                m |= 1 << d
+            out[r, c] = m
+    return out
+
+
+def move_mask(free: np.ndarray, corners: str = "allow") -> np.ndarray:
+    """(H, W) uint8: bit ``d`` set when the move ``NEIGHBOURS[d]`` from a free cell is an
+    event of the automaton (the neighbour is inside the grid, free, and, for a
+    diagonal, allowed by the corner rule ``corners``).
+
+    A disallowed diagonal is boundary (K1) for both of its cells, so the mask is
+    symmetric: bit d of a cell is set iff the opposite bit of that neighbour is.
+    """
+    if corners not in CORNER_RULES:
+        raise ValueError(f"unknown corner rule {corners!r}; expected one of {list(CORNER_RULES)}")
+    free = np.ascontiguousarray(free, dtype=np.bool_)
+    return _move_mask(free, CORNER_RULES.index(corners))
+
+
 def stencil_weights(stencil: str) -> tuple[float, float]:
     try:
         return STENCILS[stencil]
@@ -192,4 +242,4 @@ def paper_system(
     return Pi, chi, idx
 
 
-__all__ = ["NEIGHBOURS", "STENCILS", "stencil_weights", "free_index", "neighbour_pairs", "build_operator", "paper_system"]
+__all__ = ["NEIGHBOURS", "STENCILS", "CORNER_RULES", "move_mask", "stencil_weights", "free_index", "neighbour_pairs", "build_operator", "paper_system"]

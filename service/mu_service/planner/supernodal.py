@@ -60,9 +60,12 @@ from numba.typed import List
 from numba.extending import get_cython_function_address
 
 from . import _kernels as K
+from .operator import NEIGHBOURS
 from .ordering import COL_SEP, LEAF, ROW_SEP, NDTree, nd_tree
 
 TINY = 1e-280
+_DR = np.array([d[0] for d in NEIGHBOURS], dtype=np.int64)
+_DC = np.array([d[1] for d in NEIGHBOURS], dtype=np.int64)
 _LN2 = math.log(2.0)
 #: a front solved in scaled double is accepted when every output is at least
 #: this fraction of the front's scale (see the module docstring)
@@ -296,9 +299,14 @@ def _stack_need(order, ring_ptr, child_ptr, child, has_u, keep, compute):
 
 
 @njit(cache=True, nogil=True)
-def _numeric(order, compute, free, node_ptr, perm, cpos, ring_ptr, ring, child_ptr, child,
+def _numeric(order, compute, moves, level, dlut, node_ptr, perm, cpos, ring_ptr, ring, child_ptr, child,
              has_u, keep, Ub, Lb, stack, scratch, where, potrf, trsm, syrk, ws, wd):
     """Factor the fronts ``order`` (postorder) where ``compute``; returns -1 or a failed node.
+
+    The operator's entries are read off the grid: the diagonal of a free cell is
+    ``dlut[level[r, c]]`` (1 without costs), and each move set in ``moves[r, c]`` (see
+    :func:`.operator.move_mask`) is an off-diagonal ``-ws`` (straight) or ``-wd``
+    (diagonal).
 
     A front is factorized in place: its pivot columns ``[F11; F21]`` (m x k,
     column-major) in the node's factor block ``Lb[j]``, its ring block ``F22``
@@ -306,7 +314,7 @@ def _numeric(order, compute, free, node_ptr, perm, cpos, ring_ptr, ring, child_p
     in ``scratch`` and then on the ``stack`` of transient update matrices.
     Only lower triangles are used.  Children not in ``compute`` must be kept.
     """
-    h, w = free.shape
+    h, w = moves.shape
     chars = np.array([ord('L'), ord('R'), ord('T'), ord('N')], dtype=np.uint8)
     iv = np.zeros(4, dtype=np.int32)  # m, k, b, info
     dv = np.array([1.0, -1.0])
@@ -341,21 +349,17 @@ def _numeric(order, compute, free, node_ptr, perm, cpos, ring_ptr, ring, child_p
             q = perm[p0 + t]
             r = q // w
             c = q - r * w
-            Ls[t + t * m] += 1.0
-            for dr in range(-1, 2):
-                rr = r + dr
-                if rr < 0 or rr >= h:
+            Ls[t + t * m] += dlut[level[r, c]]
+            mv = moves[r, c]
+            for d in range(8):
+                if not (mv >> d) & 1:
                     continue
-                for dc in range(-1, 2):
-                    cc = c + dc
-                    if (dr == 0 and dc == 0) or cc < 0 or cc >= w or not free[rr, cc]:
-                        continue
-                    q2 = rr * w + cc
-                    if cpos[q2] < p0:
-                        continue  # eliminated in a descendant: assembled there
-                    u = where[q2]
-                    if u > t:
-                        Ls[u + t * m] -= wd if (dr != 0 and dc != 0) else ws
+                q2 = (r + _DR[d]) * w + c + _DC[d]
+                if cpos[q2] < p0:
+                    continue  # eliminated in a descendant: assembled there
+                u = where[q2]
+                if u > t:
+                    Ls[u + t * m] -= wd if d >= 4 else ws
         # children's update matrices (extend-add); transient ones are on the stack
         for ci in range(child_ptr[j + 1] - 1, child_ptr[j] - 1, -1):
             ch = child[ci]
@@ -861,6 +865,11 @@ class SupernodalFactor:
     :class:`~.ordering.NDTree` to use (built with ``keep_empty=True``);
     ``keep_cells``: update matrices of subtrees with at least this many free
     cells are kept for :meth:`updated`.
+
+    The operator's entries: ``moves`` (uint8 (H, W), :func:`.operator.move_mask`;
+    default: every free 8-neighbour, the corner rule ``"allow"``) gives the
+    off-diagonals, ``dlut[level[r, c]]`` the diagonal of each free cell
+    (``level`` uint8 (H, W), ``dlut`` 256 float64 values >= 1; default: all 1).
     """
 
     kind = "double"
@@ -868,8 +877,10 @@ class SupernodalFactor:
 
     def __init__(self, free: np.ndarray, *, tree: NDTree | None = None, keep_cells: int = 6000,
                  threads: int = 2, progress: Progress | None = None, stencil: str = "uniform",
+                 moves: np.ndarray | None = None, level: np.ndarray | None = None,
+                 dlut: np.ndarray | None = None,
                  _reuse: "tuple[SupernodalFactor, np.ndarray] | None" = None) -> None:
-        from .operator import stencil_weights
+        from .operator import move_mask, stencil_weights
 
         t0 = time.perf_counter()
         self.stencil = stencil
@@ -877,6 +888,12 @@ class SupernodalFactor:
         self.weights = stencil_weights(stencil)
         self.free = np.ascontiguousarray(free, dtype=np.bool_)
         h, w = self.free.shape
+        self.moves = move_mask(self.free) if moves is None else np.ascontiguousarray(moves, dtype=np.uint8)
+        self.level = np.zeros((h, w), dtype=np.uint8) if level is None else np.ascontiguousarray(level, dtype=np.uint8)
+        self.dlut = np.ones(256) if dlut is None else np.ascontiguousarray(dlut, dtype=np.float64)
+        if self.moves.shape != (h, w) or self.level.shape != (h, w) or self.dlut.shape != (256,):
+            raise ValueError(f"moves and level must be {h}x{w} and dlut 256 values, got "
+                             f"{self.moves.shape}, {self.level.shape}, {self.dlut.shape}")
         if tree is None:
             tree = nd_tree(self.free, self.LEAF, keep_empty=True)
         self.tree = tree
@@ -937,7 +954,7 @@ class SupernodalFactor:
         prev = _blas_threads(1)
         try:
             with _FlushSubnormals():
-                bad = _numeric(order, compute, self.free, self.node_ptr, self.cells, self.cpos, self.ring_ptr,
+                bad = _numeric(order, compute, self.moves, self.level, self.dlut, self.node_ptr, self.cells, self.cpos, self.ring_ptr,
                                self.ring, self.child_ptr, self.child, self.has_u, keep, self.Ub,
                                self.Lb if Lb is None else Lb, stack, scratch, where, _DPOTRF, _DTRSM, _DSYRK,
                                self.weights[0], self.weights[1])
@@ -1054,17 +1071,22 @@ class SupernodalFactor:
         self._run(order, compute, keep, work)
         return aff_nodes
 
-    def updated(self, free: np.ndarray, changed_rows: np.ndarray, changed_cols: np.ndarray
-                ) -> "SupernodalFactor":
-        """The factor of the same grid with the cells ``(rows, cols)`` flipped to ``free``.
+    def updated(self, free: np.ndarray, changed_rows: np.ndarray, changed_cols: np.ndarray, *,
+                moves: np.ndarray | None = None, level: np.ndarray | None = None,
+                dlut: np.ndarray | None = None) -> "SupernodalFactor":
+        """The factor of the same grid with the cells ``(rows, cols)`` changed.
 
-        Reuses the tree geometry, the factor columns of unaffected fronts and the
-        kept update matrices; ``self`` is left untouched.
+        ``free``, ``moves`` and ``level`` describe the new version (see the class;
+        ``moves`` defaults to every free 8-neighbour, ``level`` and ``dlut`` to this
+        factor's); the changed cells are those whose free state, level or moves
+        differ.  Reuses the tree geometry, the factor columns of unaffected fronts
+        and the kept update matrices; ``self`` is left untouched.
         """
         aff = _affected_nodes(self.tree.box, self.tree.parent, np.asarray(changed_rows, dtype=np.int64),
                               np.asarray(changed_cols, dtype=np.int64))
         return SupernodalFactor(free, tree=self.tree, keep_cells=self.keep_cells, stencil=self.stencil,
-                                _reuse=(self, aff))
+                                moves=moves, level=self.level if level is None else level,
+                                dlut=self.dlut if dlut is None else dlut, _reuse=(self, aff))
 
     # ------------------------------------------------------------------ info
     @property
@@ -1092,7 +1114,7 @@ class SupernodalFactor:
         arrays = (self.L_off, self.node_ptr, self.cells, self.ring_ptr, self.ring,
                   self.child_ptr, self.child, self.sub, self.cpos, self.rpos, self.perm, self.iperm, self.node_of,
                   self.has_u, self.keep, self.tiny_node, self.tree.box, self.tree.kind, self.tree.line,
-                  self.tree.parent)
+                  self.tree.parent, self.moves, self.level, self.dlut)
         return int(sum(a.nbytes for a in arrays)) + 8 * (self.nnz + self.update_entries)
 
     def entries(self) -> np.ndarray:
