@@ -64,7 +64,7 @@ def success(logu: np.ndarray, p: Planner, gmask: np.ndarray, starts: np.ndarray)
     out = np.empty((p.n_free + 1, 2), dtype=np.int64)
     ok = 0
     for r, c in starts:
-        m = K.ascend(logu, p.free, gmask, int(r), int(c), p.n_free + 1, out)
+        m = K.ascend(logu, p.moves, gmask, int(r), int(c), p.n_free + 1, out)
         ok += m > 0
     return ok / len(starts)
 

@@ -12,7 +12,9 @@ For each workspace in ``maps/`` (local_minimum, cave, scattered):
   least ``MIN_START_DIST`` cells (Euclidean) from it, so that no trial is
   trivially short.  The draw is a seeded permutation, so ``--starts 2`` takes
   the first two of the ten;
-* planners: μ-planner (``Planner(grid, k1=-1, k2=1)``), ν* with the θ*
+* planners: μ-planner (``Planner(grid, k1=-1, k2=1, corners="allow")``: the
+  paper's automaton, any free 8-neighbour is an event, so the corner rule is
+  ``"allow"`` here and not the service's default ``"no-squeeze"``), ν* with the θ*
   estimate, ν* with θ = 1e-3 and ν* with θ = 1e-2
   (``mu_service.planner.nustar``);
 * measured: the time to compute the measure vector, mean ± std over
@@ -58,6 +60,8 @@ from mu_service.planner.metrics import obstacle_distance
 from mu_service.planner.nustar import NuStarResult, nustar, nustar_plan
 
 ROOT = Path(__file__).resolve().parents[1]
+#: the paper's model: every free 8-neighbour is an event (ν* below uses the same plant)
+CORNERS = "allow"
 MAPS = ("local_minimum", "cave", "scattered")
 TITLES = {"local_minimum": "Local minimum", "cave": "Cave", "scattered": "Scattered"}
 MIN_START_DIST = 15.0
@@ -179,13 +183,13 @@ def _metrics(obj: Any) -> dict[str, float]:
 
 
 def time_mu(grid: GridMap, goal: tuple[int, int], repeats: int) -> tuple[list[float], list[float], Planner, Any]:
-    p = Planner(grid, k1=-1.0, k2=1.0)  # warm-up (numba JIT, caches), not timed
+    p = Planner(grid, k1=-1.0, k2=1.0, corners=CORNERS)  # warm-up (numba JIT, caches), not timed
     p.field(goal)
     total, solve = [], []
     f = None
     for _ in range(repeats):
         t0 = time.perf_counter()
-        p = Planner(grid, k1=-1.0, k2=1.0)
+        p = Planner(grid, k1=-1.0, k2=1.0, corners=CORNERS)
         t1 = time.perf_counter()
         f = p.field(goal)
         t2 = time.perf_counter()
@@ -328,8 +332,10 @@ def write_markdown(ws: list[Workspace], out: Path, *, n_starts: int, repeats: in
     add(f"- Seed {seed}; {n_starts} random starts per workspace (free cells 8-connected to the goal,"
         f" ≥ {MIN_START_DIST:g} cells from it); {repeats} timed repeat(s) per ν* variant and {mu_repeats} of the"
         " μ-planner (its times are milliseconds, so more repeats steady the mean), each after one untimed warm-up.")
-    add("- μ-planner: K1 = −1, K2 = 1. Time = operator build + factorization + one field solve"
-        " (`Planner(grid)` + `p.field(goal)`); the field solve alone is reported as “μ field only”.")
+    add("- μ-planner: K1 = −1, K2 = 1, corner rule \"allow\" (the paper's automaton: every free 8-neighbour is"
+        " an event; the service's default is \"no-squeeze\"). Time = operator build + factorization + one field"
+        f" solve (`Planner(grid, corners={CORNERS!r})` + `p.field(goal)`); the field solve alone is reported as"
+        " “μ field only”.")
     add("- ν*: `mu_service.planner.nustar` (θ* = the empirical per-iteration estimate documented there;"
         " fixed θ = 1e-3 and 1e-2). Time = the whole supervisor loop, every sparse solve and θ* probe included.")
     add("- Distances (p_len, d_min, d_avg) are in cells; times in seconds, mean ± sample std over the repeats.")

@@ -63,7 +63,7 @@ def main() -> int:
             for s in starts:
                 plan = p.plan(tuple(map(int, s)), goal, field=f)
                 rows["discrete"].append((plan.length, total_turning(plan.cells), plan.d_min, plan.d_avg))
-                pts = smooth_path(f, p.free, plan.cells)
+                pts = smooth_path(f, p.free, plan.cells, moves=p.moves)
                 dm, da = d_along(p.distance, pts)
                 rows["smooth"].append((path_length(pts), total_turning(pts), dm, da))
             for kind, vals in rows.items():

@@ -206,8 +206,9 @@ class MapSlot:
                 return have[1], have[2]
             grid = base.grid
             occ = inflate(grid.occupied, radius_to_cells(radius_m, float(grid.resolution)))
-            planner = have[1].updated(occ) if have is not None else Planner(occ, stencil=stencil)
-            labels = components(~occ)
+            planner = (have[1].updated(occ) if have is not None
+                       else Planner(occ, stencil=stencil, corners=base.corners))
+            labels = components(~occ, planner.corners)
             self.variants[key] = (version, planner, labels)
             self.variants.move_to_end(key)
             while len(self.variants) > limits.MAX_ROBOT_VARIANTS:
@@ -536,7 +537,7 @@ class Engine:
                     check_not_inflated(occ, infl, g, "goal", radius)
                 return goals
             if labels is None:
-                labels = components(planner.free)
+                labels = components(planner.free, planner.corners)
             anchor = start if start is not None else goals[0]
             return sorted({resolve_goal(planner.free, labels, anchor, g, tol_cells) for g in goals})
         except PlannerError as exc:
@@ -620,7 +621,7 @@ class Engine:
         if req.smooth:
             from mu_service.planner.smooth import smooth_path
 
-            pts = smooth_path(field, planner.free, plan.cells)
+            pts = smooth_path(field, planner.free, plan.cells, moves=planner.moves)
             smooth_world = [list(grid.cell_to_world(y, x)) for y, x in pts]
         return packb({
             "protocol": PROTOCOL_VERSION, "map": slot.name, "id": req.id, "version": rv,
@@ -675,7 +676,7 @@ class Engine:
             return None
         n = planner.n_free + 1
         cells = np.empty((n, 2), dtype=np.int64)
-        m = _kernels.ascend(field.log_mu, planner.free, field.goal_mask, sr, sc, n, cells)
+        m = _kernels.ascend(field.log_mu, planner.moves, field.goal_mask, sr, sc, n, cells)
         if m < 1:
             return None  # stalled: the model path reports it
         world = np.empty((m, 2))

@@ -23,19 +23,36 @@ def grid(text: str) -> np.ndarray:
     return np.array([[ch == "#" for ch in r] for r in rows], dtype=bool)
 
 
-def dense_mu(occ: np.ndarray, goal, k1=-1.0, k2=1.0) -> np.ndarray:
+RULES = ("allow", "no-squeeze", "forbid")
+
+
+def step_allowed(occ: np.ndarray, a, b, corners: str) -> bool:
+    """The corner rule, written out: a diagonal step needs one ("no-squeeze") or
+    both ("forbid") of its two orthogonal cells free; "allow" needs neither."""
+    (r0, c0), (r1, c1) = a, b
+    h, w = occ.shape
+    if not (0 <= r1 < h and 0 <= c1 < w) or occ[r1, c1] or max(abs(r1 - r0), abs(c1 - c0)) != 1:
+        return False
+    if r0 == r1 or c0 == c1 or corners == "allow":
+        return True
+    sides = [not occ[r1, c0], not occ[r0, c1]]
+    return any(sides) if corners == "no-squeeze" else all(sides)
+
+
+def dense_mu(occ: np.ndarray, goal, k1=-1.0, k2=1.0, corners="no-squeeze") -> np.ndarray:
     """Independent dense solve of eq. 19, mu = (I - Pi)^-1 chi, as an (H, W) grid."""
-    Pi, chi, idx = paper_system(~occ, goal, k1, k2)
+    Pi, chi, idx = paper_system(~occ, goal, k1, k2, corners=corners)
     mu = np.linalg.solve(np.eye(len(chi)) - Pi, chi)
     out = np.full(occ.shape, np.nan)
     out[~occ] = mu
     return out
 
 
-def dense_ascent(mu: np.ndarray, occ: np.ndarray, start, goal, k1=-1.0, k2=1.0):
+def dense_ascent(mu: np.ndarray, occ: np.ndarray, start, goal, k1=-1.0, k2=1.0, corners="no-squeeze"):
     """Greedy ascent on a dense mu grid with the documented tie rule: the best
-    neighbour by log u = log((mu - K1)/(K2 - K1)); values within 1e-11 of it
-    (relative) are ties, taken in the order N, E, S, W, NE, SE, SW, NW."""
+    neighbour allowed by the corner rule by log u = log((mu - K1)/(K2 - K1));
+    values within 1e-11 of it (relative) are ties, taken in the order N, E, S,
+    W, NE, SE, SW, NW."""
     h, w = occ.shape
     with np.errstate(divide="ignore"):
         lu = np.log(np.maximum((mu - k1) / (k2 - k1), 0.0))
@@ -43,8 +60,7 @@ def dense_ascent(mu: np.ndarray, occ: np.ndarray, start, goal, k1=-1.0, k2=1.0):
     r, c = start
     while (r, c) != tuple(goal):
         cur = lu[r, c]
-        nbrs = [(rr, cc) for dr, dc in NEIGHBOURS
-                if 0 <= (rr := r + dr) < h and 0 <= (cc := c + dc) < w and not occ[rr, cc]]
+        nbrs = [(r + dr, c + dc) for dr, dc in NEIGHBOURS if step_allowed(occ, (r, c), (r + dr, c + dc), corners)]
         best = max(lu[n] for n in nbrs)
         assert best > cur, "dense ascent stalled"
         tol = 1e-11 * max(1.0, abs(best))
@@ -59,6 +75,8 @@ def check_invariants(p: Planner, plan, goal_cells) -> None:
     assert cells[-1] in set(map(tuple, goal_cells))
     for (r0, c0), (r1, c1) in zip(cells, cells[1:]):
         assert max(abs(r1 - r0), abs(c1 - c0)) == 1, "step is not 8-connected"
+        assert step_allowed(p.occupied, (r0, c0), (r1, c1), p.corners), \
+            f"step {(r0, c0)}->{(r1, c1)} breaks the corner rule {p.corners!r}"
     for r, c in cells:
         assert not p.occupied[r, c], f"path crosses occupied cell {(r, c)}"
     lm = np.array(plan.log_mu)
@@ -118,20 +136,28 @@ def test_diagonal_move_lengths():
 
 # ------------------------------------------------------------ dense reference
 
+@pytest.mark.parametrize("corners", RULES)
 @pytest.mark.parametrize("seed", range(6))
-def test_field_matches_dense_solve_of_eq19(seed):
+def test_field_matches_dense_solve_of_eq19(seed, corners):
     rng = np.random.default_rng(seed)
     h, w = rng.integers(5, 14, size=2)
     occ = random_obstacles(int(h), int(w), 0.25, seed=seed)
     free = np.argwhere(~occ)
     goal = tuple(free[rng.integers(len(free))])
-    p = Planner(occ)
+    p = Planner(occ, corners=corners)
     f = p.field(goal)
-    u_ref = (dense_mu(occ, goal) + 1.0) / 2.0  # K1=-1, K2=1
+    assert f.residual < 1e-12
+    u_ref = (dense_mu(occ, goal, corners=corners) + 1.0) / 2.0  # K1=-1, K2=1
     u = np.exp(f.log_mu)
     np.testing.assert_allclose(u[~occ], u_ref[~occ], rtol=0, atol=1e-12)
     assert np.all(f.log_mu[occ] == -np.inf)
     assert f.log_mu[goal] == 0.0
+    # and every connected start's path is the dense field's ascent under the rule
+    for s in np.argwhere(np.isfinite(f.log_mu) & ~occ)[::3]:
+        s = tuple(map(int, s))
+        plan = p.plan(s, goal, field=f)
+        assert plan.cells == dense_ascent(2 * u_ref - 1, occ, s, goal, corners=corners)
+        check_invariants(p, plan, [goal])
 
 
 @pytest.mark.parametrize("k1,k2", [(-1.0, 1.0), (0.0, 1.0), (-7.5, -2.0), (3.0, 100.0)])
@@ -175,7 +201,7 @@ def test_goal_set_matches_dense_solve():
                 continue
             for dr, dc in NEIGHBOURS:
                 rr, cc = r + dr, c + dc
-                if 0 <= rr < h and 0 <= cc < w and not occ[rr, cc]:
+                if step_allowed(occ, (r, c), (rr, cc), p.corners):
                     Aeq[i, rr * w + cc] -= 1 / 8
     u_ref = np.linalg.solve(Aeq, b).reshape(h, w)
     np.testing.assert_allclose(np.exp(f.log_mu)[~occ], u_ref[~occ], atol=1e-12)
@@ -228,14 +254,16 @@ def test_one_cell_maze_never_underflows():
 
 
 def assert_no_local_maximum(p: Planner, f) -> None:
-    """Every connected free non-goal cell has a strictly higher free neighbour."""
+    """Every connected free non-goal cell has a strictly higher neighbour among
+    the moves its corner rule allows."""
     lm = f.log_mu
     h, w = lm.shape
     pad = np.full((h + 2, w + 2), -np.inf)
     pad[1:-1, 1:-1] = np.where(p.free, lm, -np.inf)
     best = np.full((h, w), -np.inf)
-    for dr, dc in NEIGHBOURS:
-        best = np.maximum(best, pad[1 + dr:1 + dr + h, 1 + dc:1 + dc + w])
+    for d, (dr, dc) in enumerate(NEIGHBOURS):
+        allowed = (p.moves >> d) & 1 == 1
+        best = np.maximum(best, np.where(allowed, pad[1 + dr:1 + dr + h, 1 + dc:1 + dc + w], -np.inf))
     cand = np.isfinite(lm) & p.free & ~f.goal_mask
     assert np.all(best[cand] > lm[cand]), f"{np.count_nonzero(best[cand] <= lm[cand])} local maxima"
 
@@ -269,7 +297,7 @@ def test_residual_certificate_detects_a_wrong_field():
     bad = f.log_mu.copy()
     r, c = np.argwhere(~occ & ~f.goal_mask & np.isfinite(bad))[7]
     bad[r, c] += 1e-3
-    assert K.harmonic_residual(bad, p.free, f.goal_mask) == pytest.approx(1e-3, rel=0.2)
+    assert K.harmonic_residual(bad, p.moves, f.goal_mask) == pytest.approx(1e-3, rel=0.2)
 
 
 def _certificate(p, log_mu, gmask):
@@ -287,7 +315,7 @@ def _certificate(p, log_mu, gmask):
     e = np.where(fin, np.floor(np.where(fin, lv, 0.0) / np.log(2.0)), 0.0)
     m = np.where(fin, np.exp(np.where(fin, lv, 0.0) - e * np.log(2.0)), 0.0)
     posu = pos + (pos // w) * 2 + w + 3
-    return K.residual_padded(log_mu, upad, p.free, gmask, posu, m, e.astype(np.int64),
+    return K.residual_padded(log_mu, upad, p.moves, p.level, p.dlut, gmask, posu, m, e.astype(np.int64),
                              p._free_rows, p._free_cols, *p.weights)
 
 
@@ -306,7 +334,7 @@ def test_certificate_in_extended_range_matches_the_log_domain_reference(cells, w
     deep = np.isfinite(f.log_mu) & (f.log_mu < -800)
     assert deep.sum() > (0.8 if width == 1 else 0.3) * (~occ).sum()
     assert width > 1 or deep.sum() > 4096
-    ref = K.harmonic_residual(f.log_mu, p.free, f.goal_mask)
+    ref = K.harmonic_residual(f.log_mu, p.moves, f.goal_mask)
     assert f.residual < 1e-9 and ref < 1e-9
     # extended range throughout (factor, both substitutions, certificate): a few ulps
     assert f.residual < 1e-13
@@ -318,7 +346,7 @@ def test_certificate_in_extended_range_matches_the_log_domain_reference(cells, w
         bad = f.log_mu.copy()
         bad[cell] += 1e-3
         assert _certificate(p, bad, f.goal_mask) == pytest.approx(1e-3, rel=0.2)
-        assert K.harmonic_residual(bad, p.free, f.goal_mask) == pytest.approx(1e-3, rel=0.2)
+        assert K.harmonic_residual(bad, p.moves, f.goal_mask) == pytest.approx(1e-3, rel=0.2)
 
 
 def test_certificate_flags_a_cell_cut_off_wrongly():
@@ -462,7 +490,7 @@ def test_isotropic_stencil_matches_dense_reference(seed):
     goal = tuple(map(int, free[len(free) // 2]))
     p = Planner(occ, stencil="isotropic")
     f = p.field(goal)
-    Pi, chi, _ = paper_system(~occ, goal, -1.0, 1.0, stencil="isotropic")
+    Pi, chi, _ = paper_system(~occ, goal, -1.0, 1.0, stencil="isotropic", corners=p.corners)
     mu = np.linalg.solve(np.eye(len(chi)) - Pi, chi)
     np.testing.assert_allclose(np.exp(f.log_mu)[~occ], (mu + 1) / 2, atol=1e-12)
     assert f.residual < 1e-12

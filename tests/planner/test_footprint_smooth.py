@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from mu_service.planner import GoalOccupied, GridMap, InvalidRequest, Planner, StartOccupied
+from mu_service.planner import GoalOccupied, GridMap, InvalidRequest, NoValidPath, Planner, StartOccupied
 from mu_service.planner.footprint import (
     check_not_inflated,
     components,
@@ -80,30 +80,44 @@ def test_goal_tolerance_picks_nearest_reachable_free_cell():
         resolve_goal(free, lab, (0, 0), (3, 7), 0.0)
 
 
-def _segments_free(free, pts):
+def _segments_free(free, pts, corners="no-squeeze"):
     h, w = free.shape
     for (y0, x0), (y1, x1) in zip(pts, pts[1:]):
         ends_on_centres = all(float(v).is_integer() for v in (y0, x0, y1, x1))
         if ends_on_centres and max(abs(y1 - y0), abs(x1 - x0)) == 1:
-            # a discrete 8-connected move between free cell centres
-            assert free[int(y0), int(x0)] and free[int(y1), int(x1)]
+            # a discrete 8-connected move between free cell centres, allowed by the rule
+            r0, c0, r1, c1 = int(y0), int(x0), int(y1), int(x1)
+            assert free[r0, c0] and free[r1, c1]
+            if r0 != r1 and c0 != c1 and corners != "allow":
+                sides = [free[r1, c0], free[r0, c1]]
+                assert (any(sides) if corners == "no-squeeze" else all(sides)), \
+                    f"smooth path steps {(r0, c0)}->{(r1, c1)} against the corner rule {corners!r}"
             continue
         for t in np.linspace(0, 1, 101):
             r, c = int(round(y0 + t * (y1 - y0))), int(round(x0 + t * (x1 - x0)))
             assert 0 <= r < h and 0 <= c < w and free[r, c], f"point near ({r},{c}) is not free"
+        # exactly: every cell whose closed square the segment meets (corner points included)
+        from mu_service.planner.smooth import segment_cells
+
+        for r, c in segment_cells((y0, x0), (y1, x1)):
+            assert 0 <= r < h and 0 <= c < w and free[r, c], f"segment touches blocked ({r},{c})"
 
 
-@pytest.mark.parametrize("occ", [random_obstacles(40, 50, 0.15, seed=2), maze(8, 3, seed=1)])
-def test_smooth_path_stays_free_and_reaches_goal(occ):
-    p = Planner(occ)
+@pytest.mark.parametrize("corners", ["allow", "no-squeeze", "forbid"])
+@pytest.mark.parametrize("occ", [random_obstacles(40, 50, 0.15, seed=2), maze(8, 3, seed=1),
+                                 random_obstacles(30, 30, 0.35, seed=5)])
+def test_smooth_path_stays_free_and_reaches_goal(occ, corners):
+    p = Planner(occ, corners=corners)
     free = np.argwhere(~occ)
-    start, goal = tuple(map(int, free[0])), tuple(map(int, free[-1]))
+    lab = components(~occ, corners)
+    goal = tuple(map(int, free[-1]))
+    start = tuple(map(int, next(c for c in free if lab[tuple(c)] == lab[goal])))
     f = p.field(goal)
     plan = p.plan(start, goal, field=f)
-    pts = smooth_path(f, p.free, plan.cells)
+    pts = smooth_path(f, p.free, plan.cells, moves=p.moves)
     assert pts[0] == (float(start[0]), float(start[1]))
     assert pts[-1] == (float(goal[0]), float(goal[1]))
-    _segments_free(p.free, pts)
+    _segments_free(p.free, pts, corners)
     # a step goes at most from inside the current cell to a neighbour's centre
     steps = np.hypot(*np.diff(np.asarray(pts), axis=0).T)
     assert steps.max() <= 1.5 * np.sqrt(2) + 1e-9
@@ -132,3 +146,36 @@ def test_segment_cells_cover_dense_samples():
             assert (int(np.floor(y + 0.5)), int(np.floor(x + 0.5))) in cells
     # passing exactly through a corner touches all four cells around it
     assert {(0, 0), (0, 1), (1, 0), (1, 1)} <= set(segment_cells((0.0, 0.0), (1.0, 1.0)))
+
+
+def test_smooth_path_does_not_slip_through_a_diagonal_gap():
+    # a pocket whose only exits towards the goal are diagonal squeezes between
+    # two blocked cells: "allow" takes one, "no-squeeze" goes out at the bottom,
+    # and the smooth path follows the rule too
+    occ = GridMap.from_ascii("""
+        ..............
+        ..............
+        ...#..........
+        ..#.#.........
+        ..###.........
+        ..............
+    """).occupied.copy()
+    start, goal = (3, 3), (0, 3)
+    a = Planner(occ, corners="allow")
+    assert a.plan(start, goal).cells[:2] in ([(3, 3), (2, 4)], [(3, 3), (2, 2)])
+    p = Planner(occ)
+    f = p.field(goal)
+    with pytest.raises(NoValidPath, match="not connected"):
+        p.plan(start, goal, field=f)
+    occ[4, 3] = False  # open the bottom
+    p = Planner(occ)
+    f = p.field(goal)
+    plan = p.plan(start, goal, field=f)
+    assert plan.cells[:2] == [(3, 3), (4, 3)]
+    pts = smooth_path(f, p.free, plan.cells, moves=p.moves)
+    _segments_free(p.free, pts, "no-squeeze")
+    assert pts[-1] == (0.0, 3.0)
+    # the smooth path leaves the pocket downwards too: it never passes row 2.5
+    # between columns 2 and 4 before it is below row 4
+    first_out = next(i for i, (y, x) in enumerate(pts) if y >= 4.0)
+    assert all(y > 2.5 for y, x in pts[:first_out])

@@ -111,8 +111,14 @@ def test_updates_apply_to_footprint_variants(engine, scattered):
     infl = inflate(scattered.occupied, 2.0)
     start, goal = clear_pair(infl)
     rep = ok(call(engine, start=list(start), goal=list(goal), robot_radius=0.1))
-    # block a cell of the path (away from the ends): the variant must see it
-    mid = rep.cells[len(rep.cells) // 2]
+    # block a cell of the path (away from the ends) that leaves another way
+    # round under the corner rule: the variant must see it
+    def still_joined(cell):
+        lab = components(~inflate(scattered.with_cells(occupied=[tuple(cell)]).occupied, 2.0))
+        return lab[start] == lab[goal] != 0
+
+    half = len(rep.cells) // 2
+    mid = next(c for k in range(half - 2) for c in (rep.cells[half + k], rep.cells[half - k]) if still_joined(c))
     up = engine.handle("update", "field", s.packb({"set_occupied": [list(mid)]}))
     assert up.ok
     v = s.decode(s.UpdateAck, up.payload).version

@@ -33,6 +33,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--png", help="write a picture of the plan here")
     ap.add_argument("--json", action="store_true", help="print JSON")
     ap.add_argument("--unknown-free", action="store_true", help="treat unknown cells as free")
+    ap.add_argument("--corners", choices=("allow", "no-squeeze", "forbid"), default="no-squeeze",
+                    help="corner rule for diagonal steps (default no-squeeze: never between two blocked cells; "
+                         "forbid: never past a blocked cell, as Moving AI; allow: the paper's model)")
     args = ap.parse_args(argv)
 
     from .core import Planner
@@ -44,7 +47,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {e}", file=sys.stderr)
         return 2
     t0 = time.perf_counter()
-    planner = Planner(grid)
+    planner = Planner(grid, corners=args.corners)
     t_factor = time.perf_counter() - t0
     goals = args.goal or [_default_goal(grid)]
     try:
@@ -70,6 +73,7 @@ def main(argv: list[str] | None = None) -> int:
         "d_avg": plan.d_avg,
         "residual": field.residual,
         "factor": planner.factor_kind,
+        "corners": planner.corners,
         "factor_seconds": t_factor,
         "field_seconds": field.seconds,
     }

@@ -411,17 +411,15 @@ def output_double(x, xg, pos, logmu_flat, posu, u_flat):
 
 
 @njit(cache=True, nogil=True)
-def _log_residual_at(logu, free, r, c, ws, wd):
-    """|log(weighted mean of the neighbours' u) - log u| at (r, c), in the log
-    domain; 0 for a cell with itself and all neighbours at -inf, +inf where
-    exactly one side is -inf."""
-    h, w = logu.shape
+def _log_residual_at(logu, moves, r, c, ws, wd, dii):
+    """|log(weighted sum of the neighbours' u / dii) - log u| at (r, c) over the
+    moves of the cell, in the log domain; 0 for a cell with itself and all
+    neighbours at -inf, +inf where exactly one side is -inf."""
+    mv = moves[r, c]
     m = NEG_INF
     for k in range(8):
-        rr = r + _DR[k]
-        cc = c + _DC[k]
-        if 0 <= rr < h and 0 <= cc < w and free[rr, cc]:
-            v = logu[rr, cc]
+        if (mv >> k) & 1:
+            v = logu[r + _DR[k], c + _DC[k]]
             if v > m:
                 m = v
     li = logu[r, c]
@@ -431,11 +429,9 @@ def _log_residual_at(logu, free, r, c, ws, wd):
         return np.inf
     s = 0.0
     for k in range(8):
-        rr = r + _DR[k]
-        cc = c + _DC[k]
-        if 0 <= rr < h and 0 <= cc < w and free[rr, cc]:
-            s += (ws if k < 4 else wd) * math.exp(logu[rr, cc] - m)
-    return abs(m + math.log(s) - li)
+        if (mv >> k) & 1:
+            s += (ws if k < 4 else wd) * math.exp(logu[r + _DR[k], c + _DC[k]] - m)
+    return abs(m + math.log(s / dii) - li)
 
 
 #: 2**(i - 1100) for i = 0..1900 (exponent differences of neighbours), then
@@ -443,29 +439,39 @@ def _log_residual_at(logu, free, r, c, ws, wd):
 _P2 = np.concatenate([np.ldexp(1.0, np.arange(-1100, 801)), np.full(100, np.inf)])
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _bitf(mv, k):
+    """1.0 when bit k of the move mask is set, else 0.0 (branch-free)."""
+    return float((mv >> k) & 1)
+
+
 @njit(cache=True, nogil=True)
-def _ratio_ext(mpad, epad, r, c, ws, wd):
-    """(sum_j w_j u_j) / u_i at grid cell (r, c) with u_i > 0, u given as
-    mantissa and binary exponent on the one-cell padded grid (zero and blocked
-    cells: mantissa 0 and exponent ``_ZERO_EXP``); branch-free."""
+def _ratio_ext(mpad, epad, mv, r, c, ws, wd):
+    """(sum_j w_j u_j) / u_i over the moves ``mv`` of grid cell (r, c), u_i > 0, u
+    given as mantissa and binary exponent on the one-cell padded grid (zero and
+    blocked cells: mantissa 0 and exponent ``_ZERO_EXP``); branch-free."""
     ei = epad[r + 1, c + 1]
     s = 0.0
     for k in range(8):
         d = epad[r + 1 + _DR[k], c + 1 + _DC[k]] - ei + 1100
         d = min(max(d, 0), 1999)
-        s += (ws if k < 4 else wd) * mpad[r + 1 + _DR[k], c + 1 + _DC[k]] * _P2[d]
+        s += (ws if k < 4 else wd) * _bitf(mv, k) * mpad[r + 1 + _DR[k], c + 1 + _DC[k]] * _P2[d]
     return s / mpad[r + 1, c + 1]
 
 
 @njit(cache=True, nogil=True)
-def residual_padded(logu, upad, free, goalmask, posu, Xm, Xe, row_ptr, cols, ws=0.125, wd=0.125):
-    """The harmonic residual certificate (see :func:`harmonic_residual`).
+def residual_padded(logu, upad, moves, level, dlut, goalmask, posu, Xm, Xe, row_ptr, cols, ws=0.125, wd=0.125):
+    """The residual certificate (see :func:`harmonic_residual`).
 
     ``upad`` is u on the grid padded by one ring of zeros (blocked cells 0).
     ``Xm``/``Xe`` hold u (up to a common factor) as mantissa and binary
     exponent per solve-vector position, and ``posu`` maps a position to its
     flat index in the padded grid.  The free cells of row r are
-    ``cols[row_ptr[r]:row_ptr[r + 1]]``.
+    ``cols[row_ptr[r]:row_ptr[r + 1]]``.  ``moves`` (:func:`.operator.move_mask`)
+    are the events of each cell and ``dlut[level[r, c]] = 1 / (1 - k)`` its
+    diagonal (absorption k; 1 without costs): the field must satisfy
+    ``dlut[level] u_i = sum_j w_j u_j`` over the moves, the same operator the
+    factor was built from.
 
     Where a cell and its neighbour sum are above 1e-290 the double sum is used
     (anything lost to underflow is below 1e-18 of it).  The other cells are
@@ -495,9 +501,12 @@ def residual_padded(logu, upad, free, goalmask, posu, Xm, Xe, row_ptr, cols, ws=
             if goalmask[r, c]:
                 continue
             seen += 1
-            ui = upad[r + 1, c + 1]
-            s = (ws * (upad[r, c + 1] + upad[r + 1, c] + upad[r + 1, c + 2] + upad[r + 2, c + 1])
-                 + wd * (upad[r, c] + upad[r, c + 2] + upad[r + 2, c] + upad[r + 2, c + 2]))
+            mv = moves[r, c]
+            ui = upad[r + 1, c + 1] * dlut[level[r, c]]
+            s = (ws * (_bitf(mv, 0) * upad[r, c + 1] + _bitf(mv, 1) * upad[r + 1, c + 2]
+                       + _bitf(mv, 2) * upad[r + 2, c + 1] + _bitf(mv, 3) * upad[r + 1, c])
+                 + wd * (_bitf(mv, 4) * upad[r, c + 2] + _bitf(mv, 5) * upad[r + 2, c + 2]
+                         + _bitf(mv, 6) * upad[r + 2, c] + _bitf(mv, 7) * upad[r, c]))
             if ui > 1e-290 and s > 1e-290:
                 q = s / ui
                 if q > rmax:
@@ -505,7 +514,7 @@ def residual_padded(logu, upad, free, goalmask, posu, Xm, Xe, row_ptr, cols, ws=
                 elif q < rmin:
                     rmin = q
             elif logu[r, c] == NEG_INF:  # u = 0: fine only if every neighbour is 0 too
-                res = _log_residual_at(logu, free, r, c, ws, wd)
+                res = _log_residual_at(logu, moves, r, c, ws, wd, dlut[level[r, c]])
                 if res > worst:
                     worst = res
                     if worst == np.inf:
@@ -531,7 +540,9 @@ def residual_padded(logu, upad, free, goalmask, posu, Xm, Xe, row_ptr, cols, ws=
             mf[posu[k]] = Xm[k]
             ef[posu[k]] = int(Xe[k]) if Xm[k] != 0.0 else _ZERO_EXP
         for t in range(nslow):
-            q = _ratio_ext(mpad, epad, slow_r[t], slow_c[t], ws, wd)
+            r = slow_r[t]
+            c = slow_c[t]
+            q = _ratio_ext(mpad, epad, moves[r, c], r, c, ws, wd) / dlut[level[r, c]]
             if q > rmax:
                 rmax = q
             elif q < rmin:
@@ -542,13 +553,13 @@ def residual_padded(logu, upad, free, goalmask, posu, Xm, Xe, row_ptr, cols, ws=
                 if goalmask[r, c]:
                     continue
                 if mpad[r + 1, c + 1] == 0.0:
-                    res = _log_residual_at(logu, free, r, c, ws, wd)
+                    res = _log_residual_at(logu, moves, r, c, ws, wd, dlut[level[r, c]])
                     if res > worst:
                         worst = res
                         if worst == np.inf:
                             return worst
                     continue
-                q = _ratio_ext(mpad, epad, r, c, ws, wd)
+                q = _ratio_ext(mpad, epad, moves[r, c], r, c, ws, wd) / dlut[level[r, c]]
                 if q > rmax:
                     rmax = q
                 elif q < rmin:
@@ -559,24 +570,29 @@ def residual_padded(logu, upad, free, goalmask, posu, Xm, Xe, row_ptr, cols, ws=
 
 
 @njit(cache=True, nogil=True)
-def harmonic_residual(logu, free, goalmask, ws=0.125, wd=0.125):
-    """max over free non-goal cells of |log(sum_j w_j u_j) - log u_i|, the
-    neighbours weighted by the stencil (1/8 each for the paper's), entirely in
-    the log domain (the reference for :func:`residual_padded`).
+def harmonic_residual(logu, moves, goalmask, ws=0.125, wd=0.125, diag=None):
+    """max over free non-goal cells of |log(sum_j w_j u_j / d_i) - log u_i|, the
+    sum over the cell's moves (:func:`.operator.move_mask`), weighted by the
+    stencil (1/8 each for the paper's), with ``d_i = diag[r, c]`` (1 when
+    ``diag`` is None), entirely in the log domain (the reference for
+    :func:`residual_padded`).
 
-    Blocked and outside cells count as -inf.  A free cell at -inf with a finite
-    neighbour, or a finite cell with only -inf neighbours, gives +inf.
+    Free cells are those with a move or ``logu > -inf``; every other cell is
+    skipped.  A free cell at -inf with a finite neighbour, or a finite cell with
+    only -inf neighbours, gives +inf.
     """
     h, w = logu.shape
     worst = 0.0
     for r in range(h):
         for c in range(w):
-            if free[r, c] and not goalmask[r, c]:
-                res = _log_residual_at(logu, free, r, c, ws, wd)
-                if res > worst:
-                    worst = res
-                    if worst == np.inf:
-                        return worst
+            if goalmask[r, c] or (moves[r, c] == 0 and logu[r, c] == NEG_INF):
+                continue
+            dii = 1.0 if diag is None else diag[r, c]
+            res = _log_residual_at(logu, moves, r, c, ws, wd, dii)
+            if res > worst:
+                worst = res
+                if worst == np.inf:
+                    return worst
     return worst
 
 
@@ -585,35 +601,33 @@ TIE_REL = 1e-11
 
 
 @njit(cache=True, nogil=True)
-def best_step(logu, free, r, c):
+def best_step(logu, moves, r, c):
     """Index (0..7, order N, E, S, W, NE, SE, SW, NW) of the greedy step from
-    (r, c), or -1 when no free neighbour is strictly higher; see :func:`ascend`."""
-    h, w = logu.shape
+    (r, c) over the moves allowed there (``moves``, :func:`.operator.move_mask`),
+    or -1 when no such neighbour is strictly higher; see :func:`ascend`."""
+    mv = moves[r, c]
     cur = logu[r, c]
     best = cur
     for k in range(8):
-        rr = r + _DR[k]
-        cc = c + _DC[k]
-        if 0 <= rr < h and 0 <= cc < w and free[rr, cc]:
-            v = logu[rr, cc]
+        if (mv >> k) & 1:
+            v = logu[r + _DR[k], c + _DC[k]]
             if v > best:
                 best = v
     if not best > cur:
         return -1
     tol = TIE_REL * max(1.0, abs(best))
     for k in range(8):
-        rr = r + _DR[k]
-        cc = c + _DC[k]
-        if 0 <= rr < h and 0 <= cc < w and free[rr, cc]:
-            v = logu[rr, cc]
+        if (mv >> k) & 1:
+            v = logu[r + _DR[k], c + _DC[k]]
             if v > cur and v >= best - tol:
                 return k
     return -1  # pragma: no cover - the best neighbour always qualifies
 
 
 @njit(cache=True, nogil=True)
-def ascend(logu, free, goalmask, r, c, maxsteps, out):
-    """Greedy ascent from (r, c): step to the free neighbour of highest log u.
+def ascend(logu, moves, goalmask, r, c, maxsteps, out):
+    """Greedy ascent from (r, c): step to the neighbour of highest log u among
+    the moves allowed by the corner rule (``moves``, :func:`.operator.move_mask`).
 
     Neighbours within ``TIE_REL * max(1, |best|)`` of the best value are ties
     (values that close are rounding apart: two exact solvers may order them
@@ -623,7 +637,6 @@ def ascend(logu, free, goalmask, r, c, maxsteps, out):
     negative count -m means the ascent stalled (no strictly higher neighbour)
     after m cells.
     """
-    h, w = logu.shape
     m = 0
     out[m, 0] = r
     out[m, 1] = c
@@ -631,7 +644,7 @@ def ascend(logu, free, goalmask, r, c, maxsteps, out):
     while not goalmask[r, c]:
         if m >= maxsteps:
             return -m
-        k = best_step(logu, free, r, c)
+        k = best_step(logu, moves, r, c)
         if k < 0:
             return -m
         r = r + _DR[k]

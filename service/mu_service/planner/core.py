@@ -43,11 +43,15 @@ from .factor import Factorization
 from .field import Field
 from .supernodal import SupernodalFactor, TreeOutgrown
 from .metrics import obstacle_distance, obstacle_distance_updated
-from .operator import STENCILS, build_operator, free_index
+from .operator import CORNER_RULES, STENCILS, build_operator, free_index, move_mask
 from .ordering import nested_dissection
 from .path import Plan, ascend_array, make_plan
 
 Cell = tuple[int, int]
+
+#: The default corner rule: a diagonal step needs one of its two orthogonal cells free
+#: (no robot fits between two diagonally touching blocked cells).
+DEFAULT_CORNERS = "no-squeeze"
 
 
 def _as_cell(value: Any, what: str) -> Cell:
@@ -103,8 +107,11 @@ class Planner:
         mode: str = "auto",
         progress: Callable[[float], None] | None = None,
         stencil: str = "uniform",
+        corners: str = DEFAULT_CORNERS,
         _factor: Any = None,
     ) -> None:
+        if corners not in CORNER_RULES:
+            raise InvalidRequest(f"unknown corner rule {corners!r}; expected one of {list(CORNER_RULES)}")
         if stencil not in STENCILS:
             raise InvalidRequest(f"unknown stencil {stencil!r}; expected one of {sorted(STENCILS)}")
         if not (np.isfinite(k1) and np.isfinite(k2)) or not k2 > k1:
@@ -126,6 +133,13 @@ class Planner:
         self.occupied = np.ascontiguousarray(occ, dtype=bool)
         self.free = ~self.occupied
         self.shape = self.occupied.shape
+        #: the corner rule: "allow", "no-squeeze" or "forbid" (see operator.move_mask)
+        self.corners = corners
+        #: the automaton's events: bit d of moves[r, c] is the move NEIGHBOURS[d]
+        self.moves = move_mask(self.free, corners)
+        #: the diagonal of each free cell is dlut[level[r, c]] (1 without costs)
+        self.level = np.zeros(self.shape, dtype=np.uint8)
+        self.dlut = np.ones(256)
         t0 = time.perf_counter()
         self.n_free = int(np.count_nonzero(self.free))
         self._index: np.ndarray | None = None
@@ -136,11 +150,12 @@ class Planner:
         elif self.n_free:
             if mode in ("auto", "double"):
                 # multifrontal Cholesky by dense fronts (see .supernodal)
-                self.factor = SupernodalFactor(self.free, progress=progress, stencil=stencil)
+                self.factor = SupernodalFactor(self.free, progress=progress, stencil=stencil, moves=self.moves,
+                                               level=self.level, dlut=self.dlut)
             else:
                 # the scalar up-looking LDL^T: the log-domain factor ("log") and
                 # its double-precision twin kept as a reference ("scalar")
-                A, _ = build_operator(self.free, stencil)
+                A = self._operator()
                 perm = nested_dissection(self.free)
                 self.factor = Factorization(A, perm, mode="log" if mode == "log" else "double",
                                             progress=progress)
@@ -149,6 +164,15 @@ class Planner:
         self.factor_seconds = time.perf_counter() - t0
         self._distance: np.ndarray | None = None
         self._lock = threading.Lock()
+
+    def _operator(self, free: np.ndarray | None = None, moves: np.ndarray | None = None,
+                  level: np.ndarray | None = None) -> Any:
+        """The CSR operator ``S = D - P`` of this planner's map (or of the given arrays)."""
+        free = self.free if free is None else free
+        moves = self.moves if moves is None else moves
+        level = self.level if level is None else level
+        A, _ = build_operator(free, self.stencil, moves=moves, diag=self.dlut[level])
+        return A
 
     def _set_positions(self, perm: np.ndarray) -> None:
         # flat grid position of each permuted unknown (plain and one-cell padded grid)
@@ -203,7 +227,7 @@ class Planner:
         """
         occ = getattr(grid_or_occupied, "occupied", grid_or_occupied)
         occ = np.ascontiguousarray(np.asarray(occ), dtype=bool)
-        kw: dict[str, Any] = dict(k1=self.k1, k2=self.k2, stencil=self.stencil)
+        kw: dict[str, Any] = dict(k1=self.k1, k2=self.k2, stencil=self.stencil, corners=self.corners)
         if occ.shape != self.shape or self.factor is None or not np.any(~occ):
             return Planner(grid_or_occupied, mode=self.mode, **kw)
         diff = np.argwhere(occ != self.occupied)
@@ -217,12 +241,16 @@ class Planner:
         if not diff.size:
             factor = self.factor  # immutable: shared
         elif isinstance(self.factor, SupernodalFactor):
+            # the changed cells' own rows, and the diagonal moves of their
+            # neighbours (a changed cell is an orthogonal cell of those): every
+            # front whose box grown by one cell contains a changed cell is redone
             try:
-                factor = self.factor.updated(~occ, diff[:, 0], diff[:, 1])
+                factor = self.factor.updated(~occ, diff[:, 0], diff[:, 1], moves=move_mask(~occ, self.corners),
+                                             level=self.level, dlut=self.dlut)
             except TreeOutgrown:
                 factor = None
         elif self.factor.kind == "log":
-            A, _ = build_operator(~occ, self.stencil)
+            A = self._operator(~occ, move_mask(~occ, self.corners))
             factor = Factorization(A, nested_dissection(~occ), mode="log") if np.any(~occ) else None
         if factor is None:
             p = Planner(grid_or_occupied, mode=self.mode, **kw)
@@ -245,8 +273,9 @@ class Planner:
         f = self.factor.nbytes if self.factor is not None else 0
         h, w = self.shape
         # positions (plain, padded, row-major) and one thread's padded u scratch
-        return int(f + self._pos.nbytes * 2 + self._free_cols.nbytes + 8 * (h + 2) * (w + 2) + self.occupied.nbytes * 2
-                   if self.factor is not None else self.occupied.nbytes * 2)
+        grids = self.occupied.nbytes * 2 + self.moves.nbytes + self.level.nbytes
+        return int(f + self._pos.nbytes * 2 + self._free_cols.nbytes + 8 * (h + 2) * (w + 2) + grids
+                   if self.factor is not None else grids)
 
     @property
     def distance(self) -> np.ndarray:
@@ -325,7 +354,7 @@ class Planner:
     def _switch_to_log(self, failed: Factorization) -> None:
         with self._lock:
             if self.factor is failed:
-                A, _ = build_operator(self.free, self.stencil)
+                A = self._operator()
                 # same elimination order, so the unknowns' grid positions stay valid
                 factor = Factorization(A, failed.perm, mode="log")
                 self.factor = factor
@@ -361,8 +390,8 @@ class Planner:
         for r, c in goals:
             log_mu[r, c] = 0.0
             upad[r + 1, c + 1] = 1.0
-        residual = float(K.residual_padded(log_mu, upad, self.free, gmask, self._pos_pad, xm, xe, self._free_rows,
-                                            self._free_cols, *self.weights))
+        residual = float(K.residual_padded(log_mu, upad, self.moves, self.level, self.dlut, gmask, self._pos_pad,
+                                            xm, xe, self._free_rows, self._free_cols, *self.weights))
         log_mu.setflags(write=False)
         gmask.setflags(write=False)
         return Field(
@@ -403,7 +432,7 @@ class Planner:
                 raise InvalidRequest(f"field is for goals {field.goals}, not {tuple(goals)}")
         if not np.isfinite(field.log_mu[s]):
             raise NoValidPath(f"start {s} is not connected to the goal {self._goal_text(field)}")
-        cells = ascend_array(field, self.free, s)
+        cells = ascend_array(field, self.moves, s)
         if cells is None:  # pragma: no cover - excluded by the maximum principle
             raise NoValidPath(f"greedy ascent from {s} stalled (field residual {field.residual:.3g})")
         return make_plan(cells, field, self.distance)

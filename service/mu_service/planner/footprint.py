@@ -12,6 +12,12 @@ factorization.
 blocked (or inflated) and a tolerance is given, the goal becomes the free cell
 nearest to it (Euclidean, in cells) that lies within the tolerance and in the
 start's connected component; ties go to the lower (row, col).
+
+**Components** follow the corner rule of the planner (:func:`components`).
+Under ``"no-squeeze"`` and ``"forbid"`` every allowed diagonal step has a free
+orthogonal cell, through which its two cells are also 4-connected, and every
+4-step is allowed: the components are the 4-connected ones.  Under ``"allow"``
+(the paper's model) they are the 8-connected ones.
 """
 
 from __future__ import annotations
@@ -21,9 +27,12 @@ from scipy import ndimage
 
 from .errors import GoalOccupied, InvalidRequest, StartOccupied
 from .metrics import obstacle_distance
+from .operator import CORNER_RULES
 
 #: 8-connectivity structure for component labelling
 EIGHT = np.ones((3, 3), dtype=bool)
+#: 4-connectivity structure
+FOUR = np.array([[0, 1, 0], [1, 1, 1], [0, 1, 0]], dtype=bool)
 
 
 def inflate(occupied: np.ndarray, radius_cells: float) -> np.ndarray:
@@ -59,9 +68,13 @@ def check_not_inflated(occupied: np.ndarray, inflated: np.ndarray, cell: tuple[i
                   "obstacle (inflation)")
 
 
-def components(free: np.ndarray) -> np.ndarray:
-    """8-connected component label of every free cell (0 for blocked cells)."""
-    labels, _ = ndimage.label(np.asarray(free, dtype=bool), structure=EIGHT)
+def components(free: np.ndarray, corners: str = "no-squeeze") -> np.ndarray:
+    """Component label of every free cell (0 for blocked cells) under the corner
+    rule ``corners``: 8-connected for ``"allow"``, 4-connected otherwise (see the
+    module docstring)."""
+    if corners not in CORNER_RULES:
+        raise InvalidRequest(f"unknown corner rule {corners!r}; expected one of {list(CORNER_RULES)}")
+    labels, _ = ndimage.label(np.asarray(free, dtype=bool), structure=EIGHT if corners == "allow" else FOUR)
     return labels
 
 

@@ -128,4 +128,21 @@ def _metrics(arr, distance):  # type: ignore[no-untyped-def]
     return m - 1, n_diag, d_min, d_sum, ok
 
 
-__all__ = ["obstacle_distance", "PathMetrics", "path_metrics"]
+def corner_moves(cells: Sequence[tuple[int, int]] | np.ndarray, occupied: np.ndarray) -> tuple[int, int]:
+    """``(squeezes, cuts)`` of a cell path on ``occupied``: its diagonal moves whose
+    two orthogonal cells are both blocked (a squeeze between diagonal walls, which
+    ``"no-squeeze"`` forbids) and those with exactly one blocked (cutting a corner,
+    which ``"forbid"``, Moving AI's rule, also forbids)."""
+    arr = np.asarray(cells, dtype=np.int64).reshape(-1, 2)
+    if len(arr) < 2:
+        return 0, 0
+    occ = np.asarray(occupied, dtype=bool)
+    a, b = arr[:-1], arr[1:]
+    diag = (a[:, 0] != b[:, 0]) & (a[:, 1] != b[:, 1])
+    a, b = a[diag], b[diag]
+    side1 = occ[b[:, 0], a[:, 1]]
+    side2 = occ[a[:, 0], b[:, 1]]
+    return int(np.count_nonzero(side1 & side2)), int(np.count_nonzero(side1 ^ side2))
+
+
+__all__ = ["obstacle_distance", "PathMetrics", "path_metrics", "corner_moves"]

@@ -143,6 +143,7 @@ from .errors import (
     StartOutsideMap,
 )
 from .metrics import PathMetrics, obstacle_distance, path_metrics
+from .operator import CORNER_RULES, NEIGHBOURS, move_mask
 
 #: The 8 move directions (dr, dc), in tie-break order: straight moves first.
 OFFSETS: tuple[tuple[int, int], ...] = (
@@ -155,6 +156,9 @@ OFFSETS: tuple[tuple[int, int], ...] = (
     (1, -1),
     (1, 1),
 )
+
+#: bit of each move in operator.move_mask
+_BIT_OF = {d: i for i, d in enumerate(NEIGHBOURS)}
 
 DEFAULT_RTOL = 1e-9
 DEFAULT_MAX_ITER = 200
@@ -209,8 +213,11 @@ class NuStarModel:
     True for the controllable moves that exist (free source, target in grid).
     """
 
-    def __init__(self, occupied: np.ndarray, goal: tuple[int, int]) -> None:
+    def __init__(self, occupied: np.ndarray, goal: tuple[int, int], corners: str = "allow") -> None:
+        if corners not in CORNER_RULES:
+            raise InvalidRequest(f"unknown corner rule {corners!r}; expected one of {list(CORNER_RULES)}")
         occ = np.asarray(occupied, dtype=bool)
+        self.corners = corners
         self.occupied = occ
         self.shape = occ.shape
         h, w = occ.shape
@@ -225,6 +232,15 @@ class NuStarModel:
             r2, c2 = rr + dr, cc + dc
             inside = (r2 >= 0) & (r2 < h) & (c2 >= 0) & (c2 < w)
             dst[inside, k] = r2[inside] * w + c2[inside]
+            if dr and dc and corners != "allow":
+                # a diagonal move past a blocked corner cell collides with it: its
+                # target is that (first blocked) orthogonal cell, whose ν is -θ
+                ra = np.clip(rr + dr, 0, h - 1) * w + cc  # the cell (r + dr, c)
+                cb = rr * w + np.clip(cc + dc, 0, w - 1)  # the cell (r, c + dc)
+                a_blk = ~free[ra]
+                b_blk = ~free[cb]
+                hit = inside & ((a_blk & b_blk) if corners == "no-squeeze" else (a_blk | b_blk))
+                dst[hit, k] = np.where(a_blk[hit], ra[hit], cb[hit])
         in_grid = dst >= 0
         n_nbr = in_grid.sum(axis=1)  # n_i: 3, 5 or 8
         valid = in_grid & free[:, None]
@@ -246,13 +262,15 @@ class NuStarModel:
         cols = np.concatenate([self.dst, np.arange(n + 1), np.full(len(occ_idx), n)])
         self._m = m
         self._nnz = len(rows)
-        pattern = sp.coo_matrix(
-            (np.arange(1, self._nnz + 1, dtype=np.float64), (rows, cols)),
-            shape=(n + 1, n + 1),
-        ).tocsc()
-        self._perm = pattern.data.astype(np.int64) - 1
-        self._indices = pattern.indices
-        self._indptr = pattern.indptr
+        # CSC slots of the entries (column-major keys; duplicates, e.g. a diagonal
+        # move redirected to a blocked corner cell another move also enters, share
+        # a slot and are summed)
+        keys = cols.astype(np.int64) * (n + 1) + rows
+        uniq, self._slot = np.unique(keys, return_inverse=True)
+        self._nslots = len(uniq)
+        self._indices = (uniq % (n + 1)).astype(np.int32)
+        self._indptr = np.zeros(n + 2, dtype=np.int64)
+        np.cumsum(np.bincount(uniq // (n + 1), minlength=n + 1), out=self._indptr[1:])
 
         chi = np.zeros(n + 1)
         chi[occ_idx] = -1.0
@@ -288,7 +306,7 @@ class NuStarModel:
         diag = 1.0 - a * disabled_mass
         diag[n] = theta  # Ob: 1 - (1-θ)*1
         occ_vals = np.full(len(self.occ_idx), -a)
-        data = np.concatenate([move_vals, diag, occ_vals])[self._perm]
+        data = np.bincount(self._slot, weights=np.concatenate([move_vals, diag, occ_vals]), minlength=self._nslots)
         mat = sp.csc_matrix((data, self._indices, self._indptr), shape=(n + 1, n + 1))
         self.n_solves += 1
         lu = splu(mat)
@@ -394,6 +412,8 @@ class NuStarResult:
     enabled: np.ndarray  # (H, W, 8) final supervisor, direction order OFFSETS
     theta_notes: tuple[str | None, ...] = field(default=())
     rtol: float = DEFAULT_RTOL  # the tolerance used (also for ascent near-ties)
+    corners: str = "allow"  # the corner rule of the plant (see nustar())
+    moves: np.ndarray | None = None  # (H, W) operator.move_mask of the plant under that rule
 
 
 @dataclass(frozen=True)
@@ -425,8 +445,15 @@ def nustar(
     theta_min: float = DEFAULT_THETA_MIN,
     theta_max: float = DEFAULT_THETA_MAX,
     theta_resolution: float = DEFAULT_THETA_RESOLUTION,
+    corners: str = "allow",
 ) -> NuStarResult:
     """Run the ν* supervisor loop for ``goal`` (row, col).
+
+    ``corners`` is the corner rule (see :func:`.operator.move_mask`): under
+    ``"no-squeeze"`` or ``"forbid"`` a diagonal move past blocked corner cells
+    collides with the first of them (it enters that occupied state, ν = -θ),
+    so the supervisor disables it as any move into an obstacle.  ``"allow"`` is
+    the model the μ-planner paper compares against.
 
     ``grid`` is a (H, W) bool occupancy array (True = blocked) or any object with
     an ``.occupied`` such array (e.g. ``GridMap``).  ``theta=None`` estimates θ*
@@ -451,7 +478,7 @@ def nustar(
         if not theta_min < theta_max or not theta_resolution > 0:
             raise InvalidRequest("need theta_min < theta_max and theta_resolution > 0")
 
-    model = NuStarModel(occ, g)
+    model = NuStarModel(occ, g, corners)
     enabled = model.all_enabled()
     seen = {hashlib.blake2b(enabled.tobytes(), digest_size=16).digest()}
     thetas: list[float] = []
@@ -509,6 +536,8 @@ def nustar(
         enabled=model.enabled_grid(enabled),
         theta_notes=tuple(notes),
         rtol=float(rtol),
+        corners=corners,
+        moves=move_mask(~occ, corners),
     )
 
 
@@ -529,10 +558,13 @@ def ascend(
         if cur == goal:
             return cells, None
         r, c = cur
+        # under "no-squeeze"/"forbid" only the rule's moves (the others enter a
+        # blocked corner cell); "allow" keeps every enabled move, as the paper's plant
+        allowed = int(result.moves[r, c]) if result.moves is not None and result.corners != "allow" else 0xFF
         cand = [
             (nu[r + dr, c + dc], (r + dr, c + dc))
             for k, (dr, dc) in enumerate(OFFSETS)
-            if result.enabled[r, c, k]
+            if result.enabled[r, c, k] and (allowed >> _BIT_OF[(dr, dc)]) & 1
         ]
         best: tuple[int, int] | None = None
         best_nu = -np.inf
@@ -561,9 +593,11 @@ def ascend(
     return cells, f"greedy ascent did not reach the goal within {cap} steps"
 
 
-def _connected(occ: np.ndarray, a: tuple[int, int], b: tuple[int, int]) -> bool:
-    """Whether free cells ``a`` and ``b`` share an 8-connected free component."""
-    labels, _ = ndimage.label(~occ, structure=np.ones((3, 3), dtype=bool))
+def _connected(occ: np.ndarray, a: tuple[int, int], b: tuple[int, int], corners: str = "allow") -> bool:
+    """Whether free cells ``a`` and ``b`` share a free component under the corner
+    rule (8-connected for "allow", 4-connected otherwise; see footprint.components)."""
+    four = np.array([[0, 1, 0], [1, 1, 1], [0, 1, 0]], dtype=bool)
+    labels, _ = ndimage.label(~occ, structure=np.ones((3, 3), dtype=bool) if corners == "allow" else four)
     return bool(labels[a] == labels[b])
 
 
@@ -595,8 +629,9 @@ def nustar_plan(
     elif result.goal != g or result.nu.shape != occ.shape:
         raise InvalidRequest("result was computed for another goal or map")
     cells, why = ascend(result, s)
-    if why is not None and not _connected(occ, s, g):
-        why = f"goal {g} is unreachable from start {s} (no 8-connected free path); {why}"
+    corners = result.corners
+    if why is not None and not _connected(occ, s, g, corners):
+        why = f"goal {g} is unreachable from start {s} (no free path under the corner rule {corners!r}); {why}"
     if not result.converged:
         why = result.reason if why is None else f"{result.reason}; {why}"
     if why is not None:

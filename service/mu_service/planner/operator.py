@@ -15,6 +15,15 @@ this into the Dirichlet problem ``u = 0`` on blocked cells and the border,
 the probability that the walk reaches the goal before it hits an obstacle, which
 does not depend on K1 < K2.
 
+**Corner rule** (:func:`move_mask`).  The paper's automaton has an event to every
+free 8-neighbour (``"allow"``).  A robot cannot pass between two diagonally
+touching blocked cells, so the default ``"no-squeeze"`` drops a diagonal event
+whose two orthogonal cells are both blocked, and ``"forbid"`` (Moving AI's rule)
+one with either blocked.  A dropped event leads to K1, for both of its cells, so
+``P`` stays symmetric and ``A`` an M-matrix.  **Graded cost** (:mod:`.costs`)
+scales a row's events by ``1 - k`` (absorption), which after the diagonal
+scaling is ``S = diag(1 / (1 - k)) - P``, symmetric again.
+
 The solver works on ``A = I - P`` over *all* free cells (goal included), with
 ``P_ij = 1/8`` between free 8-neighbours.  ``A`` is a symmetric, irreducibly
 diagonally dominant M-matrix on every component that touches a blocked cell or
@@ -60,9 +69,16 @@ def neighbour_pairs(free: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return np.concatenate(src), np.concatenate(dst)
 
 
+#: bit index in :func:`move_mask` of the move (dr, dc), as ``_BIT[dr + 1, dc + 1]`` (-1: none)
+_BIT = np.full((3, 3), -1, dtype=np.int64)
+for _d, (_dr, _dc) in enumerate(NEIGHBOURS):
+    _BIT[_dr + 1, _dc + 1] = _d
+
+
 @njit(cache=True, nogil=True)
-def _operator_csr(free, ws, wd):
-    """CSR arrays of ``A = I - P`` over the free cells (row-major, sorted columns)."""
+def _operator_csr(free, moves, diag, ws, wd, bit):
+    """CSR arrays of ``S = D - P`` over the free cells (row-major, sorted columns):
+    ``D = diag[r, c]`` and ``-ws``/``-wd`` for each move set in ``moves``."""
     h, w = free.shape
     idx = np.full((h, w), -1, dtype=np.int64)
     n = 0
@@ -76,13 +92,11 @@ def _operator_csr(free, ws, wd):
     for r in range(h):
         for c in range(w):
             if free[r, c]:
-                for dr in range(-1, 2):
-                    rr = r + dr
-                    if 0 <= rr < h:
-                        for dc in range(-1, 2):
-                            cc = c + dc
-                            if 0 <= cc < w and free[rr, cc]:
-                                nnz += 1
+                m = moves[r, c]
+                nnz += 1
+                for d in range(8):
+                    if (m >> d) & 1:
+                        nnz += 1
     indices = np.empty(nnz, dtype=np.int32)
     data = np.empty(nnz, dtype=np.float64)
     p = 0
@@ -91,21 +105,22 @@ def _operator_csr(free, ws, wd):
             i = idx[r, c]
             if i < 0:
                 continue
+            m = moves[r, c]
             # neighbours in row-major order are in increasing column index
             for dr in range(-1, 2):
                 rr = r + dr
-                if 0 <= rr < h:
-                    for dc in range(-1, 2):
-                        cc = c + dc
-                        if 0 <= cc < w and free[rr, cc]:
-                            indices[p] = idx[rr, cc]
-                            if dr == 0 and dc == 0:
-                                data[p] = 1.0
-                            elif dr != 0 and dc != 0:
-                                data[p] = -wd
-                            else:
-                                data[p] = -ws
-                            p += 1
+                for dc in range(-1, 2):
+                    cc = c + dc
+                    if dr == 0 and dc == 0:
+                        indices[p] = i
+                        data[p] = diag[r, c]
+                        p += 1
+                        continue
+                    if not (m >> bit[dr + 1, dc + 1]) & 1:
+                        continue
+                    indices[p] = idx[rr, cc]
+                    data[p] = -wd if (dr != 0 and dc != 0) else -ws
+                    p += 1
             indptr[i + 1] = p
     return indptr, indices, data, idx
 
@@ -175,14 +190,22 @@ def stencil_weights(stencil: str) -> tuple[float, float]:
         raise ValueError(f"unknown stencil {stencil!r}; expected one of {sorted(STENCILS)}") from None
 
 
-def build_operator(free: np.ndarray, stencil: str = "uniform") -> tuple[sp.csr_matrix, np.ndarray]:
-    """``A = I - P`` over the free cells (row-major order) and the index map.
+def build_operator(free: np.ndarray, stencil: str = "uniform", *, moves: np.ndarray | None = None,
+                   diag: np.ndarray | None = None) -> tuple[sp.csr_matrix, np.ndarray]:
+    """``S = D - P`` over the free cells (row-major order) and the index map.
 
-    Returns ``(A, idx)`` with ``idx`` from :func:`free_index`.
+    ``moves`` (:func:`move_mask`; default: every free 8-neighbour, the rule
+    ``"allow"``) gives the events, ``diag`` ((H, W) float64, default 1, i.e.
+    ``A = I - P``) the diagonal: ``1 / (1 - k)`` for a cell of absorption ``k``
+    (see :mod:`.costs`).  Returns ``(S, idx)`` with ``idx`` from :func:`free_index`.
     """
     ws, wd = stencil_weights(stencil)
     free = np.ascontiguousarray(free, dtype=np.bool_)
-    indptr, indices, data, idx = _operator_csr(free, ws, wd)
+    mv = move_mask(free) if moves is None else np.ascontiguousarray(moves, dtype=np.uint8)
+    dg = np.ones(free.shape) if diag is None else np.ascontiguousarray(diag, dtype=np.float64)
+    if mv.shape != free.shape or dg.shape != free.shape:
+        raise ValueError(f"moves and diag must be {free.shape}, got {mv.shape} and {dg.shape}")
+    indptr, indices, data, idx = _operator_csr(free, mv, dg, ws, wd, _BIT)
     n = len(indptr) - 1
     A = sp.csr_matrix((data, indices, indptr), shape=(n, n))
     A.has_sorted_indices = True
@@ -205,15 +228,26 @@ def _build_operator_reference(free: np.ndarray) -> tuple[sp.csr_matrix, np.ndarr
 
 
 def paper_system(
-    free: np.ndarray, goal: tuple[int, int], k1: float = -1.0, k2: float = 1.0, stencil: str = "uniform"
+    free: np.ndarray, goal: tuple[int, int], k1: float = -1.0, k2: float = 1.0, stencil: str = "uniform",
+    corners: str = "allow", absorption: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The paper's system (eqs. 25-27) built densely, for reference checks.
 
     Returns ``(Pi, chi, idx)`` over the free cells (row-major).  The goal state
     has no events and ``chi_goal = K2``; free cells have events of weight 1/8 to
     free non-goal neighbours and ``chi`` collects the K1/K2 neighbours.
+
+    ``corners``: a diagonal event whose two orthogonal cells are both blocked
+    (``"no-squeeze"``) or either blocked (``"forbid"``) leads to K1 instead of
+    the neighbour; ``"allow"`` is the paper's model.  ``absorption`` ((H, W),
+    values in [0, 1)) is graded cost: a cell of absorption k keeps its events
+    with probability 1 - k and is absorbed at K1 otherwise,
+    ``mu_i = (1 - k_i) (sum_j Pi_ij mu_j + chi_i) + k_i K1``.  Built cell by cell,
+    independently of :func:`move_mask` and of the factor's assembly.
     Intended for small grids only (dense ``n x n``).
     """
+    if corners not in CORNER_RULES:
+        raise ValueError(f"unknown corner rule {corners!r}; expected one of {list(CORNER_RULES)}")
     free = np.asarray(free, dtype=bool)
     h, w = free.shape
     idx = free_index(free)
@@ -222,6 +256,10 @@ def paper_system(
     chi = np.zeros(n)
     gr, gc = goal
     ws, wd = stencil_weights(stencil)
+
+    def is_free(r: int, c: int) -> bool:
+        return 0 <= r < h and 0 <= c < w and bool(free[r, c])
+
     for r in range(h):
         for c in range(w):
             i = idx[r, c]
@@ -233,12 +271,23 @@ def paper_system(
             for dr, dc in NEIGHBOURS:
                 rr, cc = r + dr, c + dc
                 wt = wd if (dr and dc) else ws
-                if not (0 <= rr < h and 0 <= cc < w) or not free[rr, cc]:
+                ok = is_free(rr, cc)
+                if ok and dr and dc:
+                    side_a, side_b = is_free(r + dr, c), is_free(r, c + dc)
+                    if corners == "no-squeeze":
+                        ok = side_a or side_b
+                    elif corners == "forbid":
+                        ok = side_a and side_b
+                if not ok:
                     chi[i] += k1 * wt
                 elif (rr, cc) == (gr, gc):
                     chi[i] += k2 * wt
                 else:
                     Pi[i, idx[rr, cc]] += wt
+            if absorption is not None:
+                k = float(absorption[r, c])
+                Pi[i] *= 1.0 - k
+                chi[i] = (1.0 - k) * chi[i] + k * k1
     return Pi, chi, idx
 
 

@@ -31,24 +31,28 @@ class Plan:
         return [grid.cell_to_world(r, c) for r, c in self.cells]
 
 
-def ascend(field: Field, free: np.ndarray, start: tuple[int, int]) -> list[tuple[int, int]] | None:
+def ascend(field: Field, moves: np.ndarray, start: tuple[int, int]) -> list[tuple[int, int]] | None:
     """Cells visited by greedy ascent from ``start``; None if it stalls.
 
-    At each step the robot moves to the free 8-neighbour with the highest
-    ``log_mu``, which must be strictly higher than the current cell's.  Exact
-    ties go to the first neighbour in the order N, E, S, W, NE, SE, SW, NW
-    (straight moves before diagonal ones).  The walk ends on a goal cell.
+    ``moves`` is the planner's move mask (:attr:`Planner.moves`,
+    :func:`.operator.move_mask`): only the moves its corner rule allows are
+    taken.  At each step the robot moves to the allowed neighbour with the
+    highest ``log_mu``, which must be strictly higher than the current cell's.
+    Exact ties go to the first neighbour in the order N, E, S, W, NE, SE, SW,
+    NW (straight moves before diagonal ones).  The walk ends on a goal cell.
     """
-    arr = ascend_array(field, free, start)
+    arr = ascend_array(field, moves, start)
     return None if arr is None else list(map(tuple, arr.tolist()))
 
 
-def ascend_array(field: Field, free: np.ndarray, start: tuple[int, int]) -> np.ndarray | None:
+def ascend_array(field: Field, moves: np.ndarray, start: tuple[int, int]) -> np.ndarray | None:
     """:func:`ascend` as an (m, 2) int64 array of (row, col)."""
+    if moves.dtype != np.uint8:
+        raise TypeError(f"moves must be a uint8 move mask (operator.move_mask), got dtype {moves.dtype}")
     # a strictly increasing walk visits each free cell at most once
-    maxsteps = int(np.count_nonzero(free)) + 1
+    maxsteps = int(np.count_nonzero(moves)) + 2
     out = np.empty((maxsteps, 2), dtype=np.int64)
-    m = K.ascend(field.log_mu, free, field.goal_mask, int(start[0]), int(start[1]), maxsteps, out)
+    m = K.ascend(field.log_mu, moves, field.goal_mask, int(start[0]), int(start[1]), maxsteps, out)
     if m < 0:
         return None
     return out[:m]

@@ -42,9 +42,9 @@ def _bilinear(lm: np.ndarray, free: np.ndarray, y: float, x: float):  # type: ig
     return v, gy, gx
 
 
-def _best_neighbour(lm: np.ndarray, free: np.ndarray, r: int, c: int) -> tuple[int, int] | None:
-    """The discrete greedy step (same rule and tie order as :func:`path.ascend`)."""
-    k = int(K.best_step(lm, free, r, c))
+def _best_neighbour(lm: np.ndarray, moves: np.ndarray, r: int, c: int) -> tuple[int, int] | None:
+    """The discrete greedy step (same corner rule and tie order as :func:`path.ascend`)."""
+    k = int(K.best_step(lm, moves, r, c))
     if k < 0:
         return None
     dr, dc = NEIGHBOURS[k]
@@ -103,9 +103,16 @@ def _segment_free(free: np.ndarray, p: tuple[float, float], q: tuple[float, floa
 
 
 def smooth_path(field, free: np.ndarray, cells: Sequence[tuple[int, int]], *,  # type: ignore[no-untyped-def]
-                step: float = 0.5) -> list[tuple[float, float]]:
+                moves: np.ndarray, step: float = 0.5) -> list[tuple[float, float]]:
     """Continuous points (row, col in cell units, cell centres at integers)
-    from the discrete path's start to its goal cell."""
+    from the discrete path's start to its goal cell.
+
+    ``moves`` is the planner's move mask (:attr:`Planner.moves`): the discrete
+    fallback steps only as its corner rule allows.  A gradient step never
+    touches a blocked cell (not even at a corner point), so the continuous path
+    cannot slip through a diagonal gap either; a fallback step goes from cell
+    centre to cell centre along an allowed move (under ``"no-squeeze"`` a
+    diagonal one may touch the corner point of one blocked cell, never two)."""
     if not 0 < step <= 0.7:
         raise ValueError(f"step must be in (0, 0.7] cells, got {step!r}")
     lm = field.log_mu
@@ -138,7 +145,7 @@ def smooth_path(field, free: np.ndarray, cells: Sequence[tuple[int, int]], *,  #
                     continue
         # discrete fallback: move to the best neighbour B of the current cell C;
         # lm[B] is at least any interpolated value around C, so V still grows
-        nb = _best_neighbour(lm, free, cr, cc)
+        nb = _best_neighbour(lm, moves, cr, cc)
         if nb is None:  # pragma: no cover - excluded by the maximum principle
             break
         if not _segment_free(free, (y, x), (float(nb[0]), float(nb[1]))) and (y, x) != (float(cr), float(cc)):
@@ -149,7 +156,7 @@ def smooth_path(field, free: np.ndarray, cells: Sequence[tuple[int, int]], *,  #
     cr, cc = int(round(y)), int(round(x))
     if (y, x) != (float(cr), float(cc)):
         pts.append((float(cr), float(cc)))
-    rest = ascend(field, free, (cr, cc)) or [(cr, cc), goal]
+    rest = ascend(field, moves, (cr, cc)) or [(cr, cc), goal]
     pts.extend((float(r), float(c)) for r, c in rest[1:])
     return pts
 
