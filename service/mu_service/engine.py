@@ -206,9 +206,10 @@ class MapSlot:
                 return have[1], have[2]
             grid = base.grid
             occ = inflate(grid.occupied, radius_to_cells(radius_m, float(grid.resolution)))
-            planner = (have[1].updated(occ) if have is not None
-                       else Planner(occ, stencil=stencil, corners=base.corners))
-            labels = components(~occ, planner.corners)
+            vgrid = grid.with_grid(occ) if hasattr(grid, "with_grid") else occ  # the cost layer stays
+            planner = (have[1].updated(vgrid) if have is not None
+                       else Planner(vgrid, stencil=stencil, corners=base.corners, cost_weight=base.cost_weight))
+            labels = components(planner.free, planner.corners)
             self.variants[key] = (version, planner, labels)
             self.variants.move_to_end(key)
             while len(self.variants) > limits.MAX_ROBOT_VARIANTS:

@@ -143,7 +143,7 @@ ALPHA_PX = [
         (255, 255, 255, 0),  # transparent white: trinary p=.25 unknown; scale unknown
         (0, 0, 0, 0),  # transparent black: trinary p=1 occ; scale unknown
         (255, 255, 255, 200),  # translucent white: trinary p=.054 free; scale unknown
-        (128, 128, 128, 255),  # opaque grey: trinary p=.374 unknown; scale unknown (in between)
+        (128, 128, 128, 255),  # opaque grey: trinary p=.374 unknown; scale graded (in between)
     ]
 ]
 
@@ -164,8 +164,12 @@ def test_alpha_trinary_averages_alpha_in(tmp_path):
 def test_alpha_scale_mode_makes_translucent_unknown(tmp_path):
     save_image(tmp_path / "alpha.png", ALPHA_PX, mode="RGBA")
     g = GridMap.load(write_yaml(tmp_path / "alpha.yaml", "alpha.png", mode="scale"), unknown_as_free=True)
-    np.testing.assert_array_equal(g.unknown[0], [False, False, True, True, True, True])
+    np.testing.assert_array_equal(g.unknown[0], [False, False, True, True, True, False])
     np.testing.assert_array_equal(g.occupied[0], [True, False, False, False, False, False])
+    # opaque grey 128: p = 1 - 128/255 = .498, rint((.498 - .25) / .4 * 100) = 62,
+    # cost floor(62 / 100 * 254) = 157; translucent pixels are unknown (255)
+    np.testing.assert_array_equal(g.cost[0], [254, 0, 255, 255, 255, 157])
+    assert g.unknown_as_free and list(g.level[0]) == [0, 0, 252, 252, 252, 157]
 
 
 # ----------------------------------------------------------------- YAML
@@ -234,11 +238,18 @@ def test_yaml_mode_defaults_to_trinary(tmp_path):
     np.testing.assert_array_equal(g.unknown, TINY_UNK)
 
 
-def test_yaml_scale_mode_in_between_is_unknown(tmp_path):
+def test_yaml_scale_mode_in_between_is_graded_cost(tmp_path):
+    # p = 1 - v/255 against the default thresholds .25/.65 (map_server), then the
+    # static layer's cost = floor(value / 100 * 254):
+    #   0: p=1 -> 254; 89: p=.651 > .65 -> 254; 90: p=.647 -> rint(99.3)=99 -> 251;
+    #   150: p=.412 -> rint(40.4)=40 -> 101; 191: p=.25098 -> rint(.25)=0 -> 0;
+    #   192: p=.247 < .25 -> 0; 255 -> 0
     save_image(tmp_path / "s.png", [[0, 89, 90, 150, 191, 192, 255]])
-    g = GridMap.load(write_yaml(tmp_path / "s.yaml", "s.png", mode="scale"), unknown_as_free=True)
-    np.testing.assert_array_equal(g.occupied[0], [True, True, False, False, False, False, False])
-    np.testing.assert_array_equal(g.unknown[0], [False, False, True, True, True, False, False])
+    for unknown_as_free in (False, True):
+        g = GridMap.load(write_yaml(tmp_path / "s.yaml", "s.png", mode="scale"), unknown_as_free=unknown_as_free)
+        np.testing.assert_array_equal(g.cost[0], [254, 254, 251, 101, 0, 0, 0])
+        np.testing.assert_array_equal(g.occupied[0], [True, True, False, False, False, False, False])
+        np.testing.assert_array_equal(g.unknown[0], [False] * 7)
 
 
 def test_yaml_raw_mode(tmp_path):

@@ -36,18 +36,37 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--corners", choices=("allow", "no-squeeze", "forbid"), default="no-squeeze",
                     help="corner rule for diagonal steps (default no-squeeze: never between two blocked cells; "
                          "forbid: never past a blocked cell, as Moving AI; allow: the paper's model)")
+    ap.add_argument("--costmap", help="8-bit greyscale image of Nav2 costs (0-255) of the map's size")
+    ap.add_argument("--inflation", metavar="INSCRIBED,INFLATION[,SCALING]",
+                    help="add Nav2 inflation costs: inscribed radius, inflation radius (metres) and "
+                         "cost_scaling_factor (default 3)")
+    ap.add_argument("--cost-weight", type=float, default=None,
+                    help="decay rate of the field per cell of cost 252 (default 3; 0 ignores costs)")
     args = ap.parse_args(argv)
 
     from .core import Planner
     from .grid import GridMap
 
+    from .costs import DEFAULT_COST_WEIGHT
+
     try:
-        grid = GridMap.load(args.map, unknown_as_free=args.unknown_free)
-    except MapLoadError as e:
+        grid = GridMap.load(args.map, unknown_as_free=args.unknown_free, costmap=args.costmap)
+        if args.inflation:
+            vals = [float(v) for v in args.inflation.split(",")]
+            if len(vals) not in (2, 3):
+                raise ValueError(f"--inflation expects INSCRIBED,INFLATION[,SCALING], got {args.inflation!r}")
+            grid = grid.with_inflation(*vals)
+        planner_kw = dict(corners=args.corners,
+                          cost_weight=DEFAULT_COST_WEIGHT if args.cost_weight is None else args.cost_weight)
+    except (MapLoadError, ValueError, PlannerError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     t0 = time.perf_counter()
-    planner = Planner(grid, corners=args.corners)
+    try:
+        planner = Planner(grid, **planner_kw)  # type: ignore[arg-type]
+    except PlannerError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
     t_factor = time.perf_counter() - t0
     goals = args.goal or [_default_goal(grid)]
     try:
@@ -74,6 +93,8 @@ def main(argv: list[str] | None = None) -> int:
         "residual": field.residual,
         "factor": planner.factor_kind,
         "corners": planner.corners,
+        "cost_weight": planner.cost_weight,
+        "cost_max": int(max(grid.cost[r, c] for r, c in plan.cells)) if grid.cost is not None else 0,
         "factor_seconds": t_factor,
         "field_seconds": field.seconds,
     }

@@ -43,6 +43,7 @@ from .factor import Factorization
 from .field import Field
 from .supernodal import SupernodalFactor, TreeOutgrown
 from .metrics import obstacle_distance, obstacle_distance_updated
+from .costs import DEFAULT_COST_WEIGHT, as_cost_array, blocked_by_cost, check_cost_weight, cost_levels, diagonal_table
 from .operator import CORNER_RULES, STENCILS, build_operator, free_index, move_mask
 from .ordering import nested_dissection
 from .path import Plan, ascend_array, make_plan
@@ -66,6 +67,19 @@ def _as_cell(value: Any, what: str) -> Cell:
                 continue
             raise InvalidRequest(f"{what} must hold integer cells, got {value!r}")
     return int(r), int(c)
+
+
+def _cost_layer(grid: Any, cost: Any, shape: tuple[int, ...]) -> tuple[np.ndarray | None, np.ndarray]:
+    """(cost layer or None, level grid) of a Planner's map: ``cost`` if given, else the grid's."""
+    if cost is None:
+        cost = getattr(grid, "cost", None)
+    if cost is None:
+        return None, np.zeros(shape, dtype=np.uint8)
+    try:
+        c = as_cost_array(cost, shape)  # type: ignore[arg-type]
+    except ValueError as exc:
+        raise InvalidRequest(str(exc)) from None
+    return c, cost_levels(c, c.shape, bool(getattr(grid, "unknown_as_free", False)))
 
 
 def residual_tolerance(log_mu: np.ndarray) -> float:
@@ -108,6 +122,8 @@ class Planner:
         progress: Callable[[float], None] | None = None,
         stencil: str = "uniform",
         corners: str = DEFAULT_CORNERS,
+        cost_weight: float = DEFAULT_COST_WEIGHT,
+        cost: Any = None,
         _factor: Any = None,
     ) -> None:
         if corners not in CORNER_RULES:
@@ -131,15 +147,20 @@ class Planner:
         self.stencil = stencil
         self.weights = STENCILS[stencil]
         self.occupied = np.ascontiguousarray(occ, dtype=bool)
+        #: the cost layer (Nav2 units, uint8 (H, W)) or None: the grid's, or ``cost``
+        self.cost, self.level = _cost_layer(grid, cost, self.occupied.shape)
+        if self.cost is not None:  # its blocked cells are blocked (a GridMap has them already)
+            self.occupied = self.occupied | blocked_by_cost(self.cost, bool(getattr(grid, "unknown_as_free", False)))
         self.free = ~self.occupied
         self.shape = self.occupied.shape
         #: the corner rule: "allow", "no-squeeze" or "forbid" (see operator.move_mask)
         self.corners = corners
         #: the automaton's events: bit d of moves[r, c] is the move NEIGHBOURS[d]
         self.moves = move_mask(self.free, corners)
-        #: the diagonal of each free cell is dlut[level[r, c]] (1 without costs)
-        self.level = np.zeros(self.shape, dtype=np.uint8)
-        self.dlut = np.ones(256)
+        #: decay rate of the field per cell of cost 252 (see mu_service.planner.costs)
+        self.cost_weight = check_cost_weight(cost_weight)
+        #: the diagonal of each free cell is dlut[level[r, c]] = 1 / (1 - k): 1 at cost 0
+        self.dlut = diagonal_table(self.cost_weight, stencil)
         t0 = time.perf_counter()
         self.n_free = int(np.count_nonzero(self.free))
         self._index: np.ndarray | None = None
@@ -207,30 +228,44 @@ class Planner:
         return self._rowcol
 
     # --------------------------------------------------------------- updates
-    def updated(self, grid_or_occupied: Any, *, changed: Iterable[Cell] | None = None) -> "Planner":
+    def updated(self, grid_or_occupied: Any, *, changed: Iterable[Cell] | None = None,
+                cost: Any = None) -> "Planner":
         """A new Planner for a new version of the map, reusing this one's work.
 
         ``grid_or_occupied`` is the new map (a GridMap, an object with a boolean
-        ``occupied`` array, or the array itself) of the same shape; ``changed``
-        optionally lists the (row, col) cells that differ (they are checked
-        against the grids' difference, which is always computed: it costs a
-        millisecond at 1024²).  ``self`` is not modified and stays valid: it can
-        keep answering, from any thread, while the new Planner is built.
+        ``occupied`` array, or the array itself) of the same shape; its cost
+        layer is the GridMap's (``cost`` overrides it; a bare array keeps this
+        planner's layer).  ``changed`` optionally lists the (row, col) cells
+        that differ (they are checked against the grids' difference, which is
+        always computed: it costs a millisecond at 1024²).  ``self`` is not
+        modified and stays valid: it can keep answering, from any thread, while
+        the new Planner is built.  The corner rule, stencil and cost weight carry
+        over.
 
         With the (default) supernodal double factor, only the fronts whose
-        boxes contain or touch a changed cell, and their ancestors, are
-        recomputed (see :meth:`.supernodal.SupernodalFactor.updated`); the
-        results equal, to rounding, those of ``Planner(new_grid)`` (which may
-        order the unknowns differently).  A planner on a log-domain factor (a
-        maze) refactorizes the new map in the log domain; a map of another
-        shape is factorized from scratch.
+        boxes grown by one cell contain a changed cell (a change of state or of
+        cost), and their ancestors, are recomputed (see
+        :meth:`.supernodal.SupernodalFactor.updated`): a changed cell is an
+        orthogonal cell of the diagonal moves between its neighbours, and each
+        of those neighbours lies in such a box, so their rows are assembled
+        again too.  The results equal, to rounding, those of
+        ``Planner(new_grid)`` (which may order the unknowns differently).  A
+        planner on a log-domain factor (a maze) refactorizes the new map in the
+        log domain; a map of another shape is factorized from scratch.
         """
         occ = getattr(grid_or_occupied, "occupied", grid_or_occupied)
         occ = np.ascontiguousarray(np.asarray(occ), dtype=bool)
-        kw: dict[str, Any] = dict(k1=self.k1, k2=self.k2, stencil=self.stencil, corners=self.corners)
+        if cost is None and getattr(grid_or_occupied, "cost", None) is None and not hasattr(grid_or_occupied, "level"):
+            cost = self.cost  # a bare occupancy: the cost layer stays
+        kw: dict[str, Any] = dict(k1=self.k1, k2=self.k2, stencil=self.stencil, corners=self.corners,
+                                  cost_weight=self.cost_weight, cost=cost)
         if occ.shape != self.shape or self.factor is None or not np.any(~occ):
             return Planner(grid_or_occupied, mode=self.mode, **kw)
-        diff = np.argwhere(occ != self.occupied)
+        new_cost, level = _cost_layer(grid_or_occupied, cost, occ.shape)
+        if new_cost is not None:
+            occ = occ | blocked_by_cost(new_cost, bool(getattr(grid_or_occupied, "unknown_as_free", False)))
+        free = ~occ
+        diff = np.argwhere((occ != self.occupied) | ((level != self.level) & free))
         if changed is not None:
             listed = {_as_cell(c, "changed cell") for c in changed}
             missing = [tuple(map(int, d)) for d in diff if tuple(map(int, d)) not in listed]
@@ -240,18 +275,17 @@ class Planner:
         factor: Any = None
         if not diff.size:
             factor = self.factor  # immutable: shared
+        elif not np.any(free):
+            factor = None
         elif isinstance(self.factor, SupernodalFactor):
-            # the changed cells' own rows, and the diagonal moves of their
-            # neighbours (a changed cell is an orthogonal cell of those): every
-            # front whose box grown by one cell contains a changed cell is redone
             try:
-                factor = self.factor.updated(~occ, diff[:, 0], diff[:, 1], moves=move_mask(~occ, self.corners),
-                                             level=self.level, dlut=self.dlut)
+                factor = self.factor.updated(free, diff[:, 0], diff[:, 1], moves=move_mask(free, self.corners),
+                                             level=level, dlut=self.dlut)
             except TreeOutgrown:
                 factor = None
         elif self.factor.kind == "log":
-            A = self._operator(~occ, move_mask(~occ, self.corners))
-            factor = Factorization(A, nested_dissection(~occ), mode="log") if np.any(~occ) else None
+            A = self._operator(free, move_mask(free, self.corners), level)
+            factor = Factorization(A, nested_dissection(free), mode="log")
         if factor is None:
             p = Planner(grid_or_occupied, mode=self.mode, **kw)
         else:
@@ -259,7 +293,8 @@ class Planner:
             p.factor_seconds = time.perf_counter() - t0
         old = self._distance
         if old is not None:  # the obstacle distance, recomputed around the change only
-            p._distance = obstacle_distance_updated(old, occ, diff[:, 0], diff[:, 1]) if diff.size else old
+            moved = np.argwhere(occ != self.occupied)
+            p._distance = obstacle_distance_updated(old, occ, moved[:, 0], moved[:, 1]) if moved.size else old
         return p
 
     # ------------------------------------------------------------------ info

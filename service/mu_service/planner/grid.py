@@ -51,9 +51,12 @@ RGB(A) first.  Then ``occ = shade`` if ``negate`` else ``occ = 1 - shade``
   the defaults) and a fully transparent black one ``occ = 1`` (occupied).
 * ``scale``: any pixel whose alpha is below 255 (not fully opaque) is
   unknown.  Otherwise (alpha is **not** averaged in) the same strict
-  thresholds give occupied / free.  Nav2 maps the values in between linearly
-  to costs 0..100; this binary grid has no costs, so **in-between values are
-  unknown** here.
+  thresholds give occupied / free, and the values in between become **graded
+  cost**, as Nav2 does: map_server's occupancy
+  ``rint((occ - free_thresh) / (occupied_thresh - free_thresh) * 100)`` read by
+  the static layer (``trinary_costmap: false``) as the cost
+  ``floor(value / 100 * 254)``, 254 at 100, 255 for unknown
+  (:attr:`GridMap.cost`; see :mod:`~mu_service.planner.costs`).
 * ``raw``: the pixel is the occupancy value itself, ``v = round(shade * 255)``
   (alpha and ``negate`` are ignored, as in Nav2).  Nav2 keeps ``0 <= v <= 100``
   as the occupancy probability in percent and makes every other value (e.g.
@@ -72,6 +75,11 @@ Required (as in Nav2): ``image`` (path, relative to the YAML file's directory
 unless absolute), ``resolution`` (> 0), ``origin`` ``[x, y, yaw]``,
 ``occupied_thresh``, ``free_thresh``, ``negate`` (0/1 or a boolean).
 Optional: ``mode`` (``trinary`` | ``scale`` | ``raw``, default ``trinary``).
+Cost layer keys (ours; Nav2 ignores them): ``costmap`` (an 8-bit greyscale
+image of the map's size whose pixel values are Nav2 costs 0-255, path relative
+to the YAML file) and ``inflation`` (``{inscribed_radius, inflation_radius,
+cost_scaling_factor}`` in metres: Nav2's inflation-layer formula, see
+:func:`~mu_service.planner.costs.inflation_costs`); layers combine by maximum.
 Other keys are ignored.  Both thresholds must lie in [0, 1] and
 ``free_thresh < occupied_thresh`` (Nav2 itself checks the order only when
 saving; we refuse such a file on load).
@@ -174,6 +182,14 @@ class GridMap:
       arrays).  It describes the *source*: whether those cells are blocked was
       decided at load time (``unknown_as_free``), and :meth:`with_cells` /
       :meth:`with_grid` carry it unchanged.
+    * ``cost`` is an optional cost layer in Nav2 costmap units (uint8 (H, W),
+      see :mod:`~mu_service.planner.costs`): 0 free, 1-252 graded, 253 and 254
+      blocked, 255 unknown (blocked unless ``unknown_as_free``).  Cells the
+      layer blocks are made ``occupied`` on construction, so ``occupied`` is
+      always the whole blocked mask; a cell may also be occupied with a graded
+      cost (the occupancy says so).  Built by ``GridMap(occupied, cost=...)``,
+      loaded from a ROS YAML in ``mode: scale`` or with a ``costmap`` image,
+      or computed by :meth:`with_inflation`.
 
     Equality is identity (``eq=False``); compare grids with
     :meth:`free_space_hash` or ``np.array_equal``.
@@ -184,9 +200,22 @@ class GridMap:
     origin: tuple[float, float, float] = (0.0, 0.0, 0.0)
     source: str | None = None
     unknown: np.ndarray | None = None
+    #: Nav2 costmap values (uint8 (H, W)) or None; see mu_service.planner.costs
+    cost: np.ndarray | None = None
+    #: whether cells of cost 255 (unknown) are free (planned as cost 252) or blocked
+    unknown_as_free: bool = False
 
     def __post_init__(self) -> None:
         occ = _frozen_bool_grid(self.occupied, "occupied")
+        object.__setattr__(self, "unknown_as_free", bool(self.unknown_as_free))
+        if self.cost is not None:
+            from .costs import as_cost_array, blocked_by_cost
+
+            cost = as_cost_array(self.cost, occ.shape)
+            object.__setattr__(self, "cost", cost)
+            blocked = blocked_by_cost(cost, self.unknown_as_free)
+            if np.any(blocked & ~occ):  # the cost layer's blocked cells are blocked
+                occ = _frozen_bool_grid(occ | blocked, "occupied")
         object.__setattr__(self, "occupied", occ)
 
         try:
@@ -218,9 +247,13 @@ class GridMap:
 
     # ------------------------------------------------------------------ build
     @classmethod
-    def load(cls, path: str | os.PathLike[str], *, unknown_as_free: bool = False) -> "GridMap":
+    def load(cls, path: str | os.PathLike[str], *, unknown_as_free: bool = False,
+             costmap: str | os.PathLike[str] | None = None) -> "GridMap":
         """Load a map file; the format follows the suffix (see the module docstring).
 
+        ``costmap``: an 8-bit greyscale image of the same size whose pixel values
+        are Nav2 costs (0-255), combined by maximum with the map's own cost
+        layer (a YAML's ``mode: scale``, ``costmap`` or ``inflation`` keys).
         Raises :class:`MapLoadError` for every failure.
         """
         p = Path(path)
@@ -237,7 +270,11 @@ class GridMap:
                 path, f"unknown map file suffix {p.suffix!r} (expected one of {', '.join(known)})"
             )
         _check_readable(p, path)
-        return loader(p, path, unknown_as_free=unknown_as_free)
+        grid = loader(p, path, unknown_as_free=unknown_as_free)
+        if costmap is not None:
+            extra = _load_costmap_image(Path(costmap), costmap, grid.shape)
+            grid = grid.with_grid(grid.occupied, extra if grid.cost is None else np.maximum(grid.cost, extra))
+        return grid
 
     @classmethod
     def from_array(
@@ -373,8 +410,12 @@ class GridMap:
             grid[r, c] = False
         return self.with_grid(grid)
 
-    def with_grid(self, occupied: np.ndarray) -> "GridMap":
-        """A new map with the same metadata and grid ``occupied`` (same shape)."""
+    def with_grid(self, occupied: np.ndarray, cost: np.ndarray | None | bool = True) -> "GridMap":
+        """A new map with the same metadata and grid ``occupied`` (same shape).
+
+        ``cost``: the new cost layer (an array, or None for none); the default
+        ``True`` keeps this map's.
+        """
         arr = np.asarray(occupied)
         if arr.shape != self.occupied.shape:
             raise ValueError(
@@ -387,7 +428,43 @@ class GridMap:
             origin=self.origin,
             source=self.source,
             unknown=self.unknown,
+            cost=self.cost if cost is True else cost,  # type: ignore[arg-type]
+            unknown_as_free=self.unknown_as_free,
         )
+
+    # ------------------------------------------------------------------ costs
+    @property
+    def level(self) -> np.ndarray:
+        """(H, W) uint8 cost level the planner uses per cell: the graded cost 1-252,
+        252 for an unknown cell planned as free, 0 elsewhere (all 0 without costs)."""
+        from .costs import cost_levels
+
+        return cost_levels(self.cost, self.shape, self.unknown_as_free)
+
+    def cost_or_zero(self) -> np.ndarray:
+        """The cost layer, or zeros without one (uint8 (H, W))."""
+        return self.cost if self.cost is not None else np.zeros(self.shape, dtype=np.uint8)
+
+    def cost_hash(self) -> str:
+        """Hex SHA-256 over the shape and the cost layer ("" without one)."""
+        if self.cost is None:
+            return ""
+        h = hashlib.sha256()
+        h.update(struct.pack("<qq", *self.shape))
+        h.update(self.cost.tobytes())
+        return h.hexdigest()
+
+    def with_inflation(self, inscribed_radius: float, inflation_radius: float,
+                       cost_scaling_factor: float = 3.0) -> "GridMap":
+        """This map with a cost layer from Nav2's inflation-layer formula
+        (:func:`~mu_service.planner.costs.inflation_costs`; radii in metres),
+        combined by maximum with the current layer, as Nav2 combines layers."""
+        from .costs import inflation_costs
+
+        infl = inflation_costs(self.occupied, self.resolution, inscribed_radius, inflation_radius,
+                               cost_scaling_factor)
+        cost = infl if self.cost is None else np.maximum(self.cost, infl)
+        return self.with_grid(self.occupied, cost)
 
     def _check_cells(self, cells: Iterable[tuple[int, int]], what: str) -> list[tuple[int, int]]:
         out: list[tuple[int, int]] = []
@@ -533,6 +610,13 @@ def _image_map(
         occupied_thresh=occupied_thresh,
         free_thresh=free_thresh,
     )
+    cost = None
+    if mode == "scale":
+        # the in-between values are graded occupancy: Nav2 costs (see _scale_costs)
+        cost = _scale_costs(rgb_sum, alpha, maxval, negate=negate, occupied_thresh=occupied_thresh,
+                            free_thresh=free_thresh)
+        unknown = cost == 255
+        occ = cost == 254
     blocked = occ if unknown_as_free else (occ | unknown)
     return GridMap(
         occupied=blocked,
@@ -540,6 +624,8 @@ def _image_map(
         origin=origin,
         source=os.fspath(path),
         unknown=unknown,
+        cost=cost,
+        unknown_as_free=unknown_as_free,
     )
 
 
@@ -643,7 +729,7 @@ def _load_ros_yaml(p: Path, path: _PathArg, *, unknown_as_free: bool) -> GridMap
     if not image_path.is_file():
         raise MapLoadError(path, f"image {os.fspath(image_path)!r} is not a regular file")
 
-    return _image_map(
+    grid = _image_map(
         image_path,
         path,
         mode=mode,
@@ -655,6 +741,92 @@ def _load_ros_yaml(p: Path, path: _PathArg, *, unknown_as_free: bool) -> GridMap
         unknown_as_free=unknown_as_free,
         what=f"image {os.fspath(image_path)!r}",
     )
+    costmap = doc.get("costmap")
+    if costmap is not None:
+        if not isinstance(costmap, str) or not costmap.strip():
+            raise MapLoadError(path, f"'costmap' must be a non-empty path string, got {costmap!r}")
+        cpath = Path(os.path.expanduser(costmap))
+        if not cpath.is_absolute():
+            cpath = p.parent / cpath
+        extra = _load_costmap_image(cpath, path, grid.shape)
+        grid = grid.with_grid(grid.occupied, extra if grid.cost is None else np.maximum(grid.cost, extra))
+    infl = doc.get("inflation")
+    if infl is not None:
+        grid = _yaml_inflation(grid, infl, path)
+    return grid
+
+
+def _yaml_inflation(grid: GridMap, infl: object, path: _PathArg) -> GridMap:
+    """The ``inflation`` key: ``{inscribed_radius, inflation_radius[, cost_scaling_factor]}`` (metres)."""
+    from .errors import InvalidRequest
+
+    if not isinstance(infl, dict):
+        raise MapLoadError(path, f"'inflation' must be a mapping of inscribed_radius, inflation_radius and "
+                                 f"cost_scaling_factor, got {infl!r}")
+    allowed = {"inscribed_radius", "inflation_radius", "cost_scaling_factor"}
+    unknown_keys = sorted(set(map(str, infl)) - allowed)
+    if unknown_keys:
+        raise MapLoadError(path, f"'inflation' has unknown key(s) {', '.join(unknown_keys)}; "
+                                 f"expected {', '.join(sorted(allowed))}")
+    missing = [k for k in ("inscribed_radius", "inflation_radius") if k not in infl]
+    if missing:
+        raise MapLoadError(path, f"'inflation' needs {', '.join(missing)}")
+    try:
+        return grid.with_inflation(infl["inscribed_radius"], infl["inflation_radius"],
+                                   infl.get("cost_scaling_factor", 3.0))
+    except InvalidRequest as exc:
+        raise MapLoadError(path, f"'inflation': {exc}") from None
+
+
+def _scale_costs(rgb_sum: np.ndarray, alpha: np.ndarray | None, maxval: float, *, negate: bool,
+                 occupied_thresh: float, free_thresh: float) -> np.ndarray:
+    """Nav2 costs of a ``mode: scale`` image: map_server's occupancy then the
+    static layer's ``interpretValue`` (``trinary_costmap: false``).
+
+    map_server: not fully opaque -> unknown; ``occ > occupied_thresh`` -> 100;
+    ``occ < free_thresh`` -> 0; else ``rint((occ - free) / (occupied - free) * 100)``.
+    Static layer (lethal_threshold 100): unknown -> 255, ``>= 100`` -> 254, else
+    ``floor(value / 100 * 254)``.
+    """
+    shade = (rgb_sum / 3.0) / maxval
+    p = shade if negate else 1.0 - shade
+    with np.errstate(invalid="ignore", divide="ignore"):
+        value = np.rint((p - free_thresh) / (occupied_thresh - free_thresh) * 100.0)
+    value = np.where(occupied_thresh < p, 100.0, np.where(p < free_thresh, 0.0, value))
+    cost = np.where(value >= 100.0, 254, np.floor(value / 100.0 * 254.0)).astype(np.uint8)
+    if alpha is not None:
+        cost[alpha < maxval] = 255
+    return cost
+
+
+def _load_costmap_image(cpath: Path, path: _PathArg, shape: tuple[int, int]) -> np.ndarray:
+    """An 8-bit greyscale image whose pixel values are Nav2 costs 0-255."""
+    from PIL import Image
+
+    if not cpath.is_file():
+        raise MapLoadError(path, f"costmap image {os.fspath(cpath)!r} not found")
+    try:
+        with Image.open(cpath) as img:
+            img.load()
+            if img.mode not in ("L", "P") or (img.mode == "P" and img.getpalette() is not None
+                                               and not _grey_palette(img)):
+                raise MapLoadError(path, f"costmap image {os.fspath(cpath)!r} must be 8-bit greyscale "
+                                         f"(pixel value = cost 0-255), got mode {img.mode}")
+            arr = np.asarray(img.convert("L") if img.mode == "P" else img, dtype=np.uint8)
+    except MapLoadError:
+        raise
+    except Exception as exc:
+        raise MapLoadError(path, f"cannot read costmap image {os.fspath(cpath)!r}: {exc}") from exc
+    if arr.shape != tuple(shape):
+        raise MapLoadError(path, f"costmap image {os.fspath(cpath)!r} is {arr.shape[0]}x{arr.shape[1]}, "
+                                 f"the map is {shape[0]}x{shape[1]}")
+    return np.ascontiguousarray(arr)
+
+
+def _grey_palette(img: object) -> bool:
+    pal = img.getpalette()  # type: ignore[attr-defined]
+    rgb = np.asarray(pal[: 3 * 256]).reshape(-1, 3)
+    return bool(np.all(rgb[:, 0] == rgb[:, 1]) and np.all(rgb[:, 1] == rgb[:, 2]))
 
 
 def _load_movingai(p: Path, path: _PathArg, *, unknown_as_free: bool) -> GridMap:
