@@ -514,12 +514,15 @@ def _check_readable(p: Path, path: _PathArg) -> None:
 
 
 def _read_pixels(image_path: Path) -> tuple[np.ndarray, np.ndarray | None, float]:
-    """``(rgb_sum, alpha, maxval)`` of an image, in raw channel units.
+    """``(rgb_sum, alpha, maxval)`` of an image, in raw integer channel units.
 
-    ``rgb_sum`` is R + G + B (a greyscale pixel has R = G = B), ``alpha``
-    the alpha channel (``None`` when the image has none), ``maxval`` the channel
-    maximum (255, or 65535 for 16-bit greyscale).  Pillow errors propagate; the
-    caller wraps them.
+    ``rgb_sum`` is R + G + B (a greyscale pixel has R = G = B; for greyscale
+    images it is returned as the single channel ``v`` and ``maxval`` marks it,
+    see :func:`_classify_pixels`), ``alpha`` the alpha channel (``None`` when
+    the image has none), ``maxval`` the channel maximum (255, or 65535 for
+    16-bit greyscale).  Integer arrays throughout (a 6711x2394 map is 16 MB per
+    array, not 128 MB of float64).  Pillow errors propagate; the caller wraps
+    them.
     """
     from PIL import Image
 
@@ -528,22 +531,53 @@ def _read_pixels(image_path: Path) -> tuple[np.ndarray, np.ndarray | None, float
         img: Image.Image = opened
         mode = img.mode
         if mode in ("I;16", "I;16L", "I;16B", "I;16N", "I"):
-            vals = np.asarray(img).astype(np.float64)
-            if vals.size and (vals.min() < 0 or vals.max() > 65535):
+            vals = np.asarray(img)
+            if vals.size and (int(vals.min()) < 0 or int(vals.max()) > 65535):
                 raise ValueError(f"{mode} pixel values outside 0..65535")
-            return 3.0 * vals, None, 65535.0
+            return vals, None, 65535.0
         if mode == "1":
             img = img.convert("L")
             mode = "L"
         if mode == "L" and "transparency" not in img.info:
-            return 3.0 * np.asarray(img).astype(np.float64), None, 255.0
+            return np.asarray(img), None, 255.0
         bands = img.getbands()
         has_alpha = "A" in bands or "a" in bands or "transparency" in img.info
         img = img.convert("RGBA" if has_alpha else "RGB")
-        arr = np.asarray(img).astype(np.float64)
-    rgb_sum = arr[..., :3].sum(axis=2)
-    alpha = arr[..., 3] if has_alpha else None
-    return rgb_sum, alpha, 255.0
+        arr = np.asarray(img)
+    rgb_sum = arr[..., :3].sum(axis=2, dtype=np.uint16)
+    alpha = np.ascontiguousarray(arr[..., 3]) if has_alpha else None
+    return rgb_sum, alpha, -255.0  # negative: ``rgb_sum`` holds R + G + B, not one grey channel
+
+
+def _classify_pixels(
+    values: np.ndarray,
+    alpha: np.ndarray | None,
+    maxval: float,
+    **rules: object,
+) -> tuple[np.ndarray, np.ndarray]:
+    """``(occupied, unknown)`` of integer pixels by :func:`_classify`'s rules.
+
+    ``_classify`` is elementwise in (R + G + B, alpha), so it runs once on
+    every possible pixel value (a lookup table of at most 766 x 256 entries)
+    and the image is classified by indexing: a few ms and no float copies of
+    the image.  ``maxval`` > 0: ``values`` is one grey channel of that range;
+    ``maxval`` < 0: ``values`` is R + G + B of 8-bit channels.
+    """
+    if maxval > 0:  # grey: the table is indexed by the channel value
+        top = int(maxval)
+        dom = 3.0 * np.arange(top + 1, dtype=np.float64)
+        occ_t, unk_t = _classify(dom, None, float(top), **rules)  # type: ignore[arg-type]
+        return occ_t[values], unk_t[values]
+    dom = np.arange(3 * 255 + 1, dtype=np.float64)
+    if alpha is None:
+        occ_t, unk_t = _classify(dom, None, 255.0, **rules)  # type: ignore[arg-type]
+        return occ_t[values], unk_t[values]
+    a = np.arange(256, dtype=np.float64)
+    occ_t, unk_t = _classify(dom[:, None] + 0 * a[None, :], 0 * dom[:, None] + a[None, :], 255.0,
+                             **rules)  # type: ignore[arg-type]
+    key = values.astype(np.uint32) * 256
+    key += alpha
+    return occ_t.ravel()[key], unk_t.ravel()[key]
 
 
 def _classify(
@@ -601,7 +635,7 @@ def _image_map(
         raise MapLoadError(path, f"cannot read {what}: {exc}") from exc
     if rgb_sum.ndim != 2 or rgb_sum.shape[0] < 1 or rgb_sum.shape[1] < 1:
         raise MapLoadError(path, f"{what} has no pixels (shape {rgb_sum.shape})")
-    occ, unknown = _classify(
+    occ, unknown = _classify_pixels(
         rgb_sum,
         alpha,
         maxval,
@@ -618,6 +652,7 @@ def _image_map(
         unknown = cost == 255
         occ = cost == 254
     blocked = occ if unknown_as_free else (occ | unknown)
+    del occ
     return GridMap(
         occupied=blocked,
         resolution=resolution,
