@@ -235,7 +235,10 @@ def as_rect(value: Rect | Mapping[str, Any] | Sequence[Any], occupied: bool | No
 
 
 def as_grid(value: Any) -> GridData:
-    """A :class:`GridData` from a GridData or a 2-D array-like (nonzero = occupied)."""
+    """A :class:`GridData` from a GridData or a 2-D array-like (nonzero = occupied).
+
+    Grids too large for the update payload limit as one byte per cell are sent as
+    bits (``encoding="bits"``)."""
     if isinstance(value, GridData):
         return value
     import numpy as np
@@ -243,8 +246,11 @@ def as_grid(value: Any) -> GridData:
     arr = np.asarray(value)
     if arr.ndim != 2:
         raise ValueError(f"a grid must be 2-D, got shape {arr.shape}")
+    h, w = int(arr.shape[0]), int(arr.shape[1])
+    if h * w + 1024 > limits.MAX_UPDATE_PAYLOAD_BYTES:
+        return GridData(height=h, width=w, data=np.packbits(arr != 0, axis=None).tobytes(), encoding="bits")
     data = (arr != 0).astype(np.uint8).tobytes()
-    return GridData(height=int(arr.shape[0]), width=int(arr.shape[1]), data=data)
+    return GridData(height=h, width=w, data=data)
 
 
 def _simple_plan(start: Any, goal: Any, rid: Any, deadline_ms: float, min_version: Any) -> SimplePlan | None:

@@ -13,6 +13,7 @@ __all__ = [
     "MAX_UPDATE_CELLS",
     "MAX_UPDATE_RECTS",
     "MAX_GRID_CELLS",
+    "MAX_GRID_SIDE",
     "MAX_FIELD_CELLS",
     "MAX_DOWNSAMPLE",
     "MAX_ID_LENGTH",
@@ -34,8 +35,12 @@ MAX_GOALS = 64
 MAX_UPDATE_CELLS = 262_144
 #: Most rectangles in one update.
 MAX_UPDATE_RECTS = 4_096
-#: Largest grid (height * width) a whole-grid replacement may carry.
-MAX_GRID_CELLS = 4096 * 4096
+#: Largest grid (height * width cells) the service serves or a whole-grid replacement
+#: may carry: 8192 x 8192.  Within it, the service's memory budget (``--memory-mb``)
+#: decides what fits: a map whose estimated memory exceeds it is refused at load time.
+MAX_GRID_CELLS = 8192 * 8192
+#: Longest side (height or width, cells) of a grid, e.g. 16384 x 4096.
+MAX_GRID_SIDE = 16384
 #: Largest field (after downsampling) a field query returns, in cells.
 MAX_FIELD_CELLS = 1024 * 1024
 #: Largest downsampling factor of a field query.

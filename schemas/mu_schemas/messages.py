@@ -36,6 +36,7 @@ from .limits import (
     MAX_DOWNSAMPLE,
     MAX_GOALS,
     MAX_GRID_CELLS,
+    MAX_GRID_SIDE,
     MAX_ID_LENGTH,
     MAX_ROBOT_RADIUS_M,
     MAX_TOLERANCE_M,
@@ -283,20 +284,30 @@ class Rect(BaseModel):
 
 
 class GridData(BaseModel):
-    """A whole occupancy grid: ``height * width`` bytes, row-major, 0 = free, else occupied."""
+    """A whole occupancy grid, row-major.
+
+    ``encoding`` ``"u8"`` (default): ``height * width`` bytes, 0 = free, else occupied.
+    ``"bits"``: ``ceil(height * width / 8)`` bytes of bits, most significant bit first
+    (``numpy.packbits``), 1 = occupied; grids beyond the update payload limit in
+    ``u8`` (16 MiB) fit this way up to MAX_GRID_CELLS.
+    """
 
     model_config = ConfigDict(extra="forbid")
-    height: Annotated[StrictInt, Field(ge=1)]
-    width: Annotated[StrictInt, Field(ge=1)]
+    height: Annotated[StrictInt, Field(ge=1, le=MAX_GRID_SIDE)]
+    width: Annotated[StrictInt, Field(ge=1, le=MAX_GRID_SIDE)]
     data: StrictBytes
+    encoding: Literal["u8", "bits"] = "u8"
 
     @model_validator(mode="after")
     def _check_size(self) -> "GridData":
-        if self.height * self.width > MAX_GRID_CELLS:
+        cells = self.height * self.width
+        if cells > MAX_GRID_CELLS:
             raise ValueError(f"grid of {self.height}x{self.width} exceeds {MAX_GRID_CELLS} cells")
-        if len(self.data) != self.height * self.width:
+        need = cells if self.encoding == "u8" else -(-cells // 8)
+        if len(self.data) != need:
+            what = "height*width" if self.encoding == "u8" else "ceil(height*width/8)"
             raise ValueError(
-                f"grid data has {len(self.data)} bytes, expected height*width = {self.height * self.width}"
+                f"grid data has {len(self.data)} bytes, expected {what} = {need} ({self.encoding})"
             )
         return self
 

@@ -332,6 +332,10 @@ class Engine:
             raise ValueError(f"invalid map name {name!r}")
         if name in self.maps:
             raise ValueError(f"map {name!r} given twice")
+        h, w = grid.shape
+        if max(h, w) > limits.MAX_GRID_SIDE or h * w > limits.MAX_GRID_CELLS:
+            raise ValueError(f"map {name!r} is {h}x{w} cells; grids may have at most {limits.MAX_GRID_SIDE} "
+                             f"cells a side and {limits.MAX_GRID_CELLS} cells (mu_schemas.limits)")
         version = 0
         if self.store is not None:
             saved = self.store.load(name)

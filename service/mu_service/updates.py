@@ -62,7 +62,11 @@ def apply_update(current: np.ndarray, update: MapUpdate) -> AppliedUpdate:
             raise UpdateRejected(
                 f"grid of {g.height}x{g.width} does not match the {h}x{w} map",
                 {"shape": [h, w], "given": [g.height, g.width]})
-        new = np.frombuffer(g.data, dtype=np.uint8).reshape(shape) != 0
+        raw = np.frombuffer(g.data, dtype=np.uint8)
+        if g.encoding == "bits":
+            new = np.unpackbits(raw, count=h * w).reshape(shape).astype(bool)
+        else:
+            new = raw.reshape(shape) != 0
     else:
         occ = np.zeros(shape, dtype=bool)
         free = np.zeros(shape, dtype=bool)

@@ -120,8 +120,15 @@ def test_update_limits(engine, cave):
     assert limits.MAX_UPDATE_CELLS == 262_144 and limits.MAX_UPDATE_RECTS == 4096
     refused(engine, "update", "cave", {"set_occupied": [[0, 0]] * (limits.MAX_UPDATE_CELLS + 1)})
     refused(engine, "update", "cave", {"rects": [{"r0": 0, "c0": 0, "r1": 0, "c1": 0}] * (limits.MAX_UPDATE_RECTS + 1)})
-    # a grid claiming more than MAX_GRID_CELLS, or another shape: nothing of that size is made
+    # a grid claiming more than MAX_GRID_CELLS or MAX_GRID_SIDE, data of the wrong length, or
+    # another shape: nothing of that size is made
+    assert limits.MAX_GRID_CELLS == 8192 * 8192 and limits.MAX_GRID_SIDE == 16384
     refused(engine, "update", "cave", {"grid": {"height": 4097, "width": 4096, "data": b"\0"}})
+    refused(engine, "update", "cave", {"grid": {"height": 8193, "width": 8192, "data": b"\0",
+                                                "encoding": "bits"}})
+    refused(engine, "update", "cave", {"grid": {"height": 16385, "width": 1, "data": b"\0" * 16385}})
+    refused(engine, "update", "cave", {"grid": {"height": h, "width": w, "data": bytes(h * w),
+                                                "encoding": "bits"}})
     refused(engine, "update", "cave", {"grid": {"height": 2**40, "width": 2**40, "data": b""}})
     refused(engine, "update", "cave", {"grid": {"height": h + 1, "width": w, "data": bytes((h + 1) * w)}})
     # cells and rectangles outside the map ("updates larger than the map")

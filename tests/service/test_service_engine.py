@@ -181,6 +181,11 @@ def test_updates_increment_versions_and_plans_avoid_new_obstacles(engine, cave, 
     assert events[-1].freed == [mid]
     rep = ok(plan(engine, start=list(start), goal=list(goal)), s.PlanReply)
     assert rep.version == 2 and rep.cells == path
+    # the same replacement as bits (the form of grids beyond 16 MiB as bytes): blocks mid again
+    bits = np.packbits(cave.with_cells(occupied=[mid]).occupied, axis=None).tobytes()
+    ack = ok(engine.handle("update", "cave", s.packb({"grid": {"height": cave.height, "width": cave.width,
+                                                                "data": bits, "encoding": "bits"}})), s.UpdateAck)
+    assert ack.version == 3 and ack.changed == 1 and events[-1].occupied == [mid]
 
 
 def test_state_store_roundtrip_and_crash_safety(tmp_path, cave):
