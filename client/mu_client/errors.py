@@ -14,7 +14,8 @@ The hierarchy::
     │   ├── NoValidPath            NO_VALID_PATH (7)
     │   ├── Timeout                TIMEOUT (8): the *service's* deadline passed
     │   ├── Overloaded             OVERLOADED (9)
-    │   └── StaleVersion           STALE_VERSION (10)
+    │   ├── StaleVersion           STALE_VERSION (10)
+    │   └── MemoryBudgetExceeded   MEMORY_BUDGET_EXCEEDED (11)
     ├── TransportError             no usable answer came back over Zenoh
     │   ├── NoService              no service answered (none running, or it vanished)
     │   ├── ZenohError             Zenoh itself failed (session, config, bad reply)
@@ -51,6 +52,7 @@ __all__ = [
     "Timeout",
     "Overloaded",
     "StaleVersion",
+    "MemoryBudgetExceeded",
     "TransportError",
     "NoService",
     "ZenohError",
@@ -162,6 +164,14 @@ class StaleVersion(PlanError):
     code = ErrorCode.STALE_VERSION
 
 
+class MemoryBudgetExceeded(PlanError):
+    """MEMORY_BUDGET_EXCEEDED: what the request needs (e.g. a footprint variant's
+    factorization) does not fit the service's memory budget; ``details`` carries
+    ``estimate_bytes`` and ``budget_bytes``."""
+
+    code = ErrorCode.MEMORY_BUDGET_EXCEEDED
+
+
 class TransportError(MuError):
     """No usable answer came back over Zenoh."""
 
@@ -194,7 +204,8 @@ class ClientClosed(MuError):
 ERROR_CLASSES: dict[ErrorCode, type[PlanError]] = {
     cls.code: cls
     for cls in (UnknownError, InvalidRequest, UnknownMap, StartOutsideMap, GoalOutsideMap,
-                StartOccupied, GoalOccupied, NoValidPath, Timeout, Overloaded, StaleVersion)
+                StartOccupied, GoalOccupied, NoValidPath, Timeout, Overloaded, StaleVersion,
+                MemoryBudgetExceeded)
 }
 
 

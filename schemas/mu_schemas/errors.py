@@ -34,6 +34,7 @@ class ErrorCode(IntEnum):
     TIMEOUT = (8, "the request's deadline passed before it could be answered")
     OVERLOADED = (9, "the service's request queue is full; retry later")
     STALE_VERSION = (10, "the map version does not match the one the request requires")
+    MEMORY_BUDGET_EXCEEDED = (11, "what the request needs does not fit the service's memory budget")
 
     @classmethod
     def from_name(cls, name: str) -> "ErrorCode":

@@ -64,7 +64,9 @@ __all__ = [
     "UpdateAck",
     "MapEvent",
     "StatusRequest",
+    "MapMemory",
     "MapStatus",
+    "MemoryStatus",
     "CacheStatus",
     "QueueStatus",
     "LatencyStatus",
@@ -218,6 +220,27 @@ class InfoRequest(Message):
     """Optional payload of a ``mu/maps/{map}/info`` query (an empty payload is fine)."""
 
 
+class MapMemory(BaseModel):
+    """What the service keeps of one map within its memory budget (``--memory-mb``)."""
+
+    model_config = ConfigDict(extra="forbid")
+    #: Bytes resident for the map now: grid, factor, index arrays, kept update matrices.
+    resident_bytes: int
+    #: Of which kept update matrices (they make partial refactorization fast).
+    kept_update_bytes: int
+    #: Update matrices are kept for subtrees of at least this many free cells; None:
+    #: none are kept, so every map update refactorizes the whole map.
+    keep_cells: int | None
+    #: The estimate made before factorizing (resident + transient while factorizing);
+    #: None when the service runs without a budget.
+    estimate_bytes: int | None
+    #: Accounted peak while the newest factorization ran (0 when not reported).
+    peak_bytes: int
+    #: Footprint variants (robot radius, stencil) held now, and their bytes.
+    variants: int
+    variant_bytes: int
+
+
 class MapInfo(Message):
     """The answer to an info query."""
 
@@ -233,6 +256,8 @@ class MapInfo(Message):
     n_free: int
     free_space_hash: str
     source: str
+    #: What the service keeps of this map within its memory budget.
+    memory: MapMemory | None = None
 
 
 class FieldRequest(_GoalsMixin):
@@ -390,6 +415,7 @@ class MapStatus(BaseModel):
     factor_seconds: float
     factor_bytes: int
     updates_applied: int
+    memory: MapMemory | None = None
 
 
 class CacheStatus(BaseModel):
@@ -426,6 +452,29 @@ class LatencyStatus(BaseModel):
     max: float
 
 
+class MemoryStatus(BaseModel):
+    """The service's memory budget and what it holds (``--memory-mb``)."""
+
+    model_config = ConfigDict(extra="forbid")
+    #: The budget; None: unlimited (nothing is refused; the accounting still runs).
+    limit_bytes: int | None
+    #: The process itself when the service started (Python, libraries, Zenoh reserve).
+    baseline_bytes: int
+    #: Everything accounted: baseline, maps, variants, solves, the largest transient, cache.
+    committed_bytes: int
+    #: ``limit_bytes - committed_bytes`` (None when unlimited).
+    available_bytes: int | None
+    #: The field cache's capacity within the budget.
+    cache_bytes: int
+    #: Reserved for the largest factorization or update (they run one at a time).
+    transient_bytes: int
+    #: The process's resident set now and its peak (VmRSS, VmHWM).
+    rss_bytes: int
+    peak_rss_bytes: int
+    #: Maps and variants refused with MEMORY_BUDGET_EXCEEDED so far.
+    refused: int
+
+
 class Status(Message):
     """The answer to a ``mu/status`` query."""
 
@@ -437,6 +486,7 @@ class Status(Message):
     #: Requests by kind then outcome: ``{"plan": {"OK": 10, "NO_VALID_PATH": 1}, ...}``.
     requests: dict[str, dict[str, int]]
     latency_ms: LatencyStatus
+    memory: MemoryStatus | None = None
 
 
 class ErrorReply(Message):

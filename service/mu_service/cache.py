@@ -141,6 +141,17 @@ class FieldCache:
             self._bytes -= s
             self.evictions += 1
 
+    def resize(self, capacity_bytes: int) -> None:
+        """Set the capacity; the least recently used entries go until it holds."""
+        if capacity_bytes < 0:
+            raise ValueError("cache capacity must be >= 0")
+        with self._lock:
+            self.capacity_bytes = int(capacity_bytes)
+            while self._bytes > self.capacity_bytes and self._items:
+                _, (_, s) = self._items.popitem(last=False)
+                self._bytes -= s
+                self.evictions += 1
+
     def purge(self, predicate: Callable[[Hashable], bool]) -> int:
         """Drop every entry whose key satisfies ``predicate``; returns how many."""
         with self._lock:

@@ -2,11 +2,15 @@
 
     mu-service --map maps/cave.png [--map NAME=PATH ...] [--zenoh-config FILE]
                [--listen EP ...] [--connect EP ...] [--state-dir DIR] [--workers N]
-               [--cache-mb MB] [--queue-size N] [--log-level LEVEL]
+               [--cache-mb MB] [--memory-mb MB] [--queue-size N] [--log-level LEVEL]
 
 A map given as ``PATH`` is named after the file stem (``maps/cave.png`` -> ``cave``).
 An image with a ROS map YAML of the same stem beside it (``maps/cave.yaml`` whose
 ``image`` is that file) is loaded through the YAML, so resolution and origin apply.
+
+With ``--memory-mb`` every map is estimated before any is factorized; a map that does
+not fit is refused with a message naming its estimate and the budget, exit status 2
+(see :mod:`mu_service.budget`).
 """
 
 from __future__ import annotations
@@ -72,7 +76,12 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                    help="enable multicast scouting (off by default without a config file)")
     p.add_argument("--state-dir", metavar="DIR", help="persist every map version here and resume from it")
     p.add_argument("--workers", type=int, default=max(1, os.cpu_count() or 1), help="planning worker threads")
-    p.add_argument("--cache-mb", type=float, default=256.0, help="field cache capacity (MiB)")
+    p.add_argument("--cache-mb", type=float, default=None,
+                   help="field cache capacity (MiB; default 256, shrunk to fit --memory-mb)")
+    p.add_argument("--memory-mb", type=float, default=None, metavar="MB",
+                   help="memory budget of the whole process (MiB): maps, factors, kept update matrices, "
+                        "the field cache and robot footprint variants are chosen to fit it, and a map that "
+                        "cannot fit is refused at start-up (default: unlimited)")
     p.add_argument("--robot", action="append", default=[], metavar="NAME=RADIUS",
                    help="a named robot profile: requests with robot=NAME plan with obstacles "
                         "inflated by RADIUS metres (repeatable)")
@@ -89,17 +98,40 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                         "ZENOH_RUNTIME environment variable wins)")
     p.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
     args = p.parse_args(argv)
-    if args.workers < 1 or args.queue_size < 1 or args.cache_mb < 0 or args.deadline_ms <= 0:
-        p.error("--workers and --queue-size must be >= 1, --cache-mb >= 0, --deadline-ms > 0")
+    if (args.workers < 1 or args.queue_size < 1 or (args.cache_mb is not None and not args.cache_mb >= 0)
+            or not args.deadline_ms > 0 or (args.memory_mb is not None and not args.memory_mb > 0)):
+        p.error("--workers and --queue-size must be >= 1, --cache-mb >= 0, --deadline-ms > 0, --memory-mb > 0")
     return args
 
 
+def _peek_shape(path: Path) -> tuple[int, int] | None:
+    """(height, width) of a map file from its header, without decoding it (None if unknown)."""
+    try:
+        if path.suffix.lower() in (".yaml", ".yml"):
+            import yaml
+
+            doc = yaml.safe_load(path.read_text(encoding="utf-8"))
+            image = Path(os.path.expanduser(str(doc["image"])))
+            path = image if image.is_absolute() else path.parent / image
+        if path.suffix.lower() == ".map":
+            with open(path, "rb") as fh:
+                head = fh.read(256).decode("ascii", "replace").split("\n")
+            dims = {ln.split()[0]: int(ln.split()[1]) for ln in head[1:3] if len(ln.split()) == 2}
+            return dims["height"], dims["width"]
+        from PIL import Image
+
+        with Image.open(path) as img:  # reads the header only
+            return int(img.height), int(img.width)
+    except Exception:
+        return None
+
+
 def _factorize(engine: Any, name: str, grid: Any, console: Any) -> Any:
-    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
     with Progress(TextColumn("factorizing [bold]{task.description}"), BarColumn(),
-                  TextColumn("{task.percentage:>3.0f}%"), TimeElapsedColumn(),
-                  console=console, transient=True) as progress:
+                  TextColumn("{task.percentage:>3.0f}%"), TimeElapsedColumn(), TextColumn("eta"),
+                  TimeRemainingColumn(), console=console, transient=True) as progress:
         task = progress.add_task(f"{name} ({grid.height}x{grid.width})", total=1.0)
         slot = engine.add_map(name, grid, progress=lambda done: progress.update(task, completed=float(done)))
         progress.update(task, completed=1.0)
@@ -155,12 +187,34 @@ def main(argv: list[str] | None = None) -> int:
                   file=sys.stderr)
             return 2
         robots[name] = radius
-    engine = Engine(cache_mb=args.cache_mb, state_dir=args.state_dir, default_deadline_ms=args.deadline_ms,
-                    robots=robots)
+    from mu_schemas import limits
+    from mu_service.budget import mib
+    from mu_service.planner import MemoryBudgetExceeded
+
+    for name, path in specs:  # before decoding anything: the grid limits, from the file headers
+        shape = _peek_shape(path)
+        if shape is not None and (max(shape) > limits.MAX_GRID_SIDE or shape[0] * shape[1] > limits.MAX_GRID_CELLS):
+            console.print(f"mu-service: error: map {name!r} ({path}) is {shape[0]}x{shape[1]} cells; grids may "
+                          f"have at most {limits.MAX_GRID_SIDE} cells a side and {limits.MAX_GRID_CELLS} cells")
+            return 2
     try:
+        engine = Engine(cache_mb=args.cache_mb, state_dir=args.state_dir, default_deadline_ms=args.deadline_ms,
+                        robots=robots, memory_mb=args.memory_mb, workers=args.workers)
+    except MemoryBudgetExceeded as exc:
+        console.print(f"mu-service: error: {exc}")
+        return 2
+    try:
+        grids = {}
+        t_load = {}
         for name, path in specs:
             t0 = time.perf_counter()
-            grid = GridMap.load(path)
+            grids[name] = GridMap.load(path)
+            t_load[name] = t0
+        # every map is estimated and accounted before the first one is factorized
+        engine.admit(list(grids.items()))
+        for name, path in specs:
+            t0 = t_load[name]
+            grid = grids.pop(name)
             slot = _factorize(engine, name, grid, console)
             g = slot.grid
             out.print(f"mu-service: map [bold]{name}[/] from {path}: {g.height}x{g.width} cells, "
@@ -170,7 +224,7 @@ def main(argv: list[str] | None = None) -> int:
             if stop.is_set():
                 engine.close()
                 return 0
-    except (MapLoadError, ValueError, OSError) as exc:
+    except (MapLoadError, MemoryBudgetExceeded, ValueError, OSError) as exc:
         console.print(f"mu-service: error: {exc}")
         engine.close()
         return 2
@@ -192,7 +246,9 @@ def main(argv: list[str] | None = None) -> int:
     except Exception:
         connect = "[]"
     out.print(f"mu-service: zenoh {config.get_json('mode')} {server.instance} listening on {listen}, "
-              f"connecting to {connect}; {args.workers} workers, cache {args.cache_mb:g} MiB")
+              f"connecting to {connect}; {args.workers} workers, cache {mib(engine.cache.capacity_bytes)}"
+              + ("" if args.memory_mb is None else f", memory budget {mib(engine.budget.limit)} "
+                 f"({mib(engine.budget.committed())} committed)"))
     out.print(f"mu-service: ready; serving {', '.join(names)} on mu/maps/{{map}}/(plan|info|field|update), "
               f"status on mu/status"
               + ("" if args.no_replicas else f"; as replica {server.instance} on mu/replicas/{server.instance}/..."))

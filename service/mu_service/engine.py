@@ -54,6 +54,7 @@ from mu_schemas import limits
 from mu_schemas.fastpath import simple_plan_request
 from mu_service import _hot
 from mu_service.planner import _kernels
+from mu_service.budget import Budget, baseline_now, build_planner
 from mu_service.cache import CacheTimeout, FieldCache
 from mu_service.stats import Stats
 from mu_service.store import StateStore
@@ -195,10 +196,10 @@ class MapSlot:
         ``stencil``, at ``version``; built on first use (incrementally from an
         older version when there is one) and kept for at most
         MAX_ROBOT_VARIANTS (radius, stencil) pairs."""
-        from mu_service.planner import Planner
         from mu_service.planner.footprint import components, inflate, radius_to_cells
 
         key = (radius_m, stencil)
+        budget = self.engine.budget
         with self.variant_lock:
             have = self.variants.get(key)
             if have is not None and have[0] == version:
@@ -207,13 +208,29 @@ class MapSlot:
             grid = base.grid
             occ = inflate(grid.occupied, radius_to_cells(radius_m, float(grid.resolution)))
             vgrid = grid.with_grid(occ) if hasattr(grid, "with_grid") else occ  # the cost layer stays
-            planner = (have[1].updated(vgrid) if have is not None
-                       else Planner(vgrid, stencil=stencil, corners=base.corners, cost_weight=base.cost_weight))
+            if have is None:
+                # admitted on its own estimate, before anything large is allocated;
+                # least recently used variants make room (see mu_service.budget)
+                from mu_service.budget import estimate_map
+
+                keep = budget.admit_variant(self.name, key, estimate_map(~occ),
+                                            evict=lambda: self.engine._evict_variant(self, key))
+            try:
+                with budget.heavy:
+                    planner = have[1].updated(vgrid) if have is not None else \
+                        build_planner(vgrid, keep_cells=keep, stencil=stencil, corners=base.corners,
+                                      cost_weight=base.cost_weight)
+            except BaseException:
+                if have is None:
+                    budget.drop_variant(self.name, key)
+                raise
+            finally:
+                self.engine.cache.resize(budget.cache_bytes)  # variants squeeze a default cache
             labels = components(planner.free, planner.corners)
             self.variants[key] = (version, planner, labels)
             self.variants.move_to_end(key)
             while len(self.variants) > limits.MAX_ROBOT_VARIANTS:
-                self.variants.popitem(last=False)
+                budget.drop_variant(self.name, self.variants.popitem(last=False)[0])
             return planner, labels
 
     def path_clear(self, cells: Sequence[tuple[int, int]] | np.ndarray) -> bool:
@@ -273,8 +290,11 @@ class MapSlot:
             t0 = time.perf_counter()
             try:
                 # incremental: only the fronts touched by the changed cells are
-                # refactorized (Planner.updated); a fresh factorization otherwise
-                planner = previous.updated(grid) if previous is not None else Planner(grid)
+                # refactorized (Planner.updated); a fresh factorization otherwise.
+                # One at a time under a budget: their transient is reserved once
+                with self.engine.budget.heavy:
+                    planner = previous.updated(grid) if previous is not None else Planner(grid)
+                self.engine.budget.factorized(self.name, planner)
             except Exception:
                 log.exception("refactorization of %r version %d failed", self.name, version)
                 with self.cond:
@@ -298,15 +318,23 @@ class MapSlot:
 class Engine:
     """All served maps, the field cache and the counters; see the module docstring."""
 
-    def __init__(self, *, cache_mb: float = 256.0, state_dir: str | None = None,
+    def __init__(self, *, cache_mb: float | None = None, state_dir: str | None = None,
                  default_deadline_ms: float = DEFAULT_DEADLINE_MS, instance: str = "local",
-                 update_capacity: int = 256, robots: dict[str, float] | None = None) -> None:
+                 update_capacity: int = 256, robots: dict[str, float] | None = None,
+                 memory_mb: float | None = None, workers: int = 1, baseline_bytes: int | None = None) -> None:
         #: named robot profiles: name -> radius (metres)
         self.robots: dict[str, float] = dict(robots or {})
         #: per-thread: the current request must not wait or compute (see handle())
         self._cached_only = threading.local()
         self._cached_only.flag = False
-        self.cache = FieldCache(int(cache_mb * 1024 * 1024))
+        #: the memory budget (mu_service.budget): None = unlimited; ``cache_mb`` None is
+        #: the default cache (256 MiB, shrunk to fit a budget), a number an explicit one;
+        #: ``baseline_bytes`` the process's own memory (default: its RSS now + a reserve)
+        self.budget = Budget(None if memory_mb is None else int(memory_mb * (1 << 20)),
+                             baseline_bytes=baseline_now() if baseline_bytes is None else int(baseline_bytes),
+                             workers=workers + 1,  # the workers and one more (the refactorer's caller)
+                             cache_bytes=None if cache_mb is None else int(cache_mb * (1 << 20)))
+        self.cache = FieldCache(self.budget.cache_bytes)
         self.stats = Stats()
         self.store = StateStore(state_dir) if state_dir else None
         self.default_deadline_ms = float(default_deadline_ms)
@@ -349,15 +377,61 @@ class Engine:
             else:
                 self.store.save(name, 0, grid.occupied)
         if planner is None:
-            planner = Planner(grid, progress=progress)
-            # a double factor near underflow (very large open maps, narrow mazes) is
-            # checked now, so that a switch to the log-domain factor happens at load
-            # time rather than inside the first plan query that needs it
-            planner.verify()
+            # the budget's estimate and choice come before anything large is allocated
+            keep = self.admit([(name, grid)])[name]
+            try:
+                with self.budget.heavy:
+                    planner = build_planner(grid, keep_cells=keep, progress=progress)
+                    # a double factor near underflow (very large open maps, narrow mazes) is
+                    # checked now, so that a switch to the log-domain factor happens at load
+                    # time rather than inside the first plan query that needs it
+                    self.budget.check_fallback(name, planner)
+                    planner.verify()
+            except BaseException:
+                self.budget.forget(name)
+                raise
+            self.budget.factorized(name, planner)
+            self.cache.resize(self.budget.cache_bytes)
+        else:
+            self.budget.adopt(name, planner)
         slot = MapSlot(self, name, grid, version, planner, self.update_capacity)
         self.maps[name] = slot
         slot.start()
         return slot
+
+    def admit(self, maps: Sequence[tuple[str, Any]]) -> dict[str, int]:
+        """Estimate and account maps in the memory budget before factorizing them.
+
+        Returns each map's kept-update threshold (``keep_cells``).  Raises
+        :class:`~mu_service.planner.errors.MemoryBudgetExceeded` naming the map, its
+        estimate and the budget when one does not fit; nothing is allocated for it.
+        Admitting several maps at once (the CLI does) lets them share one choice;
+        :meth:`add_map` admits a map that was not admitted before.
+        """
+        todo = [(n, g) for n, g in maps if n not in self.budget.maps]
+        if todo:
+            self.budget.admit_grids(todo)
+        return {n: self.budget.keep_of(n) for n, _ in maps}
+
+    def _evict_variant(self, asking: MapSlot, key: Any) -> bool:
+        """Drop the least recently used footprint variant (``asking``'s first, then
+        other maps' whose lock is free); False when there is none to drop."""
+        for slot in [asking] + [s for s in self.maps.values() if s is not asking]:
+            if slot is not asking and not slot.variant_lock.acquire(blocking=False):
+                continue
+            try:
+                for k in list(slot.variants):
+                    if slot is asking and k == key:
+                        continue
+                    del slot.variants[k]
+                    self.budget.drop_variant(slot.name, k)
+                    log.info("dropped the %g m %s variant of %r to make room in the memory budget",
+                             k[0], k[1], slot.name)
+                    return True
+            finally:
+                if slot is not asking:
+                    slot.variant_lock.release()
+        return False
 
     def close(self) -> None:
         for slot in self.maps.values():
@@ -581,7 +655,11 @@ class Engine:
         if fast and (radius > 0 or stencil != "uniform"):
             raise _NotCached()  # variants may need building
         if radius > 0 or stencil != "uniform":
-            planner, labels = slot.variant(radius, planner, rv, stencil)
+            try:
+                planner, labels = slot.variant(radius, planner, rv, stencil)
+            except PlannerError as exc:  # MEMORY_BUDGET_EXCEEDED above all
+                raise ServiceError(ErrorCode.from_name(exc.code), str(exc), _budget_details(exc),
+                                   version=rv) from None
         if radius > 0 or tol_cells > 0:
             goals = self._footprint_goals(slot, grid, planner, labels, start, goals, radius, tol_cells, rv)
         key = (slot.name, rv, tuple(goals), radius, stencil)
@@ -746,6 +824,7 @@ class Engine:
             "resolution": float(grid.resolution), "origin": [float(v) for v in grid.origin],
             "version": version, "ready_version": ready, "n_free": int(grid.n_free),
             "free_space_hash": grid.free_space_hash(), "source": str(grid.source or ""),
+            "memory": self.budget.map_report(slot.name),
         })
 
     def _status(self) -> bytes:
@@ -761,7 +840,7 @@ class Engine:
                          "height": int(h), "width": int(w), "n_free": int(grid.n_free),
                          "factor_seconds": float(getattr(planner, "factor_seconds", 0.0)),
                          "factor_bytes": int(getattr(planner, "nbytes", 0)),
-                         "updates_applied": applied})
+                         "updates_applied": applied, "memory": self.budget.map_report(slot.name)})
         return packb({
             "protocol": PROTOCOL_VERSION, "instance": self.instance,
             "uptime_s": time.monotonic() - self.started, "maps": maps,
@@ -770,6 +849,7 @@ class Engine:
                       "computed": cs.computed, "evictions": cs.evictions, "hit_rate": cs.hit_rate},
             "queue": {"depth": depth, "capacity": capacity, "workers": workers, "busy": busy},
             "requests": self.stats.counts(), "latency_ms": self.stats.latency(),
+            "memory": self.budget.report(),
         })
 
     # ------------------------------------------------------------- updates
@@ -842,6 +922,13 @@ class Engine:
             self.on_event(name, event)
         except Exception:
             log.exception("failed to publish the event of %r version %d", name, version)
+
+
+def _budget_details(exc: Exception) -> dict[str, Any]:
+    """``estimate_bytes`` and ``budget_bytes`` of a MemoryBudgetExceeded, else {}."""
+    if hasattr(exc, "estimate_bytes"):
+        return {"estimate_bytes": int(exc.estimate_bytes), "budget_bytes": int(exc.budget_bytes)}  # type: ignore[attr-defined]
+    return {}
 
 
 def _world_points(grid: Any, cells: Sequence[tuple[int, int]] | np.ndarray) -> list[tuple[float, float]]:

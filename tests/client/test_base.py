@@ -52,7 +52,7 @@ def test_every_error_code_has_its_class():
              ErrorCode.GOAL_OUTSIDE_MAP: "GoalOutsideMap", ErrorCode.UNKNOWN_MAP: "UnknownMap",
              ErrorCode.INVALID_REQUEST: "InvalidRequest", ErrorCode.TIMEOUT: "Timeout",
              ErrorCode.OVERLOADED: "Overloaded", ErrorCode.STALE_VERSION: "StaleVersion",
-             ErrorCode.UNKNOWN: "UnknownError"}
+             ErrorCode.MEMORY_BUDGET_EXCEEDED: "MemoryBudgetExceeded", ErrorCode.UNKNOWN: "UnknownError"}
     for code, cls in E.ERROR_CLASSES.items():
         assert cls.__name__ == names[code]
         assert issubclass(cls, E.PlanError) and issubclass(cls, E.MuError)

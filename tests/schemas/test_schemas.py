@@ -35,10 +35,11 @@ def test_error_codes_have_nav2_names_values_and_phrases():
     assert names == [
         "UNKNOWN", "INVALID_REQUEST", "UNKNOWN_MAP", "START_OUTSIDE_MAP", "GOAL_OUTSIDE_MAP",
         "START_OCCUPIED", "GOAL_OCCUPIED", "NO_VALID_PATH", "TIMEOUT", "OVERLOADED", "STALE_VERSION",
+        "MEMORY_BUDGET_EXCEEDED",
     ]
-    assert [int(c) for c in s.ErrorCode] == list(range(11))
+    assert [int(c) for c in s.ErrorCode] == list(range(12))
     assert all(c.phrase and isinstance(c.phrase, str) for c in s.ErrorCode)
-    assert len({c.phrase for c in s.ErrorCode}) == 11
+    assert len({c.phrase for c in s.ErrorCode}) == 12
     assert s.ErrorCode(7) is s.ErrorCode.NO_VALID_PATH
 
 
@@ -46,7 +47,7 @@ def test_error_code_from_core_exception_names():
     from mu_service.planner import errors as core
 
     for cls in (core.InvalidRequest, core.StartOutsideMap, core.GoalOutsideMap, core.StartOccupied,
-                core.GoalOccupied, core.NoValidPath, core.PlannerError):
+                core.GoalOccupied, core.NoValidPath, core.MemoryBudgetExceeded, core.PlannerError):
         assert s.ErrorCode.from_name(cls.code).name == cls.code
     assert s.ErrorCode.from_name("NOT_A_CODE") is s.ErrorCode.UNKNOWN
 

@@ -14,6 +14,7 @@ from .errors import (
     GoalOutsideMap,
     InvalidRequest,
     MapLoadError,
+    MemoryBudgetExceeded,
     NoValidPath,
     PlannerError,
     StartOccupied,
@@ -48,4 +49,5 @@ __all__ = [
     "GoalOccupied",
     "NoValidPath",
     "MapLoadError",
+    "MemoryBudgetExceeded",
 ]

@@ -124,6 +124,7 @@ class Planner:
         corners: str = DEFAULT_CORNERS,
         cost_weight: float = DEFAULT_COST_WEIGHT,
         cost: Any = None,
+        keep_cells: int | None = None,
         _factor: Any = None,
     ) -> None:
         if corners not in CORNER_RULES:
@@ -161,6 +162,9 @@ class Planner:
         self.cost_weight = check_cost_weight(cost_weight)
         #: the diagonal of each free cell is dlut[level[r, c]] = 1 / (1 - k): 1 at cost 0
         self.dlut = diagonal_table(self.cost_weight, stencil)
+        #: update matrices of subtrees with at least this many free cells are kept for
+        #: fast :meth:`updated` (None: the factor's default); memory against update speed
+        self.keep_cells = None if keep_cells is None else int(keep_cells)
         t0 = time.perf_counter()
         self.n_free = int(np.count_nonzero(self.free))
         self._index: np.ndarray | None = None
@@ -171,8 +175,9 @@ class Planner:
         elif self.n_free:
             if mode in ("auto", "double"):
                 # multifrontal Cholesky by dense fronts (see .supernodal)
+                keep: dict[str, Any] = {} if self.keep_cells is None else {"keep_cells": self.keep_cells}
                 self.factor = SupernodalFactor(self.free, progress=progress, stencil=stencil, moves=self.moves,
-                                               level=self.level, dlut=self.dlut)
+                                               level=self.level, dlut=self.dlut, **keep)
             else:
                 # the scalar up-looking LDL^T: the log-domain factor ("log") and
                 # its double-precision twin kept as a reference ("scalar")
@@ -258,7 +263,7 @@ class Planner:
         if cost is None and getattr(grid_or_occupied, "cost", None) is None and not hasattr(grid_or_occupied, "level"):
             cost = self.cost  # a bare occupancy: the cost layer stays
         kw: dict[str, Any] = dict(k1=self.k1, k2=self.k2, stencil=self.stencil, corners=self.corners,
-                                  cost_weight=self.cost_weight, cost=cost)
+                                  cost_weight=self.cost_weight, cost=cost, keep_cells=self.keep_cells)
         if occ.shape != self.shape or self.factor is None or not np.any(~occ):
             return Planner(grid_or_occupied, mode=self.mode, **kw)
         new_cost, level = _cost_layer(grid_or_occupied, cost, occ.shape)

@@ -39,6 +39,20 @@ class NoValidPath(PlannerError):
     code = "NO_VALID_PATH"
 
 
+class MemoryBudgetExceeded(PlannerError, MemoryError):
+    """What was asked for does not fit the memory budget; raised before allocating it.
+
+    ``estimate_bytes`` is the estimate of what it needs, ``budget_bytes`` the budget.
+    """
+
+    code = "MEMORY_BUDGET_EXCEEDED"
+
+    def __init__(self, message: str, *, estimate_bytes: int, budget_bytes: int) -> None:
+        super().__init__(message)
+        self.estimate_bytes = int(estimate_bytes)
+        self.budget_bytes = int(budget_bytes)
+
+
 class MapLoadError(PlannerError, ValueError):
     """A map file could not be read: names the file and the problem."""
 
@@ -59,4 +73,5 @@ __all__ = [
     "GoalOccupied",
     "NoValidPath",
     "MapLoadError",
+    "MemoryBudgetExceeded",
 ]

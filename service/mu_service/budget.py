@@ -1,0 +1,554 @@
+"""The service's memory budget (``mu-service --memory-mb``, ``Engine(memory_mb=)``).
+
+Every map is *estimated* from its symbolic analysis (the nested-dissection tree and
+the front sizes: no factor entry is allocated) before it is factorized, and the
+service fills the budget in this order:
+
+1. **required**: the process baseline (its RSS when the engine starts, plus a
+   reserve for Zenoh), every map's grid, factor and index arrays, one field solve's
+   scratch per worker, the largest transient (a factorization or an update: with a
+   budget the engine runs them one at a time), ``--cache-mb`` when it was given
+   explicitly, else room for :data:`CACHE_FLOOR_FIELDS` fields of the largest map.
+   A map whose required part does not fit is refused with
+   :class:`MemoryBudgetExceeded` naming the estimate and the budget, before its
+   factorization allocates anything large;
+2. **kept update matrices** (fast partial refactorization): the finest
+   ``keep_cells`` threshold of :data:`KEEP_CHOICES` that fits, the same for the
+   maps admitted together; with fewer kept, an update recomputes more fronts;
+3. **footprint variants** (planners per robot radius and stencil): built on demand,
+   each admitted on its own estimate; the least recently used variants are dropped
+   to make room, and a variant that still does not fit is refused
+   (``MEMORY_BUDGET_EXCEEDED``);
+4. **the field cache** (when ``--cache-mb`` is not given): 256 MiB, or what is left
+   if less, but never below its floor.
+
+Without a budget (``memory_mb=None``) nothing is refused and the choices are the
+defaults (``keep_cells`` 6000, the requested cache), but the estimates and the
+accounting are still reported in ``mu/status``.
+
+The estimate (:func:`estimate_map`) is computed here from the supernodal factor's
+symbolic analysis; the planner's own accounting replaces it where it exists.
+"""
+
+from __future__ import annotations
+
+import threading
+from dataclasses import dataclass, field
+from typing import Any, Callable
+
+import numpy as np
+
+from mu_service.planner.errors import MemoryBudgetExceeded
+
+__all__ = ["KEEP_CHOICES", "KEEP_NONE", "KEEP_DEFAULT", "MapEstimate", "estimate_map", "Budget",
+           "MemoryBudgetExceeded", "build_planner", "process_memory", "baseline_now", "mib"]
+
+#: keep nothing: every update refactorizes the whole map
+KEEP_NONE = 1 << 62
+#: kept-update thresholds tried, finest (most memory, fastest updates) first: update
+#: matrices are kept for subtrees of at least this many free cells
+KEEP_CHOICES = (1000, 6000, 30000, 150000, KEEP_NONE)
+#: the planner's default
+KEEP_DEFAULT = 6000
+#: RSS the process grows by after the engine starts without any map (Zenoh session and
+#: its buffers, the worker threads' stacks, lazily compiled kernels)
+RUNTIME_RESERVE = 96 << 20
+#: the field cache's default capacity when --cache-mb is not given
+DEFAULT_CACHE_BYTES = 256 << 20
+#: a default cache keeps room for this many fields of the largest map, whatever else
+#: the budget holds (footprint variants may squeeze it down to that)
+CACHE_FLOOR_FIELDS = 4
+
+
+def mib(n: float | None) -> str:
+    """``n`` bytes as a short human figure."""
+    if n is None:
+        return "unlimited"
+    if n >= 10 << 30:
+        return f"{n / (1 << 30):.1f} GiB"
+    return f"{n / (1 << 20):.0f} MiB" if n >= 10 << 20 else f"{n / (1 << 20):.1f} MiB"
+
+
+def process_memory() -> tuple[int, int]:
+    """(RSS, peak RSS) of this process in bytes (Linux /proc; else getrusage)."""
+    rss = hwm = 0
+    try:
+        with open("/proc/self/status", encoding="ascii") as fh:
+            for line in fh:
+                if line.startswith("VmRSS:"):
+                    rss = int(line.split()[1]) * 1024
+                elif line.startswith("VmHWM:"):
+                    hwm = int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    if not hwm:
+        import resource
+
+        hwm = int(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss) * 1024
+        rss = rss or hwm
+    return rss, hwm
+
+
+@dataclass(frozen=True)
+class MapEstimate:
+    """What one map (or footprint variant) costs, in bytes, before it is factorized."""
+
+    height: int
+    width: int
+    n_free: int
+    #: resident once factorized, without kept update matrices: factor, index arrays,
+    #: grid masks, obstacle distance
+    base_bytes: int
+    #: keep_cells threshold -> bytes of the kept update matrices
+    kept_bytes: dict[int, int]
+    #: keep_cells -> transient above the resident while factorizing
+    factor_peak_bytes: dict[int, int]
+    #: keep_cells -> transient above the resident while one update refactorizes
+    update_peak_bytes: dict[int, int]
+    #: one concurrent field solve: per-thread scratch and the field itself
+    solve_bytes: int
+    #: one cached field
+    field_bytes: int
+
+    def resident(self, keep: int) -> int:
+        return self.base_bytes + self.kept_bytes[keep]
+
+    def transient(self, keep: int) -> int:
+        return max(self.factor_peak_bytes[keep], self.update_peak_bytes[keep])
+
+    def total(self, keep: int) -> int:
+        """Resident plus the transient of factorizing it."""
+        return self.resident(keep) + self.factor_peak_bytes[keep]
+
+
+def _njit() -> Any:
+    from numba import njit
+
+    return njit(cache=True, nogil=True)
+
+
+def _update_path_bytes_py(parent: np.ndarray, child_ptr: np.ndarray, child: np.ndarray, Lsz: np.ndarray,
+                          b2: np.ndarray, has_u: np.ndarray, keep: np.ndarray) -> int:
+    """Worst leaf-to-root path of a partial refactorization: entries it allocates.
+
+    Every front on the path gets new factor columns (and a new update matrix when it is
+    kept); each child off the path whose update matrix is not kept is recomputed,
+    recursively down to kept descendants, into work columns of its own size.
+    """
+    nn = len(parent)
+    redo = np.zeros(nn, dtype=np.int64)   # entries recomputed to regenerate j's update
+    best = np.zeros(nn, dtype=np.int64)   # worst path from j down to a leaf
+    for j in range(nn):  # postorder: children first
+        s = 0
+        bm = 0
+        for ci in range(child_ptr[j], child_ptr[j + 1]):
+            c = child[ci]
+            rc = redo[c] if (has_u[c] and not keep[c]) else 0
+            s += rc
+            d = best[c] - rc
+            if d > bm:
+                bm = d
+        redo[j] = Lsz[j] + s
+        best[j] = Lsz[j] + (b2[j] if keep[j] else 0) + s + bm
+    top = 0
+    for j in range(nn):
+        if parent[j] < 0 and best[j] > top:
+            top = best[j]
+    return top
+
+
+_update_path_bytes = None
+
+
+def _path_bytes(*args: np.ndarray) -> int:
+    global _update_path_bytes
+    if _update_path_bytes is None:
+        _update_path_bytes = _njit()(_update_path_bytes_py)
+    return int(_update_path_bytes(*args))
+
+
+def _thread_tasks(parent: np.ndarray, child_ptr: np.ndarray, child: np.ndarray, k: np.ndarray, b: np.ndarray,
+                  threads: int) -> np.ndarray:
+    """The subtree roots the factorization splits between its threads (their update
+    matrices are kept whatever the threshold); the rule of
+    ``SupernodalFactor._factor_full``."""
+    nn = len(parent)
+    kf, bf = k.astype(np.float64), b.astype(np.float64)
+    sub_cost = kf ** 3 / 3 + kf * kf * bf + kf * bf * bf + bf * bf + 50.0
+    for j in range(nn):  # postorder
+        if parent[j] >= 0:
+            sub_cost[parent[j]] += sub_cost[j]
+    tasks = [int(j) for j in np.flatnonzero(parent < 0)]
+    if threads > 1:
+        while True:
+            tasks.sort(key=lambda j: -sub_cost[j])
+            big = tasks[0]
+            kids = child[child_ptr[big]:child_ptr[big + 1]]
+            if len(kids) == 0 or (len(tasks) >= 4 * threads and sub_cost[big] < 0.25 * sub_cost[tasks].sum()):
+                break
+            tasks.pop(0)
+            tasks.extend(int(c) for c in kids)
+            if len(tasks) > 64:
+                break
+    if threads <= 1 or len(tasks) < 2:
+        return np.zeros(0, dtype=np.int64)
+    return np.asarray(tasks, dtype=np.int64)
+
+
+def estimate_map(free: np.ndarray, *, threads: int = 2) -> MapEstimate:
+    """The memory a :class:`~mu_service.planner.Planner` of ``free`` will take.
+
+    Runs the supernodal factor's symbolic analysis only (about 40 bytes per cell,
+    released on return); every figure is computed from the front sizes and the
+    arrays the factor, the planner and the service build.
+    """
+    from mu_service.planner import supernodal as S
+    from mu_service.planner.ordering import nd_tree
+
+    free = np.ascontiguousarray(free, dtype=bool)
+    h, w = free.shape
+    cells = h * w
+    tree = nd_tree(free, S.SupernodalFactor.LEAF, keep_empty=True)
+    node_ptr, perm, ring_ptr, ring, child_ptr, child, sub, L_off, cpos = S._symbolic(
+        free, tree.box, tree.kind, tree.line, tree.parent)
+    nn = len(tree.kind)
+    n = int(node_ptr[-1])
+    nring = len(ring)
+    k = np.diff(node_ptr)
+    b = np.diff(ring_ptr)
+    b2 = b.astype(np.int64) ** 2
+    Lsz = np.diff(L_off)
+    has_u = (b > 0) & (sub > 0)
+    tree_bytes = sum(int(a.nbytes) for a in (tree.box, tree.kind, tree.line, tree.parent))
+    # the factor's index arrays (SupernodalFactor.nbytes) and its per-cell masks
+    index = (8 * (5 * (nn + 1)) + 8 * n + 12 * nring + 4 * len(child) + 8 * nn * 2 + 2 * nn + 8 * cells
+             + 16 * n + 4 * n + 3 * cells + 2048 + tree_bytes)
+    # the planner: positions (plain, padded), the certificate's row scan, masks (occupied,
+    # free, moves, level), the lazily built free-cell index and obstacle distance (padded)
+    planner = 16 * n + 4 * n + 8 * (h + 1) + 4 * cells + 8 * cells + 8 * (h + 2) * (w + 2)
+    # the service: the grid (occupied + unknown masks)
+    service = 2 * cells
+    base = 8 * int(L_off[-1]) + index + planner + service
+    # one field solve: the padded u scratch and the factor's work vectors, kept per
+    # thread, plus the field (log mu, goal mask) and the solve's extended vectors
+    mx = int(max(k.max(initial=1), b.max(initial=1)))
+    # and the ascent's path buffer (n_free + 1 cells) and the certificate's temporaries
+    solve = 8 * (h + 2) * (w + 2) + 8 * nn + 8 * 7 * mx + 16 * n + 9 * cells + 16 * n + 16 * n + 9 * cells
+    fieldb = 9 * cells
+    kept: dict[int, int] = {}
+    fpeak: dict[int, int] = {}
+    upeak: dict[int, int] = {}
+    tasks = _thread_tasks(tree.parent, child_ptr, child, k, b, threads)
+    for kc in KEEP_CHOICES:
+        keep = has_u & (sub >= kc)
+        keep[tasks] = has_u[tasks]  # the threads' subtree roots hand their updates to the top fronts
+        kept[kc] = 8 * int(b2[keep].sum())
+        nk = b2[has_u & ~keep]
+        # per factorization thread: the update-matrix stack, one scratch front and the
+        # scatter map; the stack is bounded by the whole order's (one thread's share is less)
+        stack = int(S._stack_need(np.arange(nn, dtype=np.int64), ring_ptr, child_ptr, child, has_u, keep,
+                                  np.ones(nn, dtype=np.bool_)))
+        per_thread = 8 * (stack + int(nk.max(initial=1)) + cells)
+        # plus the symbolic analysis and the constructor's per-cell temporaries
+        fpeak[kc] = threads * per_thread + index + 16 * cells
+        path = _path_bytes(tree.parent, child_ptr, child, Lsz, b2, has_u, keep)
+        # an update: a new factor's index arrays and masks, new blocks on the path, the
+        # recomputed work columns, one thread's working set
+        upeak[kc] = index - tree_bytes + 8 * path + per_thread + 16 * cells
+    del node_ptr, perm, ring_ptr, ring, child_ptr, child, sub, L_off, cpos, tree
+    return MapEstimate(height=h, width=w, n_free=n, base_bytes=int(base), kept_bytes=kept,
+                       factor_peak_bytes=fpeak, update_peak_bytes=upeak, solve_bytes=int(solve),
+                       field_bytes=int(fieldb))
+
+
+#: bytes per free cell of the scalar log-domain factor the planner falls back to when
+#: a double factor's field fails its certificate (measured: 2.3 kB per free cell peak
+#: at 2048² random 20%, bench/results/scale.md); provisional, until the planner
+#: reports its own estimate
+FALLBACK_BYTES_PER_CELL = 2400
+
+
+@dataclass
+class _MapAccount:
+    est: MapEstimate
+    keep: int = KEEP_DEFAULT
+    #: footprint variants: key -> (resident bytes, transient bytes) accounted
+    variants: dict[Any, tuple[int, int]] = field(default_factory=dict)
+    #: what the planner reports once built (``Planner.nbytes``; 0 before)
+    actual: int = 0
+    #: accounted peak of the newest factorization
+    peak: int = 0
+
+    def resident(self) -> int:
+        return max(self.est.resident(self.keep), self.actual)
+
+
+class Budget:
+    """The accounting behind ``--memory-mb``; see the module docstring.
+
+    ``limit_bytes`` None: unlimited (everything is accounted, nothing refused).
+    ``cache_bytes`` None: the default cache (256 MiB), shrunk to fit; a number: an
+    explicit cache, required.  ``baseline_bytes``: the process's own memory (see
+    :func:`baseline_now`).  Thread-safe.
+    """
+
+    def __init__(self, limit_bytes: int | None, *, baseline_bytes: int, workers: int = 1,
+                 cache_bytes: int | None = None) -> None:
+        if limit_bytes is not None and limit_bytes <= 0:
+            raise ValueError(f"memory budget must be > 0 bytes, got {limit_bytes}")
+        self.limit = None if limit_bytes is None else int(limit_bytes)
+        self.baseline = int(baseline_bytes)
+        self.workers = max(1, int(workers))
+        self.cache_explicit = cache_bytes is not None
+        self.cache_request = DEFAULT_CACHE_BYTES if cache_bytes is None else int(cache_bytes)
+        self.maps: dict[str, _MapAccount] = {}
+        self.refused = 0
+        self._lock = threading.RLock()
+        #: with a budget, factorizations and updates run one at a time, so their
+        #: transient is reserved once, for the largest
+        self.heavy = threading.Lock()
+        if self.limit is not None and self._required(self.maps) > self.limit:
+            raise MemoryBudgetExceeded(
+                f"the memory budget {mib(self.limit)} (--memory-mb) does not hold the process itself "
+                f"({mib(self.baseline)}){' and the cache ' + mib(self.cache_request) + ' (--cache-mb)' if self.cache_explicit else ''}",
+                estimate_bytes=self._required(self.maps), budget_bytes=self.limit)
+
+    # ------------------------------------------------------------ accounting
+    def _need(self, maps: dict[str, _MapAccount]) -> int:
+        """Everything but the default cache: baseline, maps, kept updates, solves,
+        the largest transient, variants, an explicit cache."""
+        total = self.baseline + (self.cache_request if self.cache_explicit else 0)
+        if not maps:
+            return total
+        ests = [a.est for a in maps.values()]
+        total += self.workers * max(e.solve_bytes for e in ests)
+        transient = 0
+        for a in maps.values():
+            total += a.resident()
+            transient = max(transient, a.est.transient(a.keep))
+            for res, tr in a.variants.values():
+                total += res
+                transient = max(transient, tr)
+        return total + transient
+
+    def _floor(self, maps: dict[str, _MapAccount]) -> int:
+        """The least a default cache keeps: :data:`CACHE_FLOOR_FIELDS` fields of the
+        largest map (footprint variants may squeeze the cache down to it)."""
+        if self.limit is None or self.cache_explicit:
+            return 0
+        largest = max((a.est.field_bytes for a in maps.values()), default=0)
+        return min(self.cache_request, CACHE_FLOOR_FIELDS * largest)
+
+    def _required(self, maps: dict[str, _MapAccount]) -> int:
+        """What must fit: :meth:`_need` and the default cache's floor."""
+        return self._need(maps) + self._floor(maps)
+
+    def _cache(self, maps: dict[str, _MapAccount]) -> int:
+        if self.limit is None or self.cache_explicit:
+            return self.cache_request
+        return max(self._floor(maps), min(self.cache_request, self.limit - self._need(maps)))
+
+    @property
+    def cache_bytes(self) -> int:
+        """The field cache's capacity the budget leaves."""
+        with self._lock:
+            return self._cache(self.maps)
+
+    def committed(self) -> int:
+        """Bytes accounted now (the cache at its capacity)."""
+        with self._lock:
+            return self._need(self.maps) + (0 if self.cache_explicit else self._cache(self.maps))
+
+    def _refusal(self, what: str, need: int, parts: str = "",
+                 maps: "dict[str, _MapAccount] | None" = None) -> MemoryBudgetExceeded:
+        assert self.limit is not None
+        self.refused += 1
+        maps = self.maps if maps is None else maps
+        used = self._need(maps) - self.baseline - (self.cache_request if self.cache_explicit else 0)
+        floor = self._floor(maps)
+        cache = f", cache {mib(self.cache_request)} (--cache-mb)" if self.cache_explicit else ""
+        return MemoryBudgetExceeded(
+            f"{what} needs an estimated {mib(need)}{' (' + parts + ')' if parts else ''}, but the memory "
+            f"budget is {mib(self.limit)} (--memory-mb) and {mib(max(0, self.limit - self._required(maps)))} of "
+            f"it is left (process {mib(self.baseline)}, maps and variants {mib(used)}{cache}"
+            f"{', the least field cache ' + mib(floor) if floor else ''})",
+            estimate_bytes=need, budget_bytes=self.limit)
+
+    def admit(self, entries: "list[tuple[str, MapEstimate]]") -> int:
+        """Account new maps; returns the keep_cells to factorize them with.
+
+        One threshold for all of ``entries`` (the finest of :data:`KEEP_CHOICES` that
+        fits beside the maps already admitted).  Raises :class:`MemoryBudgetExceeded`
+        naming the first map that does not fit even keeping no update matrices;
+        nothing is admitted then.
+        """
+        with self._lock:
+            if self.limit is None:
+                for name, est in entries:
+                    self.maps[name] = _MapAccount(est, KEEP_DEFAULT)
+                return KEEP_DEFAULT
+            for kc in KEEP_CHOICES:
+                trial = dict(self.maps)
+                for name, est in entries:
+                    trial[name] = _MapAccount(est, kc)
+                if self._required(trial) <= self.limit:
+                    self.maps = trial
+                    return kc
+            trial = dict(self.maps)
+            for name, est in entries:  # the first one that breaks it, alone, at its cheapest
+                before = self._required(trial)
+                need, kc = min((self._required({**trial, name: _MapAccount(est, kc)}), kc) for kc in KEEP_CHOICES)
+                trial[name] = _MapAccount(est, kc)
+                if need > self.limit:
+                    old = dict(trial)
+                    del old[name]
+                    kept = "no update matrices kept" if kc >= KEEP_NONE else \
+                        f"update matrices {mib(est.kept_bytes[kc])} kept for subtrees of {kc}+ cells"
+                    raise self._refusal(
+                        f"map {name!r} ({est.height}x{est.width} cells, {est.n_free} free)", need - before,
+                        f"factor, grid and index arrays {mib(est.base_bytes)}, field solves "
+                        f"{mib(self.workers * est.solve_bytes)} for {self.workers} threads, factorization "
+                        f"transient {mib(est.transient(kc))}, {kept}"
+                        + (f", the least field cache {mib(self._floor(trial))}" if self._floor(trial) else ""), old)
+            raise self._refusal("the maps together", self._required(trial) - self._required(self.maps), "", self.maps)
+
+    def admit_grids(self, maps: "list[tuple[str, Any]]") -> int:
+        """:meth:`admit` of grids (GridMaps or occupancy arrays): estimates them first."""
+        entries = []
+        for name, grid in maps:
+            occ = np.asarray(getattr(grid, "occupied", grid), dtype=bool)
+            entries.append((name, estimate_map(~occ)))
+        return self.admit(entries)
+
+    def keep_of(self, name: str) -> int:
+        with self._lock:
+            return self.maps[name].keep
+
+    def check_fallback(self, name: str, planner: Any) -> None:
+        """Refuse a map whose double factor may switch to the log-domain factor
+        (``factor.tiny > 0``) when that factor would not fit.
+
+        Conservative: the switch happens only if a field fails its certificate,
+        but it is decided inside the planner (``verify()``, ``field()``), after
+        which it is too late to refuse.
+        """
+        f = getattr(planner, "factor", None)
+        if self.limit is None or f is None or getattr(f, "kind", "") != "double" or not getattr(f, "tiny", 0):
+            return
+        need = FALLBACK_BYTES_PER_CELL * int(planner.n_free)
+        with self._lock:
+            if self._required(self.maps) + need > self.limit:
+                raise self._refusal(
+                    f"map {name!r}: its double factor has {f.tiny} entries near underflow, so the planner "
+                    f"may switch to the log-domain factor, which", need,
+                    f"{FALLBACK_BYTES_PER_CELL} bytes per free cell")
+
+    def factorized(self, name: str, planner: Any) -> None:
+        """Record what a newly built planner of map ``name`` reports."""
+        with self._lock:
+            a = self.maps.get(name)
+            if a is None:
+                return
+            a.actual = int(getattr(planner, "nbytes", 0))
+            a.peak = int(getattr(planner, "peak_bytes", 0) or a.est.total(a.keep))
+
+    def adopt(self, name: str, planner: Any) -> None:
+        """Account a map whose planner was built outside the service (``add_map(planner=)``)."""
+        with self._lock:
+            if name not in self.maps:
+                occ = np.asarray(planner.occupied, dtype=bool)
+                keep = int(getattr(getattr(planner, "factor", None), "keep_cells", KEEP_DEFAULT))
+                self.maps[name] = _MapAccount(estimate_map(~occ), keep if keep in KEEP_CHOICES else KEEP_DEFAULT)
+            self.factorized(name, planner)
+
+    def forget(self, name: str) -> None:
+        with self._lock:
+            self.maps.pop(name, None)
+
+    def admit_variant(self, name: str, key: Any, est: MapEstimate,
+                      evict: "Callable[[], bool] | None" = None) -> int:
+        """Account a footprint variant of map ``name``; returns its keep_cells.
+
+        Variants use what the cache leaves.  While the variant does not fit,
+        ``evict()`` (optional) drops the least recently used variant of any map
+        (calling :meth:`drop_variant`) and returns True, or False when there is
+        none to drop.  Raises :class:`MemoryBudgetExceeded` if it still does not fit.
+        """
+        with self._lock:
+            acc = self.maps[name]
+            keep = acc.keep
+            if self.limit is None:
+                acc.variants[key] = (est.resident(keep), est.transient(keep))
+                return keep
+            while True:
+                for kc in dict.fromkeys((keep, KEEP_NONE)):
+                    acc.variants[key] = (est.resident(kc), est.transient(kc))
+                    if self._required(self.maps) <= self.limit:
+                        return kc
+                    del acc.variants[key]
+                if evict is None or not evict():
+                    before = self._required(self.maps)
+                    acc.variants[key] = (est.resident(KEEP_NONE), est.transient(KEEP_NONE))
+                    need = self._required(self.maps) - before
+                    del acc.variants[key]
+                    radius, stencil = key if isinstance(key, tuple) and len(key) == 2 else (key, "")
+                    raise self._refusal(
+                        f"the footprint variant of map {name!r} for a {radius:g} m robot ({stencil} stencil)",
+                        need, "its own factor on the inflated grid, no update matrices kept")
+
+    def drop_variant(self, name: str, key: Any) -> None:
+        with self._lock:
+            acc = self.maps.get(name)
+            if acc is not None:
+                acc.variants.pop(key, None)
+
+    # --------------------------------------------------------------- report
+    def map_report(self, name: str) -> dict[str, Any] | None:
+        with self._lock:
+            a = self.maps.get(name)
+            if a is None:
+                return None
+            return {
+                "resident_bytes": int(a.resident()),
+                "kept_update_bytes": int(a.est.kept_bytes[a.keep]),
+                "keep_cells": None if a.keep >= KEEP_NONE else int(a.keep),
+                "estimate_bytes": int(a.est.total(a.keep)),
+                "peak_bytes": int(a.peak),
+                "variants": len(a.variants),
+                "variant_bytes": int(sum(r for r, _ in a.variants.values())),
+            }
+
+    def report(self) -> dict[str, Any]:
+        rss, hwm = process_memory()
+        with self._lock:
+            committed = self.committed()
+            transient = 0
+            for a in self.maps.values():
+                transient = max([transient, a.est.transient(a.keep)] + [t for _, t in a.variants.values()])
+            return {
+                "limit_bytes": self.limit,
+                "baseline_bytes": self.baseline,
+                "committed_bytes": int(committed),
+                "available_bytes": None if self.limit is None else int(self.limit - committed),
+                "cache_bytes": int(self._cache(self.maps)),
+                "transient_bytes": int(transient),
+                "rss_bytes": int(rss),
+                "peak_rss_bytes": int(hwm),
+                "refused": int(self.refused),
+            }
+
+
+def build_planner(grid: Any, *, keep_cells: int | None = None, progress: Any = None, **kw: Any) -> Any:
+    """``Planner(grid, **kw)`` whose factor keeps update matrices for subtrees of at
+    least ``keep_cells`` free cells (:data:`KEEP_NONE`: none; None: the planner's
+    default); ``Planner.updated`` keeps the threshold."""
+    from mu_service.planner import Planner
+
+    if keep_cells is None or keep_cells == KEEP_DEFAULT:
+        return Planner(grid, progress=progress, **kw)
+    return Planner(grid, progress=progress, keep_cells=int(keep_cells), **kw)
+
+
+def baseline_now() -> int:
+    """The process's RSS now plus :data:`RUNTIME_RESERVE` (the baseline of a budget)."""
+    return process_memory()[0] + RUNTIME_RESERVE
