@@ -109,6 +109,17 @@ class MapEstimate:
     solve_bytes: int
     #: one cached field
     field_bytes: int
+    #: False for :meth:`unknown`
+    known: bool = True
+
+    @classmethod
+    def unknown(cls, height: int, width: int, n_free: int) -> "MapEstimate":
+        """No estimate (a service without a budget does not make one): all zero but the
+        field's size; the planner's own figures are accounted once it is built."""
+        zero = {k: 0 for k in KEEP_CHOICES}
+        return cls(height=height, width=width, n_free=n_free, base_bytes=0, kept_bytes=zero,
+                   factor_peak_bytes=dict(zero), update_peak_bytes=dict(zero), solve_bytes=0,
+                   field_bytes=9 * height * width, known=False)
 
     def resident(self, keep: int) -> int:
         return self.base_bytes + self.kept_bytes[keep]
@@ -278,6 +289,8 @@ class _MapAccount:
     actual: int = 0
     #: accounted peak of the newest factorization
     peak: int = 0
+    #: kept update matrices the planner reports (bytes)
+    kept: int = 0
 
     def resident(self) -> int:
         return max(self.est.resident(self.keep), self.actual)
@@ -412,12 +425,19 @@ class Budget:
                         + (f", the least field cache {mib(self._floor(trial))}" if self._floor(trial) else ""), old)
             raise self._refusal("the maps together", self._required(trial) - self._required(self.maps), "", self.maps)
 
+    def estimate(self, free: np.ndarray) -> MapEstimate:
+        """:func:`estimate_map` with a budget; :meth:`MapEstimate.unknown` without one."""
+        if self.limit is None:
+            h, w = free.shape
+            return MapEstimate.unknown(h, w, int(np.count_nonzero(free)))
+        return estimate_map(free)
+
     def admit_grids(self, maps: "list[tuple[str, Any]]") -> int:
         """:meth:`admit` of grids (GridMaps or occupancy arrays): estimates them first."""
         entries = []
         for name, grid in maps:
             occ = np.asarray(getattr(grid, "occupied", grid), dtype=bool)
-            entries.append((name, estimate_map(~occ)))
+            entries.append((name, self.estimate(~occ)))
         return self.admit(entries)
 
     def keep_of(self, name: str) -> int:
@@ -451,6 +471,7 @@ class Budget:
                 return
             a.actual = int(getattr(planner, "nbytes", 0))
             a.peak = int(getattr(planner, "peak_bytes", 0) or a.est.total(a.keep))
+            a.kept = 8 * int(getattr(getattr(planner, "factor", None), "update_entries", 0) or 0)
 
     def adopt(self, name: str, planner: Any) -> None:
         """Account a map whose planner was built outside the service (``add_map(planner=)``)."""
@@ -458,7 +479,7 @@ class Budget:
             if name not in self.maps:
                 occ = np.asarray(planner.occupied, dtype=bool)
                 keep = int(getattr(getattr(planner, "factor", None), "keep_cells", KEEP_DEFAULT))
-                self.maps[name] = _MapAccount(estimate_map(~occ), keep if keep in KEEP_CHOICES else KEEP_DEFAULT)
+                self.maps[name] = _MapAccount(self.estimate(~occ), keep if keep in KEEP_CHOICES else KEEP_DEFAULT)
             self.factorized(name, planner)
 
     def forget(self, name: str) -> None:
@@ -510,9 +531,9 @@ class Budget:
                 return None
             return {
                 "resident_bytes": int(a.resident()),
-                "kept_update_bytes": int(a.est.kept_bytes[a.keep]),
+                "kept_update_bytes": int(a.kept or a.est.kept_bytes[a.keep]),
                 "keep_cells": None if a.keep >= KEEP_NONE else int(a.keep),
-                "estimate_bytes": int(a.est.total(a.keep)),
+                "estimate_bytes": int(a.est.total(a.keep)) if a.est.known else None,
                 "peak_bytes": int(a.peak),
                 "variants": len(a.variants),
                 "variant_bytes": int(sum(r for r, _ in a.variants.values())),

@@ -211,9 +211,7 @@ class MapSlot:
             if have is None:
                 # admitted on its own estimate, before anything large is allocated;
                 # least recently used variants make room (see mu_service.budget)
-                from mu_service.budget import estimate_map
-
-                keep = budget.admit_variant(self.name, key, estimate_map(~occ),
+                keep = budget.admit_variant(self.name, key, budget.estimate(~occ),
                                             evict=lambda: self.engine._evict_variant(self, key))
             try:
                 with budget.heavy:

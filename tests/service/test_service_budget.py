@@ -243,3 +243,21 @@ def test_cli_refuses_at_start_up_with_exit_2(tmp_path):
     assert r.returncode == 2, r.stderr
     assert "map 'big' (1024x1024 cells" in r.stderr and "needs an estimated" in r.stderr
     assert "400 MiB" in r.stderr and "Traceback" not in r.stderr and "factorizing" not in r.stdout
+
+
+def test_without_a_budget_nothing_is_estimated_or_refused(berlin):
+    engine = Engine(cache_mb=4)
+    slot = engine.add_map("berlin", berlin)
+    try:
+        st = status(engine)
+        mem = st.maps[0].memory
+        assert st.memory.limit_bytes is None and st.memory.available_bytes is None and st.memory.refused == 0
+        assert st.memory.cache_bytes == 4 * MiB and st.memory.rss_bytes > 0
+        assert mem.estimate_bytes is None and mem.keep_cells == 6000
+        assert mem.resident_bytes == slot.planner.nbytes
+        assert mem.kept_update_bytes == 8 * slot.planner.factor.update_entries > 0
+        start, goal = free_cells(berlin, 2, seed=9)
+        plan(engine, "berlin", start, goal, robot_radius=1.0)  # builds the variant (the start may be inflated)
+        assert status(engine).maps[0].memory.variants == 1
+    finally:
+        engine.close()
