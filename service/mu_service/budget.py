@@ -53,6 +53,9 @@ KEEP_DEFAULT = 6000
 #: RSS the process grows by after the engine starts without any map (Zenoh session and
 #: its buffers, the worker threads' stacks, lazily compiled kernels)
 RUNTIME_RESERVE = 96 << 20
+#: a map whose updates freed more cells than this (or half a percent of the map) since
+#: its last estimate is estimated again before the update applies (Budget.check_update)
+REESTIMATE_FREED = 1_000
 #: the field cache's default capacity when --cache-mb is not given
 DEFAULT_CACHE_BYTES = 256 << 20
 #: a default cache keeps room for this many fields of the largest map, whatever else
@@ -291,6 +294,8 @@ class _MapAccount:
     peak: int = 0
     #: kept update matrices the planner reports (bytes)
     kept: int = 0
+    #: cells freed by updates since the map was last estimated
+    freed: int = 0
 
     def resident(self) -> int:
         return max(self.est.resident(self.keep), self.actual)
@@ -481,6 +486,38 @@ class Budget:
                 keep = int(getattr(getattr(planner, "factor", None), "keep_cells", KEEP_DEFAULT))
                 self.maps[name] = _MapAccount(self.estimate(~occ), keep if keep in KEEP_CHOICES else KEEP_DEFAULT)
             self.factorized(name, planner)
+
+    def check_update(self, name: str, occupied: np.ndarray, freed: int) -> None:
+        """Refuse a map update whose new version would not fit.
+
+        The map is estimated again once its updates have freed more than
+        :data:`REESTIMATE_FREED` cells or half a percent of the map since its last
+        estimate; the new estimate replaces the map's.
+        Raises :class:`MemoryBudgetExceeded` (the update is then not applied).
+        """
+        if self.limit is None:
+            return
+        with self._lock:
+            acc = self.maps.get(name)
+            if acc is None or acc.freed + freed <= max(REESTIMATE_FREED, occupied.size // 200):
+                if acc is not None:
+                    acc.freed += freed
+                return
+        est = estimate_map(~np.asarray(occupied, dtype=bool))
+        with self._lock:
+            acc = self.maps.get(name)
+            if acc is None:
+                return
+            trial = dict(self.maps)
+            trial[name] = _MapAccount(est, acc.keep, dict(acc.variants), 0, acc.peak, acc.kept)
+            if self._required(trial) > self.limit:
+                before = self._required({k: v for k, v in self.maps.items() if k != name})
+                raise self._refusal(f"this update of map {name!r} frees {freed} cells; the new version",
+                                    self._required(trial) - before,
+                                    f"factor, grid and index arrays {mib(est.base_bytes)}, kept update matrices "
+                                    f"{mib(est.kept_bytes[acc.keep])}", {k: v for k, v in self.maps.items()
+                                                                          if k != name})
+            acc.est, acc.freed = est, 0
 
     def forget(self, name: str) -> None:
         with self._lock:

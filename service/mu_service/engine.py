@@ -54,7 +54,7 @@ from mu_schemas import limits
 from mu_schemas.fastpath import simple_plan_request
 from mu_service import _hot
 from mu_service.planner import _kernels
-from mu_service.budget import Budget, baseline_now, build_planner
+from mu_service.budget import Budget, MemoryBudgetExceeded, baseline_now, build_planner
 from mu_service.cache import CacheTimeout, FieldCache
 from mu_service.stats import Stats
 from mu_service.store import StateStore
@@ -876,6 +876,10 @@ class Engine:
                 applied = apply_update(grid.occupied, upd)
             except UpdateRejected as exc:
                 raise ServiceError(ErrorCode.INVALID_REQUEST, exc.message, dict(exc.details), version) from None
+            try:  # an update that frees much space is estimated again: its factor must fit
+                self.budget.check_update(slot.name, applied.occupied, len(applied.newly_freed))
+            except MemoryBudgetExceeded as exc:
+                raise ServiceError(ErrorCode.MEMORY_BUDGET_EXCEEDED, str(exc), _budget_details(exc), version) from None
             new_version = version + 1
             new_grid = grid.with_grid(applied.occupied)
             if self.store is not None:

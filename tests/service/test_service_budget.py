@@ -261,3 +261,26 @@ def test_without_a_budget_nothing_is_estimated_or_refused(berlin):
         assert status(engine).maps[0].memory.variants == 1
     finally:
         engine.close()
+
+
+def test_an_update_that_would_not_fit_is_refused_unapplied(berlin, est):
+    engine = engine_for(min(need(est, k) for k in KEEP_CHOICES), cache_mb=0)
+    engine.add_map("berlin", berlin)
+    try:
+        # open every blocked cell of the left half: a much larger factor
+        grid = berlin.occupied.copy()
+        grid[:, :128] = False
+        bits = np.packbits(grid, axis=None).tobytes()
+        resp = engine.handle("update", "berlin", s.packb({"grid": {"height": 256, "width": 256, "data": bits,
+                                                                   "encoding": "bits"}}))
+        assert not resp.ok
+        e = s.decode(s.ErrorReply, resp.payload)
+        assert e.code is s.ErrorCode.MEMORY_BUDGET_EXCEEDED and "frees" in e.message and "'berlin'" in e.message
+        assert e.details["budget_bytes"] == engine.budget.limit
+        info = s.decode(s.MapInfo, engine.handle("info", "berlin", b"").payload)
+        assert info.version == 0 and info.free_space_hash == berlin.free_space_hash()
+        # small updates are not estimated again and apply
+        cell = free_cells(berlin, 1, seed=11)[0]
+        assert engine.handle("update", "berlin", s.packb({"set_occupied": [list(cell)]})).ok
+    finally:
+        engine.close()
