@@ -326,8 +326,8 @@ print(json.dumps(dict(import_s=t1 - t0, first_s=t2 - t1, hash_s=t3 - t2, hwm=hwm
                 im.load()
                 arr = np.asarray(im)
             t1 = time.perf_counter()
-            occ, unk = G._classify_pixels(arr, None, 255.0, mode="trinary", negate=False, occupied_thresh=0.65,
-                                          free_thresh=0.25)
+            occ, unk = G._by_table(G._classify, arr, None, 255.0, mode="trinary", negate=False,
+                                   occupied_thresh=0.65, free_thresh=0.25)
             t2 = time.perf_counter()
             g = GridMap(occupied=occ | unk, resolution=0.05, unknown=unk)
             t3 = time.perf_counter()

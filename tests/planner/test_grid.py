@@ -698,3 +698,33 @@ def test_grid_imports_only_allowed_modules():
             continue
         for name in names:
             assert name in allowed or name in sys.stdlib_module_names, name
+
+
+@pytest.mark.parametrize("mode", ["trinary", "scale", "raw"])
+@pytest.mark.parametrize("kind", ["L", "RGB", "RGBA", "I;16"])
+def test_table_classification_equals_the_pixel_rules(tmp_path, mode, kind):
+    """The loader maps pixels through a table of every value; it equals the rules
+    (_classify, _scale_costs) applied to every pixel of the image in float."""
+    from mu_service.planner import grid as G
+
+    rng = np.random.default_rng(7)
+    if kind == "I;16":
+        px = rng.integers(0, 65536, (40, 50)).astype(np.uint16)
+        Image.fromarray(px).save(tmp_path / "m.png")
+        rgb_f, alpha_f, maxval = 3.0 * px.astype(np.float64), None, 65535.0
+    else:
+        ch = {"L": 1, "RGB": 3, "RGBA": 4}[kind]
+        px = rng.integers(0, 256, (40, 50, ch)).astype(np.uint8)
+        px[:5] = [255] * ch if ch > 1 else 255  # some fully opaque / saturated rows
+        save_image(tmp_path / "m.png", px[..., 0] if ch == 1 else px, mode=kind)
+        f = px.astype(np.float64)
+        rgb_f = 3.0 * f[..., 0] if ch == 1 else f[..., :3].sum(axis=2)
+        alpha_f, maxval = (f[..., 3] if ch == 4 else None), 255.0
+    rules = dict(mode=mode, negate=bool(rng.integers(2)), occupied_thresh=0.65, free_thresh=0.2)
+    values, alpha, mx = G._read_pixels(tmp_path / "m.png")
+    occ, unk = G._by_table(G._classify, values, alpha, mx, **rules)
+    occ_f, unk_f = G._classify(rgb_f, alpha_f, maxval, **rules)
+    assert np.array_equal(occ, occ_f) and np.array_equal(unk, unk_f)
+    rules.pop("mode")
+    (cost,) = G._by_table(G._scale_costs, values, alpha, mx, **rules)
+    assert np.array_equal(cost, G._scale_costs(rgb_f, alpha_f, maxval, **rules))

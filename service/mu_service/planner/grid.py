@@ -107,7 +107,7 @@ import struct
 import textwrap
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterable, TypeAlias
+from typing import Callable, Iterable, TypeAlias
 
 import numpy as np
 
@@ -518,7 +518,7 @@ def _read_pixels(image_path: Path) -> tuple[np.ndarray, np.ndarray | None, float
 
     ``rgb_sum`` is R + G + B (a greyscale pixel has R = G = B; for greyscale
     images it is returned as the single channel ``v`` and ``maxval`` marks it,
-    see :func:`_classify_pixels`), ``alpha`` the alpha channel (``None`` when
+    see :func:`_by_table`), ``alpha`` the alpha channel (``None`` when
     the image has none), ``maxval`` the channel maximum (255, or 65535 for
     16-bit greyscale).  Integer arrays throughout (a 6711x2394 map is 16 MB per
     array, not 128 MB of float64).  Pillow errors propagate; the caller wraps
@@ -549,35 +549,37 @@ def _read_pixels(image_path: Path) -> tuple[np.ndarray, np.ndarray | None, float
     return rgb_sum, alpha, -255.0  # negative: ``rgb_sum`` holds R + G + B, not one grey channel
 
 
-def _classify_pixels(
+def _by_table(
+    fn: Callable[..., "np.ndarray | tuple[np.ndarray, ...]"],
     values: np.ndarray,
     alpha: np.ndarray | None,
     maxval: float,
     **rules: object,
-) -> tuple[np.ndarray, np.ndarray]:
-    """``(occupied, unknown)`` of integer pixels by :func:`_classify`'s rules.
+) -> tuple[np.ndarray, ...]:
+    """``fn(rgb_sum, alpha, maxval, **rules)`` of integer pixels, through a table.
 
-    ``_classify`` is elementwise in (R + G + B, alpha), so it runs once on
-    every possible pixel value (a lookup table of at most 766 x 256 entries)
-    and the image is classified by indexing: a few ms and no float copies of
-    the image.  ``maxval`` > 0: ``values`` is one grey channel of that range;
-    ``maxval`` < 0: ``values`` is R + G + B of 8-bit channels.
+    ``fn`` (:func:`_classify`, :func:`_scale_costs`) is elementwise in
+    (R + G + B, alpha), so it runs once on every possible pixel value (a lookup
+    table of at most 766 x 256 entries) and the image is mapped by indexing: a few
+    ms and no float copies of the image.  ``maxval`` > 0: ``values`` is one grey
+    channel of that range; ``maxval`` < 0: ``values`` is R + G + B of 8-bit
+    channels.  Returns ``fn``'s arrays as a tuple.
     """
     if maxval > 0:  # grey: the table is indexed by the channel value
         top = int(maxval)
-        dom = 3.0 * np.arange(top + 1, dtype=np.float64)
-        occ_t, unk_t = _classify(dom, None, float(top), **rules)  # type: ignore[arg-type]
-        return occ_t[values], unk_t[values]
-    dom = np.arange(3 * 255 + 1, dtype=np.float64)
-    if alpha is None:
-        occ_t, unk_t = _classify(dom, None, 255.0, **rules)  # type: ignore[arg-type]
-        return occ_t[values], unk_t[values]
-    a = np.arange(256, dtype=np.float64)
-    occ_t, unk_t = _classify(dom[:, None] + 0 * a[None, :], 0 * dom[:, None] + a[None, :], 255.0,
-                             **rules)  # type: ignore[arg-type]
-    key = values.astype(np.uint32) * 256
-    key += alpha
-    return occ_t.ravel()[key], unk_t.ravel()[key]
+        out = fn(3.0 * np.arange(top + 1, dtype=np.float64), None, float(top), **rules)
+        key = values
+    elif alpha is None:
+        out = fn(np.arange(3 * 255 + 1, dtype=np.float64), None, 255.0, **rules)
+        key = values
+    else:
+        dom = np.arange(3 * 255 + 1, dtype=np.float64)
+        a = np.arange(256, dtype=np.float64)
+        out = fn(dom[:, None] + 0 * a[None, :], 0 * dom[:, None] + a[None, :], 255.0, **rules)
+        key = values.astype(np.uint32) * 256
+        key += alpha
+    tables = out if isinstance(out, tuple) else (out,)
+    return tuple(t.ravel()[key] for t in tables)
 
 
 def _classify(
@@ -635,7 +637,8 @@ def _image_map(
         raise MapLoadError(path, f"cannot read {what}: {exc}") from exc
     if rgb_sum.ndim != 2 or rgb_sum.shape[0] < 1 or rgb_sum.shape[1] < 1:
         raise MapLoadError(path, f"{what} has no pixels (shape {rgb_sum.shape})")
-    occ, unknown = _classify_pixels(
+    occ, unknown = _by_table(
+        _classify,
         rgb_sum,
         alpha,
         maxval,
@@ -647,8 +650,8 @@ def _image_map(
     cost = None
     if mode == "scale":
         # the in-between values are graded occupancy: Nav2 costs (see _scale_costs)
-        cost = _scale_costs(rgb_sum, alpha, maxval, negate=negate, occupied_thresh=occupied_thresh,
-                            free_thresh=free_thresh)
+        (cost,) = _by_table(_scale_costs, rgb_sum, alpha, maxval, negate=negate,
+                            occupied_thresh=occupied_thresh, free_thresh=free_thresh)
         unknown = cost == 255
         occ = cost == 254
     blocked = occ if unknown_as_free else (occ | unknown)
