@@ -496,19 +496,23 @@ class AsyncPlannerClient(BaseClient):
     async def update_map(self, map: str, *, set_occupied: Iterable[Sequence[int]] = (),
                          set_free: Iterable[Sequence[int]] = (), rects: Iterable[Any] = (), grid: Any = None,
                          base_version: int | None = None, id: RequestId | None = None,
+                         set_cost: Iterable[Sequence[int]] = (), cost: Any = None,
                          timeout: float | None = None) -> UpdateAck:
         """See :meth:`mu_client.PlannerClient.update_map`."""
         return await self._execute(self._update_call(map, timeout=timeout, set_occupied=set_occupied,
                                                      set_free=set_free, rects=rects, grid=grid,
-                                                     base_version=base_version, id=id))
+                                                     base_version=base_version, id=id, set_cost=set_cost,
+                                                     cost=cost))
 
     async def publish_update(self, map: str, *, set_occupied: Iterable[Sequence[int]] = (),
                              set_free: Iterable[Sequence[int]] = (), rects: Iterable[Any] = (),
                              grid: Any = None, base_version: int | None = None,
-                             id: RequestId | None = None) -> None:
+                             id: RequestId | None = None, set_cost: Iterable[Sequence[int]] = (),
+                             cost: Any = None) -> None:
         """Fire-and-forget update (a Zenoh put; returns once handed to Zenoh)."""
         key, payload = self._update_message(map, set_occupied=set_occupied, set_free=set_free, rects=rects,
-                                            grid=grid, base_version=base_version, id=id)
+                                            grid=grid, base_version=base_version, id=id, set_cost=set_cost,
+                                            cost=cost)
         try:
             self._session.put(key, payload, encoding=MSGPACK_ENCODING)
         except zenoh.ZError as exc:

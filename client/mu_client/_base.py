@@ -218,7 +218,8 @@ def _xy(value: Any, coords: str) -> tuple[Any, Any]:
 
 
 def as_rect(value: Rect | Mapping[str, Any] | Sequence[Any], occupied: bool | None = None) -> Rect:
-    """A :class:`Rect` from a Rect, a dict, or ``(r0, c0, r1, c1[, occupied])``."""
+    """A :class:`Rect` from a Rect, a dict (``cost`` makes a cost rectangle), or
+    ``(r0, c0, r1, c1[, occupied])``."""
     if isinstance(value, Rect):
         rect = value
     elif isinstance(value, Mapping):
@@ -229,28 +230,38 @@ def as_rect(value: Rect | Mapping[str, Any] | Sequence[Any], occupied: bool | No
             raise ValueError(f"a rect is (r0, c0, r1, c1[, occupied]), got {value!r}")
         rect = Rect(r0=int(seq[0]), c0=int(seq[1]), r1=int(seq[2]), c1=int(seq[3]),
                     occupied=bool(seq[4]) if len(seq) == 5 else True)
-    if occupied is not None and rect.occupied != occupied:
-        rect = rect.model_copy(update={"occupied": occupied})
+    if occupied is not None and rect.sets_occupied != occupied:
+        rect = rect.model_copy(update={"occupied": occupied, "cost": None})
     return rect
 
 
-def as_grid(value: Any) -> GridData:
-    """A :class:`GridData` from a GridData or a 2-D array-like (nonzero = occupied).
+def as_grid(value: Any, cost: Any = None) -> GridData:
+    """A :class:`GridData` from a GridData or a 2-D array-like (nonzero = occupied),
+    with ``cost`` (a 2-D array of Nav2 costs 0-255 of the same shape) as its cost layer.
 
     Grids too large for the update payload limit as one byte per cell are sent as
     bits (``encoding="bits"``)."""
-    if isinstance(value, GridData):
-        return value
     import numpy as np
 
-    arr = np.asarray(value)
-    if arr.ndim != 2:
-        raise ValueError(f"a grid must be 2-D, got shape {arr.shape}")
-    h, w = int(arr.shape[0]), int(arr.shape[1])
-    if h * w + 1024 > limits.MAX_UPDATE_PAYLOAD_BYTES:
-        return GridData(height=h, width=w, data=np.packbits(arr != 0, axis=None).tobytes(), encoding="bits")
-    data = (arr != 0).astype(np.uint8).tobytes()
-    return GridData(height=h, width=w, data=data)
+    if isinstance(value, GridData):
+        grid = value
+    else:
+        arr = np.asarray(value)
+        if arr.ndim != 2:
+            raise ValueError(f"a grid must be 2-D, got shape {arr.shape}")
+        h, w = int(arr.shape[0]), int(arr.shape[1])
+        if h * w * (2 if cost is not None else 1) + 1024 > limits.MAX_UPDATE_PAYLOAD_BYTES:
+            grid = GridData(height=h, width=w, data=np.packbits(arr != 0, axis=None).tobytes(), encoding="bits")
+        else:
+            grid = GridData(height=h, width=w, data=(arr != 0).astype(np.uint8).tobytes())
+    if cost is not None:
+        c = np.asarray(cost)
+        if c.shape != (grid.height, grid.width):
+            raise ValueError(f"cost layer of shape {c.shape} for a {grid.height}x{grid.width} grid")
+        if not np.issubdtype(c.dtype, np.integer) or (c.size and (c.min() < 0 or c.max() > 255)):
+            raise ValueError("cost layer values must be integers 0..255 (Nav2 costmap units)")
+        grid = grid.model_copy(update={"cost": c.astype(np.uint8).tobytes()})
+    return grid
 
 
 def _simple_plan(start: Any, goal: Any, rid: Any, deadline_ms: float, min_version: Any) -> SimplePlan | None:
@@ -483,16 +494,20 @@ class BaseClient:
     def _update_message(self, map: str, *, set_occupied: Iterable[Sequence[int]] = (),
                         set_free: Iterable[Sequence[int]] = (), rects: Iterable[Any] = (),
                         grid: Any = None, base_version: int | None = None,
-                        id: RequestId | None = None) -> tuple[str, bytes]:
+                        id: RequestId | None = None, set_cost: Iterable[Sequence[int]] = (),
+                        cost: Any = None) -> tuple[str, bytes]:
         self._check_open()
         try:
             key = update_key(map)
+            if cost is not None and grid is None:
+                raise ValueError("cost replaces the cost layer together with grid; give both")
             upd = MapUpdate(
                 map=map, id=id, base_version=base_version,
                 set_occupied=[(int(c[0]), int(c[1])) for c in set_occupied],
                 set_free=[(int(c[0]), int(c[1])) for c in set_free],
                 rects=[as_rect(r) for r in rects],
-                grid=None if grid is None else as_grid(grid),
+                grid=None if grid is None else as_grid(grid, cost),
+                set_cost=[(_int_like(c[0]), _int_like(c[1]), _int_like(c[2])) for c in set_cost],
             )
         except (ValidationError, ValueError, TypeError, IndexError) as exc:
             raise _invalid(exc, "map update") from None

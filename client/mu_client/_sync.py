@@ -368,25 +368,33 @@ class PlannerClient(BaseClient):
     def update_map(self, map: str, *, set_occupied: Iterable[Sequence[int]] = (),
                    set_free: Iterable[Sequence[int]] = (), rects: Iterable[Any] = (), grid: Any = None,
                    base_version: int | None = None, id: RequestId | None = None,
+                   set_cost: Iterable[Sequence[int]] = (), cost: Any = None,
                    timeout: float | None = None) -> UpdateAck:
         """Apply an update and wait for its acknowledgement (the new ``version``).
 
-        ``rects`` are :class:`mu_schemas.Rect` or ``(r0, c0, r1, c1[, occupied])``;
-        ``grid`` replaces the whole grid (2-D array, nonzero = occupied).  With
+        ``rects`` are :class:`mu_schemas.Rect`, ``(r0, c0, r1, c1[, occupied])`` or
+        ``{"r0": .., "c0": .., "r1": .., "c1": .., "cost": C}`` (a cost rectangle);
+        ``set_cost`` are ``(row, col, cost)`` triples (Nav2 units: 253/254, and 255
+        unless unknown cells are free, block the cell, other costs free it);
+        ``grid`` replaces the whole grid (2-D array, nonzero = occupied), and with
+        it ``cost`` the cost layer (2-D uint8 array).  With
         ``base_version`` it applies only if the map is at that version (else
         :class:`StaleVersion`).  An update is never re-sent once it may have arrived:
         a :class:`TransportError` with ``sent=True`` means its outcome is unknown.
         """
         return self._execute(self._update_call(map, timeout=timeout, set_occupied=set_occupied,
                                                set_free=set_free, rects=rects, grid=grid,
-                                               base_version=base_version, id=id))
+                                               base_version=base_version, id=id, set_cost=set_cost,
+                                               cost=cost))
 
     def publish_update(self, map: str, *, set_occupied: Iterable[Sequence[int]] = (),
                        set_free: Iterable[Sequence[int]] = (), rects: Iterable[Any] = (), grid: Any = None,
-                       base_version: int | None = None, id: RequestId | None = None) -> None:
+                       base_version: int | None = None, id: RequestId | None = None,
+                       set_cost: Iterable[Sequence[int]] = (), cost: Any = None) -> None:
         """Publish an update, fire-and-forget (no acknowledgement, no error report)."""
         key, payload = self._update_message(map, set_occupied=set_occupied, set_free=set_free, rects=rects,
-                                            grid=grid, base_version=base_version, id=id)
+                                            grid=grid, base_version=base_version, id=id, set_cost=set_cost,
+                                            cost=cost)
         from mu_schemas import MSGPACK_ENCODING
 
         try:

@@ -207,20 +207,37 @@ def update_main(argv: Sequence[str] | None = None) -> int:
                    help="set a cell (or an inclusive rectangle) occupied; repeatable")
     p.add_argument("--free", action="append", default=[], metavar="R,C[:R2,C2]",
                    help="set a cell (or an inclusive rectangle) free; repeatable")
+    p.add_argument("--cost", action="append", default=[], metavar="R,C[:R2,C2]=COST",
+                   help="set the Nav2 cost (0-255) of a cell or an inclusive rectangle; 253/254 (and 255 "
+                        "unless the map plans unknown cells as free) block it, other costs free it; repeatable")
     p.add_argument("--grid", metavar="FILE", help="replace the whole grid by this map file")
     p.add_argument("--base-version", type=int, help="apply only if the map is at this version")
     p.add_argument("--no-ack", action="store_true", help="publish fire-and-forget instead of waiting for the ack")
     p.add_argument("--json", action="store_true", help="print the acknowledgement as JSON")
     add_connection_args(p)
     args = p.parse_args(argv)
-    if args.grid and (args.occupy or args.free):
-        p.error("--grid replaces the whole grid; do not combine it with --occupy/--free")
-    if not (args.grid or args.occupy or args.free):
-        p.error("give --occupy, --free or --grid")
+    if args.grid and (args.occupy or args.free or args.cost):
+        p.error("--grid replaces the whole grid; do not combine it with --occupy/--free/--cost")
+    if not (args.grid or args.occupy or args.free or args.cost):
+        p.error("give --occupy, --free, --cost or --grid")
     occupied: list[tuple[int, int]] = []
     freed: list[tuple[int, int]] = []
-    rects: list[tuple[int, int, int, int, bool]] = []
+    rects: list[Any] = []
+    costs: list[tuple[int, int, int]] = []
     try:
+        for t in args.cost:
+            where, eq, value = t.rpartition("=")
+            try:
+                v = int(value)
+            except ValueError:
+                v = -1
+            if not eq or not 0 <= v <= 255:
+                raise argparse.ArgumentTypeError(f"--cost expects R,C[:R2,C2]=COST with COST in 0..255, got {t!r}")
+            kind, cells = _parse_cells_or_rect(where)
+            if kind == "rect":
+                rects.append({"r0": cells[0], "c0": cells[1], "r1": cells[2], "c1": cells[3], "cost": v})
+            else:
+                costs.append((cells[0], cells[1], v))
         for texts, cells, flag in ((args.occupy, occupied, True), (args.free, freed, False)):
             for t in texts:
                 kind, value = _parse_cells_or_rect(t)
@@ -240,7 +257,7 @@ def update_main(argv: Sequence[str] | None = None) -> int:
             print(f"mu-update: cannot load {args.grid}: {exc}", file=sys.stderr)
             return EXIT_USAGE
     kw: dict[str, Any] = dict(set_occupied=occupied, set_free=freed, rects=rects, grid=grid,
-                              base_version=args.base_version)
+                              base_version=args.base_version, set_cost=costs)
     try:
         with client_from_args(args) as client:
             if args.no_ack:
@@ -254,5 +271,5 @@ def update_main(argv: Sequence[str] | None = None) -> int:
         print(json.dumps(ack.model_dump(mode="json")))
     else:
         print(f"{ack.map}: version {ack.previous_version} -> {ack.version}, {ack.changed} cells changed, "
-              f"{ack.n_free} free{', persisted' if ack.persisted else ''}")
+              f"{ack.cost_changed} costs changed, {ack.n_free} free{', persisted' if ack.persisted else ''}")
     return EXIT_OK

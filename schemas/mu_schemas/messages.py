@@ -49,6 +49,9 @@ __all__ = [
     "Cell",
     "Point",
     "Coord",
+    "Cost",
+    "CellCost",
+    "CornerRule",
     "RequestId",
     "Message",
     "PlanRequest",
@@ -97,6 +100,14 @@ Cell = tuple[StrictInt, StrictInt]
 Point = tuple[float, float]
 #: A cell or a world point, depending on the request's ``coords``.
 Coord = tuple[Number, Number]
+#: A cost in Nav2 costmap units: 0 free, 1-252 graded, 253 inscribed and 254 lethal
+#: (blocked), 255 unknown (blocked unless the map plans unknown cells as free).
+Cost = Annotated[StrictInt, Field(ge=0, le=255)]
+#: ``[row, col, cost]``.
+CellCost = tuple[StrictInt, StrictInt, Cost]
+#: The corner rules of a map (see the planner: a diagonal step between two blocked
+#: cells is a squeeze, one past a blocked cell cuts a corner).
+CornerRule = Literal["allow", "no-squeeze", "forbid"]
 #: An opaque request id, echoed in the reply.
 RequestId = Union[StrictInt, Annotated[StrictStr, Field(max_length=MAX_ID_LENGTH)]]
 
@@ -258,6 +269,13 @@ class MapInfo(Message):
     source: str
     #: What the service keeps of this map within its memory budget.
     memory: MapMemory | None = None
+    #: The map's corner rule: "no-squeeze" (no diagonal step between two blocked cells),
+    #: "forbid" (none past a blocked cell, Moving AI's rule) or "allow" (the paper's).
+    corners: CornerRule = "no-squeeze"
+    #: Decay rate of the field per cell of the highest graded cost, 252 (0: costs ignored).
+    cost_weight: float = 3.0
+    #: SHA-256 of the shape and the cost layer; "" when the map has none.
+    cost_hash: str = ""
 
 
 class FieldRequest(_GoalsMixin):
@@ -291,21 +309,36 @@ class FieldReply(Message):
 
 
 class Rect(BaseModel):
-    """An inclusive rectangle of cells, rows ``r0..r1`` and columns ``c0..c1``."""
+    """An inclusive rectangle of cells, rows ``r0..r1`` and columns ``c0..c1``.
+
+    It sets the cells occupied or free (``occupied``), or, with ``cost``, sets their
+    cost (then ``occupied`` must not be given): a blocking cost (253, 254, and 255
+    unless the map plans unknown cells as free) blocks them, any other frees them.
+    """
 
     model_config = ConfigDict(extra="forbid")
     r0: StrictInt
     c0: StrictInt
     r1: StrictInt
     c1: StrictInt
-    #: True: set the cells occupied; False: set them free.
-    occupied: StrictBool = True
+    #: True: set the cells occupied; False: set them free; None (the default): occupied,
+    #: unless ``cost`` is given.
+    occupied: StrictBool | None = None
+    #: Set this cost on the cells instead (Nav2 units).
+    cost: Cost | None = None
 
     @model_validator(mode="after")
     def _check_order(self) -> "Rect":
         if self.r1 < self.r0 or self.c1 < self.c0:
             raise ValueError("rect corners must satisfy r0 <= r1 and c0 <= c1")
+        if self.cost is not None and self.occupied is not None:
+            raise ValueError("a rect sets either 'occupied' or a 'cost', not both")
         return self
+
+    @property
+    def sets_occupied(self) -> bool:
+        """True when the rect sets its cells occupied (not free, not a cost)."""
+        return self.cost is None and self.occupied is not False
 
 
 class GridData(BaseModel):
@@ -315,6 +348,9 @@ class GridData(BaseModel):
     ``"bits"``: ``ceil(height * width / 8)`` bytes of bits, most significant bit first
     (``numpy.packbits``), 1 = occupied; grids beyond the update payload limit in
     ``u8`` (16 MiB) fit this way up to MAX_GRID_CELLS.
+
+    ``cost``, when given, replaces the cost layer too: ``height * width`` bytes, row-major,
+    each a Nav2 cost (0-255); its blocking costs block their cells.
     """
 
     model_config = ConfigDict(extra="forbid")
@@ -322,6 +358,7 @@ class GridData(BaseModel):
     width: Annotated[StrictInt, Field(ge=1, le=MAX_GRID_SIDE)]
     data: StrictBytes
     encoding: Literal["u8", "bits"] = "u8"
+    cost: StrictBytes | None = None
 
     @model_validator(mode="after")
     def _check_size(self) -> "GridData":
@@ -334,16 +371,24 @@ class GridData(BaseModel):
             raise ValueError(
                 f"grid data has {len(self.data)} bytes, expected {what} = {need} ({self.encoding})"
             )
+        if self.cost is not None and len(self.cost) != self.height * self.width:
+            raise ValueError(
+                f"grid cost has {len(self.cost)} bytes, expected height*width = {self.height * self.width}"
+            )
         return self
 
 
 class MapUpdate(Message):
-    """A map change: cells and/or rectangles, or a whole grid (not both).
+    """A map change: cells, costs and/or rectangles, or a whole grid (not both).
 
     Sent as a query to ``mu/maps/{map}/update`` (acknowledged with UpdateAck) or
     published there (fire-and-forget).  The update is atomic: either all of it applies
     (and the version increments by one) or none of it does.  A cell both set occupied
-    and set free (directly or through rectangles) is a contradiction and rejected.
+    and set free (directly or through rectangles) is a contradiction and rejected, and
+    so is a cell given two different costs, or a cost that blocks it (253, 254, 255
+    unless unknown cells are free) while it is set free, or one that frees it while it
+    is set occupied.  A cost update blocks or frees its cells as its value says; freeing
+    a cell whose cost blocks it resets that cost to 0.
     """
 
     map: StrictStr | None = None
@@ -355,14 +400,16 @@ class MapUpdate(Message):
     set_free: Annotated[list[Cell], Field(max_length=MAX_UPDATE_CELLS)] = []
     rects: Annotated[list[Rect], Field(max_length=MAX_UPDATE_RECTS)] = []
     grid: GridData | None = None
+    #: ``[row, col, cost]`` triples: set these cells' costs (Nav2 units).
+    set_cost: Annotated[list[CellCost], Field(max_length=MAX_UPDATE_CELLS)] = []
 
     @model_validator(mode="after")
     def _check_form(self) -> "MapUpdate":
-        has_cells = bool(self.set_occupied or self.set_free or self.rects)
+        has_cells = bool(self.set_occupied or self.set_free or self.rects or self.set_cost)
         if self.grid is not None and has_cells:
             raise ValueError("an update replaces the whole grid or changes cells, not both")
         if self.grid is None and not has_cells:
-            raise ValueError("empty update: give set_occupied, set_free, rects or grid")
+            raise ValueError("empty update: give set_occupied, set_free, set_cost, rects or grid")
         return self
 
 
@@ -379,6 +426,10 @@ class UpdateAck(Message):
     free_space_hash: str
     #: True when the service runs with a state directory and the version is on disk.
     persisted: bool
+    #: Number of cells whose cost changed.
+    cost_changed: int = 0
+    #: SHA-256 of the new cost layer ("" without one; see MapInfo).
+    cost_hash: str = ""
 
 
 class MapEvent(Message):
@@ -392,12 +443,18 @@ class MapEvent(Message):
     freed: list[Cell]
     #: True when the lists were capped; then ``bbox`` covers every changed cell.
     truncated: bool
-    #: ``[r0, c0, r1, c1]`` (inclusive) around every changed cell, or None if none changed.
+    #: ``[r0, c0, r1, c1]`` (inclusive) around every changed cell (state or cost), or None
+    #: if none changed.
     bbox: tuple[int, int, int, int] | None
     n_free: int
     free_space_hash: str
     #: The update's id, when it had one.
     update_id: RequestId | None = None
+    #: ``[row, col, cost]`` of every cell whose cost changed (capped at MAX_EVENT_CELLS;
+    #: ``truncated`` then).
+    costs: list[CellCost] = []
+    #: SHA-256 of the new cost layer ("" without one).
+    cost_hash: str = ""
 
 
 class StatusRequest(Message):

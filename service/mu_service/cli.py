@@ -3,6 +3,7 @@
     mu-service --map maps/cave.png [--map NAME=PATH ...] [--zenoh-config FILE]
                [--listen EP ...] [--connect EP ...] [--state-dir DIR] [--workers N]
                [--cache-mb MB] [--memory-mb MB] [--queue-size N] [--log-level LEVEL]
+               [--corners RULE] [--cost-weight W] [--map-option NAME:KEY=VALUE ...]
 
 A map given as ``PATH`` is named after the file stem (``maps/cave.png`` -> ``cave``).
 An image with a ROS map YAML of the same stem beside it (``maps/cave.yaml`` whose
@@ -11,6 +12,13 @@ An image with a ROS map YAML of the same stem beside it (``maps/cave.yaml`` whos
 With ``--memory-mb`` every map is estimated before any is factorized; a map that does
 not fit is refused with a message naming its estimate and the budget, exit status 2
 (see :mod:`mu_service.budget`).
+
+Per-map settings (:data:`MAP_OPTIONS`), from the weakest to the strongest: the
+``--corners`` / ``--cost-weight`` defaults, the map YAML's own keys ``corners`` and
+``cost_weight`` (Nav2 ignores them), then ``--map-option NAME:KEY=VALUE``.  The cost
+layer: the YAML's ``mode: scale``, ``costmap`` and ``inflation`` keys (see
+:class:`~mu_service.planner.grid.GridMap`), or ``--map-option NAME:costmap=PATH`` and
+``--map-option NAME:inflation=INSCRIBED,INFLATION[,SCALING]`` (metres).
 """
 
 from __future__ import annotations
@@ -25,7 +33,10 @@ import time
 from pathlib import Path
 from typing import Any
 
-__all__ = ["main", "parse_args", "resolve_map_spec"]
+__all__ = ["main", "parse_args", "resolve_map_spec", "map_settings", "MAP_OPTIONS"]
+
+#: keys of ``--map-option NAME:KEY=VALUE``
+MAP_OPTIONS = ("corners", "cost_weight", "costmap", "inflation", "unknown_free")
 
 log = logging.getLogger("mu_service")
 
@@ -96,11 +107,21 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                    help="run all of Zenoh's thread pools on one runtime of N threads (default 1, "
                         "the fastest on small hosts; 0: Zenoh's default pools; an explicit "
                         "ZENOH_RUNTIME environment variable wins)")
+    p.add_argument("--corners", choices=("no-squeeze", "forbid", "allow"), default="no-squeeze",
+                   help="corner rule of maps that set none (default no-squeeze: never diagonally between two "
+                        "blocked cells; forbid: never past a blocked cell, as Moving AI; allow: the paper's model)")
+    p.add_argument("--cost-weight", type=float, default=3.0, metavar="W",
+                   help="decay rate of the field per cell of cost 252, for maps that set none (default 3; "
+                        "0 ignores costs)")
+    p.add_argument("--map-option", action="append", default=[], metavar="NAME:KEY=VALUE",
+                   help=f"a per-map setting (repeatable); KEY is one of {', '.join(MAP_OPTIONS)}")
     p.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
     args = p.parse_args(argv)
     if (args.workers < 1 or args.queue_size < 1 or (args.cache_mb is not None and not args.cache_mb >= 0)
             or not args.deadline_ms > 0 or (args.memory_mb is not None and not args.memory_mb > 0)):
         p.error("--workers and --queue-size must be >= 1, --cache-mb >= 0, --deadline-ms > 0, --memory-mb > 0")
+    if not 0 <= args.cost_weight <= 20:
+        p.error(f"--cost-weight must be in [0, 20], got {args.cost_weight}")
     return args
 
 
@@ -126,14 +147,84 @@ def _peek_shape(path: Path) -> tuple[int, int] | None:
         return None
 
 
-def _factorize(engine: Any, name: str, grid: Any, console: Any) -> Any:
+
+
+def map_settings(specs: list[str], names: list[str]) -> dict[str, dict[str, str]]:
+    """``--map-option NAME:KEY=VALUE`` values by map name; ValueError naming a bad one."""
+    out: dict[str, dict[str, str]] = {n: {} for n in names}
+    for spec in specs:
+        name, sep, rest = spec.partition(":")
+        key, eq, value = rest.partition("=")
+        if not sep or not eq or not name or not key:
+            raise ValueError(f"--map-option expects NAME:KEY=VALUE, got {spec!r}")
+        if name not in out:
+            raise ValueError(f"--map-option {spec!r}: no map named {name!r} (maps: {', '.join(names)})")
+        if key not in MAP_OPTIONS:
+            raise ValueError(f"--map-option {spec!r}: unknown key {key!r}; expected one of {', '.join(MAP_OPTIONS)}")
+        out[name][key] = value
+    return out
+
+
+def _yaml_keys(path: Path) -> dict[str, Any]:
+    """The map YAML's ``corners`` and ``cost_weight`` keys ({} for other files)."""
+    if path.suffix.lower() not in (".yaml", ".yml"):
+        return {}
+    try:
+        import yaml
+
+        doc = yaml.safe_load(path.read_text(encoding="utf-8"))
+    except Exception:
+        return {}  # the loader reports the file's problems
+    return {k: doc[k] for k in ("corners", "cost_weight") if isinstance(doc, dict) and doc.get(k) is not None}
+
+
+def load_map(path: Path, options: dict[str, str], default_corners: str,
+             default_cost_weight: float) -> tuple[Any, str, float]:
+    """(grid, corners, cost_weight) of one ``--map``, its YAML keys and ``--map-option`` s
+    applied; raises MapLoadError or ValueError naming the problem."""
+    from mu_service.planner import GridMap
+    from mu_service.planner.costs import check_cost_weight
+    from mu_service.planner.errors import PlannerError
+    from mu_service.planner.operator import CORNER_RULES
+
+    unknown_free = options.get("unknown_free", "false").lower()
+    if unknown_free not in ("true", "false", "1", "0", "yes", "no"):
+        raise ValueError(f"map option unknown_free must be true or false, got {unknown_free!r}")
+    grid = GridMap.load(path, unknown_as_free=unknown_free in ("true", "1", "yes"), costmap=options.get("costmap"))
+    if "inflation" in options:
+        try:
+            vals = [float(v) for v in options["inflation"].split(",")]
+        except ValueError:
+            vals = []
+        if len(vals) not in (2, 3):
+            raise ValueError(f"map option inflation expects INSCRIBED,INFLATION[,SCALING] metres, "
+                             f"got {options['inflation']!r}")
+        try:
+            grid = grid.with_inflation(*vals)
+        except PlannerError as exc:
+            raise ValueError(f"map option inflation: {exc}") from None
+    keys = _yaml_keys(path)
+    corners = options.get("corners", keys.get("corners", default_corners))
+    if corners not in CORNER_RULES:
+        raise ValueError(f"{path}: corner rule {corners!r}; expected one of {', '.join(CORNER_RULES)}")
+    weight: Any = options.get("cost_weight", keys.get("cost_weight", default_cost_weight))
+    try:
+        weight = check_cost_weight(float(weight))
+    except (PlannerError, TypeError, ValueError):
+        raise ValueError(f"{path}: cost_weight must be a number in [0, 20], got {weight!r}") from None
+    return grid, str(corners), weight
+
+
+def _factorize(engine: Any, name: str, grid: Any, console: Any, corners: str = "no-squeeze",
+               cost_weight: float = 3.0) -> Any:
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
     with Progress(TextColumn("factorizing [bold]{task.description}"), BarColumn(),
                   TextColumn("{task.percentage:>3.0f}%"), TimeElapsedColumn(), TextColumn("eta"),
                   TimeRemainingColumn(), console=console, transient=True) as progress:
         task = progress.add_task(f"{name} ({grid.height}x{grid.width})", total=1.0)
-        slot = engine.add_map(name, grid, progress=lambda done: progress.update(task, completed=float(done)))
+        slot = engine.add_map(name, grid, progress=lambda done: progress.update(task, completed=float(done)),
+                              corners=corners, cost_weight=cost_weight)
         progress.update(task, completed=1.0)
     return slot
 
@@ -155,7 +246,7 @@ def main(argv: list[str] | None = None) -> int:
     apply_runtime(args.zenoh_threads)  # before the first Zenoh session of this process
 
     from mu_service.engine import Engine
-    from mu_service.planner import GridMap, MapLoadError
+    from mu_service.planner import MapLoadError
     from mu_service.server import Server, build_config
 
     stop = threading.Event()
@@ -198,8 +289,14 @@ def main(argv: list[str] | None = None) -> int:
                           f"have at most {limits.MAX_GRID_SIDE} cells a side and {limits.MAX_GRID_CELLS} cells")
             return 2
     try:
+        options = map_settings(args.map_option, names)
+    except ValueError as exc:
+        console.print(f"mu-service: error: {exc}")
+        return 2
+    try:
         engine = Engine(cache_mb=args.cache_mb, state_dir=args.state_dir, default_deadline_ms=args.deadline_ms,
-                        robots=robots, memory_mb=args.memory_mb, workers=args.workers)
+                        robots=robots, memory_mb=args.memory_mb, workers=args.workers, corners=args.corners,
+                        cost_weight=args.cost_weight)
     except MemoryBudgetExceeded as exc:
         console.print(f"mu-service: error: {exc}")
         return 2
@@ -208,17 +305,18 @@ def main(argv: list[str] | None = None) -> int:
         t_load = {}
         for name, path in specs:
             t0 = time.perf_counter()
-            grids[name] = GridMap.load(path)
+            grids[name] = load_map(path, options[name], args.corners, args.cost_weight)
             t_load[name] = t0
         # every map is estimated and accounted before the first one is factorized
-        engine.admit(list(grids.items()))
+        engine.admit([(name, g[0]) for name, g in grids.items()])
         for name, path in specs:
             t0 = t_load[name]
-            grid = grids.pop(name)
-            slot = _factorize(engine, name, grid, console)
+            grid, corners, weight = grids.pop(name)
+            slot = _factorize(engine, name, grid, console, corners, weight)
             g = slot.grid
+            costs = (f", costs (weight {weight:g})" if g.cost is not None else "")
             out.print(f"mu-service: map [bold]{name}[/] from {path}: {g.height}x{g.width} cells, "
-                      f"{g.n_free} free, resolution {g.resolution} m, version {slot.version}"
+                      f"{g.n_free} free, resolution {g.resolution} m, corners {corners}{costs}, version {slot.version}"
                       f"{' (resumed from ' + args.state_dir + ')' if args.state_dir and slot.version else ''}, "
                       f"ready in {time.perf_counter() - t0:.2f} s")
             if stop.is_set():

@@ -132,6 +132,9 @@ class MapSlot:
                  update_capacity: int = 256) -> None:
         self.engine = engine
         self.name = name
+        #: the map's corner rule and cost weight (its planners carry them)
+        self.corners: str = planner.corners
+        self.cost_weight: float = planner.cost_weight
         self.lock = threading.Lock()
         self.cond = threading.Condition(self.lock)
         self.grid = grid
@@ -291,7 +294,8 @@ class MapSlot:
                 # refactorized (Planner.updated); a fresh factorization otherwise.
                 # One at a time under a budget: their transient is reserved once
                 with self.engine.budget.heavy:
-                    planner = previous.updated(grid) if previous is not None else Planner(grid)
+                    planner = (previous.updated(grid) if previous is not None
+                               else Planner(grid, corners=self.corners, cost_weight=self.cost_weight))
                 self.engine.budget.factorized(self.name, planner)
             except Exception:
                 log.exception("refactorization of %r version %d failed", self.name, version)
@@ -319,7 +323,14 @@ class Engine:
     def __init__(self, *, cache_mb: float | None = None, state_dir: str | None = None,
                  default_deadline_ms: float = DEFAULT_DEADLINE_MS, instance: str = "local",
                  update_capacity: int = 256, robots: dict[str, float] | None = None,
-                 memory_mb: float | None = None, workers: int = 1, baseline_bytes: int | None = None) -> None:
+                 memory_mb: float | None = None, workers: int = 1, baseline_bytes: int | None = None,
+                 corners: str | None = None, cost_weight: float | None = None) -> None:
+        from mu_service.planner.core import DEFAULT_CORNERS
+        from mu_service.planner.costs import DEFAULT_COST_WEIGHT
+
+        #: defaults of maps added without their own corner rule / cost weight
+        self.corners = DEFAULT_CORNERS if corners is None else corners
+        self.cost_weight = DEFAULT_COST_WEIGHT if cost_weight is None else float(cost_weight)
         #: named robot profiles: name -> radius (metres)
         self.robots: dict[str, float] = dict(robots or {})
         #: per-thread: the current request must not wait or compute (see handle())
@@ -350,8 +361,10 @@ class Engine:
 
     # ------------------------------------------------------------ lifecycle
     def add_map(self, name: str, grid: Any, *, progress: Callable[[float], None] | None = None,
-                planner: Any = None) -> MapSlot:
-        """Serve ``grid`` as ``name``, resuming its persisted version; factorizes it."""
+                planner: Any = None, corners: str | None = None, cost_weight: float | None = None) -> MapSlot:
+        """Serve ``grid`` as ``name``, resuming its persisted version (and cost layer);
+        factorizes it with the corner rule ``corners`` and ``cost_weight`` (default:
+        the engine's)."""
         from mu_service.planner import Planner
 
         if not is_valid_map_name(name):
@@ -370,16 +383,20 @@ class Engine:
                     raise ValueError(
                         f"state file {self.store.path(name)} holds a {saved.occupied.shape} grid "
                         f"but map {name!r} is {tuple(grid.shape)}; remove it or use another --state-dir")
-                grid = grid.with_grid(saved.occupied)
+                if saved.cost is not None and saved.cost.shape != tuple(grid.shape):  # pragma: no cover
+                    raise ValueError(f"state file {self.store.path(name)} holds a cost layer of another shape")
+                grid = grid.with_grid(saved.occupied, saved.cost if saved.has_cost_field else True)
                 version = saved.version
             else:
-                self.store.save(name, 0, grid.occupied)
+                self.store.save(name, 0, grid.occupied, getattr(grid, "cost", None))
         if planner is None:
             # the budget's estimate and choice come before anything large is allocated
             keep = self.admit([(name, grid)])[name]
             try:
                 with self.budget.heavy:
-                    planner = build_planner(grid, keep_cells=keep, progress=progress)
+                    planner = build_planner(grid, keep_cells=keep, progress=progress,
+                                            corners=self.corners if corners is None else corners,
+                                            cost_weight=self.cost_weight if cost_weight is None else cost_weight)
                     # a double factor near underflow (very large open maps, narrow mazes) is
                     # checked now, so that a switch to the log-domain factor happens at load
                     # time rather than inside the first plan query that needs it
@@ -823,6 +840,7 @@ class Engine:
             "version": version, "ready_version": ready, "n_free": int(grid.n_free),
             "free_space_hash": grid.free_space_hash(), "source": str(grid.source or ""),
             "memory": self.budget.map_report(slot.name),
+            "corners": slot.corners, "cost_weight": float(slot.cost_weight), "cost_hash": grid.cost_hash(),
         })
 
     def _status(self) -> bytes:
@@ -873,7 +891,8 @@ class Engine:
                                    f"{slot.name!r} is at version {version}",
                                    {"base_version": upd.base_version}, version)
             try:
-                applied = apply_update(grid.occupied, upd)
+                applied = apply_update(grid.occupied, upd, cost=grid.cost,
+                                       unknown_as_free=grid.unknown_as_free)
             except UpdateRejected as exc:
                 raise ServiceError(ErrorCode.INVALID_REQUEST, exc.message, dict(exc.details), version) from None
             try:  # an update that frees much space is estimated again: its factor must fit
@@ -881,9 +900,9 @@ class Engine:
             except MemoryBudgetExceeded as exc:
                 raise ServiceError(ErrorCode.MEMORY_BUDGET_EXCEEDED, str(exc), _budget_details(exc), version) from None
             new_version = version + 1
-            new_grid = grid.with_grid(applied.occupied)
+            new_grid = grid.with_grid(applied.occupied, applied.cost)
             if self.store is not None:
-                self.store.save(slot.name, new_version, applied.occupied)
+                self.store.save(slot.name, new_version, new_grid.occupied, new_grid.cost)
             slot.install(new_grid, new_version)
         except ServiceError as exc:
             self.stats.record("update", exc.code.name)
@@ -896,29 +915,34 @@ class Engine:
                                                 f"{type(exc).__name__}: {exc}", req_id=req_id,
                                                 map_name=slot.name), "UNKNOWN")
         fsh = new_grid.free_space_hash()
+        csh = new_grid.cost_hash()
         n_free = int(new_grid.n_free)
-        self._announce(slot.name, new_version, version, applied, fsh, n_free, upd.id)
+        self._announce(slot.name, new_version, version, applied, fsh, n_free, upd.id, csh)
         self.stats.record("update", "OK")
         return Response(True, packb({
             "protocol": PROTOCOL_VERSION, "map": slot.name, "id": upd.id, "version": new_version,
             "previous_version": version, "changed": applied.changed, "n_free": n_free,
             "free_space_hash": fsh, "persisted": self.store is not None,
+            "cost_changed": applied.cost_changed, "cost_hash": csh,
         }))
 
     def _announce(self, name: str, version: int, previous: int, applied: Any, fsh: str, n_free: int,
-                  update_id: Any) -> None:
+                  update_id: Any, cost_hash: str = "") -> None:
         if self.on_event is None:
             return
         occ, freed = applied.newly_occupied, applied.newly_freed
+        costs = getattr(applied, "cost_changes", np.zeros((0, 3), dtype=np.int64))
         cap = limits.MAX_EVENT_CELLS
-        truncated = len(occ) > cap or len(freed) > cap
-        both = np.concatenate([occ, freed]) if (len(occ) or len(freed)) else None
+        truncated = len(occ) > cap or len(freed) > cap or len(costs) > cap
+        parts = [a for a in (occ, freed, costs[:, :2]) if len(a)]
+        both = np.concatenate(parts) if parts else None
         bbox = None if both is None else [int(both[:, 0].min()), int(both[:, 1].min()),
                                           int(both[:, 0].max()), int(both[:, 1].max())]
         event = packb({
             "protocol": PROTOCOL_VERSION, "map": name, "version": version, "previous_version": previous,
             "occupied": occ[:cap].tolist(), "freed": freed[:cap].tolist(), "truncated": truncated,
             "bbox": bbox, "n_free": n_free, "free_space_hash": fsh, "update_id": update_id,
+            "costs": costs[:cap].tolist(), "cost_hash": cost_hash,
         })
         try:
             self.on_event(name, event)

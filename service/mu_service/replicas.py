@@ -274,15 +274,21 @@ class ReplicaManager:
             return
         if event.version == version + 1 and event.previous_version == version and not event.truncated:
             occ = grid.occupied.copy()
-            for cells, value in ((event.occupied, True), (event.freed, False)):
+            cost = None if grid.cost is None else grid.cost.copy()
+            for cells, value in ((event.occupied, True), (event.freed, False), (event.costs, None)):
                 if cells:
-                    arr = np.asarray(cells, dtype=np.int64).reshape(-1, 2)
+                    arr = np.asarray(cells, dtype=np.int64).reshape(len(cells), -1)
                     if (arr < 0).any() or (arr[:, 0] >= occ.shape[0]).any() or (arr[:, 1] >= occ.shape[1]).any():
                         break
-                    occ[arr[:, 0], arr[:, 1]] = value
+                    if value is None:  # cost changes: [row, col, cost]
+                        if cost is None:
+                            cost = np.zeros(occ.shape, dtype=np.uint8)
+                        cost[arr[:, 0], arr[:, 1]] = np.clip(arr[:, 2], 0, 255).astype(np.uint8)
+                    else:
+                        occ[arr[:, 0], arr[:, 1]] = value
             else:
-                new = grid.with_grid(occ)
-                if new.free_space_hash() == event.free_space_hash:
+                new = grid.with_grid(occ, cost)
+                if new.free_space_hash() == event.free_space_hash and new.cost_hash() == event.cost_hash:
                     self._install(slot, new, event.version)
                     self.events_applied += 1
                     return
@@ -291,7 +297,7 @@ class ReplicaManager:
         self._adopt(name, source or self.leader(name))
 
     # ------------------------------------------------------------ catch-up
-    def _fetch_grid(self, zid: str, name: str) -> tuple[int, str, np.ndarray] | None:
+    def _fetch_grid(self, zid: str, name: str) -> tuple[int, str, np.ndarray, np.ndarray | None, str] | None:
         try:
             for reply in self.session.get(replica_key(zid, name, "grid"), timeout=PEER_TIMEOUT_S):
                 if reply.ok is None:
@@ -300,7 +306,9 @@ class ReplicaManager:
                 h, w = (int(v) for v in doc["shape"])
                 bits = np.frombuffer(doc["bits"], dtype=np.uint8)
                 occ = np.unpackbits(bits, count=h * w).astype(bool).reshape(h, w)
-                return int(doc["version"]), str(doc["free_space_hash"]), occ
+                cb = doc.get("cost")
+                cost = None if cb is None else np.frombuffer(cb, dtype=np.uint8).reshape(h, w).copy()
+                return int(doc["version"]), str(doc["free_space_hash"]), occ, cost, str(doc.get("cost_hash", ""))
         except (zenoh.ZError, DecodeError, KeyError, TypeError, ValueError):
             log.exception("fetching the grid of %r from %s failed", name, zid)
         return None
@@ -312,18 +320,19 @@ class ReplicaManager:
         got = self._fetch_grid(zid, name)
         if got is None:
             return False
-        version, fsh, occ = got
+        version, fsh, occ, cost, csh = got
         slot = self.engine.maps[name]
         grid, own = slot.snapshot()
         if occ.shape != grid.occupied.shape:
             log.error("map %r: replica %s serves a %s grid, this one %s: not adopting it",
                       name, zid, occ.shape, grid.occupied.shape)
             return False
-        new = grid.with_grid(occ)
-        if new.free_space_hash() != fsh:
+        new = grid.with_grid(occ, cost)
+        if new.free_space_hash() != fsh or new.cost_hash() != csh:
             log.error("map %r: the grid of replica %s does not match its hash", name, zid)
             return False
-        if version > own or (join and (version != own or fsh != grid.free_space_hash())):
+        if version > own or (join and (version != own or fsh != grid.free_space_hash()
+                                       or csh != grid.cost_hash())):
             self._install(slot, new, version, force=join)
             self.resyncs += 1
             log.info("map %r: adopted version %d from replica %s (was %d)", name, version, zid, own)
@@ -365,7 +374,7 @@ class ReplicaManager:
     def _install(self, slot: "MapSlot", grid: Any, version: int, *, force: bool = False) -> None:
         """Persist and install ``grid`` as ``version`` (applier thread)."""
         if self.engine.store is not None:
-            self.engine.store.save(slot.name, version, grid.occupied)
+            self.engine.store.save(slot.name, version, grid.occupied, grid.cost)
         if not force:
             slot.install(grid, version)
             return
@@ -416,6 +425,7 @@ class ReplicaManager:
                     "protocol": PROTOCOL_VERSION, "map": name, "version": version,
                     "free_space_hash": grid.free_space_hash(), "shape": list(occ.shape),
                     "bits": np.packbits(occ.reshape(-1)).tobytes(),
+                    "cost": None if grid.cost is None else grid.cost.tobytes(), "cost_hash": grid.cost_hash(),
                 })
                 query.reply(own_key, data, encoding=self.server.encoding)
             except Exception:

@@ -1,7 +1,11 @@
 """Crash-safe persistence of map versions (``--state-dir``).
 
 One file per map, ``{state_dir}/{map}.state``: a msgpack map with the version, the
-shape, the packed occupancy bits and their SHA-256.  Each write goes to
+shape, the packed occupancy bits and their SHA-256, and the cost layer (Nav2 units, one
+byte per cell) with its SHA-256, or None for a map without one (format
+``mu-state/2``).  Files of format ``mu-state/1`` (no cost layer) still load: the map
+then keeps the cost layer of its map file, and the next version is written as
+``mu-state/2``.  Each write goes to
 ``{map}.state.tmp``, is flushed and fsynced, then ``os.replace``-d over the state
 file, and the directory is fsynced.  A crash at any point leaves either the old or
 the new complete file; a leftover ``.tmp`` is ignored (and removed at start-up).
@@ -25,7 +29,9 @@ import numpy as np
 
 __all__ = ["StateStore", "SavedState", "StateError"]
 
-FORMAT = "mu-state/1"
+FORMAT = "mu-state/2"
+#: formats :meth:`StateStore.load` reads (mu-state/1: occupancy only)
+FORMATS = ("mu-state/1", FORMAT)
 
 _crash_env = os.environ.get("MU_STATE_CRASH_BEFORE_RENAME")
 _CRASH_BEFORE_RENAME = int(_crash_env) if _crash_env else None
@@ -40,6 +46,10 @@ class SavedState:
     map: str
     version: int
     occupied: np.ndarray
+    #: the cost layer (uint8 (H, W)) or None ...
+    cost: np.ndarray | None = None
+    #: ... and whether the file says so (False for a mu-state/1 file: keep the map's)
+    has_cost_field: bool = False
 
 
 class StateStore:
@@ -55,10 +65,14 @@ class StateStore:
     def path(self, name: str) -> Path:
         return self.dir / f"{name}.state"
 
-    def save(self, name: str, version: int, occupied: np.ndarray) -> None:
-        """Atomically persist ``version`` of map ``name``; returns once it is durable."""
+    def save(self, name: str, version: int, occupied: np.ndarray, cost: np.ndarray | None = None) -> None:
+        """Atomically persist ``version`` of map ``name`` (and its cost layer, if any);
+        returns once it is durable."""
         occ = np.ascontiguousarray(occupied, dtype=bool)
         bits = np.packbits(occ, axis=None).tobytes()
+        cbytes = None if cost is None else np.ascontiguousarray(cost, dtype=np.uint8).tobytes()
+        if cbytes is not None and len(cbytes) != occ.size:
+            raise ValueError(f"cost layer of {len(cbytes)} cells for a {occ.shape} grid")
         doc = {
             "format": FORMAT,
             "map": name,
@@ -67,6 +81,8 @@ class StateStore:
             "width": int(occ.shape[1]),
             "occupied": bits,
             "sha256": hashlib.sha256(bits).hexdigest(),
+            "cost": cbytes,
+            "cost_sha256": None if cbytes is None else hashlib.sha256(cbytes).hexdigest(),
         }
         data = msgpack.packb(doc, use_bin_type=True)
         final = self.path(name)
@@ -98,7 +114,7 @@ class StateStore:
             return None
         try:
             doc = msgpack.unpackb(data, raw=False)
-            if doc.get("format") != FORMAT or doc.get("map") != name:
+            if doc.get("format") not in FORMATS or doc.get("map") != name:
                 raise ValueError("not a state file of this map")
             h, w = int(doc["height"]), int(doc["width"])
             bits = doc["occupied"]
@@ -108,6 +124,13 @@ class StateStore:
             version = int(doc["version"])
             if version < 0:
                 raise ValueError("negative version")
+            v2 = doc["format"] != "mu-state/1"
+            cost = None
+            if v2 and doc["cost"] is not None:
+                cb = doc["cost"]
+                if len(cb) != h * w or hashlib.sha256(cb).hexdigest() != doc["cost_sha256"]:
+                    raise ValueError("cost layer checksum or size mismatch")
+                cost = np.frombuffer(cb, dtype=np.uint8).reshape(h, w).copy()
         except Exception as exc:
             raise StateError(f"{path}: unusable state file: {exc}") from None
-        return SavedState(map=name, version=version, occupied=occ.reshape(h, w))
+        return SavedState(map=name, version=version, occupied=occ.reshape(h, w), cost=cost, has_cost_field=v2)

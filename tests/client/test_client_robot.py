@@ -1,0 +1,148 @@
+"""Robot-true paths over real Zenoh sessions on loopback (issue 14): corner rules per
+map, cost layers and cost updates, through a real ``mu-service`` and both clients."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import subprocess
+import sys
+import threading
+from pathlib import Path
+from typing import Iterator
+
+import numpy as np
+import pytest
+import yaml
+from PIL import Image
+
+from mu_client import AsyncPlannerClient, PlannerClient
+from mu_service.planner import GridMap, Planner
+from mu_service.planner.metrics import corner_moves
+
+from client_helpers import CAVE_PNG, ROOT, Service, ready
+
+
+@pytest.fixture(scope="module")
+def robot_maps(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """``band.yaml``: a 30x40 room (0.05 m cells) with a costmap image holding a band
+    of cost 200 and the YAML keys ``corners: allow`` and ``cost_weight: 4``."""
+    d = tmp_path_factory.mktemp("robotmaps")
+    Image.fromarray(np.full((30, 40), 255, np.uint8)).save(d / "band.png")
+    Image.fromarray(np.full((30, 40), 255, np.uint8)).save(d / "room.png")  # no YAML: resolution 1
+    cost = np.zeros((30, 40), np.uint8)
+    cost[:25, 17:23] = 200
+    Image.fromarray(cost).save(d / "band_cost.png")
+    (d / "band.yaml").write_text(yaml.safe_dump({
+        "image": "band.png", "resolution": 0.05, "origin": [0.0, 0.0, 0.0], "negate": 0,
+        "occupied_thresh": 0.65, "free_thresh": 0.25, "costmap": "band_cost.png", "corners": "allow",
+        "cost_weight": 4}))
+    return d
+
+
+@pytest.fixture(scope="module")
+def service(tmp_path_factory: pytest.TempPathFactory, robot_maps: Path) -> Iterator[Service]:
+    tmp = tmp_path_factory.mktemp("robotsvc")
+    svc = Service(tmp, [str(CAVE_PNG), f"strict={CAVE_PNG}", f"band={robot_maps / 'band.yaml'}",
+                        f"room={robot_maps / 'room.png'}"],
+                  "--workers", "2", "--map-option", "strict:corners=forbid", "--map-option", "strict:cost_weight=2",
+                  "--map-option", "room:inflation=2,10", "--state-dir", str(tmp / "state"))
+    c = ready(svc)
+    c.close()
+    yield svc
+    assert svc.stop() == 0, svc.output()
+
+
+@pytest.fixture
+def client(service: Service) -> Iterator[PlannerClient]:
+    c = ready(service)
+    yield c
+    c.close()
+
+
+def test_map_info_reports_each_maps_rule_and_costs(client: PlannerClient, robot_maps: Path) -> None:
+    info = {m.name: m for m in client.maps()}
+    assert (info["cave"].corners, info["cave"].cost_weight, info["cave"].cost_hash) == ("no-squeeze", 3.0, "")
+    assert (info["strict"].corners, info["strict"].cost_weight) == ("forbid", 2.0)
+    assert (info["band"].corners, info["band"].cost_weight) == ("allow", 4.0)
+    band = GridMap.load(robot_maps / "band.yaml")
+    assert info["band"].cost_hash == band.cost_hash() != ""
+    room = GridMap.load(robot_maps / "room.png").with_inflation(2, 10)
+    assert info["room"].cost_hash == room.cost_hash()
+
+
+def test_plans_follow_each_maps_corner_rule(client: PlannerClient) -> None:
+    grid = GridMap.load(ROOT / "maps" / "cave.yaml")
+    free = np.argwhere(grid.free)
+    rng = np.random.default_rng(3)
+    goal = tuple(map(int, free[len(free) // 2]))
+    strict, default = Planner(grid, corners="forbid", cost_weight=2), Planner(grid)
+    fs, fd = strict.field(goal), default.field(goal)
+    checked = 0
+    for s in free[rng.choice(len(free), 12, replace=False)]:
+        s = tuple(map(int, s))
+        if np.isfinite(fs.log_mu[s]):
+            p = client.plan("strict", s, goal)
+            assert corner_moves(p.cells, grid.occupied) == (0, 0)
+            assert list(p.cells) == strict.plan(s, goal, field=fs).cells
+            checked += 1
+        if np.isfinite(fd.log_mu[s]):
+            p = client.plan("cave", s, goal)
+            assert corner_moves(p.cells, grid.occupied)[0] == 0
+            assert list(p.cells) == default.plan(s, goal, field=fd).cells
+    assert checked > 5
+
+
+def test_costmap_band_is_avoided_and_cost_updates_reach_the_plans(client: PlannerClient, robot_maps: Path) -> None:
+    start, goal = (10, 3), (10, 36)
+    band = GridMap.load(robot_maps / "band.yaml")
+    p = client.plan("band", start, goal)
+    assert all(band.cost[r, c] == 0 for r, c in p.cells)
+    # the room (inflation costs from the border only) goes through where the band would be
+    p = client.plan("room", start, goal)
+    assert any(17 <= c <= 22 and r < 25 for r, c in p.cells)
+    got: list = []
+    seen = threading.Event()
+
+    def on_event(ev) -> None:  # type: ignore[no-untyped-def]
+        got.append(ev)
+        seen.set()
+
+    with client.watch("room", on_event):
+        # rows 0-1 are inscribed (253, blocked) along the border: the rect starts below
+        ack = client.update_map("room", rects=[{"r0": 2, "c0": 17, "r1": 24, "c1": 22, "cost": 200}],
+                                set_cost=[(15, 30, 254)])
+        assert ack.cost_changed > 0 and ack.changed == 1 and ack.version == 1
+        assert seen.wait(20)
+    ev = got[-1]
+    assert ev.version == ack.version and ev.cost_hash == ack.cost_hash
+    assert (24, 22, 200) in {tuple(c) for c in ev.costs} and [list(c) for c in ev.occupied] == [[15, 30]]
+    p2 = client.plan("room", start, goal, min_version=ack.version)
+    assert p2.version == ack.version
+    assert not any(17 <= c <= 22 and r < 25 for r, c in p2.cells) and (15, 30) not in p2.cells
+    assert client.map_info("room").cost_hash == ack.cost_hash
+
+
+def test_async_client_cost_update_and_the_cli(service: Service) -> None:
+    async def go() -> tuple:
+        async with AsyncPlannerClient(service.endpoint) as ac:
+            await ac.wait_for_service(10, map="strict")
+            ack = await ac.update_map("strict", set_cost=[(1, 1, 80), (1, 2, 81)])
+            info = await ac.map_info("strict")
+            return ack, info
+
+    ack, info = asyncio.run(go())
+    assert ack.cost_changed == 2 and info.cost_hash == ack.cost_hash
+    free = GridMap.load(ROOT / "maps" / "cave.yaml").free
+    r, c = next((int(r), int(c)) for r, c in np.argwhere(free) if free[r:r + 2, c:c + 3].all() and free[r + 3, c])
+    out = subprocess.run([sys.executable, "-c", "import sys; from mu_client.cli import update_main; "
+                          "sys.exit(update_main(sys.argv[1:]))", "--map", "strict", "--connect", service.endpoint,
+                          "--cost", f"{r},{c}:{r + 1},{c + 2}=90", "--cost", f"{r + 3},{c}=254", "--json"],
+                         capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stderr
+    doc = json.loads(out.stdout)
+    assert doc["cost_changed"] == 7 and doc["changed"] == 1 and doc["version"] == ack.version + 1
+    bad = subprocess.run([sys.executable, "-c", "import sys; from mu_client.cli import update_main; "
+                          "sys.exit(update_main(sys.argv[1:]))", "--map", "strict", "--connect", service.endpoint,
+                          "--cost", "2,2=300"], capture_output=True, text=True, timeout=60)
+    assert bad.returncode == 2 and "0..255" in bad.stderr
