@@ -352,7 +352,9 @@ def table(results: list[dict[str, Any]], loadres: dict[str, Any] | None, args: a
     out = []
     out.append(f"`python bench/scale.py --maps {' '.join(args.maps)} --repeat {args.repeat} --starts {args.starts}"
                f"{' --check' if args.check else ''}`: {os.cpu_count()} cores; one fresh process per map; "
-               f"load average (1 min) at each map's start and end in the table.")
+               f"load average (1, 5, 15 min) {args.uptime_start} at the start, "
+               f"{' '.join(f'{v:.2f}' for v in os.getloadavg())} at the end, and the 1-minute one at each "
+               f"map's start and end in the table.")
     out.append("")
     out.append("| map | free cells | ready s (cpu) | factor | peak RSS | peak B/free cell | resident B/cell "
                "(planner) | estimate B/cell (service) | field s | Dijkstra s | field / Dijkstra "
@@ -450,7 +452,8 @@ def main() -> int:
                                                                            args.check)
         args.json.write_text(json.dumps(res))
         return 0
-    print(f"{os.cpu_count()} cores, load average {' '.join(f'{v:.2f}' for v in os.getloadavg())}", file=sys.stderr)
+    args.uptime_start = " ".join(f"{v:.2f}" for v in os.getloadavg())
+    print(f"{os.cpu_count()} cores, load average {args.uptime_start}", file=sys.stderr)
     results = []
     for name in args.maps:
         print(f"{name} ...", file=sys.stderr, flush=True)
