@@ -56,6 +56,10 @@ RUNTIME_RESERVE = 96 << 20
 #: a map whose updates freed more cells than this (or half a percent of the map) since
 #: its last estimate is estimated again before the update applies (Budget.check_update)
 REESTIMATE_FREED = 1_000
+#: an update freeing more cells than this may outgrow a leaf of the factor's tree
+#: (``TreeOutgrown``: a leaf beyond 128 free cells), so that the new version is
+#: factorized afresh beside the old one: it is estimated and admitted as such
+OUTGROW_FREED = 100
 #: the field cache's default capacity when --cache-mb is not given
 DEFAULT_CACHE_BYTES = 256 << 20
 #: a default cache keeps room for this many fields of the largest map, whatever else
@@ -296,6 +300,8 @@ class _MapAccount:
     kept: int = 0
     #: cells freed by updates since the map was last estimated
     freed: int = 0
+    #: transient of a fresh factorization pending (an update that may outgrow the tree)
+    pending: int = 0
 
     def resident(self) -> int:
         return max(self.est.resident(self.keep), self.actual)
@@ -343,7 +349,7 @@ class Budget:
         transient = 0
         for a in maps.values():
             total += a.resident()
-            transient = max(transient, a.est.transient(a.keep))
+            transient = max(transient, a.est.transient(a.keep), a.pending)
             for res, tr in a.variants.values():
                 total += res
                 transient = max(transient, tr)
@@ -475,6 +481,7 @@ class Budget:
             if a is None:
                 return
             a.actual = int(getattr(planner, "nbytes", 0))
+            a.pending = 0
             a.peak = int(getattr(planner, "peak_bytes", 0) or a.est.total(a.keep))
             a.kept = 8 * int(getattr(getattr(planner, "factor", None), "update_entries", 0) or 0)
 
@@ -492,14 +499,17 @@ class Budget:
 
         The map is estimated again once its updates have freed more than
         :data:`REESTIMATE_FREED` cells or half a percent of the map since its last
-        estimate; the new estimate replaces the map's.
+        estimate, or one update frees more than :data:`OUTGROW_FREED` (it must then
+        fit a fresh factorization beside the old planner); the new estimate replaces
+        the map's.
         Raises :class:`MemoryBudgetExceeded` (the update is then not applied).
         """
         if self.limit is None:
             return
         with self._lock:
             acc = self.maps.get(name)
-            if acc is None or acc.freed + freed <= max(REESTIMATE_FREED, occupied.size // 200):
+            if acc is None or (freed <= OUTGROW_FREED
+                               and acc.freed + freed <= max(REESTIMATE_FREED, occupied.size // 200)):
                 if acc is not None:
                     acc.freed += freed
                 return
@@ -509,7 +519,10 @@ class Budget:
             if acc is None:
                 return
             trial = dict(self.maps)
-            trial[name] = _MapAccount(est, acc.keep, dict(acc.variants), 0, acc.peak, acc.kept)
+            # so many freed cells may outgrow the factor's tree: then the new version is
+            # factorized afresh while the old planner still serves
+            pending = est.total(acc.keep) if freed > OUTGROW_FREED else 0
+            trial[name] = _MapAccount(est, acc.keep, dict(acc.variants), 0, acc.peak, acc.kept, 0, pending)
             if self._required(trial) > self.limit:
                 before = self._required({k: v for k, v in self.maps.items() if k != name})
                 raise self._refusal(f"this update of map {name!r} frees {freed} cells; the new version",
@@ -517,7 +530,7 @@ class Budget:
                                     f"factor, grid and index arrays {mib(est.base_bytes)}, kept update matrices "
                                     f"{mib(est.kept_bytes[acc.keep])}", {k: v for k, v in self.maps.items()
                                                                           if k != name})
-            acc.est, acc.freed = est, 0
+            acc.est, acc.freed, acc.pending = est, 0, max(acc.pending, pending)
 
     def forget(self, name: str) -> None:
         with self._lock:
@@ -582,7 +595,7 @@ class Budget:
             committed = self.committed()
             transient = 0
             for a in self.maps.values():
-                transient = max([transient, a.est.transient(a.keep)] + [t for _, t in a.variants.values()])
+                transient = max([transient, a.est.transient(a.keep), a.pending] + [t for _, t in a.variants.values()])
             return {
                 "limit_bytes": self.limit,
                 "baseline_bytes": self.baseline,

@@ -284,3 +284,29 @@ def test_an_update_that_would_not_fit_is_refused_unapplied(berlin, est):
         assert engine.handle("update", "berlin", s.packb({"set_occupied": [list(cell)]})).ok
     finally:
         engine.close()
+
+
+def test_an_update_that_may_outgrow_the_tree_needs_room_for_a_fresh_factor(berlin, est):
+    """Freeing more than OUTGROW_FREED cells at once may make the planner factorize the
+    new version afresh beside the old one: admitted only if that fits."""
+    from mu_service.budget import OUTGROW_FREED
+
+    blocked = np.argwhere(berlin.occupied)
+    centre = np.array([128, 128])
+    pick = blocked[np.argsort(((blocked - centre) ** 2).sum(axis=1))[:OUTGROW_FREED + 50]]
+    payload = s.packb({"set_free": pick.tolist()})
+    tight = min(need(est, k) for k in KEEP_CHOICES)
+    for limit, fits in ((tight, False), (tight + est.total(KEEP_NONE) + 4 * MiB, True)):
+        engine = engine_for(limit, cache_mb=0)
+        engine.add_map("berlin", berlin)
+        try:
+            resp = engine.handle("update", "berlin", payload)
+            assert resp.ok is fits, s.unpackb(resp.payload)
+            if fits:
+                rep = plan(engine, "berlin", *free_cells(berlin, 2, seed=12), min_version=1)
+                assert rep.ok and s.decode(s.PlanReply, rep.payload).version == 1
+                assert status(engine).memory.committed_bytes <= limit
+            else:
+                assert s.decode(s.ErrorReply, resp.payload).code is s.ErrorCode.MEMORY_BUDGET_EXCEEDED
+        finally:
+            engine.close()
