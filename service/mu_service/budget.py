@@ -279,11 +279,32 @@ def estimate_map(free: np.ndarray, *, threads: int = 2) -> MapEstimate:
                        field_bytes=int(fieldb))
 
 
-#: bytes per free cell of the scalar log-domain factor the planner falls back to when
-#: a double factor's field fails its certificate (measured: 2.3 kB per free cell peak
-#: at 2048² random 20%, bench/results/scale.md); provisional, until the planner
-#: reports its own estimate
-FALLBACK_BYTES_PER_CELL = 2400
+#: bytes per free cell that building the scalar log-domain factor's symbolic analysis
+#: takes (the operator, its permuted copy, their int64 index arrays): the first stage
+#: of a switch to it (see :meth:`Budget.guard`)
+LOG_SYMBOLIC_BYTES_PER_CELL = 400
+
+
+def _log_factor_bytes(planner: Any, failed: Any) -> int:
+    """Bytes the planner's switch to the log-domain factor allocates: the exact size
+    of its L from the elimination tree's column counts, plus its per-cell arrays and
+    the operator it is built from (provisional, until the planner reports it)."""
+    from mu_service.planner import _kernels as K
+
+    A = planner._operator()
+    perm = np.asarray(failed.perm, dtype=np.int64)
+    C = A[perm][:, perm].tocsc()
+    C.sort_indices()
+    n = C.shape[0]
+    parent = np.empty(n, dtype=np.int64)
+    lnz = np.empty(n, dtype=np.int64)
+    flag = np.empty(n, dtype=np.int64)
+    K.ldl_symbolic(n, C.indptr.astype(np.int64), C.indices.astype(np.int64), parent, lnz, flag)
+    nnz = int(lnz.sum())
+    operator = int(A.data.nbytes + A.indices.nbytes + A.indptr.nbytes)
+    # L: int32 rows, float64 mantissas, int32 exponents; per unknown ~15 arrays of 8 bytes;
+    # the operator, its permuted copy and their int64/float64 working copies
+    return 16 * nnz + 120 * n + 4 * operator
 
 
 @dataclass
@@ -330,7 +351,7 @@ class Budget:
         self._lock = threading.RLock()
         #: with a budget, factorizations and updates run one at a time, so their
         #: transient is reserved once, for the largest
-        self.heavy = threading.Lock()
+        self.heavy = threading.RLock()
         if self.limit is not None and self._required(self.maps) > self.limit:
             raise MemoryBudgetExceeded(
                 f"the memory budget {mib(self.limit)} (--memory-mb) does not hold the process itself "
@@ -455,27 +476,47 @@ class Budget:
         with self._lock:
             return self.maps[name].keep
 
-    def check_fallback(self, name: str, planner: Any) -> None:
-        """Refuse a map whose double factor may switch to the log-domain factor
-        (``factor.tiny > 0``) when that factor would not fit.
+    def guard(self, planner: Any, what: str, record: "Callable[[Any], None] | None" = None) -> None:
+        """Make ``planner``'s switch to the log-domain factor ask the budget first.
 
-        Conservative: the switch happens only if a field fails its certificate,
-        but it is decided inside the planner (``verify()``, ``field()``), after
-        which it is too late to refuse.
+        A double factor with entries near underflow (``factor.tiny > 0``) switches to
+        the scalar log-domain factor when a field fails its certificate (in
+        ``verify()`` or any later ``field()``); the switch allocates a new factor beside
+        the old one.  With a budget its symbolic analysis is admitted first
+        (:data:`LOG_SYMBOLIC_BYTES_PER_CELL`), then the factor's exact size
+        (:func:`_log_factor_bytes`); the switch raises :class:`MemoryBudgetExceeded`
+        instead when either does not fit (the field request gets ``MEMORY_BUDGET_EXCEEDED``, the planner keeps
+        its double factor), and runs one at a time with the other factorizations.
+        ``record(planner)`` is called after a switch (the new sizes).
         """
+        switch = getattr(planner, "_switch_to_log", None)
         f = getattr(planner, "factor", None)
-        if self.limit is None or f is None or getattr(f, "kind", "") != "double" or not getattr(f, "tiny", 0):
+        if (self.limit is None or switch is None or f is None or getattr(f, "kind", "") != "double"
+                or not getattr(f, "tiny", 0) or getattr(switch, "_budget_guard", False)):
             return
-        need = FALLBACK_BYTES_PER_CELL * int(planner.n_free)
-        with self._lock:
-            if self._required(self.maps) + need > self.limit:
-                raise self._refusal(
-                    f"map {name!r}: its double factor has {f.tiny} entries near underflow, so the planner "
-                    f"may switch to the log-domain factor, which", need,
-                    f"{FALLBACK_BYTES_PER_CELL} bytes per free cell")
+
+        def guarded(failed: Any) -> None:
+            n = int(planner.n_free)
+            with self.heavy:
+                for stage, need in (("its symbolic analysis", LOG_SYMBOLIC_BYTES_PER_CELL * n), ("", 0)):
+                    if not stage:  # the exact size, once the symbolic analysis fits
+                        need, stage = _log_factor_bytes(planner, failed), "the factor"
+                    with self._lock:
+                        assert self.limit is not None
+                        if self._required(self.maps) + need > self.limit:
+                            raise self._refusal(
+                                f"{what}: a field failed its certificate on the double factor ({f.tiny} "
+                                f"entries near underflow), and the log-domain factor it needs", need, stage)
+                switch(failed)
+            if record is not None:
+                record(planner)
+
+        guarded._budget_guard = True  # type: ignore[attr-defined]
+        planner._switch_to_log = guarded
 
     def factorized(self, name: str, planner: Any) -> None:
-        """Record what a newly built planner of map ``name`` reports."""
+        """Record what a newly built planner of map ``name`` reports (and :meth:`guard` it)."""
+        self.guard(planner, f"map {name!r}", lambda p: self.factorized(name, p))
         with self._lock:
             a = self.maps.get(name)
             if a is None:
@@ -566,6 +607,20 @@ class Budget:
                     raise self._refusal(
                         f"the footprint variant of map {name!r} for a {radius:g} m robot ({stencil} stencil)",
                         need, "its own factor on the inflated grid, no update matrices kept")
+
+    def variant_built(self, name: str, key: Any, planner: Any) -> None:
+        """Record a footprint variant's planner (and :meth:`guard` it)."""
+        radius, stencil = key if isinstance(key, tuple) and len(key) == 2 else (key, "")
+
+        def record(p: Any) -> None:
+            with self._lock:
+                acc = self.maps.get(name)
+                if acc is not None and key in acc.variants:
+                    res, tr = acc.variants[key]
+                    acc.variants[key] = (max(res, int(getattr(p, "nbytes", 0))), tr)
+
+        self.guard(planner, f"the {radius:g} m {stencil} variant of map {name!r}", record)
+        record(planner)
 
     def drop_variant(self, name: str, key: Any) -> None:
         with self._lock:

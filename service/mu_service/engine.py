@@ -227,6 +227,7 @@ class MapSlot:
                 raise
             finally:
                 self.engine.cache.resize(budget.cache_bytes)  # variants squeeze a default cache
+            budget.variant_built(self.name, key, planner)
             labels = components(planner.free, planner.corners)
             self.variants[key] = (version, planner, labels)
             self.variants.move_to_end(key)
@@ -399,8 +400,9 @@ class Engine:
                                             cost_weight=self.cost_weight if cost_weight is None else cost_weight)
                     # a double factor near underflow (very large open maps, narrow mazes) is
                     # checked now, so that a switch to the log-domain factor happens at load
-                    # time rather than inside the first plan query that needs it
-                    self.budget.check_fallback(name, planner)
+                    # time rather than inside the first plan query that needs it; under a
+                    # budget the switch is refused when it does not fit (budget.guard)
+                    self.budget.factorized(name, planner)
                     planner.verify()
             except BaseException:
                 self.budget.forget(name)
@@ -689,8 +691,8 @@ class Engine:
                 field, hit = self.cache.get_or_compute(key, lambda: planner.field(goals), deadline)
         except CacheTimeout as exc:
             raise ServiceError(ErrorCode.TIMEOUT, str(exc), version=rv) from None
-        except PlannerError as exc:
-            raise ServiceError(ErrorCode.from_name(exc.code), str(exc), version=rv) from None
+        except PlannerError as exc:  # MEMORY_BUDGET_EXCEEDED: a switch to the log factor refused
+            raise ServiceError(ErrorCode.from_name(exc.code), str(exc), _budget_details(exc), version=rv) from None
         return grid, planner, field, rv, hit, start, (time.perf_counter() - t0) * 1e3
 
     def _plan(self, slot: MapSlot, req: PlanRequest, arrived: float) -> bytes:

@@ -310,3 +310,32 @@ def test_an_update_that_may_outgrow_the_tree_needs_room_for_a_fresh_factor(berli
                 assert s.decode(s.ErrorReply, resp.payload).code is s.ErrorCode.MEMORY_BUDGET_EXCEEDED
         finally:
             engine.close()
+
+
+def test_a_switch_to_the_log_factor_is_admitted_on_its_exact_size():
+    """A 1-cell maze's double factor fails its certificate at verify(): the switch to
+    the log-domain factor is admitted first, on the size of its L, or refused."""
+    from mu_service.budget import _log_factor_bytes
+    from mu_service.planner.generate import maze
+
+    occ = maze(60, 1, seed=0)  # 121 x 121
+    grid = GridMap.from_array(occ)
+    est = estimate_map(~occ)
+    probe = Planner(occ)
+    log_bytes = _log_factor_bytes(probe, probe.factor)
+    tight = min(need(est, k) for k in KEEP_CHOICES)
+    engine = engine_for(tight, cache_mb=0)
+    with pytest.raises(MemoryBudgetExceeded, match="log-domain factor") as info:
+        engine.add_map("maze", grid)
+    assert info.value.estimate_bytes in (log_bytes, 400 * est.n_free) and engine.maps == {}
+    engine = engine_for(tight + log_bytes + 400 * est.n_free, cache_mb=0)
+    slot = engine.add_map("maze", grid)
+    try:
+        assert slot.planner.factor_kind == "log"
+        st = status(engine)
+        assert st.maps[0].memory.resident_bytes >= slot.planner.nbytes
+        assert st.memory.committed_bytes <= st.memory.limit_bytes
+        rep = plan(engine, "maze", (1, 1), (119, 119))
+        assert rep.ok and s.decode(s.PlanReply, rep.payload).cells == probe.plan((1, 1), (119, 119)).cells
+    finally:
+        engine.close()
