@@ -43,6 +43,8 @@ from mu_schemas import (
     Status,
     Timings,
     UpdateAck,
+    ValidateReply,
+    ValidateRequest,
     decode,
     encode,
     field_key,
@@ -51,6 +53,7 @@ from mu_schemas import (
     plan_key,
     unpackb,
     update_key,
+    validate_key,
 )
 
 from mu_schemas.fastpath import SimplePlan, pack_plan_request, plan_reply_fields, simple_plan_request
@@ -490,6 +493,37 @@ class BaseClient:
         except (ValidationError, ValueError, TypeError, IndexError) as exc:
             raise _invalid(exc, "field request") from None
         return Call("field", key, encode(req), zt, t, True, _decoder(FieldReply))
+
+    def _validate_call(self, map: "str | Plan", path: Iterable[Sequence[Any]] | None = None, *,
+                       coords: Coords = "cell", version: int | None = None, max_cost: int = 254,
+                       consider_unknown_as_obstacle: bool | None = None, robot_radius: float | None = None,
+                       robot: str | None = None, timeout: float | None = None,
+                       id: RequestId | None = None) -> Call[ValidateReply]:
+        self._check_open()
+        t, zt = self._timeouts(timeout)
+        if isinstance(map, Plan):  # a plan: its map, cells (or world points) and version
+            plan = map
+            map = plan.map
+            if path is None:
+                path = plan.world if coords == "world" else plan.cells
+            if version is None:
+                version = plan.version
+        if path is None:
+            raise InvalidRequest("validate needs a path (or a Plan)")
+        try:
+            key = validate_key(map)
+            req = ValidateRequest(path=[_xy(p, coords) for p in path], coords=coords, version=version,
+                                  max_cost=max_cost, consider_unknown_as_obstacle=consider_unknown_as_obstacle,
+                                  robot_radius=robot_radius, robot=robot, id=id,
+                                  deadline_ms=min(t * 1e3, limits.MAX_DEADLINE_MS))
+        except (ValidationError, ValueError, TypeError, IndexError) as exc:
+            raise _invalid(exc, "validate request") from None
+        payload = encode(req)
+        if len(payload) > limits.MAX_VALIDATE_PAYLOAD_BYTES:
+            raise InvalidRequest(f"validate payload of {len(payload)} bytes exceeds the limit of "
+                                 f"{limits.MAX_VALIDATE_PAYLOAD_BYTES} bytes")
+        return Call("validate", key, payload, zt, t, True,
+                    _decoder(ValidateReply, limits.MAX_VALIDATE_PAYLOAD_BYTES))
 
     def _update_message(self, map: str, *, set_occupied: Iterable[Sequence[int]] = (),
                         set_free: Iterable[Sequence[int]] = (), rects: Iterable[Any] = (),

@@ -10,7 +10,7 @@ from typing import Any, Callable, Iterable, Literal, Mapping, Sequence, TypeVar
 
 import zenoh
 
-from mu_schemas import FieldReply, MapEvent, MapInfo, PlanRequest, RequestId, Status, UpdateAck
+from mu_schemas import FieldReply, MapEvent, MapInfo, PlanRequest, RequestId, Status, UpdateAck, ValidateReply
 from mu_schemas.keys import map_glob
 
 from ._base import (
@@ -363,6 +363,25 @@ class PlannerClient(BaseClient):
         """The log-mu field of a goal (f32 grid or PNG); see :func:`mu_client.field_array`."""
         return self._execute(self._field_call(map, goal, goals=goals, coords=coords, downsample=downsample,
                                               format=format, timeout=timeout))
+
+    def validate(self, map: "str | Plan", path: Iterable[Sequence[Any]] | None = None, *,
+                 coords: Coords = "cell", version: int | None = None, max_cost: int = 254,
+                 consider_unknown_as_obstacle: bool | None = None, robot_radius: float | None = None,
+                 robot: str | None = None, timeout: float | None = None,
+                 id: RequestId | None = None) -> ValidateReply:
+        """Is ``path`` still valid on the map's newest version (Nav2's ``IsPathValid``)?
+
+        ``map`` is a map name with ``path`` (cells, or world points with
+        ``coords="world"``), or a :class:`Plan` (its map, cells and version).  A pose is
+        invalid when its cell is outside the map, blocked, within ``robot_radius`` (or
+        the ``robot`` profile's) of an obstacle, of cost ``>= max_cost``, or unknown while
+        unknown cells count as obstacles (``consider_unknown_as_obstacle``: True, False,
+        or None: as the map plans them); or when the step to it breaks the map's corner
+        rule.  Returns a :class:`mu_schemas.ValidateReply` (``valid``,
+        ``invalid_indices``, ``max_cost`` met, ``reason``, ``changed_since``)."""
+        return self._execute(self._validate_call(map, path, coords=coords, version=version, max_cost=max_cost,
+                                                 consider_unknown_as_obstacle=consider_unknown_as_obstacle,
+                                                 robot_radius=robot_radius, robot=robot, timeout=timeout, id=id))
 
     # ------------------------------------------------------------- updates
     def update_map(self, map: str, *, set_occupied: Iterable[Sequence[int]] = (),

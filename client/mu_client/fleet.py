@@ -7,10 +7,14 @@ lists were truncated, a cell inside its bounding box), and robots whose last att
 failed (the change may have opened a way).  Re-plans ask for ``min_version`` = that
 version, so the new plan accounts for the change.
 
-It also recovers when the service restarts or events are missed: when a service
-instance appears again, or an event does not follow the last version seen, it reads
-the map's info; if the version or the free-space hash differ from what it knew, it
-re-plans every robot (it cannot know which cells changed meanwhile).
+Where a change only may matter, it asks the service first (``validate``, Nav2's
+``IsPathValid``) and re-plans only the robots whose paths are no longer valid: paths
+through cells whose cost changed (invalid once a cost reaches ``max_cost``), through the
+bounding box of a truncated event, and, after a restart or missed events, every path
+(the fleet cannot know which cells changed meanwhile): when a service instance appears
+again, or an event does not follow the last version seen, it reads the map's info, and
+if the version, the free-space hash or the cost layer differ from what it knew, it
+validates every robot's path and re-plans those that fail.
 
 All re-planning happens on one background thread, in version order, with
 ``plan_many`` (one concurrent burst per version), never on a Zenoh thread.
@@ -77,12 +81,14 @@ class Fleet:
 
     def __init__(self, client: PlannerClient, map: str, *, coords: Coords = "cell",
                  on_replan: ReplanCallback | None = None, timeout: float | None = None,
-                 history: int = 1024) -> None:
+                 history: int = 1024, max_cost: int = 254) -> None:
         self.client = client
         self.map = map
         self.coords: Coords = coords
         self.on_replan = on_replan
         self.timeout = timeout
+        #: a path through a cell of this cost or more is re-planned (validate's max_cost)
+        self.max_cost = int(max_cost)
         self._lock = threading.RLock()
         self._cond = threading.Condition(self._lock)
         self._robots: dict[RobotId, RobotState] = {}
@@ -90,13 +96,16 @@ class Fleet:
         self._queue: queue.Queue[tuple[str, Any]] = queue.Queue()
         self._busy = False
         self._closed = False
-        #: Counters: events seen, re-plans made, full re-plans after restarts or gaps.
+        #: Counters: events seen, re-plans made, resyncs after restarts or gaps, paths
+        #: validated (each a validate query), and of those kept because still valid.
         self.events = 0
         self.replans = 0
         self.resyncs = 0
+        self.validations = 0
+        self.kept = 0
         info = client.map_info(map, timeout=timeout)
         self._version = info.version
-        self._hash = info.free_space_hash
+        self._hash = (info.free_space_hash, info.cost_hash)
         self._watches: list[Watch] = [
             client.watch(map, lambda ev: self._queue.put(("event", ev))),
             client.watch_services(lambda inst, alive: self._queue.put(("service", (inst, alive)))),
@@ -242,7 +251,7 @@ class Fleet:
     def _on_event(self, ev: MapEvent) -> None:
         with self._lock:
             self.events += 1
-            if ev.version <= self._version and ev.free_space_hash == self._hash:
+            if ev.version <= self._version and (ev.free_space_hash, ev.cost_hash) == self._hash:
                 return  # already known (e.g. seen through a resync)
             gap = ev.previous_version != self._version
         if gap:
@@ -250,20 +259,50 @@ class Fleet:
             return
         occ = frozenset((int(r), int(c)) for r, c in ev.occupied)
         bbox = tuple(int(v) for v in ev.bbox) if (ev.truncated and ev.bbox is not None) else None
+        costly = frozenset((int(r), int(c)) for r, c, _v in ev.costs)
         change = _Change(ev.version, occ, bbox)  # type: ignore[arg-type]
         with self._lock:
             self._log.append(change)
-            self._version, self._hash = ev.version, ev.free_space_hash
-            dirty = []
+            self._version, self._hash = ev.version, (ev.free_space_hash, ev.cost_hash)
+            dirty, doubtful = [], []
             for rid, st in self._robots.items():
                 if st.plan is None:
                     dirty.append(rid)  # failed before: the change may have opened a way
-                elif st.plan.version < ev.version and path_touches(st.plan.cells, st.plan.cell_set, occ, bbox):
-                    dirty.append(rid)
+                elif st.plan.version < ev.version and path_touches(st.plan.cells, st.plan.cell_set, occ):
+                    dirty.append(rid)  # a path cell became occupied: certainly invalid
+                elif st.plan.version < ev.version and (path_touches(st.plan.cells, st.plan.cell_set, costly, bbox)):
+                    doubtful.append(rid)  # costs changed on it, or a truncated change: ask
                 else:
                     st.valid_version = ev.version
+        dirty += self._invalid(doubtful, ev.version)
         if dirty:
             self._replan(dirty, ev.version)
+
+    def _invalid(self, robot_ids: Sequence[RobotId], version: int) -> list[RobotId]:
+        """Those of ``robot_ids`` whose current path the service finds invalid now
+        (a failed query counts as invalid); marks the others valid at ``version``."""
+        out = []
+        for rid in robot_ids:
+            with self._lock:
+                st = self._robots.get(rid)
+                plan = st.plan if st is not None else None
+            if plan is None:
+                continue
+            self.validations += 1
+            try:
+                rep = self.client.validate(plan, max_cost=self.max_cost, timeout=self.timeout)
+            except MuError as exc:
+                log.info("fleet %s: validating robot %r's path failed (%s): re-planning", self.map, rid, exc)
+                out.append(rid)
+                continue
+            if rep.valid:
+                self.kept += 1
+                with self._lock:
+                    if st is not None and st.plan is plan:
+                        st.valid_version = max(st.valid_version, min(version, rep.version))
+            else:
+                out.append(rid)
+        return out
 
     def _resync(self, why: str) -> None:
         try:
@@ -272,15 +311,19 @@ class Fleet:
             log.warning("fleet %s: cannot read map info after %s: %s", self.map, why, exc)
             return
         with self._lock:
-            same = info.version == self._version and info.free_space_hash == self._hash
+            same = info.version == self._version and (info.free_space_hash, info.cost_hash) == self._hash
             if same:
                 return
-            log.info("fleet %s: %s; map now at version %d: re-planning every robot", self.map, why, info.version)
+            log.info("fleet %s: %s; map now at version %d: validating every robot's path", self.map, why,
+                     info.version)
             self.resyncs += 1
-            self._version, self._hash = info.version, info.free_space_hash
+            self._version, self._hash = info.version, (info.free_space_hash, info.cost_hash)
             self._log.clear()
-            everyone = list(self._robots)
-        self._replan(everyone, info.version)
+            failed = [rid for rid, st in self._robots.items() if st.plan is None]
+            planned = [rid for rid, st in self._robots.items() if st.plan is not None]
+        dirty = failed + self._invalid(planned, info.version)
+        if dirty:
+            self._replan(dirty, info.version)
 
     def _replan(self, robot_ids: Sequence[RobotId], min_version: int | None) -> None:
         with self._lock:

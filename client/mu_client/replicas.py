@@ -36,7 +36,7 @@ T = TypeVar("T")
 SUSPECT_SECONDS = 3.0
 
 #: The query kinds a balancing client spreads over the replicas of a map.
-BALANCED_KINDS = frozenset({"plan", "info", "field"})
+BALANCED_KINDS = frozenset({"plan", "info", "field", "validate"})
 
 
 def route(rs: ReplicaSet, call: Call[T], exclude: Sequence[str] | tuple[()]) -> tuple[Call[T], str | None]:

@@ -24,6 +24,7 @@ from .keys import (
     parse_map_key,
     plan_key,
     update_key,
+    validate_key,
     validate_map_name,
 )
 from .messages import (
@@ -53,6 +54,8 @@ from .messages import (
     StatusRequest,
     Timings,
     UpdateAck,
+    ValidateReply,
+    ValidateRequest,
 )
 
 __all__ = [
@@ -80,6 +83,7 @@ __all__ = [
     "parse_map_key",
     "plan_key",
     "update_key",
+    "validate_key",
     "validate_map_name",
     "CacheStatus",
     "Cell",
@@ -106,4 +110,6 @@ __all__ = [
     "StatusRequest",
     "Timings",
     "UpdateAck",
+    "ValidateRequest",
+    "ValidateReply",
 ]

@@ -29,6 +29,8 @@ MESSAGES: dict[str, type[BaseModel]] = {
     "map_update": m.MapUpdate,
     "update_ack": m.UpdateAck,
     "map_event": m.MapEvent,
+    "validate_request": m.ValidateRequest,
+    "validate_reply": m.ValidateReply,
     "status_request": m.StatusRequest,
     "status": m.Status,
     "error_reply": m.ErrorReply,

@@ -6,6 +6,7 @@ key expression                 kind         payload -> reply
 ``mu/maps/{map}/plan``         queryable    PlanRequest -> PlanReply | ErrorReply
 ``mu/maps/{map}/info``         queryable    (empty) or InfoRequest -> MapInfo | ErrorReply
 ``mu/maps/{map}/field``        queryable    FieldRequest -> FieldReply | ErrorReply
+``mu/maps/{map}/validate``     queryable    ValidateRequest -> ValidateReply | ErrorReply
 ``mu/maps/{map}/update``       queryable    MapUpdate -> UpdateAck | ErrorReply (acknowledged)
 ``mu/maps/{map}/update``       subscriber   MapUpdate, fire-and-forget ``put``
 ``mu/maps/{map}/events``       publication  MapEvent, one per applied version
@@ -20,6 +21,7 @@ serves each of its maps under its own Zenoh id, so a client can address one repl
 ``mu/replicas/{zid}/maps/{map}/plan``      queryable    as ``mu/maps/{map}/plan``
 ``mu/replicas/{zid}/maps/{map}/info``      queryable    as ``mu/maps/{map}/info``
 ``mu/replicas/{zid}/maps/{map}/field``     queryable    as ``mu/maps/{map}/field``
+``mu/replicas/{zid}/maps/{map}/validate``  queryable    as ``mu/maps/{map}/validate``
 ``mu/replicas/{zid}/maps/{map}/update``    queryable    MapUpdate -> UpdateAck (the map's
                                                         leader applies; others forward)
 ``mu/replicas/{zid}/maps/{map}/grid``      queryable    (empty) -> the replica's whole grid
@@ -52,6 +54,7 @@ __all__ = [
     "info_key",
     "field_key",
     "update_key",
+    "validate_key",
     "events_key",
     "liveliness_key",
     "parse_map_key",
@@ -71,9 +74,9 @@ MAP_NAME_PATTERN = r"[A-Za-z0-9][A-Za-z0-9_.\-]{0,63}"
 _MAP_NAME_RE = re.compile(MAP_NAME_PATTERN)
 
 #: Per-map key kinds (the last chunk of ``mu/maps/{map}/{kind}``).
-KINDS = ("plan", "info", "field", "update", "events")
+KINDS = ("plan", "info", "field", "update", "events", "validate")
 #: The kinds served by queryables.
-QUERY_KINDS = ("plan", "info", "field", "update")
+QUERY_KINDS = ("plan", "info", "field", "update", "validate")
 
 STATUS_KEY = f"{PREFIX}/status"
 SERVICE_LIVELINESS_PREFIX = f"{PREFIX}/service"
@@ -81,7 +84,7 @@ SERVICE_LIVELINESS_GLOB = f"{SERVICE_LIVELINESS_PREFIX}/*"
 
 REPLICAS_PREFIX = f"{PREFIX}/replicas"
 #: Per-replica query kinds (``mu/replicas/{zid}/maps/{map}/{kind}``).
-REPLICA_KINDS = ("plan", "info", "field", "update", "grid")
+REPLICA_KINDS = ("plan", "info", "field", "update", "grid", "validate")
 #: Every per-map replica liveliness token.
 REPLICA_TOKEN_GLOB = f"{REPLICAS_PREFIX}/*/maps/*"
 
@@ -125,6 +128,10 @@ def info_key(name: str) -> str:
 
 def field_key(name: str) -> str:
     return map_key(name, "field")
+
+
+def validate_key(name: str) -> str:
+    return map_key(name, "validate")
 
 
 def update_key(name: str) -> str:

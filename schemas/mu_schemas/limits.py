@@ -22,6 +22,8 @@ __all__ = [
     "MAX_ROBOT_RADIUS_M",
     "MAX_TOLERANCE_M",
     "MAX_ROBOT_VARIANTS",
+    "MAX_PATH_POSES",
+    "MAX_VALIDATE_PAYLOAD_BYTES",
     "max_payload_for",
 ]
 
@@ -51,6 +53,10 @@ MAX_ID_LENGTH = 128
 MAX_DEADLINE_MS = 60_000.0
 #: Most changed cells listed in a MapEvent; beyond it the event is ``truncated``.
 MAX_EVENT_CELLS = 65_536
+#: Most poses in the path of a validate query.
+MAX_PATH_POSES = 65_536
+#: Largest payload of a validate query (bytes): a path of MAX_PATH_POSES world points.
+MAX_VALIDATE_PAYLOAD_BYTES = 2 * 1024 * 1024
 
 #: Largest robot radius a request may ask for (metres).
 MAX_ROBOT_RADIUS_M = 10.0
@@ -63,4 +69,6 @@ MAX_ROBOT_VARIANTS = 8
 
 def max_payload_for(kind: str) -> int:
     """Payload limit (bytes) for a key kind (``plan``, ``update``, ...)."""
-    return MAX_UPDATE_PAYLOAD_BYTES if kind == "update" else MAX_PAYLOAD_BYTES
+    if kind == "update":
+        return MAX_UPDATE_PAYLOAD_BYTES
+    return MAX_VALIDATE_PAYLOAD_BYTES if kind == "validate" else MAX_PAYLOAD_BYTES

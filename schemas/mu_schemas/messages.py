@@ -38,6 +38,7 @@ from .limits import (
     MAX_GRID_CELLS,
     MAX_GRID_SIDE,
     MAX_ID_LENGTH,
+    MAX_PATH_POSES,
     MAX_ROBOT_RADIUS_M,
     MAX_TOLERANCE_M,
     MAX_UPDATE_CELLS,
@@ -75,6 +76,8 @@ __all__ = [
     "LatencyStatus",
     "Status",
     "ErrorReply",
+    "ValidateRequest",
+    "ValidateReply",
 ]
 
 #: Version of this protocol; carried by every message.
@@ -225,6 +228,71 @@ class PlanReply(Message):
     smooth_world: list[Point] | None = None
     #: The stencil the field was computed with.
     stencil: str = "uniform"
+
+
+class ValidateRequest(Message):
+    """A path-validity query, sent to ``mu/maps/{map}/validate`` (in the spirit of Nav2's
+    ``IsPathValid``): is this path still free on the map's newest version?
+
+    A pose is invalid when its cell is outside the map, blocked, within the robot radius
+    of an obstacle, of cost ``>= max_cost``, or unknown while unknown cells count as
+    obstacles; or when the step to it from the previous pose is impossible (a cell path
+    jumping past an 8-neighbour or stepping diagonally against the map's corner rule; a
+    world path crossing an invalid cell, or a cell corner against the rule).
+    """
+
+    map: StrictStr | None = None
+    id: RequestId | None = None
+    #: The poses: cells ``[row, col]`` or world points ``[x, y]`` (``coords``).
+    path: Annotated[list[Coord], Field(min_length=1, max_length=MAX_PATH_POSES)]
+    coords: Literal["cell", "world"] = "cell"
+    #: The version the path was planned on (a PlanReply's ``version``): STALE_VERSION
+    #: when the map is older; the reply says whether the map changed since.
+    version: Annotated[StrictInt, Field(ge=0)] | None = None
+    #: A cell of this cost or more is invalid (Nav2's rule and default, 254: only what
+    #: blocks anyway).
+    max_cost: Cost = 254
+    #: True: unknown cells are obstacles; False: free (Nav2's default); None (the
+    #: default): as the map plans them (blocked unless the map plans unknown as free).
+    consider_unknown_as_obstacle: StrictBool | None = None
+    #: Robot radius (metres): a pose within it of an obstacle (or the border) is invalid.
+    robot_radius: Annotated[float, Field(ge=0, le=MAX_ROBOT_RADIUS_M, allow_inf_nan=False)] | None = None
+    #: A named robot profile of the service (its radius); exclusive with robot_radius.
+    robot: Annotated[StrictStr, Field(min_length=1, max_length=64)] | None = None
+    deadline_ms: Annotated[float, Field(gt=0, le=MAX_DEADLINE_MS, allow_inf_nan=False)] | None = None
+
+    @model_validator(mode="after")
+    def _check_path(self) -> "ValidateRequest":
+        if self.robot is not None and self.robot_radius is not None:
+            raise ValueError("give at most one of 'robot' and 'robot_radius'")
+        if self.coords == "cell":
+            for i, p in enumerate(self.path):
+                if not all(isinstance(v, int) for v in p):
+                    raise ValueError(f"path[{i}]: cells must be [row, col] integers when coords='cell'")
+        return self
+
+
+class ValidateReply(Message):
+    """The answer to a ValidateRequest."""
+
+    map: str
+    id: RequestId | None = None
+    #: The map version the path was checked on (the newest installed one).
+    version: int
+    valid: bool
+    #: Indices of the invalid poses, ascending (empty when valid).
+    invalid_indices: list[int]
+    #: The highest cost met along the path (Nav2 units): the cost layer's value, 254
+    #: for a cell blocked without a cost (or outside the map), 0 without a cost layer.
+    max_cost: int
+    #: Why the first invalid pose is invalid ("" when valid).
+    reason: str = ""
+    n_poses: int
+    #: With ``version`` in the request: whether the map changed since that version.
+    changed_since: bool | None = None
+    #: The robot radius (metres) the check used.
+    robot_radius: float = 0.0
+    timings: Timings
 
 
 class InfoRequest(Message):

@@ -45,6 +45,7 @@ from mu_schemas import (
     MapUpdate,
     PlanRequest,
     StatusRequest,
+    ValidateRequest,
     decode,
     is_valid_map_name,
     packb,
@@ -135,6 +136,9 @@ class MapSlot:
         #: the map's corner rule and cost weight (its planners carry them)
         self.corners: str = planner.corners
         self.cost_weight: float = planner.cost_weight
+        #: (version, obstacle distance) of the newest grid a validate query needed
+        self._distance: tuple[int, np.ndarray] | None = None
+        self._distance_lock = threading.Lock()
         self.lock = threading.Lock()
         self.cond = threading.Condition(self.lock)
         self.grid = grid
@@ -234,6 +238,20 @@ class MapSlot:
             while len(self.variants) > limits.MAX_ROBOT_VARIANTS:
                 budget.drop_variant(self.name, self.variants.popitem(last=False)[0])
             return planner, labels
+
+    def distance_of(self, grid: Any, version: int) -> np.ndarray:
+        """The obstacle distance of ``grid`` (this slot's ``version``), kept for the newest one."""
+        from mu_service.planner.metrics import obstacle_distance
+
+        with self._distance_lock:
+            have = self._distance
+            if have is not None and have[0] == version:
+                return have[1]  # type: ignore[no-any-return]
+            with self.lock:
+                planner, ready = self.planner, self.ready_version
+            d = planner.distance if ready == version and planner is not None else obstacle_distance(grid.occupied)
+            self._distance = (version, d)
+            return d
 
     def path_clear(self, cells: Sequence[tuple[int, int]] | np.ndarray) -> bool:
         """True when no path cell is occupied in the newest installed grid."""
@@ -359,6 +377,9 @@ class Engine:
         #: Answer simple cached plans by :meth:`_plan_fast` (equal replies, less work).
         self.fast_path = True
         _hot.warm()
+        from mu_service.planner import validity
+
+        validity.warm()  # the validate query's kernels, loaded before the first query
 
     # ------------------------------------------------------------ lifecycle
     def add_map(self, name: str, grid: Any, *, progress: Callable[[float], None] | None = None,
@@ -561,6 +582,12 @@ class Engine:
                 return self._info(slot)
             if kind == "field":
                 return self._field(slot, decode(FieldRequest, payload), arrived)
+            if kind == "validate":
+                from mu_service.validation import validate_reply
+
+                req = decode(ValidateRequest, payload, max_bytes=limits.MAX_VALIDATE_PAYLOAD_BYTES,
+                             max_array_len=limits.MAX_PATH_POSES)
+                return validate_reply(self, slot, req, arrived)
         except DecodeError as exc:
             raise ServiceError(exc.code, exc.message, exc.details) from None
         raise ServiceError(ErrorCode.INVALID_REQUEST, f"unknown request kind {kind!r}")

@@ -124,7 +124,7 @@ class ReplicaManager:
         """Declare the per-replica queryables and tokens (after the shared ones)."""
         s = self.session
         for name in self.engine.maps:
-            for kind in ("plan", "info", "field", "update"):
+            for kind in ("plan", "info", "field", "update", "validate"):
                 key = replica_key(self.me, name, kind)
                 self._entities.append(s.declare_queryable(key, self._query_handler(name, kind, key), complete=True))
             key = replica_key(self.me, name, "grid")

@@ -146,3 +146,64 @@ def test_async_client_cost_update_and_the_cli(service: Service) -> None:
                           "sys.exit(update_main(sys.argv[1:]))", "--map", "strict", "--connect", service.endpoint,
                           "--cost", "2,2=300"], capture_output=True, text=True, timeout=60)
     assert bad.returncode == 2 and "0..255" in bad.stderr
+
+
+# ------------------------------------------------------------------ validate
+
+def test_validate_on_both_twins(client: PlannerClient, service: Service) -> None:
+    grid = GridMap.load(ROOT / "maps" / "cave.yaml")
+    plan = client.plan("cave", (45, 10), (10, 53))
+    v = client.validate(plan)
+    assert v.valid and v.version == plan.version and v.changed_since is False and v.n_poses == len(plan.cells)
+    v = client.validate("cave", plan.world, coords="world", robot_radius=0.05)
+    assert v.robot_radius == 0.05
+    ref = __import__("mu_service.planner.validity", fromlist=["check_path"]).check_path(
+        [grid.world_to_point(*p) for p in plan.world], grid.occupied, continuous=True, radius_cells=1.0)
+    assert v.invalid_indices == ref.invalid and v.valid == ref.valid
+    bad = list(plan.cells)
+    bad[3] = (0, 0)  # a wall cell, and a jump
+    v = client.validate("cave", bad)
+    assert not v.valid and v.invalid_indices[:2] == [3, 4] and "pose 3" in v.reason
+    with pytest.raises(mc_errors().StaleVersion):
+        client.validate("cave", plan.cells, version=plan.version + 100)
+    with pytest.raises(mc_errors().InvalidRequest):
+        client.validate("cave", [])
+
+    async def go() -> tuple:
+        async with AsyncPlannerClient(service.endpoint) as ac:
+            await ac.wait_for_service(10, map="cave")
+            return await ac.validate(plan), await ac.validate("cave", bad, max_cost=10)
+
+    a, b = asyncio.run(go())
+    assert a.valid and not b.valid and b.invalid_indices[:2] == [3, 4]
+
+
+def mc_errors():  # type: ignore[no-untyped-def]
+    import mu_client
+
+    return mu_client
+
+
+def test_fleet_validates_before_replanning_on_cost_changes(client: PlannerClient) -> None:
+    from mu_client import Fleet
+
+    grid = GridMap.load(ROOT / "maps" / "cave.yaml")
+    free = [tuple(map(int, c)) for c in np.argwhere(grid.free)]
+    with Fleet(client, "strict", max_cost=200) as fleet:
+        a = fleet.add("a", free[0], free[-1])
+        b = fleet.add("b", free[40], free[-40])
+        # a moderate cost on a's path: validated, still valid (150 < 200), kept
+        ca = a.cells[len(a.cells) // 2]
+        ack = client.update_map("strict", set_cost=[(ca[0], ca[1], 150)])
+        assert fleet.wait_version(ack.version, 30)
+        st = fleet.state("a")
+        assert st.plan is a and st.replans == 0 and fleet.kept >= 1 and fleet.validations >= 1
+        # a cost of 220 on b's path (not a blocking one): invalid under max_cost 200, re-planned
+        cb = next(c for c in b.cells[len(b.cells) // 3:] if c not in a.cell_set)
+        ack = client.update_map("strict", set_cost=[(cb[0], cb[1], 220)])
+        assert fleet.wait_version(ack.version, 30)
+        st = fleet.state("b")
+        assert st.replans == 1 and st.plan is not None and st.plan.version == ack.version
+        # (cost is a soft penalty for the planner: the new path may still cross that cell
+        # when the way round is costlier; max_cost is the fleet's trigger to re-plan)
+        assert fleet.state("a").plan is a

@@ -118,7 +118,8 @@ def test_restart_recovery(tmp_path, cave_grid):
         assert fleet.wait_version(ack2.version, 30)
 
         # a restart that loses the state (no --state-dir): the version goes back to 0,
-        # the fleet notices and re-plans every robot
+        # the fleet notices, validates every robot's path and re-plans those that fail:
+        # every plan of a later version (STALE_VERSION), and only those
         assert svc.kill() == -9
         assert presence.wait(lambda ev: (second, False) in ev)
         svc.extra = []
@@ -128,8 +129,13 @@ def test_restart_recovery(tmp_path, cave_grid):
         assert fleet.wait_idle(30)
         deadline_ok = fleet.wait_version(0, 30)
         assert deadline_ok and fleet.resyncs == 1 and fleet.version == 0
+        assert fleet.validations >= 6
+        later = 0
         for st in fleet.robots().values():
-            assert st.replans >= 1 and st.plan is not None and st.plan.version == 0
+            assert st.plan is not None and st.plan.version == 0
+            assert client.validate(st.plan).valid
+            later += st.replans >= 1
+        assert later >= 1 and fleet.kept == 6 - later
         fleet.close()
     finally:
         aclient.close()

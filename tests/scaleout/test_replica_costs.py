@@ -49,3 +49,18 @@ def test_cost_updates_replicate_by_event_fetch_and_join(hub, monkeypatch):  # no
     c = start()
     assert cost_state(c) == cost_state(a)
     assert c.engine.maps["cave"].planner is not None
+
+
+def test_validate_is_served_on_the_shared_and_the_replica_keys(hub):  # noqa: F811
+    from mu_schemas.keys import replica_key, validate_key
+
+    client, grid, start = hub
+    a, b = start(), start()
+    wait_members([a, b], 2)
+    free = [list(map(int, c)) for c in np.argwhere(~grid.occupied)][:2]
+    blocked = [list(map(int, c)) for c in np.argwhere(grid.occupied)][:1]
+    ok, rep = ask(client, validate_key("cave"), {"path": free[:1] + blocked})
+    assert ok and rep["invalid_indices"] == [1] and not rep["valid"]
+    for srv in (a, b):
+        ok, rep = ask(client, replica_key(srv.instance, "cave", "validate"), {"path": free[:1]})
+        assert ok and rep["valid"] and rep["version"] == 0

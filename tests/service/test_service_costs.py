@@ -180,3 +180,68 @@ def test_footprint_variants_keep_the_cost_layer_and_rule(engine):
     ref = Planner(engine.maps["strict"].grid.with_grid(planner.occupied), corners="forbid",
                   cost_weight=1.5).plan((10, 3), (10, 36))
     assert [tuple(c) for c in rep.cells] == ref.cells
+
+
+# ------------------------------------------------------------------ validate
+
+def validate(engine, name, **req):
+    return engine.handle("validate", name, s.packb(req))
+
+
+def ok_valid(resp):
+    assert resp.ok, s.unpackb(resp.payload)
+    return s.decode(s.ValidateReply, resp.payload)
+
+
+def test_validate_a_plan_then_after_updates(engine):
+    rep = ok_plan(engine, "room", (10, 3), (10, 36))
+    cells = [list(c) for c in rep.cells]
+    v = ok_valid(validate(engine, "room", path=cells, version=rep.version, id="v1"))
+    assert v.valid and v.invalid_indices == [] and v.max_cost == 0 and v.changed_since is False
+    assert v.id == "v1" and v.n_poses == len(cells) and v.version == 0
+    # a cost on the path: still valid by default, invalid under max_cost
+    ok_ack(update(engine, "room", set_cost=[[*cells[5], 150]]))
+    v = ok_valid(validate(engine, "room", path=cells, version=rep.version))
+    assert v.valid and v.max_cost == 150 and v.changed_since is True and v.version == 1
+    v = ok_valid(validate(engine, "room", path=cells, max_cost=150))
+    assert not v.valid and v.invalid_indices == [5] and "cost" in v.reason
+    # a blocked path cell
+    ok_ack(update(engine, "room", set_occupied=[cells[9]]))
+    v = ok_valid(validate(engine, "room", path=cells))
+    assert v.invalid_indices == [9] and v.max_cost == 254
+    # world points (the reply's world list), with a robot radius
+    v = ok_valid(validate(engine, "room", path=[list(p) for p in rep.world], coords="world"))
+    assert not v.valid and 9 in v.invalid_indices
+    v = ok_valid(validate(engine, "room", path=[[0, 0]], robot_radius=0.05))
+    assert v.invalid_indices == [0] and "radius" in v.reason and v.robot_radius == 0.05
+
+
+@pytest.mark.parametrize("req, code", [
+    ({"path": []}, "INVALID_REQUEST"),
+    ({"path": [[0.5, 1]]}, "INVALID_REQUEST"),
+    ({"path": [[1, 1]], "max_cost": 300}, "INVALID_REQUEST"),
+    ({"path": [[1, 1]], "robot": "nobody"}, "INVALID_REQUEST"),
+    ({"path": [[1, 1]], "robot": "x", "robot_radius": 0.1}, "INVALID_REQUEST"),
+    ({"path": [[1, 1]], "version": 7}, "STALE_VERSION"),
+    ({"path": [[1, 1]], "map": "strict"}, "INVALID_REQUEST"),
+    ({"path": [[1, 1]], "unknown": 1}, "INVALID_REQUEST"),
+])
+def test_validate_errors_are_typed(engine, req, code):
+    e = err(validate(engine, "room", **req))
+    assert e.name == code
+    assert err(validate(engine, "nowhere", path=[[0, 0]])).name == "UNKNOWN_MAP"
+
+
+def test_validate_huge_or_hostile_paths_are_answered(engine):
+    # far outside: the steps to and from it leave the map; answered at once
+    far = [[0.5, 0.5], [1e12, -1e12], [0.5, 0.5], [float(2**62), 3.0]]
+    v = ok_valid(validate(engine, "room", path=far, coords="world"))
+    assert v.invalid_indices == [1, 2, 3] and "outside" in v.reason
+    # (0, 0) m is the map's corner point: a pose on it stands in an outside cell too
+    assert ok_valid(validate(engine, "room", path=[[0.0, 0.0]], coords="world")).invalid_indices == [0]
+    big = [[i % 30, 0] for i in range(65536)]
+    v = ok_valid(validate(engine, "room", path=big))
+    assert not v.valid  # jumps from row 29 back to 0
+    assert err(validate(engine, "room", path=big + [[0, 0]])).name == "INVALID_REQUEST"
+    v = ok_valid(validate(engine, "room", path=[[2**63 - 1, -2**63]]))
+    assert v.invalid_indices == [0]

@@ -307,7 +307,8 @@ def test_dispatcher_overload_is_reported_not_dropped(engine):
 PAYLOADS = st.one_of(
     st.binary(max_size=64),
     st.dictionaries(st.sampled_from(["start", "goal", "goals", "coords", "id", "set_occupied", "set_free",
-                                     "rects", "grid", "base_version", "deadline_ms", "downsample", "x"]),
+                                     "rects", "grid", "base_version", "deadline_ms", "downsample", "x",
+                                     "path", "max_cost", "set_cost", "version", "goal_yaw"]),
                     st.recursive(st.none() | st.booleans() | st.integers(-2**63, 2**64 - 1) |
                                  st.floats() | st.text(max_size=5) | st.binary(max_size=5),
                                  lambda ch: st.lists(ch, max_size=4) | st.dictionaries(st.text(max_size=3), ch, max_size=3),
@@ -317,13 +318,13 @@ PAYLOADS = st.one_of(
 
 
 @settings(max_examples=400, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
-@given(kind=st.sampled_from(["plan", "info", "field", "update", "status"]), payload=PAYLOADS)
+@given(kind=st.sampled_from(["plan", "info", "field", "update", "status", "validate"]), payload=PAYLOADS)
 def test_fuzzed_payloads_get_typed_answers_and_never_corrupt_the_map(engine, kind, payload):
     before = _state(engine)
     resp = engine.handle(kind, "cave", payload)
     if resp.ok:
         model = {"plan": s.PlanReply, "info": s.MapInfo, "field": s.FieldReply, "update": s.UpdateAck,
-                 "status": s.Status}[kind]
+                 "status": s.Status, "validate": s.ValidateReply}[kind]
         s.decode(model, resp.payload, max_bytes=1 << 26)
     else:
         e = err(resp)

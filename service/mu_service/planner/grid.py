@@ -374,6 +374,16 @@ class GridMap:
         r = self.occupied.shape[0] - 1 - math.floor(dy / self.resolution)
         return (int(r), int(c))
 
+    def world_to_point(self, x: float, y: float) -> tuple[float, float]:
+        """The continuous cell coordinates ``(row, col)`` of world point ``(x, y)``, cell
+        centres at integers: the inverse of :meth:`cell_to_world` (may lie outside the grid)."""
+        ox, oy, yaw = self.origin
+        dx, dy = x - ox, y - oy
+        if yaw != 0.0:
+            cy, sy = math.cos(yaw), math.sin(yaw)
+            dx, dy = cy * dx + sy * dy, -sy * dx + cy * dy
+        return (self.occupied.shape[0] - 1 - (dy / self.resolution - 0.5), dx / self.resolution - 0.5)
+
     # ---------------------------------------------------------------- derived
     def free_space_hash(self) -> str:
         """Hex SHA-256 over the shape and ``np.packbits(free)``.
