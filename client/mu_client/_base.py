@@ -109,8 +109,11 @@ class Plan:
     """A planned path, as returned by ``plan()``.
 
     ``cells`` are ``(row, col)`` from start to goal; ``world`` the matching cell centres
-    in metres.  ``length``, ``d_min`` and ``d_avg`` are in cells (``*_m`` in metres).
-    ``latency_ms`` is the round trip measured by the client.
+    in metres and ``yaw`` the heading of each (radians, world frame: towards the next
+    pose; the last one the goal yaw asked for, else the approach direction); ``poses``
+    gives ``(x, y, yaw)`` triples.  With ``smooth``: ``smooth_world`` and
+    ``smooth_yaw``.  ``length``, ``d_min`` and ``d_avg`` are in cells (``*_m`` in
+    metres).  ``latency_ms`` is the round trip measured by the client.
     """
 
     map: str
@@ -128,6 +131,16 @@ class Plan:
     timings: Timings
     id: RequestId | None = None
     latency_ms: float = 0.0
+    yaw: tuple[float, ...] = ()
+    smooth_world: tuple[tuple[float, float], ...] | None = None
+    smooth_yaw: tuple[float, ...] | None = None
+    robot_radius: float = 0.0
+    stencil: str = "uniform"
+
+    @property
+    def poses(self) -> tuple[tuple[float, float, float], ...]:
+        """``(x, y, yaw)`` of every pose, start to goal."""
+        return tuple((x, y, t) for (x, y), t in zip(self.world, self.yaw))
 
     @classmethod
     def from_reply(cls, reply: PlanReply, latency_ms: float = 0.0) -> "Plan":
@@ -139,7 +152,10 @@ class Plan:
             goal=(int(reply.goal[0]), int(reply.goal[1])),
             n_steps=reply.n_steps, length=reply.length, d_min=reply.d_min, d_avg=reply.d_avg,
             resolution=reply.resolution, cache_hit=reply.cache_hit, timings=reply.timings,
-            id=reply.id, latency_ms=latency_ms,
+            id=reply.id, latency_ms=latency_ms, yaw=tuple(reply.yaw),
+            smooth_world=None if reply.smooth_world is None else tuple(reply.smooth_world),
+            smooth_yaw=None if reply.smooth_yaw is None else tuple(reply.smooth_yaw),
+            robot_radius=reply.robot_radius, stencil=reply.stencil,
         )
 
     @property
@@ -169,6 +185,10 @@ class Plan:
         return {
             "map": self.map, "map_version": self.version, "id": self.id,
             "cells": [list(c) for c in self.cells], "world": [list(p) for p in self.world],
+            "yaw": list(self.yaw),
+            "smooth_world": None if self.smooth_world is None else [list(p) for p in self.smooth_world],
+            "smooth_yaw": None if self.smooth_yaw is None else list(self.smooth_yaw),
+            "robot_radius": self.robot_radius, "stencil": self.stencil,
             "start": list(self.start), "goal": list(self.goal),
             "metrics": {"n_steps": self.n_steps, "length": self.length, "length_m": self.length_m,
                         "d_min": self.d_min, "d_min_m": self.d_min_m, "d_avg": self.d_avg,
@@ -203,6 +223,12 @@ class PlanSpec:
     coords: Coords = "cell"
     min_version: int | None = None
     id: RequestId | None = None
+    robot_radius: float | None = None
+    robot: str | None = None
+    tolerance: float | None = None
+    smooth: bool = False
+    stencil: str = "uniform"
+    goal_yaw: float | None = None
 
 
 def _int_like(v: Any) -> Any:
@@ -267,7 +293,8 @@ def as_grid(value: Any, cost: Any = None) -> GridData:
     return grid
 
 
-def _simple_plan(start: Any, goal: Any, rid: Any, deadline_ms: float, min_version: Any) -> SimplePlan | None:
+def _simple_plan(start: Any, goal: Any, rid: Any, deadline_ms: float, min_version: Any,
+                 goal_yaw: Any = None) -> SimplePlan | None:
     """The values of a cell request of the simple form (packed by pack_plan_request
     into the bytes of ``encode(PlanRequest(...))``), else None (then the model
     validates it and reports what is wrong)."""
@@ -277,6 +304,8 @@ def _simple_plan(start: Any, goal: Any, rid: Any, deadline_ms: float, min_versio
         obj = {"start": [_int_like(start[0]), _int_like(start[1])],
                "goal": [_int_like(goal[0]), _int_like(goal[1])],
                "id": rid, "deadline_ms": deadline_ms, "min_version": min_version}
+        if goal_yaw is not None:
+            obj["goal_yaw"] = goal_yaw
     except (TypeError, IndexError, KeyError):
         return None
     return simple_plan_request(obj)
@@ -372,6 +401,7 @@ def _decode_plan(data: bytes, latency_ms: float) -> Plan:
                 start=f["start"], goal=f["goal"], n_steps=f["n_steps"], length=f["length"],
                 d_min=f["d_min"], d_avg=f["d_avg"], resolution=f["resolution"], cache_hit=f["cache_hit"],
                 timings=Timings.model_construct(**f["timings"]), id=f["id"], latency_ms=latency_ms,
+                yaw=tuple(f["yaw"]), robot_radius=f["robot_radius"], stencil=f["stencil"],
             )
     return Plan.from_reply(decode(PlanReply, data), latency_ms)
 
@@ -420,20 +450,25 @@ class BaseClient:
     # ------------------------------------------------------------ builders
     def _plan_call(self, map: str, start: XY, goal: XY | None = None, *, goals: Sequence[XY] | None = None,
                    coords: Coords = "cell", timeout: float | None = None, min_version: int | None = None,
-                   id: RequestId | None = None) -> Call[Plan]:
+                   id: RequestId | None = None, robot_radius: float | None = None, robot: str | None = None,
+                   tolerance: float | None = None, smooth: bool = False, stencil: str = "uniform",
+                   goal_yaw: float | None = None) -> Call[Plan]:
         self._check_open()
         t, zt = self._timeouts(timeout)
         deadline_ms = min(t * 1e3, limits.MAX_DEADLINE_MS)
-        if coords == "cell" and goals is None and goal is not None:
+        plain = (robot_radius is None and robot is None and tolerance is None and smooth is False
+                 and stencil == "uniform")
+        if coords == "cell" and goals is None and goal is not None and plain:
             # the common request: packed without the model when it is valid as is
-            simple = _simple_plan(start, goal, id, deadline_ms, min_version)
+            simple = _simple_plan(start, goal, id, deadline_ms, min_version, goal_yaw)
             if simple is not None:
                 try:
                     key = plan_key(map)
                 except ValueError as exc:
                     raise _invalid(exc, "plan request") from None
                 payload = pack_plan_request(simple.start, simple.goal, id=simple.id,
-                                            deadline_ms=simple.deadline_ms, min_version=simple.min_version)
+                                            deadline_ms=simple.deadline_ms, min_version=simple.min_version,
+                                            goal_yaw=simple.goal_yaw)
                 return Call("plan", key, payload, zt, t, True, _decode_plan)
         try:
             key = plan_key(map)
@@ -442,6 +477,8 @@ class BaseClient:
                 goal=None if goal is None else _xy(goal, coords),
                 goals=None if goals is None else [_xy(g, coords) for g in goals],
                 coords=coords, id=id, min_version=min_version, deadline_ms=deadline_ms,
+                robot_radius=robot_radius, robot=robot, tolerance=tolerance, smooth=smooth,
+                stencil=stencil, goal_yaw=goal_yaw,  # type: ignore[arg-type]
             )
         except (ValidationError, ValueError, TypeError, IndexError) as exc:
             raise _invalid(exc, "plan request") from None
@@ -449,14 +486,13 @@ class BaseClient:
 
     def _spec_call(self, spec: PlanSpec | PlanRequest | Mapping[str, Any] | Sequence[Any],
                    timeout: float | None) -> Call[Plan]:
-        if isinstance(spec, PlanSpec):
-            return self._plan_call(spec.map, spec.start, spec.goal, goals=spec.goals, coords=spec.coords,
-                                   timeout=timeout, min_version=spec.min_version, id=spec.id)
-        if isinstance(spec, PlanRequest):
+        if isinstance(spec, (PlanSpec, PlanRequest)):
             if spec.map is None:
                 raise InvalidRequest("a PlanRequest given to plan_many must name its map")
             return self._plan_call(spec.map, spec.start, spec.goal, goals=spec.goals, coords=spec.coords,
-                                   timeout=timeout, min_version=spec.min_version, id=spec.id)
+                                   timeout=timeout, min_version=spec.min_version, id=spec.id,
+                                   robot_radius=spec.robot_radius, robot=spec.robot, tolerance=spec.tolerance,
+                                   smooth=spec.smooth, stencil=spec.stencil, goal_yaw=spec.goal_yaw)
         if isinstance(spec, Mapping):
             kw = dict(spec)
             return self._plan_call(timeout=kw.pop("timeout", timeout), **kw)

@@ -272,14 +272,22 @@ class PlannerClient(BaseClient):
     # ------------------------------------------------------------ planning
     def plan(self, map: str, start: XY, goal: XY | None = None, *, goals: Sequence[XY] | None = None,
              coords: Coords = "cell", timeout: float | None = None, min_version: int | None = None,
-             id: RequestId | None = None) -> Plan:
+             id: RequestId | None = None, robot_radius: float | None = None, robot: str | None = None,
+             tolerance: float | None = None, smooth: bool = False, stencil: str = "uniform",
+             goal_yaw: float | None = None) -> Plan:
         """Plan from ``start`` to ``goal`` (or the nearest of ``goals``) on ``map``.
 
         ``coords="world"`` takes ``[x, y]`` metres instead of ``[row, col]`` cells.
         ``min_version`` refuses (StaleVersion) a map older than that version.
+        ``robot_radius`` (metres) or ``robot`` (a profile of the service) inflate the
+        obstacles; ``tolerance`` (metres) replaces a blocked goal by the nearest free
+        cell; ``smooth`` adds a smooth path; ``stencil`` picks the event weights;
+        ``goal_yaw`` (radians) is the last pose's heading (see :class:`Plan`).
         """
         return self._execute(self._plan_call(map, start, goal, goals=goals, coords=coords, timeout=timeout,
-                                             min_version=min_version, id=id))
+                                             min_version=min_version, id=id, robot_radius=robot_radius,
+                                             robot=robot, tolerance=tolerance, smooth=smooth, stencil=stencil,
+                                             goal_yaw=goal_yaw))
 
     def plan_many(self, requests: Iterable[PlanSpec | PlanRequest | Mapping[str, Any] | Sequence[Any]], *,
                   timeout: float | None = None, return_exceptions: bool = False) -> list[Any]:

@@ -6,7 +6,8 @@ service's embedded endpoint ``tcp/127.0.0.1:7447``.
 
 Exit status: 0 on success; 1 when the service answered with an error (its code name,
 e.g. ``NO_VALID_PATH``, is printed); 2 on bad usage; 3 when no service answered or
-Zenoh failed (``NO_SERVICE``, ``QUERY_TIMEOUT``, ``ZENOH_ERROR``).
+Zenoh failed (``NO_SERVICE``, ``QUERY_TIMEOUT``, ``ZENOH_ERROR``); 4 when
+``mu-plan --validate`` found the path invalid.
 """
 
 from __future__ import annotations
@@ -24,7 +25,7 @@ from .errors import MuError, NoService, PlanError, QueryTimeout, TransportError
 __all__ = ["plan_main", "update_main", "add_connection_args", "client_from_args", "error_name",
            "parse_pair", "render_plan_png"]
 
-EXIT_OK, EXIT_PLAN_ERROR, EXIT_USAGE, EXIT_TRANSPORT = 0, 1, 2, 3
+EXIT_OK, EXIT_PLAN_ERROR, EXIT_USAGE, EXIT_TRANSPORT, EXIT_INVALID_PATH = 0, 1, 2, 3, 4
 
 
 def add_connection_args(p: argparse.ArgumentParser) -> None:
@@ -132,6 +133,27 @@ def _plan_parser() -> argparse.ArgumentParser:
     p.add_argument("--goal", action="append", help="goal: row,col or x,y (repeat for a goal set)")
     p.add_argument("--world", action="store_true", help="start and goal are world x,y in metres")
     p.add_argument("--min-version", type=int, help="refuse (STALE_VERSION) an older map version")
+    g = p.add_argument_group("plan options (the PlanRequest's)")
+    g.add_argument("--robot-radius", type=float, metavar="M", help="inflate obstacles by this robot radius (metres)")
+    g.add_argument("--robot", metavar="NAME", help="a robot profile of the service (mu-service --robot NAME=R)")
+    g.add_argument("--tolerance", type=float, metavar="M",
+                   help="a blocked goal becomes the nearest reachable free cell within this distance (metres)")
+    g.add_argument("--smooth", action="store_true", help="also return the smooth path (smooth_world, smooth_yaw)")
+    g.add_argument("--stencil", choices=("uniform", "isotropic"), default="uniform",
+                   help="event weights (default uniform: the paper's 1/8)")
+    g.add_argument("--goal-yaw", type=float, metavar="RAD",
+                   help="heading at the goal (radians, world frame); default: the approach direction")
+    v = p.add_argument_group("validity check (instead of planning)")
+    v.add_argument("--validate", metavar="FILE",
+                   help="check a path on the map's newest version instead of planning: a JSON file from "
+                        "'mu-plan --json' (its cells, or world points with --world, and its map version) or a "
+                        "JSON list of [a, b] poses ('-' reads stdin); exit 0 valid, 4 invalid")
+    v.add_argument("--max-cost", type=int, default=254, metavar="COST",
+                   help="with --validate: a cell of this cost or more is invalid (default 254, as Nav2)")
+    v.add_argument("--unknown", choices=("map", "obstacle", "free"), default="map",
+                   help="with --validate: unknown cells as the map plans them (default), as obstacles, or free")
+    v.add_argument("--path-version", type=int, metavar="V",
+                   help="with --validate: the version the path was planned on (default: the file's)")
     p.add_argument("--png", metavar="OUT", help="draw the plan over the goal's field into this PNG")
     p.add_argument("--json", action="store_true", help="print the plan (or the error) as JSON")
     p.add_argument("--check", action="store_true",
@@ -144,8 +166,12 @@ def _plan_parser() -> argparse.ArgumentParser:
 def plan_main(argv: Sequence[str] | None = None) -> int:
     p = _plan_parser()
     args = p.parse_args(argv)
+    if args.validate:
+        return _validate(p, args)
     if not args.check and (not args.map or not args.start or not args.goal):
-        p.error("--map, --start and --goal are required (or use --check)")
+        p.error("--map, --start and --goal are required (or use --check or --validate)")
+    if args.robot is not None and args.robot_radius is not None:
+        p.error("give at most one of --robot and --robot-radius")
     try:
         start = None if args.check else parse_pair(args.start, world=args.world)
         goals = [] if args.check else [parse_pair(g, world=args.world) for g in args.goal]
@@ -158,7 +184,9 @@ def plan_main(argv: Sequence[str] | None = None) -> int:
             assert start is not None
             plan = client.plan(args.map, start, goals[0] if len(goals) == 1 else None,
                                goals=goals if len(goals) > 1 else None,
-                               coords="world" if args.world else "cell", min_version=args.min_version)
+                               coords="world" if args.world else "cell", min_version=args.min_version,
+                               robot_radius=args.robot_radius, robot=args.robot, tolerance=args.tolerance,
+                               smooth=args.smooth, stencil=args.stencil, goal_yaw=args.goal_yaw)
             if args.png:
                 render_plan_png(client, plan, args.png)
     except MuError as exc:
@@ -171,9 +199,56 @@ def plan_main(argv: Sequence[str] | None = None) -> int:
               f"d_avg {plan.d_avg:.2f}; {'cached' if plan.cache_hit else 'solved'}, "
               f"service {plan.timings.total_ms:.2f} ms, round trip {plan.latency_ms:.2f} ms")
         print(" ".join(f"{r},{c}" for r, c in plan.cells))
+        if plan.yaw:
+            print(f"yaw at the start {plan.yaw[0]:.4f} rad, at the goal {plan.yaw[-1]:.4f} rad"
+                  + (f"; smooth path of {len(plan.smooth_world)} points" if plan.smooth_world else ""))
         if args.png:
             print(f"drawn to {args.png}")
     return EXIT_OK
+
+
+def _validate(p: argparse.ArgumentParser, args: argparse.Namespace) -> int:
+    """``mu-plan --validate FILE``: a validity check of a path instead of a plan."""
+    import pathlib
+
+    try:
+        text = sys.stdin.read() if args.validate == "-" else pathlib.Path(args.validate).read_text()
+        doc = json.loads(text)
+    except (OSError, ValueError) as exc:
+        p.error(f"--validate: cannot read a JSON path from {args.validate}: {exc}")
+    version = args.path_version
+    name = args.map
+    if isinstance(doc, dict):  # mu-plan --json output
+        name = name or doc.get("map")
+        path = doc.get("world" if args.world else "cells")
+        if version is None and isinstance(doc.get("map_version"), int):
+            version = doc["map_version"]
+    else:
+        path = doc
+    if not name:
+        p.error("--validate needs --map (or a file from mu-plan --json, which names it)")
+    if not isinstance(path, list) or not path:
+        p.error(f"--validate: {args.validate} holds no path (a list of [a, b] poses)")
+    unknown = {"map": None, "obstacle": True, "free": False}[args.unknown]
+    try:
+        with client_from_args(args) as client:
+            rep = client.validate(name, path, coords="world" if args.world else "cell", version=version,
+                                  max_cost=args.max_cost, consider_unknown_as_obstacle=unknown,
+                                  robot_radius=args.robot_radius, robot=args.robot)
+    except MuError as exc:
+        return _fail("mu-plan", exc, args.json)
+    if args.json:
+        print(json.dumps(rep.model_dump(mode="json")))
+    else:
+        state = "valid" if rep.valid else f"INVALID at {len(rep.invalid_indices)} of {rep.n_poses} poses"
+        print(f"{rep.map} v{rep.version}: the path of {rep.n_poses} poses is {state}; highest cost "
+              f"{rep.max_cost}" + ("" if rep.changed_since is None else
+                                   f"; the map {'changed' if rep.changed_since else 'did not change'} since "
+                                   f"version {version}"))
+        if not rep.valid:
+            print(f"invalid poses: {' '.join(map(str, rep.invalid_indices[:50]))}"
+                  f"{' ...' if len(rep.invalid_indices) > 50 else ''}; first: {rep.reason}")
+    return EXIT_OK if rep.valid else EXIT_INVALID_PATH
 
 
 def _check(client: PlannerClient, args: argparse.Namespace) -> int:

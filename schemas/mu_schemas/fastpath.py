@@ -7,7 +7,7 @@ or invalid payload (and gets the model's error, unchanged):
 
 * :func:`simple_plan_request`: a decoded ``PlanRequest`` map of the common form
   (cell coordinates, one goal, no footprint, tolerance, smoothing or stencil
-  options) -> :class:`SimplePlan`; whenever it returns a value,
+  options; a goal yaw is fine) -> :class:`SimplePlan`; whenever it returns a value,
   ``PlanRequest.model_validate(obj)`` accepts ``obj`` with exactly these values
   (tested with hypothesis on generated and mutated payloads).
 * :func:`pack_plan_request`: the msgpack bytes of such a request, byte for byte
@@ -34,7 +34,7 @@ _BIG = 2**63
 #: keys a simple PlanRequest may carry (each optional key only with its default value)
 _PLAN_KEYS = frozenset({
     "protocol", "map", "start", "goal", "goals", "coords", "robot_radius", "robot", "tolerance",
-    "stencil", "id", "deadline_ms", "min_version", "smooth",
+    "stencil", "id", "deadline_ms", "min_version", "smooth", "goal_yaw",
 })
 
 
@@ -47,6 +47,7 @@ class SimplePlan(NamedTuple):
     id: int | str | None
     deadline_ms: float | None
     min_version: int | None
+    goal_yaw: float | None = None
 
 
 def _cell(v: Any) -> tuple[int, int] | None:
@@ -65,7 +66,8 @@ def simple_plan_request(obj: Any) -> SimplePlan | None:
     :data:`PROTOCOL_VERSION`; ``start`` and ``goal`` are lists of two ints of at most
     2**63 in magnitude; ``map`` None or a str; ``id`` None, an int msgpack can carry
     (-2**63 <= id < 2**64) or a str of at most MAX_ID_LENGTH characters; ``deadline_ms`` None or a finite int/float in
-    (0, MAX_DEADLINE_MS]; ``min_version`` None or an int >= 0; ``goals``, ``robot``,
+    (0, MAX_DEADLINE_MS]; ``min_version`` None or an int >= 0; ``goal_yaw`` None or a
+    finite int/float (within 2**63 for an int); ``goals``, ``robot``,
     ``robot_radius`` and ``tolerance`` absent or None; ``coords`` absent or "cell";
     ``stencil`` absent or "uniform"; ``smooth`` absent or False.
     """
@@ -114,13 +116,24 @@ def simple_plan_request(obj: Any) -> SimplePlan | None:
     mv = get("min_version")
     if mv is not None and (type(mv) is not int or mv < 0):
         return None
-    return SimplePlan(name, start, goal, rid, dl, mv)
+    gy = get("goal_yaw")
+    if gy is not None:
+        t = type(gy)
+        if t is int:
+            if not -_BIG <= gy <= _BIG:
+                return None
+            gy = float(gy)
+        elif t is not float or not math.isfinite(gy):
+            return None
+    return SimplePlan(name, start, goal, rid, dl, mv, gy)
 
 
 def pack_plan_request(start: tuple[int, int], goal: tuple[int, int], *, id: int | str | None = None,
-                      deadline_ms: float | None = None, min_version: int | None = None) -> bytes:
+                      deadline_ms: float | None = None, min_version: int | None = None,
+                      goal_yaw: float | None = None) -> bytes:
     """``encode(PlanRequest(start=start, goal=goal, id=id, deadline_ms=deadline_ms,
-    min_version=min_version))`` for int cells, built without the model (same bytes).
+    min_version=min_version, goal_yaw=goal_yaw))`` for int cells, built without the
+    model (same bytes).
 
     The caller guarantees the arguments are valid for the model (see
     :func:`simple_plan_request`); the field order is the model's.
@@ -129,7 +142,7 @@ def pack_plan_request(start: tuple[int, int], goal: tuple[int, int], *, id: int 
         "protocol": PROTOCOL_VERSION, "goal": goal, "goals": None, "coords": "cell",
         "robot_radius": None, "robot": None, "tolerance": None, "stencil": "uniform", "map": None,
         "start": start, "id": id, "deadline_ms": deadline_ms, "min_version": min_version,
-        "smooth": False,
+        "smooth": False, "goal_yaw": goal_yaw,
     }, use_bin_type=True)
     assert isinstance(out, bytes)
     return out
@@ -138,7 +151,7 @@ def pack_plan_request(start: tuple[int, int], goal: tuple[int, int], *, id: int 
 #: keys of a PlanReply as the service sends it, in its order
 _REPLY_KEYS = ("protocol", "map", "id", "version", "cells", "world", "start", "goal", "n_steps", "length",
                "d_min", "d_avg", "resolution", "cache_hit", "timings", "robot_radius", "smooth_world",
-               "stencil")
+               "stencil", "yaw", "smooth_yaw")
 _TIMING_KEYS = frozenset({"queued_ms", "solve_ms", "total_ms"})
 
 
@@ -151,7 +164,8 @@ def _num(v: Any) -> bool:
 def plan_reply_fields(obj: Any) -> dict[str, Any] | None:
     """The fields of a decoded PlanReply map of the service's plain form, else None.
 
-    The plain form has exactly the service's keys with ``smooth_world`` None; every
+    The plain form has exactly the service's keys with ``smooth_world`` and
+    ``smooth_yaw`` None, and finite yaws; every
     field has the type the model requires (cells and world points as lists of pairs).
     Returned values are converted as the model converts them: cells to int tuples,
     world points to float tuples, numbers to float where the model has float fields.
@@ -163,7 +177,7 @@ def plan_reply_fields(obj: Any) -> dict[str, Any] | None:
     except KeyError:
         return None
     (protocol, name, rid, version, cells, world, start, goal, n_steps, length, d_min, d_avg, resolution,
-     cache_hit, timings, robot_radius, smooth_world, stencil) = vals
+     cache_hit, timings, robot_radius, smooth_world, stencil, yaw, smooth_yaw) = vals
     if type(protocol) is not int or protocol != PROTOCOL_VERSION or type(name) is not str:
         return None
     if rid is not None and not (type(rid) is int or (type(rid) is str and len(rid) <= MAX_ID_LENGTH)):
@@ -171,8 +185,13 @@ def plan_reply_fields(obj: Any) -> dict[str, Any] | None:
     # pydantic's lax int accepts int-valued floats too; only plain ints are taken here
     if type(version) is not int or type(n_steps) is not int or type(cache_hit) is not bool:
         return None
-    if type(stencil) is not str or smooth_world is not None:
+    if type(stencil) is not str or smooth_world is not None or smooth_yaw is not None or type(yaw) is not list:
         return None
+    tyaw = []
+    for v in yaw:
+        if not _num(v) or not math.isfinite(v):
+            return None
+        tyaw.append(float(v))
     if not (_num(length) and _num(d_min) and _num(d_avg) and _num(resolution) and _num(robot_radius)):
         return None
     if not all(map(math.isfinite, (length, d_min, d_avg, resolution, robot_radius))):
@@ -204,4 +223,5 @@ def plan_reply_fields(obj: Any) -> dict[str, Any] | None:
         "d_avg": float(d_avg), "resolution": float(resolution), "cache_hit": cache_hit,
         "timings": {k: float(timings[k]) for k in ("queued_ms", "solve_ms", "total_ms")},
         "robot_radius": float(robot_radius), "smooth_world": None, "stencil": stencil,
+        "yaw": tyaw, "smooth_yaw": None,
     }

@@ -182,6 +182,10 @@ class PlanRequest(_GoalsMixin):
     min_version: Annotated[StrictInt, Field(ge=0)] | None = None
     #: Also return a smooth path following the gradient of log mu (``smooth_world``).
     smooth: StrictBool = False
+    #: The robot's heading at the goal (radians, world frame, counter-clockwise from +x):
+    #: the last pose's yaw.  Without it the last pose keeps the approach direction (as
+    #: Nav2's ``use_final_approach_orientation``).
+    goal_yaw: Annotated[float, Field(allow_inf_nan=False)] | None = None
 
     @model_validator(mode="after")
     def _check_start(self) -> "PlanRequest":
@@ -228,6 +232,12 @@ class PlanReply(Message):
     smooth_world: list[Point] | None = None
     #: The stencil the field was computed with.
     stencil: str = "uniform"
+    #: The heading (radians, world frame, counter-clockwise from +x) of each pose of
+    #: ``world``: towards the next pose; the last one the goal's yaw, if the request
+    #: gave one, else the approach direction (0 for a one-pose path).
+    yaw: list[float] = []
+    #: With ``smooth``: the heading of each point of ``smooth_world``, by the same rule.
+    smooth_yaw: list[float] | None = None
 
 
 class ValidateRequest(Message):

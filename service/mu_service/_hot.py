@@ -10,10 +10,12 @@ for operation, as the reference code, so the results are bit-identical (tested).
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from numba import njit
 
-__all__ = ["path_reply_arrays", "pack_path", "path_buffer_size"]
+__all__ = ["path_reply_arrays", "pack_path", "path_buffer_size", "pose_yaws"]
 
 
 def path_buffer_size(m: int) -> int:
@@ -56,6 +58,32 @@ def path_reply_arrays(cells, m, distance, newest_occ, ox, oy, res, height, world
     return m - 1, n_diag, d_min, d_sum, connected, clear
 
 
+@njit(cache=True, nogil=True)
+def pose_yaws(world, m, goal_yaw, out):  # type: ignore[no-untyped-def]
+    """The heading of each of the ``m`` poses ``world[:m]`` (x, y) into ``out[:m]``:
+    towards the next pose (``atan2(dy, dx)``); the last pose ``goal_yaw`` unless it is
+    NaN, else the approach direction (the last step's; 0 for a single pose).  The one
+    computation of the plan reply's yaws, on the fast and the model path alike."""
+    for k in range(m - 1):
+        out[k] = math.atan2(world[k + 1, 1] - world[k, 1], world[k + 1, 0] - world[k, 0])
+    if m > 0:
+        if not math.isnan(goal_yaw):
+            out[m - 1] = goal_yaw
+        elif m > 1:
+            out[m - 1] = out[m - 2]
+        else:
+            out[m - 1] = 0.0
+    return m
+
+
+def yaws_of(points, goal_yaw) -> list[float]:  # type: ignore[no-untyped-def]
+    """:func:`pose_yaws` of a list of (x, y) points, as a list of floats."""
+    arr = np.ascontiguousarray(np.asarray(points, dtype=np.float64).reshape(-1, 2))
+    out = np.empty(len(arr))
+    pose_yaws(arr, len(arr), math.nan if goal_yaw is None else float(goal_yaw), out)
+    return out.tolist()  # type: ignore[no-any-return]
+
+
 def warm() -> None:
     """Compile (or load from numba's cache) before the first request needs it."""
     cells = np.zeros((2, 2), dtype=np.int64)
@@ -63,6 +91,7 @@ def warm() -> None:
     world = np.empty((2, 2))
     path_reply_arrays(cells, 2, np.ones((2, 2)), np.zeros((2, 2), dtype=np.bool_), 0.0, 0.0, 1.0, 2, world)
     pack_path(cells, 2, world.view(np.int64), np.empty(64, dtype=np.uint8))
+    yaws_of([(0.0, 0.0), (1.0, 1.0)], None)
 
 
 @njit(cache=True, nogil=True)

@@ -67,8 +67,8 @@ log = logging.getLogger("mu_service")
 
 DEFAULT_DEADLINE_MS = 5000.0
 _SQRT2 = float(np.sqrt(2.0))
-#: msgpack map16 header of a PlanReply's 18 entries, and two of its keys (see _plan_fast)
-_REPLY_MAP18 = b"\xde\x00\x12"
+#: msgpack map16 header of a PlanReply's 20 entries, and two of its keys (see _plan_fast)
+_REPLY_MAP20 = b"\xde\x00\x14"
 _K_CELLS = packb("cells")
 _K_WORLD = packb("world")
 _MAX_REPLAN = 8
@@ -744,12 +744,14 @@ class Engine:
         queued_ms = (started - arrived) * 1e3
         total_ms = (time.monotonic() - arrived) * 1e3
         world = _world_points(grid, plan.array)
-        smooth_world = None
+        yaw = _hot.yaws_of(world, req.goal_yaw)
+        smooth_world = smooth_yaw = None
         if req.smooth:
             from mu_service.planner.smooth import smooth_path
 
             pts = smooth_path(field, planner.free, plan.cells, moves=planner.moves)
             smooth_world = [list(grid.cell_to_world(y, x)) for y, x in pts]
+            smooth_yaw = _hot.yaws_of(smooth_world, req.goal_yaw)
         return packb({
             "protocol": PROTOCOL_VERSION, "map": slot.name, "id": req.id, "version": rv,
             "cells": plan.cells, "world": world, "start": plan.start, "goal": plan.goal,
@@ -757,6 +759,7 @@ class Engine:
             "d_avg": float(plan.d_avg), "resolution": float(grid.resolution), "cache_hit": bool(hit),
             "timings": {"queued_ms": queued_ms, "solve_ms": solve_ms, "total_ms": total_ms},
             "robot_radius": self._radius(req), "smooth_world": smooth_world, "stencil": req.stencil,
+            "yaw": yaw, "smooth_yaw": smooth_yaw,
         })
 
     def _plan_fast(self, map_name: str | None, payload: bytes | None, arrived: float) -> Response | None:
@@ -813,6 +816,8 @@ class Engine:
             return None  # a newer version occupies the path: the model path plans again
         if self.cache.get(key, count=True) is None:  # the hit, counted once (as the model path does)
             return None  # evicted meanwhile: the model path decides
+        yaw = np.empty(m)
+        _hot.pose_yaws(world, m, math.nan if req.goal_yaw is None else req.goal_yaw, yaw)
         buf = np.empty(_hot.path_buffer_size(m), dtype=np.uint8)
         end_cells, end_world = _hot.pack_path(cells, m, world.view(np.int64), buf)
         solve_ms = (time.perf_counter() - t0) * 1e3
@@ -829,8 +834,9 @@ class Engine:
             "timings": {"queued_ms": (started - arrived) * 1e3, "solve_ms": solve_ms,
                         "total_ms": (time.monotonic() - arrived) * 1e3},
             "robot_radius": 0.0, "smooth_world": None, "stencil": "uniform",
+            "yaw": yaw.tolist(), "smooth_yaw": None,
         })
-        data = b"".join((_REPLY_MAP18, head[1:], _K_CELLS, view[:end_cells], _K_WORLD,
+        data = b"".join((_REPLY_MAP20, head[1:], _K_CELLS, view[:end_cells], _K_WORLD,
                          view[end_cells:end_world], tail[1:]))
         self.stats.record("plan", "OK", (time.monotonic() - arrived) * 1e3)
         return Response(True, data, "OK")

@@ -29,13 +29,14 @@ versions = st.one_of(st.none(), st.integers(-2, 2**64), st.booleans(), st.floats
 timeouts = st.one_of(st.none(), st.floats(1e-3, 100.0), st.sampled_from([1e-320, 60.0, 61.0]))
 
 
-def reference_call(client, map, start, goal, id, min_version, timeout):
+def reference_call(client, map, start, goal, id, min_version, timeout, goal_yaw=None):
     """_plan_call as it was before the shortcut: always through the model."""
     t, zt = client._timeouts(timeout)
     try:
         key = plan_key(map)
         req = PlanRequest(start=B._xy(start, "cell"), goal=B._xy(goal, "cell"), goals=None, coords="cell",
-                          id=id, min_version=min_version, deadline_ms=min(t * 1e3, limits.MAX_DEADLINE_MS))
+                          id=id, min_version=min_version, deadline_ms=min(t * 1e3, limits.MAX_DEADLINE_MS),
+                          goal_yaw=goal_yaw)
     except (Exception,) as exc:  # the same classes _plan_call catches
         if isinstance(exc, (ValueError, TypeError, IndexError)):
             raise B._invalid(exc, "plan request") from None
@@ -51,12 +52,13 @@ def outcome(fn):
 
 
 @settings(max_examples=2000, deadline=None)
-@given(st.sampled_from(["cave", "bad name", "*", "m-2"]), coord, coord, ids, versions, timeouts)
-def test_plan_call_equals_the_model_path(map, start, goal, rid, minv, timeout):
+@given(st.sampled_from(["cave", "bad name", "*", "m-2"]), coord, coord, ids, versions, timeouts,
+       st.one_of(st.none(), st.floats(), st.integers(-3, 3), st.sampled_from([2**64, "1", True])))
+def test_plan_call_equals_the_model_path(map, start, goal, rid, minv, timeout, yaw):
     client = B.BaseClient()
     got = outcome(lambda: (lambda c: (c.key, c.payload, c.zenoh_timeout, c.budget, c.decoder))(
-        client._plan_call(map, start, goal, id=rid, min_version=minv, timeout=timeout)))
-    want = outcome(lambda: reference_call(client, map, start, goal, rid, minv, timeout))
+        client._plan_call(map, start, goal, id=rid, min_version=minv, timeout=timeout, goal_yaw=yaw)))
+    want = outcome(lambda: reference_call(client, map, start, goal, rid, minv, timeout, yaw))
     if want[0] == "ok":
         assert got[0] == "ok", got
         assert got[1][:4] == want[1]
@@ -73,6 +75,7 @@ def reply_dict(**over):
         "resolution": 0.05, "cache_hit": True,
         "timings": {"queued_ms": 0.1, "solve_ms": 0.2, "total_ms": 0.4},
         "robot_radius": 0.0, "smooth_world": None, "stencil": "uniform",
+        "yaw": [1.5707963267948966, 0.7853981633974483, 0.7853981633974483], "smooth_yaw": None,
     }
     base.update(over)
     return base
@@ -96,6 +99,8 @@ MUT = {
     "version": st.one_of(st.just(3.0), scalar), "n_steps": scalar, "length": scalar, "d_min": scalar,
     "d_avg": scalar, "resolution": scalar, "cache_hit": scalar, "robot_radius": scalar, "stencil": scalar,
     "smooth_world": st.one_of(st.none(), st.just([[0.0, 1.0]]), scalar),
+    "yaw": st.one_of(st.lists(st.one_of(st.floats(), scalar), max_size=3), scalar),
+    "smooth_yaw": st.one_of(st.none(), st.just([0.5]), scalar),
     "cells": st.one_of(st.lists(st.lists(st.one_of(st.integers(-3, 5), scalar), max_size=3), max_size=3), scalar),
     "world": st.one_of(st.lists(st.lists(st.one_of(st.floats(), scalar), max_size=3), max_size=3), scalar),
     "start": st.one_of(st.lists(st.integers(-3, 5), min_size=2, max_size=2), scalar),

@@ -207,3 +207,69 @@ def test_fleet_validates_before_replanning_on_cost_changes(client: PlannerClient
         # (cost is a soft penalty for the planner: the new path may still cross that cell
         # when the way round is costlier; max_cost is the fleet's trigger to re-plan)
         assert fleet.state("a").plan is a
+
+
+# --------------------------------------------------------------- yaw and the CLI
+
+def cli(*args: str, stdin: str | None = None) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([sys.executable, "-c", "import sys; from mu_client.cli import plan_main; "
+                           "sys.exit(plan_main(sys.argv[1:]))", *args], capture_output=True, text=True,
+                          timeout=120, input=stdin)
+
+
+def test_yaws_in_the_clients_plan(client: PlannerClient, service: Service) -> None:
+    p = client.plan("cave", (45, 10), (10, 53), goal_yaw=1.0, smooth=True)
+    assert len(p.yaw) == len(p.world) == len(p.cells) and p.yaw[-1] == 1.0
+    for (x0, y0), (x1, y1), t in zip(p.world, p.world[1:], p.yaw):
+        assert t == pytest.approx(__import__("math").atan2(y1 - y0, x1 - x0))
+    assert p.poses[-1] == (*p.world[-1], 1.0)
+    assert p.smooth_world is not None and len(p.smooth_yaw) == len(p.smooth_world) and p.smooth_yaw[-1] == 1.0
+    plain = client.plan("cave", (45, 10), (10, 53))
+    assert plain.yaw[:-1] == p.yaw[:-1] and plain.yaw[-1] == plain.yaw[-2] and plain.smooth_world is None
+    w = client.plan("cave", plain.world[0], plain.world[-1], coords="world", goal_yaw=-2.0, robot_radius=0.0)
+    assert w.yaw[-1] == -2.0 and w.cells == plain.cells
+
+    async def go():  # type: ignore[no-untyped-def]
+        async with AsyncPlannerClient(service.endpoint) as ac:
+            await ac.wait_for_service(10, map="cave")
+            return await ac.plan("cave", (45, 10), (10, 53), goal_yaw=1.0, smooth=True)
+
+    ap = asyncio.run(go())
+    assert ap.yaw == p.yaw and ap.smooth_yaw == p.smooth_yaw
+
+
+def test_mu_plan_has_every_plan_option_and_the_validity_check(service: Service, tmp_path: Path) -> None:
+    ep = ["--connect", service.endpoint]
+    out = cli("--map", "cave", "--start", "45,10", "--goal", "10,53", "--goal-yaw", "0.5", "--smooth",
+              "--stencil", "isotropic", "--json", *ep)
+    assert out.returncode == 0, out.stderr
+    doc = json.loads(out.stdout)
+    assert doc["yaw"][-1] == 0.5 and doc["smooth_world"] and doc["stencil"] == "isotropic"
+    from mu_service.planner.footprint import components, inflate
+
+    infl = inflate(GridMap.load(ROOT / "maps" / "cave.yaml").occupied, 1.0)  # 0.05 m at 0.05 m cells
+    lab = components(~infl)
+    big = np.argwhere(lab == np.argmax(np.bincount(lab.ravel())[1:]) + 1)
+    (sr, sc), (gr, gc) = big[0], big[-1]
+    out = cli("--map", "cave", "--start", f"{sr},{sc}", "--goal", f"{gr},{gc}", "--robot-radius", "0.05",
+              "--tolerance", "0.3", "--json", *ep)
+    assert out.returncode == 0, out.stderr
+    plan = json.loads(out.stdout)
+    assert plan["robot_radius"] == 0.05
+    f = tmp_path / "plan.json"
+    f.write_text(json.dumps(plan))
+    out = cli("--validate", str(f), "--robot-radius", "0.05", *ep)
+    assert out.returncode == 0 and "is valid" in out.stdout, out.stdout + out.stderr
+    assert "did not change since version 0" in out.stdout
+    bad = dict(plan, cells=plan["cells"][:3] + [[0, 0]] + plan["cells"][3:])
+    f.write_text(json.dumps(bad))
+    out = cli("--validate", str(f), "--json", *ep)
+    assert out.returncode == 4, out.stdout + out.stderr
+    rep = json.loads(out.stdout)
+    assert rep["valid"] is False and rep["invalid_indices"][:2] == [3, 4]
+    out = cli("--validate", "-", "--map", "cave", *ep, stdin=json.dumps(plan["world"][:5]))
+    assert out.returncode == 1 and "INVALID_REQUEST" in out.stderr  # world points are no cells
+    out = cli("--validate", "-", "--map", "cave", "--world", *ep, stdin=json.dumps(plan["world"][:5]))
+    assert out.returncode == 0, out.stdout + out.stderr
+    assert cli("--map", "cave", "--start", "45,10", "--goal", "10,53", "--robot", "x", "--robot-radius", "1",
+               *ep).returncode == 2

@@ -47,6 +47,8 @@ FIELDS = {
     "stencil": st.one_of(st.sampled_from(["uniform", "isotropic", "other"]), scalars),
     "id": ids, "deadline_ms": deadlines, "min_version": versions,
     "smooth": st.one_of(st.booleans(), st.sampled_from([0, 1, "false"]), scalars),
+    "goal_yaw": st.one_of(st.none(), st.floats(allow_nan=True, allow_infinity=True), ints,
+                          st.sampled_from([0, -0.0, 3.14159, BIG, BIG + 1, True])),
     "extra": scalars,
 }
 
@@ -93,8 +95,8 @@ def check_request(obj):
     if fast is None:
         return ref
     assert ref is not None, f"fast path accepted a payload the model rejects: {obj!r}"
-    got = (fast.map, fast.start, fast.goal, fast.id, fast.deadline_ms, fast.min_version)
-    want = (ref.map, tuple(ref.start), tuple(ref.goal), ref.id, ref.deadline_ms, ref.min_version)
+    got = (fast.map, fast.start, fast.goal, fast.id, fast.deadline_ms, fast.min_version, fast.goal_yaw)
+    want = (ref.map, tuple(ref.start), tuple(ref.goal), ref.id, ref.deadline_ms, ref.min_version, ref.goal_yaw)
     assert same(got, want), (got, want)
     assert (ref.goals, ref.coords, ref.robot, ref.robot_radius, ref.tolerance, ref.stencil, ref.smooth,
             ref.protocol) == (None, "cell", None, None, None, "uniform", False, 1)
@@ -119,7 +121,9 @@ simple = st.fixed_dictionaries(
                                        st.floats(min_value=5e-324, max_value=60_000.0)),
               "min_version": st.one_of(st.none(), st.integers(0, 2**64 - 1)),
               "goals": st.none(), "coords": st.just("cell"), "robot": st.none(), "robot_radius": st.none(),
-              "tolerance": st.none(), "stencil": st.just("uniform"), "smooth": st.just(False)})
+              "tolerance": st.none(), "stencil": st.just("uniform"), "smooth": st.just(False),
+              "goal_yaw": st.one_of(st.none(), st.floats(allow_nan=False, allow_infinity=False),
+                                    st.integers(-BIG, BIG))})
 
 
 @settings(max_examples=1000, deadline=None)
@@ -133,11 +137,13 @@ def test_simple_requests_take_the_fast_path(obj):
 @given(st.lists(st.integers(-BIG, BIG), min_size=2, max_size=2), st.lists(st.integers(-BIG, BIG), min_size=2, max_size=2),
        st.one_of(st.none(), st.integers(-(2**63), 2**63), st.text(max_size=128)),
        st.one_of(st.none(), st.floats(min_value=1e-300, max_value=60_000.0)),
-       st.one_of(st.none(), st.integers(0, 2**63)))
-def test_pack_plan_request_is_the_model_encoding(start, goal, rid, deadline, minv):
+       st.one_of(st.none(), st.integers(0, 2**63)),
+       st.one_of(st.none(), st.floats(allow_nan=False, allow_infinity=False)))
+def test_pack_plan_request_is_the_model_encoding(start, goal, rid, deadline, minv, yaw):
     ref = s.encode(s.PlanRequest(start=tuple(start), goal=tuple(goal), id=rid, deadline_ms=deadline,
-                                 min_version=minv))
-    assert pack_plan_request(tuple(start), tuple(goal), id=rid, deadline_ms=deadline, min_version=minv) == ref
+                                 min_version=minv, goal_yaw=yaw))
+    assert pack_plan_request(tuple(start), tuple(goal), id=rid, deadline_ms=deadline, min_version=minv,
+                             goal_yaw=yaw) == ref
 
 
 # ------------------------------------------------------------------ replies
@@ -149,6 +155,7 @@ def reply_obj(**over):
         "resolution": 0.05, "cache_hit": True,
         "timings": {"queued_ms": 0.01, "solve_ms": 0.02, "total_ms": 0.05},
         "robot_radius": 0.0, "smooth_world": None, "stencil": "uniform",
+        "yaw": [0.7853981633974483, -0.7853981633974483, -1.5707963267948966], "smooth_yaw": None,
     }
     obj.update(over)
     return obj
@@ -190,6 +197,8 @@ REPLY_MUTATIONS = {
     "robot_radius": scalars, "smooth_world": st.one_of(st.none(), st.lists(st.lists(st.floats(), min_size=2,
                                                                                     max_size=2), max_size=2)),
     "stencil": scalars,
+    "yaw": st.one_of(scalars, st.lists(st.one_of(st.floats(), ints, scalars), max_size=3)),
+    "smooth_yaw": st.one_of(st.none(), scalars, st.lists(st.floats(), max_size=2)),
 }
 
 

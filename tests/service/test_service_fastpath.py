@@ -102,8 +102,9 @@ def test_every_start_to_cached_goals_matches_the_model_path(engine, cave, goals)
     cells = [tuple(int(v) for v in c) for c in free_cells(cave)]
     for g in goals:
         for st_ in cells[::3]:
+            extra = {"goal_yaw": 0.5} if st_[0] % 2 else {}  # a goal yaw stays on the fast path
             fast, slow, took = both(engine, s.packb({"start": list(st_), "goal": list(g), "id": 7,
-                                                     "deadline_ms": 4000}))
+                                                     "deadline_ms": 4000, **extra}))
             assert_same(fast, slow)
             answered += took
     assert answered > len(goals) * len(cells[::3]) // 2  # most of them on the fast path
@@ -138,7 +139,8 @@ def payloads(draw, goals):
              "min_version": st.one_of(st.integers(-1, 3), scalar), "coords": st.sampled_from(["cell", "world", 1]),
              "stencil": st.sampled_from(["uniform", "isotropic", None]), "smooth": st.one_of(st.booleans(), scalar),
              "goals": st.one_of(st.none(), st.just([list(g)])), "robot_radius": st.one_of(st.none(), st.floats(0, 1)),
-             "tolerance": st.one_of(st.none(), st.just(0.0)), "robot": st.none(), "bogus": scalar}
+             "tolerance": st.one_of(st.none(), st.just(0.0)), "robot": st.none(), "bogus": scalar,
+             "goal_yaw": st.one_of(st.none(), st.floats(-4, 4), st.integers(-3, 3), scalar)}
     for k in draw(st.sets(st.sampled_from(sorted(extra)), max_size=4)):
         obj[k] = draw(extra[k])
     for k in draw(st.sets(st.sampled_from(sorted(obj)), max_size=1)):
