@@ -24,6 +24,7 @@ __all__ = [
     "MAX_ROBOT_VARIANTS",
     "MAX_PATH_POSES",
     "MAX_VALIDATE_PAYLOAD_BYTES",
+    "MAX_VERSION",
     "max_payload_for",
 ]
 
@@ -65,6 +66,12 @@ MAX_TOLERANCE_M = 10.0
 #: Most robot radii (footprint variants, each with its own factorization) kept per map;
 #: beyond it the least recently used variant is dropped.
 MAX_ROBOT_VARIANTS = 8
+
+
+#: Largest map version (2**53 - 1: every version is exact in a double, so JSON and
+#: JavaScript clients read it unchanged).  An update that would pass it is refused;
+#: replica traffic and state files claiming more are rejected.
+MAX_VERSION = 2**53 - 1
 
 
 def max_payload_for(kind: str) -> int:

@@ -86,6 +86,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--multicast", action="store_true",
                    help="enable multicast scouting (off by default without a config file)")
     p.add_argument("--state-dir", metavar="DIR", help="persist every map version here and resume from it")
+    p.add_argument("--set-aside-bad-state", action="store_true",
+                   help="when a map's state file in --state-dir is unusable (corrupt, truncated, another "
+                        "shape), rename it to NAME.state.bad-TIME and start that map from its map file at "
+                        "version 0, instead of refusing to start")
     p.add_argument("--workers", type=int, default=max(1, os.cpu_count() or 1), help="planning worker threads")
     p.add_argument("--cache-mb", type=float, default=None,
                    help="field cache capacity (MiB; default 256, shrunk to fit --memory-mb)")
@@ -248,6 +252,7 @@ def main(argv: list[str] | None = None) -> int:
     from mu_service.engine import Engine
     from mu_service.planner import MapLoadError
     from mu_service.server import Server, build_config
+    from mu_service.store import StateError
 
     stop = threading.Event()
 
@@ -296,7 +301,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         engine = Engine(cache_mb=args.cache_mb, state_dir=args.state_dir, default_deadline_ms=args.deadline_ms,
                         robots=robots, memory_mb=args.memory_mb, workers=args.workers, corners=args.corners,
-                        cost_weight=args.cost_weight)
+                        cost_weight=args.cost_weight, set_aside_bad_state=args.set_aside_bad_state)
     except MemoryBudgetExceeded as exc:
         console.print(f"mu-service: error: {exc}")
         return 2
@@ -322,8 +327,15 @@ def main(argv: list[str] | None = None) -> int:
             if stop.is_set():
                 engine.close()
                 return 0
+    except StateError as exc:
+        console.print(f"mu-service: error: {exc}.\n  The service refuses to start rather than lose the versions "
+                      f"in it. Restore the file from a backup, or start with --set-aside-bad-state to rename "
+                      f"it aside (kept, never deleted) and serve the map from its map file at version 0.",
+                      markup=False)
+        engine.close()
+        return 2
     except (MapLoadError, MemoryBudgetExceeded, ValueError, OSError) as exc:
-        console.print(f"mu-service: error: {exc}")
+        console.print(f"mu-service: error: {exc}", markup=False)
         engine.close()
         return 2
     try:

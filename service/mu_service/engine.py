@@ -58,7 +58,7 @@ from mu_service.planner import _kernels
 from mu_service.budget import Budget, MemoryBudgetExceeded, baseline_now, build_planner
 from mu_service.cache import CacheTimeout, FieldCache
 from mu_service.stats import Stats
-from mu_service.store import StateStore
+from mu_service.store import StateError, StateStore, set_aside
 from mu_service.updates import UpdateRejected, apply_update
 
 __all__ = ["Engine", "MapSlot", "Response", "ServiceError", "DEFAULT_DEADLINE_MS"]
@@ -343,7 +343,10 @@ class Engine:
                  default_deadline_ms: float = DEFAULT_DEADLINE_MS, instance: str = "local",
                  update_capacity: int = 256, robots: dict[str, float] | None = None,
                  memory_mb: float | None = None, workers: int = 1, baseline_bytes: int | None = None,
-                 corners: str | None = None, cost_weight: float | None = None) -> None:
+                 corners: str | None = None, cost_weight: float | None = None,
+                 set_aside_bad_state: bool = False) -> None:
+        #: an unusable state file is renamed aside (never deleted) instead of stopping add_map
+        self.set_aside_bad_state = set_aside_bad_state
         from mu_service.planner.core import DEFAULT_CORNERS
         from mu_service.planner.costs import DEFAULT_COST_WEIGHT
 
@@ -399,14 +402,16 @@ class Engine:
                              f"cells a side and {limits.MAX_GRID_CELLS} cells (mu_schemas.limits)")
         version = 0
         if self.store is not None:
-            saved = self.store.load(name)
+            try:
+                saved = self.store.load(name, tuple(grid.shape))
+            except StateError as exc:
+                if not self.set_aside_bad_state:
+                    raise
+                moved = set_aside(exc.path)
+                log.warning("%s; moved it to %s and starting map %r from its map file at version 0",
+                            exc, moved, name)
+                saved = None
             if saved is not None:
-                if saved.occupied.shape != tuple(grid.shape):
-                    raise ValueError(
-                        f"state file {self.store.path(name)} holds a {saved.occupied.shape} grid "
-                        f"but map {name!r} is {tuple(grid.shape)}; remove it or use another --state-dir")
-                if saved.cost is not None and saved.cost.shape != tuple(grid.shape):  # pragma: no cover
-                    raise ValueError(f"state file {self.store.path(name)} holds a cost layer of another shape")
                 grid = grid.with_grid(saved.occupied, saved.cost if saved.has_cost_field else True)
                 version = saved.version
             else:

@@ -154,7 +154,7 @@ def test_cost_layer_persists_and_old_state_files_migrate(tmp_path):
     saved = StateStore(tmp_path).load("room")
     assert saved.version == 6 and saved.has_cost_field and saved.cost[1, 1] == 3 and saved.cost[0, 30] == 120
     raw = msgpack.unpackb((tmp_path / "room.state").read_bytes(), raw=False)
-    assert raw["format"] == "mu-state/2"
+    assert raw["format"] == "mu-state/3"  # the written format (mu_service.store)
 
 
 def test_whole_grid_update_with_a_cost_layer(engine):
