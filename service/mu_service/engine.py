@@ -286,7 +286,11 @@ class MapSlot:
                 except Exception:  # the transport failed; the update stands
                     log.exception("failed to send an update acknowledgement")
             elif not resp.ok:
-                log.warning("published update to %r rejected: %s", self.name, resp.outcome)
+                try:
+                    reason = str(unpackb(resp.payload).get("message", ""))
+                except Exception:
+                    reason = ""
+                log.warning("published update to %r rejected: %s: %s", self.name, resp.outcome, reason)
 
     def install(self, grid: Any, version: int) -> None:
         with self.cond:
@@ -616,28 +620,53 @@ class Engine:
         return int(value[0]), int(value[1])
 
     def _check_cells(self, slot: MapSlot, grid: Any, version: int, start: tuple[int, int] | None,
-                     goals: list[tuple[int, int]]) -> None:
+                     goals: list[tuple[int, int]], coords: str = "cell",
+                     given: dict[tuple[str, tuple[int, int]], Any] | None = None) -> None:
+        """Bounds, then blocked cells; with ``coords="world"`` the messages say metres
+        (``given``: each cell's world point as the request gave it)."""
         h, w = grid.shape
         occ = grid.occupied
+        unknown = getattr(grid, "unknown", None)
+
+        def where(what: str, cell: tuple[int, int]) -> str:
+            if coords != "world":
+                return f"{what} {list(cell)}"
+            xy = (given or {}).get((what, cell))
+            point = [float(v) for v in xy] if xy is not None else list(grid.cell_to_world(*cell))
+            return f"{what} ({point[0]:g}, {point[1]:g}) m (cell {list(cell)})"
+
+        def extent() -> str:
+            if coords != "world":
+                return f"the {h}x{w} map {slot.name!r}"
+            x0, y0 = grid.cell_to_world(h - 1, 0)
+            x1, y1 = grid.cell_to_world(0, w - 1)
+            half = float(grid.resolution) / 2
+            return (f"map {slot.name!r} (x {x0 - half:g}..{x1 + half:g} m, y {y0 - half:g}..{y1 + half:g} m, "
+                    f"{h}x{w} cells)")
+
+        def blocked(what: str, cell: tuple[int, int]) -> str:
+            if unknown is not None and unknown[cell]:
+                return (f"{where(what, cell)} is an unknown cell in version {version} "
+                        f"(unknown space counts as blocked)")
+            return f"{where(what, cell)} is an occupied cell in version {version}"
+
         if start is not None:
             r, c = start
             if not (0 <= r < h and 0 <= c < w):
                 raise ServiceError(ErrorCode.START_OUTSIDE_MAP,
-                                   f"start {list(start)} is outside the {h}x{w} map {slot.name!r}",
+                                   f"{where('start', start)} is outside {extent()}",
                                    {"start": list(start), "shape": [h, w]}, version)
         for g in goals:
             r, c = g
             if not (0 <= r < h and 0 <= c < w):
                 raise ServiceError(ErrorCode.GOAL_OUTSIDE_MAP,
-                                   f"goal {list(g)} is outside the {h}x{w} map {slot.name!r}",
+                                   f"{where('goal', g)} is outside {extent()}",
                                    {"goal": list(g), "shape": [h, w]}, version)
         if start is not None and occ[start]:
-            raise ServiceError(ErrorCode.START_OCCUPIED, f"start {list(start)} is an occupied cell "
-                               f"in version {version}", {"start": list(start)}, version)
+            raise ServiceError(ErrorCode.START_OCCUPIED, blocked("start", start), {"start": list(start)}, version)
         for g in goals:
             if occ[g]:
-                raise ServiceError(ErrorCode.GOAL_OCCUPIED, f"goal {list(g)} is an occupied cell "
-                                   f"in version {version}", {"goal": list(g)}, version)
+                raise ServiceError(ErrorCode.GOAL_OCCUPIED, blocked("goal", g), {"goal": list(g)}, version)
 
     def _radius(self, req: Any) -> float:
         if getattr(req, "robot", None) is not None:
@@ -687,14 +716,20 @@ class Engine:
                                f"map {slot.name!r} is at version {version}, older than the required "
                                f"{req.min_version}", {"min_version": req.min_version}, version)
         start = None if start_value is None else self._to_cell(grid, start_value, req.coords, "start")
+        given: dict[tuple[str, tuple[int, int]], Any] = {}
+        if req.coords == "world":  # errors name the point as given, in metres
+            if start is not None:
+                given[("start", start)] = start_value
+            for g in req.goal_list():
+                given.setdefault(("goal", self._to_cell(grid, g, req.coords, "goal")), g)
         goals = sorted({self._to_cell(grid, g, req.coords, "goal") for g in req.goal_list()})
         radius = self._radius(req)
         tol_cells = float(req.tolerance or 0.0) / float(grid.resolution)
         if tol_cells > 0:
             # blocked goals are resolved below; only bounds and the start are checked here
-            self._check_cells(slot, grid, version, start, [])
+            self._check_cells(slot, grid, version, start, [], req.coords, given)
         else:
-            self._check_cells(slot, grid, version, start, goals)
+            self._check_cells(slot, grid, version, start, goals, req.coords, given)
         fast = getattr(self._cached_only, "flag", False)
         if fast and slot.ready_version < version:
             raise _NotCached()
@@ -935,6 +970,21 @@ class Engine:
                                        unknown_as_free=grid.unknown_as_free)
             except UpdateRejected as exc:
                 raise ServiceError(ErrorCode.INVALID_REQUEST, exc.message, dict(exc.details), version) from None
+            same_cost = (applied.cost is None) == (grid.cost is None) and (
+                applied.cost is None or bool(np.array_equal(applied.cost, grid.cost)))
+            if applied.changed == 0 and applied.cost_changed == 0 and same_cost:
+                # a no-op: acknowledged with the current version; no new version, no event
+                self.stats.record("update", "OK")
+                return Response(True, packb({
+                    "protocol": PROTOCOL_VERSION, "map": slot.name, "id": upd.id, "version": version,
+                    "previous_version": version, "changed": 0, "n_free": int(grid.n_free),
+                    "free_space_hash": grid.free_space_hash(), "persisted": self.store is not None,
+                    "cost_changed": 0, "cost_hash": grid.cost_hash(),
+                }))
+            if version >= limits.MAX_VERSION:
+                raise ServiceError(ErrorCode.INVALID_REQUEST,
+                                   f"map {slot.name!r} is at version {version}, the last one "
+                                   f"(versions stay below 2^53); no update can apply", version=version)
             try:  # an update that frees much space is estimated again: its factor must fit
                 self.budget.check_update(slot.name, applied.occupied, len(applied.newly_freed))
             except MemoryBudgetExceeded as exc:

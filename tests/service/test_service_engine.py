@@ -222,7 +222,7 @@ def test_engine_resumes_persisted_version_and_grid(tmp_path, cave, cave_planner)
 
 def test_state_for_another_shape_is_refused(tmp_path, cave):
     StateStore(tmp_path).save("cave", 1, np.zeros((3, 3), bool))
-    with pytest.raises(ValueError, match="state file"):
+    with pytest.raises(StateError, match="3x3 grid but the map is 56x64"):
         Engine(state_dir=str(tmp_path)).add_map("cave", cave)
 
 
@@ -270,11 +270,10 @@ def test_field_cache_lru_by_bytes_and_errors_not_cached():
 
 def test_field_cache_waiter_times_out():
     c = FieldCache(100)
-    gate = threading.Event()
-    t = threading.Thread(target=lambda: c.get_or_compute("k", lambda: gate.wait(10)))
+    gate, computing = threading.Event(), threading.Event()
+    t = threading.Thread(target=lambda: c.get_or_compute("k", lambda: (computing.set(), gate.wait(10))))
     t.start()
-    while not c._flights:
-        pass
+    assert computing.wait(10)  # the owner's computation runs: its flight is registered
     import time
     with pytest.raises(CacheTimeout):
         c.get_or_compute("k", lambda: None, deadline=time.monotonic() + 0.01)
@@ -284,16 +283,16 @@ def test_field_cache_waiter_times_out():
 
 def test_dispatcher_overload_is_reported_not_dropped(engine):
     d = Dispatcher(engine, workers=1, capacity=1)
-    gate = threading.Event()
+    gate, taken = threading.Event(), threading.Event()
     replies = []
 
     def blocking(resp):
+        taken.set()
         gate.wait(10)
         replies.append(resp)
 
     assert d.submit(Job("info", "cave", b"", blocking))  # taken by the worker, which then blocks
-    while d.info()[3] == 0:
-        pass
+    assert taken.wait(10) and d.info()[3] == 1  # the worker is busy with it, the queue is empty
     assert d.submit(Job("info", "cave", b"", replies.append))  # fills the queue
     assert not d.submit(Job("info", "cave", b"", replies.append))
     over = engine.error_response("info", s.ErrorCode.OVERLOADED, "queue full", "cave")
