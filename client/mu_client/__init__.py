@@ -12,7 +12,7 @@ current as the map changes.  Errors are typed: see :mod:`mu_client.errors`.
 
 from __future__ import annotations
 
-from mu_schemas import ErrorCode, FieldReply, MapEvent, MapInfo, Rect, Status, UpdateAck
+from mu_schemas import ErrorCode, FieldReply, MapEvent, MapGrid, MapInfo, Rect, Status, UpdateAck
 
 from ._async import AsyncPlannerClient, AsyncWatch
 from ._base import DEFAULT_ENDPOINT, DEFAULT_TIMEOUT, ClientState, Plan, PlanSpec
@@ -42,7 +42,7 @@ from .errors import (
 )
 from .fleet import Fleet, RobotState
 from .replicas import ReplicaSet
-from .grids import VersionHistory, field_array, free_space_hash
+from .grids import VersionHistory, field_array, free_space_hash, grid_array
 
 __version__ = "0.1.0"
 
@@ -62,6 +62,7 @@ __all__ = [
     "build_config",
     "VersionHistory",
     "field_array",
+    "grid_array",
     "free_space_hash",
     # errors
     "MuError",
@@ -88,6 +89,7 @@ __all__ = [
     "ErrorCode",
     "FieldReply",
     "MapEvent",
+    "MapGrid",
     "MapInfo",
     "Rect",
     "Status",

@@ -25,6 +25,7 @@ from mu_schemas import (
     STATUS_KEY,
     FieldReply,
     MapEvent,
+    MapGrid,
     MapInfo,
     PlanRequest,
     RequestId,
@@ -475,6 +476,10 @@ class AsyncPlannerClient(BaseClient):
 
     async def map_info(self, map: str, *, timeout: float | None = None) -> MapInfo:
         return await self._execute(self._info_call(map, timeout))
+
+    async def map_grid(self, map: str, *, timeout: float | None = None) -> MapGrid:
+        """The occupancy grid of ``map`` at its newest version (``mu_client.grid_array``)."""
+        return await self._execute(self._grid_call(map, timeout))
 
     async def maps(self, *, timeout: float | None = None) -> list[MapInfo]:
         """MapInfo of every served map (an info query on ``mu/maps/*/info``)."""

@@ -34,6 +34,7 @@ from mu_schemas import (
     FieldRequest,
     GridData,
     MapEvent,
+    MapGrid,
     MapInfo,
     MapUpdate,
     PlanReply,
@@ -48,6 +49,7 @@ from mu_schemas import (
     decode,
     encode,
     field_key,
+    grid_key,
     info_key,
     limits,
     plan_key,
@@ -510,6 +512,15 @@ class BaseClient:
         except ValueError as exc:
             raise _invalid(exc, "map name") from None
         return Call("info", key, b"", t, t, True, _decoder(MapInfo))
+
+    def _grid_call(self, map: str, timeout: float | None) -> Call[MapGrid]:
+        self._check_open()
+        t, _ = self._timeouts(timeout)
+        try:
+            key = grid_key(map)
+        except ValueError as exc:
+            raise _invalid(exc, "map name") from None
+        return Call("grid", key, b"", t, t, True, _decoder(MapGrid))
 
     def _status_call(self, timeout: float | None) -> Call[Status]:
         self._check_open()

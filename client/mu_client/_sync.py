@@ -10,7 +10,7 @@ from typing import Any, Callable, Iterable, Literal, Mapping, Sequence, TypeVar
 
 import zenoh
 
-from mu_schemas import FieldReply, MapEvent, MapInfo, PlanRequest, RequestId, Status, UpdateAck, ValidateReply
+from mu_schemas import FieldReply, MapEvent, MapGrid, MapInfo, PlanRequest, RequestId, Status, UpdateAck, ValidateReply
 from mu_schemas.keys import map_glob
 
 from ._base import (
@@ -346,6 +346,11 @@ class PlannerClient(BaseClient):
     def map_info(self, map: str, *, timeout: float | None = None) -> MapInfo:
         """Size, resolution, origin, version and free-space hash of ``map``."""
         return self._execute(self._info_call(map, timeout))
+
+    def map_grid(self, map: str, *, timeout: float | None = None) -> MapGrid:
+        """The occupancy grid of ``map`` at its newest version (``mu_client.grid_array``
+        gives the numpy array)."""
+        return self._execute(self._grid_call(map, timeout))
 
     def maps(self, *, timeout: float | None = None) -> list[MapInfo]:
         """MapInfo of every served map (an info query on ``mu/maps/*/info``)."""

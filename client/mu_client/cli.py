@@ -22,8 +22,8 @@ from ._base import DEFAULT_ENDPOINT, Plan
 from ._sync import PlannerClient
 from .errors import MuError, NoService, PlanError, QueryTimeout, TransportError
 
-__all__ = ["plan_main", "update_main", "add_connection_args", "client_from_args", "error_name",
-           "parse_pair", "render_plan_png"]
+__all__ = ["plan_main", "update_main", "add_connection_args", "attach_pair_values", "client_from_args",
+           "error_name", "parse_pair", "render_plan_png"]
 
 EXIT_OK, EXIT_PLAN_ERROR, EXIT_USAGE, EXIT_TRANSPORT, EXIT_INVALID_PATH = 0, 1, 2, 3, 4
 
@@ -71,6 +71,28 @@ def _fail(prog: str, exc: MuError, as_json: bool) -> int:
         print(json.dumps(body))
     print(f"{prog}: {name}: {message}", file=sys.stderr)
     return EXIT_PLAN_ERROR if isinstance(exc, PlanError) else EXIT_TRANSPORT
+
+
+#: Options whose value is a coordinate pair (it may start with "-": ``--start -4,3``).
+PAIR_OPTIONS = ("--start", "--goal", "--occupy", "--free")
+
+
+def attach_pair_values(argv: Sequence[str] | None, options: Sequence[str] = PAIR_OPTIONS) -> list[str]:
+    """``["--start", "-4,3"]`` -> ``["--start=-4,3"]``: argparse takes a value that starts
+    with ``-`` for an option unless it is glued on with ``=`` (most ROS maps have
+    negative world coordinates)."""
+    args = list(sys.argv[1:] if argv is None else argv)
+    out: list[str] = []
+    i = 0
+    while i < len(args):
+        a = args[i]
+        if a in options and i + 1 < len(args) and args[i + 1].startswith("-") and not args[i + 1].startswith("--"):
+            out.append(f"{a}={args[i + 1]}")
+            i += 2
+            continue
+        out.append(a)
+        i += 1
+    return out
 
 
 def parse_pair(text: str, *, world: bool = False) -> tuple[Any, Any]:
@@ -165,7 +187,7 @@ def _plan_parser() -> argparse.ArgumentParser:
 
 def plan_main(argv: Sequence[str] | None = None) -> int:
     p = _plan_parser()
-    args = p.parse_args(argv)
+    args = p.parse_args(attach_pair_values(argv))
     if args.validate:
         return _validate(p, args)
     if not args.check and (not args.map or not args.start or not args.goal):
@@ -290,7 +312,7 @@ def update_main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--no-ack", action="store_true", help="publish fire-and-forget instead of waiting for the ack")
     p.add_argument("--json", action="store_true", help="print the acknowledgement as JSON")
     add_connection_args(p)
-    args = p.parse_args(argv)
+    args = p.parse_args(attach_pair_values(argv))
     if args.grid and (args.occupy or args.free or args.cost):
         p.error("--grid replaces the whole grid; do not combine it with --occupy/--free/--cost")
     if not (args.grid or args.occupy or args.free or args.cost):

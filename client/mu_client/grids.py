@@ -16,9 +16,9 @@ from typing import Any, Iterable, Sequence
 
 import numpy as np
 
-from mu_schemas import FieldReply
+from mu_schemas import FieldReply, MapGrid
 
-__all__ = ["free_space_hash", "field_array", "load_grid", "VersionHistory"]
+__all__ = ["free_space_hash", "field_array", "grid_array", "load_grid", "VersionHistory"]
 
 
 def free_space_hash(occupied: np.ndarray) -> str:
@@ -36,6 +36,20 @@ def field_array(reply: FieldReply) -> np.ndarray:
     if reply.format != "f32":
         raise ValueError(f"field reply has format {reply.format!r}; decode PNG data with Pillow")
     return np.frombuffer(reply.data, dtype="<f4").reshape(tuple(reply.shape))
+
+
+def grid_array(reply: MapGrid) -> np.ndarray:
+    """The occupancy (True = blocked) of a grid reply as a bool array of its shape,
+    checked against its free-space hash."""
+    n = reply.height * reply.width
+    if len(reply.occupied) != (n + 7) // 8:
+        raise ValueError(f"grid reply of {reply.height}x{reply.width} carries {len(reply.occupied)} bytes, "
+                         f"expected {(n + 7) // 8}")
+    bits = np.unpackbits(np.frombuffer(reply.occupied, dtype=np.uint8), count=n).astype(bool)
+    occ: np.ndarray = bits.reshape(reply.height, reply.width)
+    if free_space_hash(occ) != reply.free_space_hash:
+        raise ValueError("grid reply does not match its free_space_hash")
+    return occ
 
 
 def load_grid(path: str | os.PathLike[str]) -> np.ndarray:

@@ -28,9 +28,10 @@ checked against the reconstruction.  Outstanding obstacles are removed at the en
 **Validation.**  Every returned path must run from the requested start to the goal by
 8-neighbour moves, and is checked, cell by cell, against the grid of the version the
 reply claims, rebuilt from the initial grid plus the acknowledged updates
-(:class:`mu_client.grids.VersionHistory`).  The initial grid is read from
-``--grid-file`` or else from the file the service reports as the map's ``source``,
-and must have the service's free-space hash (``--reset-grid`` instead makes the
+(:class:`mu_client.grids.VersionHistory`).  The initial grid comes over the wire (a
+grid query: the newest version's occupancy and its free-space hash), so the load test
+runs from any directory and any host; with ``--grid-file`` it is read from that file
+instead and must have the service's free-space hash (``--reset-grid`` then makes the
 file's grid the current version with an acknowledged whole-grid update).
 
 **Report.**  A live progress line, then a table: requests, plans, throughput, p50 / p95
@@ -65,7 +66,7 @@ from ._base import Plan
 from ._sync import PlannerClient
 from .cli import add_connection_args, client_from_args, error_name
 from .errors import MuError, StaleVersion, TransportError
-from .grids import VersionHistory, free_space_hash, load_grid
+from .grids import VersionHistory, free_space_hash, grid_array, load_grid
 
 __all__ = ["main", "parse_args", "run", "LoadConfig"]
 
@@ -124,9 +125,11 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     p.add_argument("--max-obstacles", type=int, default=4, help="obstacles present at once at most (default 4)")
     p.add_argument("--processes", type=int, default=0,
                    help="worker processes (default: half the CPU count, at least 2)")
-    p.add_argument("--grid-file", help="the map file the service loaded (default: the map's reported source)")
+    p.add_argument("--grid-file", help="start from this map file's grid instead of the service's (default: "
+                                       "the service's grid, fetched with a grid query)")
     p.add_argument("--reset-grid", action="store_true",
-                   help="if the service's grid differs from the file's, replace it by the file's (acknowledged)")
+                   help="with --grid-file: if the service's grid differs from the file's, replace it by the "
+                        "file's (acknowledged)")
     p.add_argument("--allow-errors", default="", metavar="CODES",
                    help="comma-separated error names that count as expected (e.g. NO_SERVICE,QUERY_TIMEOUT)")
     p.add_argument("--seed", type=int, default=1, help="random seed (default 1)")
@@ -487,11 +490,16 @@ def _percentiles(values: np.ndarray) -> dict[str, float]:
 
 
 def _initial_grid(client: PlannerClient, args: argparse.Namespace, say: Any) -> tuple[np.ndarray, int]:
+    if not args.grid_file:  # over the wire: the service's grid at its newest version
+        reply = client.map_grid(args.map)
+        try:
+            return grid_array(reply), reply.version
+        except ValueError as exc:
+            raise SystemExit(f"mu-loadtest: the grid of {args.map!r} from the service is unusable: {exc}") from None
     info = client.map_info(args.map)
-    path = args.grid_file or info.source
-    if not path or not Path(path).is_file():
-        raise SystemExit(f"mu-loadtest: cannot read the map file {path!r} the service reports for "
-                         f"{args.map!r}; pass --grid-file")
+    path = args.grid_file
+    if not Path(path).is_file():
+        raise SystemExit(f"mu-loadtest: cannot read the map file {path!r} (--grid-file)")
     grid = load_grid(path)
     if grid.shape != (info.height, info.width):
         raise SystemExit(f"mu-loadtest: {path} is {grid.shape[0]}x{grid.shape[1]} but map {args.map!r} is "

@@ -26,6 +26,8 @@ MESSAGES: dict[str, type[BaseModel]] = {
     "map_info": m.MapInfo,
     "field_request": m.FieldRequest,
     "field_reply": m.FieldReply,
+    "grid_request": m.GridRequest,
+    "map_grid": m.MapGrid,
     "map_update": m.MapUpdate,
     "update_ack": m.UpdateAck,
     "map_event": m.MapEvent,

@@ -7,6 +7,7 @@ key expression                 kind         payload -> reply
 ``mu/maps/{map}/info``         queryable    (empty) or InfoRequest -> MapInfo | ErrorReply
 ``mu/maps/{map}/field``        queryable    FieldRequest -> FieldReply | ErrorReply
 ``mu/maps/{map}/validate``     queryable    ValidateRequest -> ValidateReply | ErrorReply
+``mu/maps/{map}/grid``         queryable    (empty) or GridRequest -> MapGrid | ErrorReply
 ``mu/maps/{map}/update``       queryable    MapUpdate -> UpdateAck | ErrorReply (acknowledged)
 ``mu/maps/{map}/update``       subscriber   MapUpdate, fire-and-forget ``put``
 ``mu/maps/{map}/events``       publication  MapEvent, one per applied version
@@ -24,8 +25,8 @@ serves each of its maps under its own Zenoh id, so a client can address one repl
 ``mu/replicas/{zid}/maps/{map}/validate``  queryable    as ``mu/maps/{map}/validate``
 ``mu/replicas/{zid}/maps/{map}/update``    queryable    MapUpdate -> UpdateAck (the map's
                                                         leader applies; others forward)
-``mu/replicas/{zid}/maps/{map}/grid``      queryable    (empty) -> the replica's whole grid
-                                                        (replica catch-up)
+``mu/replicas/{zid}/maps/{map}/grid``      queryable    as ``mu/maps/{map}/grid`` (also the
+                                                        replicas' authenticated catch-up)
 ``mu/replicas/{zid}/status``               queryable    (empty) -> Status of that instance
 ``mu/replicas/{zid}/maps/{map}``           liveliness   one token per served, ready map
 =========================================  ===========  ===============================
@@ -53,6 +54,7 @@ __all__ = [
     "plan_key",
     "info_key",
     "field_key",
+    "grid_key",
     "update_key",
     "validate_key",
     "events_key",
@@ -74,9 +76,9 @@ MAP_NAME_PATTERN = r"[A-Za-z0-9][A-Za-z0-9_.\-]{0,63}"
 _MAP_NAME_RE = re.compile(MAP_NAME_PATTERN)
 
 #: Per-map key kinds (the last chunk of ``mu/maps/{map}/{kind}``).
-KINDS = ("plan", "info", "field", "update", "events", "validate")
+KINDS = ("plan", "info", "field", "grid", "update", "events", "validate")
 #: The kinds served by queryables.
-QUERY_KINDS = ("plan", "info", "field", "update", "validate")
+QUERY_KINDS = ("plan", "info", "field", "grid", "update", "validate")
 
 STATUS_KEY = f"{PREFIX}/status"
 SERVICE_LIVELINESS_PREFIX = f"{PREFIX}/service"
@@ -132,6 +134,10 @@ def field_key(name: str) -> str:
 
 def validate_key(name: str) -> str:
     return map_key(name, "validate")
+
+
+def grid_key(name: str) -> str:
+    return map_key(name, "grid")
 
 
 def update_key(name: str) -> str:

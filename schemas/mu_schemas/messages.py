@@ -62,6 +62,8 @@ __all__ = [
     "MapInfo",
     "FieldRequest",
     "FieldReply",
+    "GridRequest",
+    "MapGrid",
     "Rect",
     "GridData",
     "MapUpdate",
@@ -384,6 +386,26 @@ class FieldReply(Message):
     residual: float
     cache_hit: bool
     timings: Timings
+
+
+class GridRequest(Message):
+    """Optional payload of a ``mu/maps/{map}/grid`` query (an empty payload is fine)."""
+
+
+class MapGrid(Message):
+    """The answer to a grid query: the map's occupancy grid at its newest version."""
+
+    map: str
+    version: int
+    height: int
+    width: int
+    resolution: float
+    #: World pose ``[x, y, yaw]`` of the bottom-left corner of the map image.
+    origin: tuple[float, float, float]
+    #: ``height * width`` occupancy bits, row-major, most significant bit first
+    #: (``numpy.packbits``), 1 = blocked; ``ceil(height * width / 8)`` bytes.
+    occupied: bytes
+    free_space_hash: str
 
 
 class Rect(BaseModel):

@@ -219,6 +219,113 @@ def load_map(path: Path, options: dict[str, str], default_corners: str,
     return grid, str(corners), weight
 
 
+def _listen_endpoints(args: argparse.Namespace) -> list[str]:
+    """The endpoints this service will listen on (as build_config will set them)."""
+    if args.listen:
+        return list(args.listen)
+    if not args.zenoh_config:
+        from mu_service.server import DEFAULT_ENDPOINT
+
+        return [DEFAULT_ENDPOINT]
+    try:
+        import json
+
+        import zenoh
+
+        value = json.loads(zenoh.Config.from_file(args.zenoh_config).get_json("listen/endpoints"))
+    except Exception:
+        return []
+    if isinstance(value, dict):  # per-mode endpoints: {router: [...], peer: [...], client: [...]}
+        value = [ep for eps in value.values() for ep in (eps or [])]
+    return [str(ep) for ep in value or []]
+
+
+def port_in_use(endpoint: str) -> bool:
+    """True when a ``tcp/``, ``tls/``, ``ws/`` or ``quic/`` HOST:PORT endpoint's port is taken."""
+    import socket
+
+    proto, _, rest = endpoint.partition("/")
+    addr = rest.split("#", 1)[0]
+    host, sep, port_text = addr.rpartition(":")
+    if proto not in ("tcp", "tls", "ws", "quic", "udp") or not sep or not port_text.isdigit():
+        return False
+    port = int(port_text)
+    if port == 0:
+        return False
+    host = host.strip("[]") or "0.0.0.0"
+    kind = socket.SOCK_DGRAM if proto in ("quic", "udp") else socket.SOCK_STREAM
+    try:
+        infos = socket.getaddrinfo(host, port, type=kind)
+    except OSError:
+        return False
+    for family, socktype, proto_no, _canon, sockaddr in infos[:1]:
+        with socket.socket(family, socktype, proto_no) as sock:
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            try:
+                sock.bind(sockaddr)
+            except OSError as exc:
+                import errno
+
+                return exc.errno == errno.EADDRINUSE
+    return False
+
+
+def _port_hint(endpoint: str) -> str:
+    return (f"{endpoint} is already in use (another mu-service, or another Zenoh peer or router, listens "
+            f"there). Stop it, or listen elsewhere: --listen tcp/127.0.0.1:7448 (clients then connect "
+            f"to that endpoint, e.g. mu-plan --connect tcp/127.0.0.1:7448)")
+
+
+#: Seconds of kernel loading after which the start says it is compiling them.
+_COMPILE_NOTICE_S = 1.0
+
+
+def numba_cache_location() -> str:
+    """Where numba keeps the compiled kernels, in words."""
+    where = os.environ.get("NUMBA_CACHE_DIR")
+    if where:
+        return where
+    from mu_service import planner
+
+    pkg = Path(planner.__file__).parent / "__pycache__"
+    if os.access(pkg.parent, os.W_OK):
+        return str(pkg)
+    return str(Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "numba")
+
+
+def warm_kernels(say: Any) -> float:
+    """Load the planner's numba kernels (compiling them on a first start) by planning on
+    a tiny map, so that neither the first map nor the first plan waits for the compiler.
+    Says so (``say``) when it takes longer than a moment; returns the seconds taken."""
+    done = threading.Event()
+
+    def notice() -> None:
+        if not done.wait(_COMPILE_NOTICE_S):
+            say(f"mu-service: compiling the planner's kernels (numba, first start only: about 10-30 s); "
+                f"cached in {numba_cache_location()} for the next start")
+
+    threading.Thread(target=notice, name="mu-compile-notice", daemon=True).start()
+    t0 = time.perf_counter()
+    try:
+        from mu_service import _hot
+        from mu_service.planner import GridMap, Planner
+
+        grid = GridMap.from_ascii("""
+            ......
+            .##...
+            ......
+            ...#..
+            ......
+        """)
+        planner = Planner(grid)
+        planner.plan((0, 0), (4, 5), field=planner.field((4, 5)))
+        planner.verify()
+        _hot.warm()
+    finally:
+        done.set()
+    return time.perf_counter() - t0
+
+
 def _factorize(engine: Any, name: str, grid: Any, console: Any, corners: str = "no-squeeze",
                cost_weight: float = 3.0) -> Any:
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
@@ -262,6 +369,12 @@ def main(argv: list[str] | None = None) -> int:
     signal.signal(signal.SIGINT, on_signal)
     signal.signal(signal.SIGTERM, on_signal)
 
+    # before the maps load (which can take long): a taken port fails now, with a hint
+    for endpoint in _listen_endpoints(args):
+        if port_in_use(endpoint):
+            console.print(f"mu-service: error: {_port_hint(endpoint)}", markup=False)
+            return 2
+
     try:
         specs = [resolve_map_spec(m) for m in args.map]
     except ValueError as exc:
@@ -293,6 +406,9 @@ def main(argv: list[str] | None = None) -> int:
             console.print(f"mu-service: error: map {name!r} ({path}) is {shape[0]}x{shape[1]} cells; grids may "
                           f"have at most {limits.MAX_GRID_SIDE} cells a side and {limits.MAX_GRID_CELLS} cells")
             return 2
+    elapsed = warm_kernels(lambda text: console.print(text, markup=False))
+    if elapsed > _COMPILE_NOTICE_S:
+        console.print(f"mu-service: kernels ready in {elapsed:.1f} s", markup=False)
     try:
         options = map_settings(args.map_option, names)
     except ValueError as exc:
@@ -344,7 +460,11 @@ def main(argv: list[str] | None = None) -> int:
         server = Server(engine, config, workers=args.workers, queue_size=args.queue_size,
                         replicas=not args.no_replicas).start()
     except Exception as exc:
-        console.print(f"mu-service: error: cannot start Zenoh: {exc}")
+        text = str(exc)
+        taken = [ep for ep in _listen_endpoints(args) if port_in_use(ep)]
+        if taken or "in use" in text.lower():
+            text = _port_hint(taken[0] if taken else "the listen endpoint") + f"\n  (Zenoh: {exc})"
+        console.print(f"mu-service: error: cannot start Zenoh: {text}", markup=False)
         engine.close()
         return 2
     try:

@@ -41,6 +41,7 @@ from mu_schemas import (
     DecodeError,
     ErrorCode,
     FieldRequest,
+    GridRequest,
     InfoRequest,
     MapUpdate,
     PlanRequest,
@@ -597,6 +598,9 @@ class Engine:
                 req = decode(ValidateRequest, payload, max_bytes=limits.MAX_VALIDATE_PAYLOAD_BYTES,
                              max_array_len=limits.MAX_PATH_POSES)
                 return validate_reply(self, slot, req, arrived)
+            if kind == "grid":
+                decode(GridRequest, payload, allow_empty=True)
+                return self.grid_bytes(slot)
         except DecodeError as exc:
             raise ServiceError(exc.code, exc.message, exc.details) from None
         raise ServiceError(ErrorCode.INVALID_REQUEST, f"unknown request kind {kind!r}")
@@ -916,6 +920,18 @@ class Engine:
             "free_space_hash": grid.free_space_hash(), "source": str(grid.source or ""),
             "memory": self.budget.map_report(slot.name),
             "corners": slot.corners, "cost_weight": float(slot.cost_weight), "cost_hash": grid.cost_hash(),
+        })
+
+    def grid_bytes(self, slot: MapSlot) -> bytes:
+        """The MapGrid of the newest version (also the replicas' catch-up payload)."""
+        with slot.lock:
+            grid, version = slot.grid, slot.version
+        occ = np.ascontiguousarray(grid.occupied, dtype=bool)
+        h, w = occ.shape
+        return packb({
+            "protocol": PROTOCOL_VERSION, "map": slot.name, "version": version, "height": int(h),
+            "width": int(w), "resolution": float(grid.resolution), "origin": [float(v) for v in grid.origin],
+            "occupied": np.packbits(occ.reshape(-1)).tobytes(), "free_space_hash": grid.free_space_hash(),
         })
 
     def _status(self) -> bytes:

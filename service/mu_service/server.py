@@ -61,11 +61,11 @@ __all__ = ["Server", "build_config", "DEFAULT_ENDPOINT"]
 log = logging.getLogger("mu_service")
 
 #: The query kinds of a map's keys ...
-KINDS = ("plan", "info", "field", "update", "validate")
+KINDS = ("plan", "info", "field", "grid", "update", "validate")
 #: ... and those an instance alone serves with one queryable for every map.  Not
 #: updates: while a second instance comes up, a query may reach both layouts, and an
 #: update must never be applied twice (reads may be answered twice, for a moment).
-ALONE_KINDS = ("plan", "info", "field", "validate")
+ALONE_KINDS = ("plan", "info", "field", "grid", "validate")
 #: Where the embedded peer listens by default.
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 #: Seconds between two drains of a catch-all ring by its poller under dense traffic:

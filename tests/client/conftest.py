@@ -29,7 +29,8 @@ def service(tmp_path_factory: pytest.TempPathFactory, split_png: Path) -> Iterat
     """One service for a test module: ``cave`` (read-only by convention), ``work`` and
     ``fleet`` (updated by tests), ``lt`` (the load test's), ``split`` (two regions)."""
     tmp = tmp_path_factory.mktemp("svc")
-    svc = Service(tmp, [str(CAVE_PNG), f"work={CAVE_PNG}", f"fleet={CAVE_PNG}", f"lt={CAVE_PNG}",
+    # "lt" by a path relative to the service's working directory, as a user types it
+    svc = Service(tmp, [str(CAVE_PNG), f"work={CAVE_PNG}", f"fleet={CAVE_PNG}", "lt=maps/cave.png",
                         f"split={split_png}"], "--workers", "2")
     c = ready(svc)
     c.close()

@@ -304,3 +304,29 @@ def test_cli_plan_update_check(service, cave_grid, tmp_path):
     assert chk.returncode == 0 and chk.stdout.startswith("ok"), (chk.stdout, chk.stderr)
     none = _run(["plan", "--check", "--connect", "tcp/127.0.0.1:1", "--wait", "0.3"])
     assert none.returncode == 3 and "NO_SERVICE" in none.stderr, (none.returncode, none.stderr)
+
+
+def test_cli_accepts_negative_world_coordinates_and_answers_in_metres(service):
+    out = _run(["plan", "--map", "cave", "--start", "-4,3", "--goal", "-0.5,-1.25", "--world",
+                "--connect", service.endpoint])
+    assert out.returncode == 1, (out.returncode, out.stderr)  # parsed; the service answered
+    assert "START_OUTSIDE_MAP" in out.stderr and "(-4, 3) m" in out.stderr, out.stderr
+    up = _run(["update", "--map", "work", "--occupy", "-1,2", "--connect", service.endpoint])
+    assert up.returncode == 1 and "outside" in up.stderr, (up.returncode, up.stderr)
+
+
+def test_grid_query_gives_the_newest_grid(service, client, cave_grid):
+    g = client.map_grid("cave")
+    assert (g.map, g.height, g.width) == ("cave", *cave_grid.shape)
+    assert np.array_equal(mc.grid_array(g), cave_grid)
+    info = client.map_info("cave")
+    assert (g.version, g.free_space_hash, g.resolution) == (info.version, info.free_space_hash, info.resolution)
+    with pytest.raises(mc.UnknownMap):
+        client.map_grid("nope")
+    with pytest.raises(mc.InvalidRequest):
+        client.query_raw("mu/maps/*/grid", b"")
+
+    async def go():
+        async with mc.AsyncPlannerClient(service.endpoint) as ac:
+            return await ac.map_grid("cave")
+    assert asyncio.run(go()).free_space_hash == g.free_space_hash

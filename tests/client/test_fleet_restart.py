@@ -150,7 +150,7 @@ def test_loadtest_10s_with_updates(service, tmp_path):
         [sys.executable, "-m", "mu_client.loadtest", "--map", "lt", "--robots", "20", "--duration", "10",
          "--update-rate", "5", "--goals", "6", "--processes", "2", "--json", str(out),
          "--connect", service.endpoint],
-        cwd=ROOT, capture_output=True, text=True, timeout=180)
+        cwd=tmp_path, capture_output=True, text=True, timeout=180)  # not the service's directory
     assert r.returncode == 0, r.stdout + r.stderr
     rep = json.loads(out.read_text())
     assert rep["invalid_plans"] == 0 and rep["unverified_plans"] == 0 and rep["unexpected_errors"] == 0
