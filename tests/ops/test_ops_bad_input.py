@@ -716,7 +716,8 @@ def test_fuzz_update(fresh_engine, name, d, raw, current_base, seed):
         assert resp.outcome == expect, (payload, body)
         if ok:
             assert new is not None
-            assert (body.previous_version, body.version, after_version) == (version, version + 1, version + 1)
+            step = 0 if np.array_equal(new, occ) else 1  # a no-op keeps the version (docs/protocol.md)
+            assert (body.previous_version, body.version, after_version) == (version, version + step, version + step)
             assert np.array_equal(after_occ, new), "the update changed other cells than it says"
             assert body.changed == int((occ != new).sum())
             assert body.free_space_hash == after_fsh == TINY.with_grid(new).free_space_hash()
