@@ -406,6 +406,9 @@ class MapGrid(Message):
     #: (``numpy.packbits``), 1 = blocked; ``ceil(height * width / 8)`` bytes.
     occupied: bytes
     free_space_hash: str
+    #: The cost layer (Nav2 units, one byte per cell, row-major), or None without one.
+    cost: bytes | None = None
+    cost_hash: str = ""
 
 
 class Rect(BaseModel):

@@ -107,6 +107,11 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--no-replicas", action="store_true",
                    help="serve only the shared keys: no per-replica keys, no leader election or "
                         "replica sync (an instance that must never take part in a replica set)")
+    p.add_argument("--replica-key", metavar="FILE",
+                   help="the deployment's replica secret (a Docker secret or a read-only mounted file, "
+                        ">= 16 bytes): instances with the same key form a replica set (one leader per "
+                        "map, authenticated events, forwards and catch-up). Without it this is a single "
+                        "instance that synchronizes with, and defers to, no other")
     p.add_argument("--zenoh-threads", type=int, default=1, metavar="N",
                    help="run all of Zenoh's thread pools on one runtime of N threads (default 1, "
                         "the fastest on small hosts; 0: Zenoh's default pools; an explicit "
@@ -369,6 +374,16 @@ def main(argv: list[str] | None = None) -> int:
     signal.signal(signal.SIGINT, on_signal)
     signal.signal(signal.SIGTERM, on_signal)
 
+    replica_key = None
+    if args.replica_key:
+        from mu_service.auth import KeyError_, ReplicaKey
+
+        try:
+            replica_key = ReplicaKey.from_file(args.replica_key)
+        except KeyError_ as exc:
+            console.print(f"mu-service: error: {exc}", markup=False)
+            return 2
+
     # before the maps load (which can take long): a taken port fails now, with a hint
     for endpoint in _listen_endpoints(args):
         if port_in_use(endpoint):
@@ -458,7 +473,7 @@ def main(argv: list[str] | None = None) -> int:
         config = build_config(args.zenoh_config, args.listen, args.connect,
                               multicast=True if args.multicast else None)
         server = Server(engine, config, workers=args.workers, queue_size=args.queue_size,
-                        replicas=not args.no_replicas).start()
+                        replicas=not args.no_replicas, replica_key=replica_key).start()
     except Exception as exc:
         text = str(exc)
         taken = [ep for ep in _listen_endpoints(args) if port_in_use(ep)]
@@ -481,7 +496,9 @@ def main(argv: list[str] | None = None) -> int:
                  f"({mib(engine.budget.committed())} committed)"))
     out.print(f"mu-service: ready; serving {', '.join(names)} on mu/maps/{{map}}/(plan|info|field|update), "
               f"status on mu/status"
-              + ("" if args.no_replicas else f"; as replica {server.instance} on mu/replicas/{server.instance}/..."))
+              + ("" if args.no_replicas else f"; as replica {server.instance} on mu/replicas/{server.instance}/..."
+                 + (f" (replica key {replica_key.fingerprint()})" if replica_key is not None
+                    else " (single instance: no --replica-key)")))
     sys.stdout.flush()
     try:
         while not stop.wait(0.5):

@@ -932,6 +932,8 @@ class Engine:
             "protocol": PROTOCOL_VERSION, "map": slot.name, "version": version, "height": int(h),
             "width": int(w), "resolution": float(grid.resolution), "origin": [float(v) for v in grid.origin],
             "occupied": np.packbits(occ.reshape(-1)).tobytes(), "free_space_hash": grid.free_space_hash(),
+            "cost": None if grid.cost is None else np.ascontiguousarray(grid.cost, dtype=np.uint8).tobytes(),
+            "cost_hash": grid.cost_hash(),
         })
 
     def _status(self) -> bytes:

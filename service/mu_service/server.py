@@ -108,7 +108,7 @@ class Server:
     """Serve an :class:`Engine` over a Zenoh session."""
 
     def __init__(self, engine: Engine, config: zenoh.Config, *, workers: int = 2,
-                 queue_size: int = 1024, replicas: bool = True) -> None:
+                 queue_size: int = 1024, replicas: bool = True, replica_key: Any = None) -> None:
         self.engine = engine
         self.config = config
         self.workers = workers
@@ -135,6 +135,9 @@ class Server:
         #: per-replica keys, leader election and convergence (mu_service.replicas)
         self.replication = replicas
         self.replicas: Any = None
+        #: the deployment's replica secret (mu_service.auth.ReplicaKey); None: a single
+        #: instance, which follows, defers to and accepts forwards from nobody
+        self.replica_key = replica_key
 
     # ------------------------------------------------------------ lifecycle
     def start(self) -> "Server":
@@ -150,7 +153,7 @@ class Server:
             from mu_service.replicas import ReplicaManager
 
             # another replica of a map may be up: adopt its state before serving
-            self.replicas = ReplicaManager(self)
+            self.replicas = ReplicaManager(self, self.replica_key)
             self.replicas.join()
         # Alone on the network, one queryable per kind serves every map's plan, info and
         # field queries (one callback per query); updates, and everything once another
@@ -218,11 +221,14 @@ class Server:
 
     # -------------------------------------------------------------- replies
     def _send(self, query: zenoh.Query, key: str | zenoh.KeyExpr | None, resp: Response, *,
-              last: bool = True) -> None:
+              last: bool = True, attachment: bytes | None = None) -> None:
         """Reply (``resp``'s payload: ok on ``key``, else an error) and, if ``last``, drop."""
         try:
             if resp.ok and key is not None:
-                query.reply(key, resp.payload, encoding=self.encoding)
+                if attachment is None:
+                    query.reply(key, resp.payload, encoding=self.encoding)
+                else:
+                    query.reply(key, resp.payload, encoding=self.encoding, attachment=attachment)
             else:
                 query.reply_err(resp.payload, encoding=self.encoding)
         except Exception:
@@ -237,8 +243,11 @@ class Server:
     def _publish_event(self, name: str, data: bytes) -> None:
         pub = self._publishers.get(name)
         if pub is not None:
-            # the attachment names the publishing replica (followers catch up from it)
-            pub.put(data, encoding=self.encoding, attachment=self.instance.encode())
+            # the attachment names the publishing instance; with a replica key it is a tag
+            # that followers check (mu_service.auth)
+            key = self.replica_key
+            att = key.event_attachment(self.instance, name, data) if key is not None else self.instance.encode()
+            pub.put(data, encoding=self.encoding, attachment=att)
 
     # ---------------------------------------------------------------- layout
     def _on_instance(self, sample: zenoh.Sample) -> None:
@@ -403,11 +412,18 @@ class Server:
     def _submit(self, query: zenoh.Query, kind: str, name: str | None, reply_key: str,
                 payload: bytes, arrived: float, *, try_cached: bool = True) -> None:
         if kind == "update":
-            if self.replicas is not None and self.replicas.route_update(
+            signer = None
+            if self.replicas is not None:
+                handled, signer = self.replicas.route_update(
                     query, name, reply_key, payload, lambda code, msg: self._send(
-                        query, reply_key, self.engine.error_response("update", code, msg, name, payload))):
-                return  # a follower: forwarded to the map's leader, whose answer is relayed
-            ok = self.engine.submit_update(name, payload, lambda resp: self._send(query, reply_key, resp))
+                        query, reply_key, self.engine.error_response("update", code, msg, name, payload)))
+                if handled:
+                    return  # a follower: forwarded to the map's leader, whose answer is relayed
+
+            def respond(resp: Response) -> None:
+                att = signer(resp.payload) if signer is not None and resp.ok else None
+                self._send(query, reply_key, resp, attachment=att)
+            ok = self.engine.submit_update(name, payload, respond)
             if not ok:
                 self._send(query, reply_key, self.engine.error_response(
                     "update", ErrorCode.OVERLOADED, f"the update queue of map {name!r} is full", name, payload))

@@ -55,7 +55,11 @@ class Replica:
         cfg = tmp / f"replica-{free_port()}.json5"
         cfg.write_text(json.dumps({"mode": "client", "connect": {"endpoints": [router.endpoint]}, "listen": {"endpoints": []},
                                    "scouting": {"multicast": {"enabled": False}}}))
-        args = [sys.executable, "-m", "mu_service", "--zenoh-config", str(cfg), "--log-level", "WARNING"]
+        key = tmp / "replica.key"  # one deployment secret for every replica started in ``tmp``
+        if not key.exists():
+            key.write_bytes(os.urandom(32).hex().encode())
+        args = [sys.executable, "-m", "mu_service", "--zenoh-config", str(cfg), "--log-level", "WARNING",
+                "--replica-key", str(key)]
         for m in maps:
             args += ["--map", m]
         self.log_path = cfg.with_suffix(".log")

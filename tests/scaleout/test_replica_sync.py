@@ -19,9 +19,13 @@ from mu_schemas import limits, packb, unpackb
 from mu_schemas.keys import replica_key, update_key
 from mu_service.engine import Engine
 from mu_service.planner import GridMap
+from mu_service.auth import ReplicaKey
 from mu_service.server import Server
 
 from cluster import ROOT
+
+
+KEY = ReplicaKey(b"a test deployment's replica secret")
 
 
 def _conf(mode: str, listen: list[str] | None = None, connect: list[str] | None = None) -> zenoh.Config:
@@ -46,7 +50,7 @@ def hub():
     def start() -> Server:
         engine = Engine()
         engine.add_map("cave", grid)
-        srv = Server(engine, _conf("client", connect=[ep]), workers=1).start()
+        srv = Server(engine, _conf("client", connect=[ep]), workers=1, replica_key=KEY).start()
         servers.append(srv)
         return srv
 
