@@ -304,10 +304,11 @@ def test_flood_of_updates_beyond_the_update_queue(bench):
         return zenoh.handlers.Callback(cb, drop)
 
     try:
+        assert len(cells) >= n
         for i in range(n):
-            c = cells[i % len(cells)]
+            c = cells[i]  # a cell of its own: every applied update changes the map (no no-ops)
             session.get("mu/maps/cave/update", payload=msgpack.packb({"rects": [
-                {"r0": c[0], "c0": c[1], "r1": c[0], "c1": c[1], "occupied": i % 2 == 0}]}),
+                {"r0": c[0], "c0": c[1], "r1": c[0], "c1": c[1], "occupied": True}]}),
                 encoding=ENC, timeout=60, handler=handler())
         with lock:
             assert lock.wait_for(lambda: done[0] == n, timeout=90)

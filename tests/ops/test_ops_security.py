@@ -173,13 +173,14 @@ def test_robot_cannot_change_a_map_by_query_or_publication(acl, cave, spot):
                   encoding=ENC)
     # The robot's puts left before this query; had any of them passed the router, the
     # map's ordered update queue would have applied it first.  A mapper's update that
-    # changes nothing proves the map is still at the same version with the same grid.
+    # changes nothing (a no-op: acknowledged with the current version) proves the map is
+    # still at the same version with the same grid.
     (ok, ack), = ask(acl.mapper, "mu/maps/work/update", {"set_free": [START], "id": "probe"})
     assert ok, ack
-    assert ack["previous_version"] == before["version"] and ack["changed"] == 0
+    assert (ack["previous_version"], ack["version"], ack["changed"]) == (before["version"], before["version"], 0)
     assert ack["free_space_hash"] == before["free_space_hash"]
     after = info(acl.robot)
-    assert (after["version"], after["free_space_hash"]) == (before["version"] + 1, before["free_space_hash"])
+    assert (after["version"], after["free_space_hash"]) == (before["version"], before["free_space_hash"])
     # the service never even saw the robots' updates: it counts only the mapper's probe
     updates_after = planner_status(acl)["requests"]["update"]
     assert updates_after == {**updates_before, "OK": updates_before.get("OK", 0) + 1}
@@ -207,13 +208,20 @@ def test_mapper_changes_the_map_by_query_and_by_publication(acl, cave, spot):
     sub = acl.robot.declare_subscriber("mu/maps/work/events", on_event)  # robots may watch events
     try:
         # the subscription takes a moment to reach the service through the router:
-        # no-op updates until their event arrives
-        for _ in range(50):
-            (ok, _ack), = ask(acl.mapper, "mu/maps/work/update", {"set_free": [START], "id": "warm-up"})
+        # updates (a spare cell occupied, then freed) until their event arrives
+        spare = [int(v) for v in np.argwhere(~np.asarray(cave.occupied))[-1]]
+        for i in range(50):
+            change = {"set_occupied": [spare]} if i % 2 == 0 else {"set_free": [spare]}
+            (ok, _ack), = ask(acl.mapper, "mu/maps/work/update", {**change, "id": "warm-up"})
             assert ok
             with cond:
                 if cond.wait_for(lambda: bool(got), timeout=0.2):
                     break
+        if i % 2 == 0:  # leave the spare cell free again
+            (ok, _ack), = ask(acl.mapper, "mu/maps/work/update", {"set_free": [spare], "id": "warm-up"})
+            assert ok
+            with cond:
+                cond.wait_for(lambda: len(got) >= 2, timeout=10)
         assert got, "the robot never received an event"
         before = info(acl.mapper)
         with cond:
