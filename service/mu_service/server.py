@@ -29,6 +29,13 @@ No queryable callback runs on Zenoh's own threads (``indirect=False``): a reply 
 back by a congested link would stall Zenoh's runtime, and with it the transmission that
 would release it.  Measured: a client that stops reading its socket while 1 MB fields
 are sent to it froze such a service for every other client.
+
+And no reply is ever held back: Zenoh sends replies with the congestion control the
+*querier* chose (``Block`` by default), so the service's config gets a QoS rule that
+makes every query on ``mu/**`` droppable at ingress (:func:`never_block_on_replies`).
+Towards a client that does not read its replies, they are dropped instead of blocking
+the thread that sends them, and every other client's replies behind it (issue #15;
+``bench/slow_client.py``).
 """
 
 from __future__ import annotations
@@ -56,7 +63,7 @@ from mu_schemas.keys import map_glob
 from mu_service.dispatch import Dispatcher, Job
 from mu_service.engine import Engine, Response
 
-__all__ = ["Server", "build_config", "DEFAULT_ENDPOINT"]
+__all__ = ["Server", "build_config", "never_block_on_replies", "DEFAULT_ENDPOINT"]
 
 log = logging.getLogger("mu_service")
 
@@ -101,6 +108,36 @@ def build_config(config_file: str | None = None, listen: list[str] | None = None
         conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
     if connect:
         conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
+    never_block_on_replies(conf)
+    return conf
+
+
+#: The id of the QoS rule :func:`never_block_on_replies` adds to the service's config.
+NO_BLOCK_RULE = "mu-replies-never-block"
+
+
+def never_block_on_replies(conf: zenoh.Config) -> zenoh.Config:
+    """Make every reply of this service droppable, whatever the querier asked for.
+
+    Zenoh sends a query's replies, and the end of the query, with the congestion
+    control the *querier* chose (``Block`` by default), and ``Query.reply`` ignores its
+    own.  Towards a client that does not read its socket, a blocking reply holds the
+    thread that sends it until Zenoh gives up on the link (``wait_before_close``, 5 s),
+    and every other reply behind it: one slow client stalled every other (issue #15).
+    This rule (Zenoh's ``qos/network`` overwrite, ingress, on every ``mu/**`` query)
+    makes the service's replies and ends of queries droppable instead: towards a
+    congested link they wait at most ``wait_before_drop`` (1 ms) once, and are dropped
+    at once while it stays congested.  Rules already in the config are kept."""
+    try:
+        rules = json.loads(conf.get_json("qos/network") or "[]")
+    except Exception:
+        rules = []
+    if not isinstance(rules, list):
+        rules = []
+    if not any(isinstance(r, dict) and r.get("id") == NO_BLOCK_RULE for r in rules):
+        rules.append({"id": NO_BLOCK_RULE, "messages": ["query"], "flows": ["ingress"], "key_exprs": ["mu/**"],
+                      "overwrite": {"congestion_control": "drop"}})
+        conf.insert_json5("qos/network", json.dumps(rules))
     return conf
 
 
@@ -141,6 +178,7 @@ class Server:
 
     # ------------------------------------------------------------ lifecycle
     def start(self) -> "Server":
+        never_block_on_replies(self.config)  # before the session opens (see its docstring)
         self.session = zenoh.open(self.config)
         self.instance = str(self.session.zid())
         self.engine.instance = self.instance
