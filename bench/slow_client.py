@@ -65,7 +65,7 @@ def ask():
     counts["sent"] += 1
 while time.monotonic() < t_end:
     if rate > 0:  # paced: `rate` queries a second, never reading faster than 20 replies a second
-        while counts["sent"] < (time.monotonic() - t0) * rate:
+        while counts["sent"] < (time.monotonic() - t0) * rate and time.monotonic() < t_end:
             ask()
         time.sleep(0.005)
     else:  # bursts of `burst` queries at once

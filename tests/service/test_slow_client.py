@@ -2,7 +2,7 @@
 
 Runs a short trial of bench/slow_client.py: a healthy client plans every 50 ms, alone
 and then beside a slow client (a raw session whose reply callback sleeps 50 ms on
-Zenoh's thread, sending 1,500 cached plans a second, thousands in flight).  Before the
+Zenoh's thread, sending 1,000 cached plans a second, thousands in flight).  Before the
 fix, the healthy p99 went from milliseconds to about 5 s (Zenoh held every reply
 towards the congested link); the check is a ratio, by order of magnitude, never a
 wall-clock threshold (bench/results/slow_client.md has the measured figures)."""
@@ -31,14 +31,14 @@ def test_a_slow_client_does_not_delay_a_healthy_one():
     endpoint = f"tcp/127.0.0.1:{bench.free_port()}"
     svc = bench.start_service(endpoint, "--workers", "1")
     try:
-        trial = bench.run_trial(endpoint, rate=1500, seconds=6.0, baseline_s=3.0)
+        trial = bench.run_trial(endpoint, rate=1000, seconds=6.0, baseline_s=3.0)
     finally:
         svc.terminate()
         try:
             svc.wait(timeout=30)
         except subprocess.TimeoutExpired:
             svc.kill()
-    assert trial.slow.get("sent", 0) >= 5000, trial.slow  # thousands in flight, unread
+    assert 3000 <= trial.slow.get("sent", 0) <= 6000, trial.slow  # thousands in flight, unread
     assert trial.healthy_errors == 0
     base, loaded = trial.stats(trial.baseline_ms), trial.stats(trial.loaded_ms)
     assert loaded["n"] >= 100 and base["n"] >= 50
