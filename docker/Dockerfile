@@ -2,7 +2,7 @@
 # mu-planner service image: multi-stage, non-root, health-checked.
 #
 #   docker build -f docker/Dockerfile -t mu-planner:0.1.0 .        # from the repository root
-#   docker compose -f docker/compose.yaml up -d                     # router + service
+#   sh docker/make-secrets.sh && docker compose -f docker/compose.yaml up -d   # router + service
 #
 # Stage 1 builds a wheel of the three packages (mu_schemas, mu_service, mu_client) and
 # the wheels of their dependencies; stage 2 installs them into a slim runtime with no
@@ -24,16 +24,18 @@ ENV PIP_NO_CACHE_DIR=1 PIP_DISABLE_PIP_VERSION_CHECK=1 \
     PYTHONUNBUFFERED=1 PYTHONDONTWRITEBYTECODE=1 \
     # numba compiles the planner's kernels on first use; keep its cache writable
     NUMBA_CACHE_DIR=/tmp/numba-cache \
-    MU_ZENOH_CONFIG=/etc/mu/zenoh.json5
+    # the Zenoh config (with this identity's credentials) is mounted, never baked in:
+    # a Docker secret in docker/compose.yaml, a plain mounted file in compose.local-dev.yaml
+    MU_ZENOH_CONFIG=/run/secrets/mu-zenoh.json5
 RUN --mount=type=bind,from=build,source=/wheels,target=/wheels \
     pip install --no-index --find-links /wheels mu-planner \
  && groupadd --system --gid 10001 mu \
  && useradd --system --uid 10001 --gid mu --home-dir /var/lib/mu --shell /usr/sbin/nologin mu \
  && mkdir -p /var/lib/mu/state /srv/maps /etc/mu \
  && chown -R mu:mu /var/lib/mu
-# Example maps and the plain client config; compose mounts the real ones over them.
+# Example maps; compose mounts the real ones over them.  No credentials, keys or Zenoh
+# config in the image.
 COPY maps/ /srv/maps/
-COPY docker/zenoh/service.json5 /etc/mu/zenoh.json5
 USER mu:mu
 WORKDIR /var/lib/mu
 VOLUME ["/var/lib/mu/state"]
@@ -43,4 +45,4 @@ VOLUME ["/var/lib/mu/state"]
 HEALTHCHECK --interval=15s --timeout=10s --start-period=120s --retries=3 \
     CMD ["sh", "-c", "mu-plan --check --map \"${MU_HEALTH_MAP:-cave}\" --zenoh-config \"$MU_ZENOH_CONFIG\" --timeout 5 --wait 5"]
 ENTRYPOINT ["mu-service"]
-CMD ["--map", "/srv/maps/cave.png", "--zenoh-config", "/etc/mu/zenoh.json5", "--state-dir", "/var/lib/mu/state"]
+CMD ["--map", "/srv/maps/cave.png", "--zenoh-config", "/run/secrets/mu-zenoh.json5", "--state-dir", "/var/lib/mu/state"]

@@ -1,12 +1,17 @@
-# mu-planner next to a Zenoh router.
+# mu-planner behind a Zenoh router: the SECURE DEFAULT (TLS, user/password
+# authentication, access control), every credential and key from Docker secrets.
 #
-#   docker compose -f docker/compose.yaml up -d --build            # router + mu-service
+#   sh docker/make-secrets.sh                                   # once: docker/secrets/
+#   docker compose -f docker/compose.yaml up -d --build         # router + mu-service
 #   docker compose -f docker/compose.yaml --profile loadtest up loadtest
 #   docker compose -f docker/compose.yaml logs -f mu-service
 #
-# Robots connect to the router: tcp/<docker host>:7447 (see docker/zenoh/robot.json5).
-# For user/password, mutual TLS or access control, mount router-usrpwd.json5,
-# router-tls.json5 or router-acl.json5 (and the matching client-*.json5) instead.
+# Robots connect to tls://<docker host>:7447 with their own identity (a copy of
+# docker/secrets/robot-1.json5, with "router" resolving to this host, or
+# --connect tls/<host>:7447) and the fleet CA.  What each identity may do is in
+# docker/zenoh/router-secure.json5: robots only plan and read map info; only the mapper
+# changes maps.  For a plain router on your own machine, with nothing of this, use the
+# LOCAL DEVELOPMENT file instead: docker/compose.local-dev.yaml.
 name: mu-planner
 
 services:
@@ -17,7 +22,12 @@ services:
     ports:
       - "7447:7447"
     volumes:
-      - ./zenoh/router.json5:/etc/zenoh/router.json5:ro
+      - ./zenoh/router-secure.json5:/etc/zenoh/router.json5:ro
+    secrets:
+      - fleet-ca
+      - router-cert
+      - router-key
+      - zenoh-users
     environment:
       RUST_LOG: info
     restart: unless-stopped
@@ -29,14 +39,16 @@ services:
     image: mu-planner:0.1.0
     depends_on:
       - router
-    # a Zenoh client of the router (service.json5 connects to tcp/router:7447)
+    # a Zenoh client of the router, logged in as "planner" (its config is a secret)
     command:
       - --map
       - /srv/maps/cave.png
       - --map
       - /srv/maps/scattered.png
       - --zenoh-config
-      - /etc/mu/zenoh.json5
+      - /run/secrets/mu-zenoh.json5
+      - --replica-key
+      - /run/secrets/replica-key
       - --state-dir
       - /var/lib/mu/state
       - --workers
@@ -47,8 +59,12 @@ services:
       MU_HEALTH_MAP: cave
     volumes:
       - ../maps:/srv/maps:ro
-      - ./zenoh/service.json5:/etc/mu/zenoh.json5:ro
       - mu-state:/var/lib/mu/state
+    secrets:
+      - source: planner-zenoh
+        target: mu-zenoh.json5
+      - fleet-ca
+      - replica-key
     restart: unless-stopped
     stop_signal: SIGTERM
     stop_grace_period: 30s
@@ -59,6 +75,7 @@ services:
     depends_on:
       mu-service:
         condition: service_healthy
+    # it changes the map (acknowledged updates): it logs in as the mapper
     entrypoint: ["mu-loadtest"]
     command:
       - --map
@@ -72,14 +89,31 @@ services:
       - --update-rate
       - "1"
       - --zenoh-config
-      - /etc/mu/zenoh.json5
+      - /run/secrets/mu-zenoh.json5
       - --wait
       - "60"
-    volumes:
-      - ../maps:/srv/maps:ro
-      - ./zenoh/robot.json5:/etc/mu/zenoh.json5:ro
+    secrets:
+      - source: mapper-zenoh
+        target: mu-zenoh.json5
+      - fleet-ca
     healthcheck:
       disable: true
+
+secrets:
+  fleet-ca:
+    file: ./secrets/fleet-ca.pem
+  router-cert:
+    file: ./secrets/router.pem
+  router-key:
+    file: ./secrets/router-key.pem
+  zenoh-users:
+    file: ./secrets/users.txt
+  planner-zenoh:
+    file: ./secrets/planner.json5
+  mapper-zenoh:
+    file: ./secrets/mapper.json5
+  replica-key:
+    file: ./secrets/replica.key
 
 volumes:
   mu-state:

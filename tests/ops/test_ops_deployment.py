@@ -37,7 +37,7 @@ def test_compose_services_and_profiles(compose):
     assert router["image"].startswith("eclipse/zenoh:")
     assert "7447:7447" in router["ports"]
     assert router["command"] == ["-c", "/etc/zenoh/router.json5"]
-    assert "./zenoh/router.json5:/etc/zenoh/router.json5:ro" in router["volumes"]
+    assert "./zenoh/router-secure.json5:/etc/zenoh/router.json5:ro" in router["volumes"]  # the secure default
     svc = services["mu-service"]
     assert svc["build"] == {"context": "..", "dockerfile": "docker/Dockerfile"}
     assert "router" in svc["depends_on"]
@@ -48,18 +48,25 @@ def test_compose_services_and_profiles(compose):
     assert "mu-state" in compose["volumes"]
 
 
-def test_compose_service_command_mounts_and_client_mode(compose):
+@pytest.mark.parametrize("name", ["compose.yaml", "compose.local-dev.yaml"])
+def test_compose_service_command_mounts_and_client_mode(name):
+    compose = yaml.safe_load((DOCKER / name).read_text())
     svc = compose["services"]["mu-service"]
     args = parse_args(svc["command"])  # the real CLI accepts it
     mounts = {v.split(":")[1]: v.split(":")[0] for v in svc["volumes"]}
-    assert args.zenoh_config in mounts and args.state_dir in mounts
-    assert mounts[args.state_dir] == "mu-state"  # the named state volume
+    assert args.state_dir in mounts and mounts[args.state_dir].startswith("mu-state")  # the named state volume
     assert mounts["/srv/maps"] == "../maps"
     for m in args.map:
         assert m.startswith("/srv/maps/") and (ROOT / "maps" / m.removeprefix("/srv/maps/")).is_file()
-    conf = zenoh.Config.from_file(str(DOCKER / mounts[args.zenoh_config]))
+    if name == "compose.yaml":  # the config, with the planner's password, is a secret
+        targets = {s if isinstance(s, str) else s["target"] for s in svc["secrets"]}
+        assert args.zenoh_config == "/run/secrets/mu-zenoh.json5" and "mu-zenoh.json5" in targets
+        conf = zenoh.Config.from_file(str(ZCONF / "client-secure.json5"))  # the template of it
+        assert json.loads(conf.get_json("connect/endpoints")) == ["tls/router:7447"]
+    else:
+        conf = zenoh.Config.from_file(str(DOCKER / mounts[args.zenoh_config]))
+        assert json.loads(conf.get_json("connect/endpoints")) == ["tcp/router:7447"]
     assert json.loads(conf.get_json("mode")) == "client"
-    assert json.loads(conf.get_json("connect/endpoints")) == ["tcp/router:7447"]
     # every host path mounted by any service exists
     for s in compose["services"].values():
         for v in s.get("volumes", []):
@@ -138,7 +145,7 @@ def test_dockerfile_is_multi_stage_non_root_and_health_checked():
     assert entry == ['ENTRYPOINT ["mu-service"]']
     cmd = json.loads(next(line for line in final if line.upper().startswith("CMD "))[4:])
     args = parse_args(cmd)
-    assert args.state_dir == "/var/lib/mu/state" and args.zenoh_config == "/etc/mu/zenoh.json5"
+    assert args.state_dir == "/var/lib/mu/state" and args.zenoh_config == "/run/secrets/mu-zenoh.json5"
     # nothing from the build stage but wheels; every COPY source exists in the context
     for stage in stages:
         for line in stage:
