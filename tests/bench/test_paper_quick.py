@@ -87,11 +87,21 @@ def test_time_ratios_and_verdict(quick_run):
     header, body = rows[0], rows[1:]
     assert "ratio ν*/μ" in header and "paper ratio" in header and "≥ paper" in header
     assert len(body) == 9
-    i = header.index("ratio ν*/μ")
+    i, p, v = header.index("ratio ν*/μ"), header.index("paper ratio"), header.index("ν* variant")
     for r in body:
-        assert float(r[i]) > 0
-        assert r[-1] in ("yes", "no")
-    assert re.search(r"\*\*Verdict:\*\* μ-planner beats ν\* with θ\* by at least the paper's ratio on [0-3] of 3", text)
+        ratio, bar = float(r[i]), float(r[p].split("–")[0])  # the paper's lower ratio is the bar
+        assert ratio > 0 and r[-1] in ("yes", "no")
+        if abs(ratio - bar) > 0.1:  # the table rounds to 0.1: the verdict of each row follows its numbers
+            assert r[-1] == ("yes" if ratio > bar else "no"), r
+    star = [r for r in body if r[v] == "ν* θ*"]
+    m = re.search(r"\*\*Verdict:\*\* μ-planner beats ν\* with θ\* by at least the paper's ratio on (\d) of (\d) "
+                  r"workspaces", text)
+    assert m and int(m.group(2)) == len(star) == 3, m
+    assert int(m.group(1)) == sum(r[-1] == "yes" for r in star)  # the count the table gives
+    for r in star:  # and each workspace's clause says what its row says
+        clause = f"{r[0]}: {float(r[i]):.0f}× vs paper {float(r[p].split('–')[0]):.0f}× — " \
+                 f"{'yes' if r[-1] == 'yes' else 'NO'}"
+        assert clause in text, clause
 
 
 def test_diagnostics_reference_and_differences(quick_run):

@@ -13,6 +13,8 @@ import subprocess
 import threading
 import time
 
+import msgpack
+
 from ops_helpers import ROOT, Service, Tokens, free_port, rss_kib
 
 SECONDS = 60
@@ -56,13 +58,23 @@ def test_soak_60s_200_robots_with_updates(tmp_path):
         assert run.returncode == 0, (run.stdout[-3000:], run.stderr[-3000:])
         assert report["invalid_plans"] == 0 and report["unverified_plans"] == 0, report["invalid_examples"]
         assert report["unexpected_errors"] == 0 and not report["worker_failures"], report["errors"]
-        assert report["plans"] > 10 * SECONDS and report["updates"]["applied"] > SECONDS
-        assert report["updates"]["hash_mismatches"] == 0
-        # RSS flat once warm: the second half grows by less than 16 MiB over the first's end
+        assert report["updates"]["hash_mismatches"] == 0 and report["updates"]["applied"] > 0
+        # every request was answered, and (updates aside) answered with a plan: no host's
+        # speed in it, the robots ask at their own pace
+        errors = sum(report["errors"].values())
+        assert report["requests"] == report["plans"] + errors and report["plans"] > 0
+        assert errors <= 0.05 * report["requests"], report["errors"]
+        # the service counted exactly those plans (plus the load test's warm-up, one per
+        # station): no reply was lost or answered twice
+        (reply,) = list(hub.get("mu/status", timeout=10))
+        served = msgpack.unpackb(reply.ok.payload.to_bytes())["requests"]["plan"]
+        assert report["plans"] <= served["OK"] <= report["plans"] + 64 + 8, (served, report["plans"])
+        # RSS flat once warm: over the second half it grows by less than 5% of the first
+        # half's peak (the process's own size, not a figure for this host)
         warm = [v for t, v in samples if t >= SECONDS / 2]
         early = [v for t, v in samples if t < SECONDS / 2]
         assert warm and early
-        assert max(warm) - max(early) < 16 * 1024, samples
+        assert max(warm) - max(early) < 0.05 * max(early), samples
     finally:
         stop.set()
         rc = svc.stop()

@@ -109,7 +109,10 @@ def test_balance_update_and_failover(cluster):
         ack3 = unpackb(client.query_raw(replica_key(follower, "cave", "update"),
                                         packb({"set_occupied": [list(cells[2])]}), timeout=5))
         assert ack3["version"] > ack1.version
-        time.sleep(0.3)  # a put applied twice would show up as version 4 by now
+        # No wait for a negative: the put reached the follower (through the router) before
+        # the leader's events that followed it, and the follower applies its queue in
+        # order, so once it has applied version 3 a put it had applied too would already
+        # show, as version 4 or a hash of its own.
         infos = _converged(client, zids, ack3["version"])
         states = {(i["version"], i["free_space_hash"]) for i in infos.values()}
         assert len(states) == 1, infos
@@ -140,10 +143,16 @@ def test_balance_update_and_failover(cluster):
                 except mc.MuError as exc:
                     failures.append(exc)
 
+        def wait_done(n: int, timeout: float = 30.0) -> None:
+            deadline = time.monotonic() + timeout
+            while done[0] < n and not failures and time.monotonic() < deadline:
+                time.sleep(0.02)
+            assert done[0] >= n, (done[0], n, failures[:3])
+
         threads = [threading.Thread(target=load) for _ in range(2)]
         for t in threads:
             t.start()
-        time.sleep(1.0)
+        wait_done(20)  # the load runs on both replicas
         victim = next(r for r in replicas if r.instance == leader)
         at_kill = done[0]
         victim.kill()
@@ -152,7 +161,7 @@ def test_balance_update_and_failover(cluster):
         while client.replicas("cave") != [follower] and time.monotonic() < deadline:
             time.sleep(0.05)
         assert client.replicas("cave") == [follower]
-        time.sleep(2.0)
+        wait_done(done[0] + 40)  # and goes on, on the survivor alone
         stop.set()
         for t in threads:
             t.join(timeout=30)
