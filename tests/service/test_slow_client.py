@@ -31,7 +31,7 @@ def test_a_slow_client_does_not_delay_a_healthy_one():
     endpoint = f"tcp/127.0.0.1:{bench.free_port()}"
     svc = bench.start_service(endpoint, "--workers", "1")
     try:
-        trial = bench.run_trial(endpoint, rate=1000, seconds=6.0, baseline_s=3.0)
+        trial = bench.run_trial(endpoint, rate=1000, seconds=6.0, baseline_s=4.0)
     finally:
         svc.terminate()
         try:
@@ -41,5 +41,8 @@ def test_a_slow_client_does_not_delay_a_healthy_one():
     assert 3000 <= trial.slow.get("sent", 0) <= 6000, trial.slow  # thousands in flight, unread
     assert trial.healthy_errors == 0
     base, loaded = trial.stats(trial.baseline_ms), trial.stats(trial.loaded_ms)
-    assert loaded["n"] >= 100 and base["n"] >= 50
-    assert trial.ratio < 10, (base, loaded, trial.slow)
+    assert loaded["n"] >= 100 and base["n"] >= 70
+    # an order of magnitude above the baseline p99, the baseline counted as at least 10 ms
+    # (on a shared 2-core machine another job's burst alone can reach that; before the
+    # fix the loaded p99 was about 5,000 ms)
+    assert loaded["p99"] < 10 * max(base["p99"], 10.0), (base, loaded, trial.slow)
