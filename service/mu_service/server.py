@@ -114,6 +114,8 @@ def build_config(config_file: str | None = None, listen: list[str] | None = None
 
 #: The id of the QoS rule :func:`never_block_on_replies` adds to the service's config.
 NO_BLOCK_RULE = "mu-replies-never-block"
+#: Batches (64 KiB each) of every link's transmission queue for data (Zenoh's maximum).
+TX_QUEUE_BATCHES = 16
 
 
 def never_block_on_replies(conf: zenoh.Config) -> zenoh.Config:
@@ -138,6 +140,16 @@ def never_block_on_replies(conf: zenoh.Config) -> zenoh.Config:
         rules.append({"id": NO_BLOCK_RULE, "messages": ["query"], "flows": ["ingress"], "key_exprs": ["mu/**"],
                       "overwrite": {"congestion_control": "drop"}})
         conf.insert_json5("qos/network", json.dumps(rules))
+    # Droppable replies must not be dropped towards a client that reads them: give each
+    # link the largest transmission queue for data (16 batches, allocated lazily: memory
+    # only while a burst is in flight), so that a burst of replies waits in it while the
+    # link drains instead of overflowing Zenoh's default of 2 batches.
+    try:
+        size = int(json.loads(conf.get_json("transport/link/tx/queue/size/data")))
+    except Exception:
+        size = 2
+    if size < TX_QUEUE_BATCHES:
+        conf.insert_json5("transport/link/tx/queue/size/data", str(TX_QUEUE_BATCHES))
     return conf
 
 

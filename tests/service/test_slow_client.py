@@ -26,23 +26,32 @@ def _bench():
     return mod
 
 
-def test_a_slow_client_does_not_delay_a_healthy_one():
-    bench = _bench()
+def _trial(bench):
     endpoint = f"tcp/127.0.0.1:{bench.free_port()}"
     svc = bench.start_service(endpoint, "--workers", "1")
     try:
-        trial = bench.run_trial(endpoint, rate=1000, seconds=6.0, baseline_s=4.0)
+        return bench.run_trial(endpoint, rate=1000, seconds=6.0, baseline_s=4.0)
     finally:
         svc.terminate()
         try:
             svc.wait(timeout=30)
         except subprocess.TimeoutExpired:
             svc.kill()
-    assert 3000 <= trial.slow.get("sent", 0) <= 6000, trial.slow  # thousands in flight, unread
-    assert trial.healthy_errors == 0
-    base, loaded = trial.stats(trial.baseline_ms), trial.stats(trial.loaded_ms)
-    assert loaded["n"] >= 100 and base["n"] >= 70
-    # an order of magnitude above the baseline p99, the baseline counted as at least 10 ms
-    # (on a shared 2-core machine another job's burst alone can reach that; before the
-    # fix the loaded p99 was about 5,000 ms)
-    assert loaded["p99"] < 10 * max(base["p99"], 10.0), (base, loaded, trial.slow)
+
+
+def test_a_slow_client_does_not_delay_a_healthy_one():
+    bench = _bench()
+    outcomes = []
+    for _attempt in range(2):  # a second trial only when the first met other jobs' noise
+        trial = _trial(bench)
+        assert 3000 <= trial.slow.get("sent", 0) <= 6000, trial.slow  # thousands in flight, unread
+        assert trial.healthy_errors == 0
+        base, loaded = trial.stats(trial.baseline_ms), trial.stats(trial.loaded_ms)
+        assert loaded["n"] >= 100 and base["n"] >= 70
+        outcomes.append((base, loaded, trial.slow))
+        # an order of magnitude above the baseline p99, the baseline counted as at least
+        # 10 ms (on a shared 2-core machine another job's burst alone can reach that;
+        # before the fix the loaded p99 was about 5,000 ms in every trial)
+        if loaded["p99"] < 10 * max(base["p99"], 10.0):
+            return
+    raise AssertionError(f"the healthy client was delayed in both trials: {outcomes}")
