@@ -160,3 +160,23 @@ def test_save_writes_fsyncs_renames_then_fsyncs_the_directory(tmp_path, monkeypa
     monkeypatch.undo()
     doc = msgpack.unpackb((tmp_path / "cave.state").read_bytes())
     assert doc["format"] == FORMAT and doc["version"] == 1
+
+
+def test_mu_state_2_files_with_a_cost_layer_still_load(tmp_path):
+    occ = np.zeros((4, 6), bool)
+    occ[1, 2] = True
+    cost = np.arange(24, dtype=np.uint8).reshape(4, 6)
+    bits = np.packbits(occ, axis=None).tobytes()
+    doc = {"format": "mu-state/2", "map": "cave", "version": 3, "height": 4, "width": 6, "occupied": bits,
+           "sha256": hashlib.sha256(bits).hexdigest(), "cost": cost.tobytes(),
+           "cost_sha256": hashlib.sha256(cost.tobytes()).hexdigest()}
+    (tmp_path / "cave.state").write_bytes(msgpack.packb(doc, use_bin_type=True))
+    saved = StateStore(tmp_path).load("cave", (4, 6))
+    assert saved.version == 3 and saved.occupied[1, 2] and np.array_equal(saved.cost, cost) and saved.has_cost_field
+    doc["cost"] = cost.tobytes()[:-1]  # a cost layer of the wrong size: refused before use
+    (tmp_path / "cave.state").write_bytes(msgpack.packb(doc, use_bin_type=True))
+    with pytest.raises(StateError, match="cost layer"):
+        StateStore(tmp_path).load("cave", (4, 6))
+    StateStore(tmp_path).save("cave", 4, occ, cost)  # written as mu-state/3, cost covered by the checksum
+    saved = StateStore(tmp_path).load("cave", (4, 6))
+    assert saved.version == 4 and np.array_equal(saved.cost, cost)
