@@ -98,10 +98,12 @@ def test_time_ratios_and_verdict(quick_run):
                   r"workspaces", text)
     assert m and int(m.group(2)) == len(star) == 3, m
     assert int(m.group(1)) == sum(r[-1] == "yes" for r in star)  # the count the table gives
-    for r in star:  # and each workspace's clause says what its row says
-        clause = f"{r[0]}: {float(r[i]):.0f}× vs paper {float(r[p].split('–')[0]):.0f}× — " \
-                 f"{'yes' if r[-1] == 'yes' else 'NO'}"
-        assert clause in text, clause
+    for r in star:  # and each workspace's clause says what its row says (rounded once more)
+        clause = re.search(re.escape(r[0]) + r": (\d+)× vs paper (\d+)× — (yes|NO)", text)
+        assert clause, r[0]
+        assert abs(int(clause.group(1)) - float(r[i])) <= 1 and abs(int(clause.group(2)) - float(r[p])) <= 1, \
+            (clause.group(0), r)
+        assert clause.group(3) == ("yes" if r[-1] == "yes" else "NO"), (clause.group(0), r)
 
 
 def test_diagnostics_reference_and_differences(quick_run):
