@@ -1,0 +1,206 @@
+"""Symbolic analysis of the supernodal factor: pivots, rings, children and
+factor offsets of every node of the nested-dissection box tree; the
+update-matrix stack; the nodes a map change affects.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+from .ordering import LEAF, ROW_SEP
+
+
+@njit(cache=True, nogil=True)
+def _symbolic(free, box, kind, line, parent):
+    """Pivots, rings, children and factor offsets of every node for ``free``."""
+    h, w = free.shape
+    nn = len(kind)
+    node_ptr = np.zeros(nn + 1, dtype=np.int64)
+    ring_ptr = np.zeros(nn + 1, dtype=np.int64)
+    for j in range(nn):
+        r0, r1, c0, c1 = box[j, 0], box[j, 1], box[j, 2], box[j, 3]
+        k = 0
+        if kind[j] == LEAF:
+            for r in range(r0, r1):
+                for c in range(c0, c1):
+                    if free[r, c]:
+                        k += 1
+        elif kind[j] == ROW_SEP:
+            s = line[j]
+            for c in range(c0, c1):
+                if free[s, c]:
+                    k += 1
+        else:
+            s = line[j]
+            for r in range(r0, r1):
+                if free[r, s]:
+                    k += 1
+        b = 0
+        for c in range(c0 - 1, c1 + 1):
+            if 0 <= c < w:
+                if r0 - 1 >= 0 and free[r0 - 1, c]:
+                    b += 1
+                if r1 < h and free[r1, c]:
+                    b += 1
+        for r in range(r0, r1):
+            if c0 - 1 >= 0 and free[r, c0 - 1]:
+                b += 1
+            if c1 < w and free[r, c1]:
+                b += 1
+        node_ptr[j + 1] = node_ptr[j] + k
+        ring_ptr[j + 1] = ring_ptr[j] + b
+    n = node_ptr[nn]
+    perm = np.empty(n, dtype=np.int64)
+    ring = np.empty(ring_ptr[nn], dtype=np.int32)
+    for j in range(nn):
+        r0, r1, c0, c1 = box[j, 0], box[j, 1], box[j, 2], box[j, 3]
+        p = node_ptr[j]
+        if kind[j] == LEAF:
+            for r in range(r0, r1):
+                for c in range(c0, c1):
+                    if free[r, c]:
+                        perm[p] = r * w + c
+                        p += 1
+        elif kind[j] == ROW_SEP:
+            s = line[j]
+            for c in range(c0, c1):
+                if free[s, c]:
+                    perm[p] = s * w + c
+                    p += 1
+        else:
+            s = line[j]
+            for r in range(r0, r1):
+                if free[r, s]:
+                    perm[p] = r * w + s
+                    p += 1
+        q = ring_ptr[j]
+        if r0 - 1 >= 0:
+            for c in range(c0 - 1, c1 + 1):
+                if 0 <= c < w and free[r0 - 1, c]:
+                    ring[q] = (r0 - 1) * w + c
+                    q += 1
+        for r in range(r0, r1):
+            if c0 - 1 >= 0 and free[r, c0 - 1]:
+                ring[q] = r * w + c0 - 1
+                q += 1
+            if c1 < w and free[r, c1]:
+                ring[q] = r * w + c1
+                q += 1
+        if r1 < h:
+            for c in range(c0 - 1, c1 + 1):
+                if 0 <= c < w and free[r1, c]:
+                    ring[q] = r1 * w + c
+                    q += 1
+    # children (in postorder), subtree pivot counts, update-matrix existence
+    nch = np.zeros(nn + 1, dtype=np.int64)
+    for j in range(nn):
+        if parent[j] >= 0:
+            nch[parent[j] + 1] += 1
+    child_ptr = np.cumsum(nch)
+    child = np.empty(child_ptr[nn], dtype=np.int32)
+    fill = child_ptr[:nn].copy()
+    sub = np.zeros(nn, dtype=np.int64)
+    for j in range(nn):
+        sub[j] += node_ptr[j + 1] - node_ptr[j]
+        pj = parent[j]
+        if pj >= 0:
+            child[fill[pj]] = j
+            fill[pj] += 1
+            sub[pj] += sub[j]
+    L_off = np.zeros(nn + 1, dtype=np.int64)
+    for j in range(nn):
+        k = node_ptr[j + 1] - node_ptr[j]
+        m = k + ring_ptr[j + 1] - ring_ptr[j]
+        L_off[j + 1] = L_off[j] + m * k
+    cpos = np.full(h * w, -1, dtype=np.int64)
+    for i in range(n):
+        cpos[perm[i]] = i
+    # rings in elimination order: a front's variables are then in elimination
+    # order too, and a child's ring maps monotonically into its parent's front
+    for j in range(nn):
+        q0 = ring_ptr[j]
+        q1 = ring_ptr[j + 1]
+        if q1 - q0 > 1:
+            key = np.empty(q1 - q0, dtype=np.int64)
+            for t in range(q1 - q0):
+                key[t] = cpos[ring[q0 + t]]
+            o = np.argsort(key)
+            tmp = ring[q0:q1].copy()
+            for t in range(q1 - q0):
+                ring[q0 + t] = tmp[o[t]]
+    return node_ptr, perm, ring_ptr, ring, child_ptr, child, sub, L_off, cpos
+
+
+
+@njit(cache=True, nogil=True)
+def _stack_need(order, ring_ptr, child_ptr, child, has_u, keep, compute):
+    """Largest transient update-matrix stack for processing ``order``."""
+    sp = 0
+    top = 0
+    for j in order:
+        if not compute[j]:
+            continue
+        for ci in range(child_ptr[j], child_ptr[j + 1]):
+            c = child[ci]
+            if has_u[c] and not keep[c]:
+                b = ring_ptr[c + 1] - ring_ptr[c]
+                sp -= b * b
+        if has_u[j] and not keep[j]:
+            b = ring_ptr[j + 1] - ring_ptr[j]
+            sp += b * b
+            if sp > top:
+                top = sp
+    return top
+
+
+@njit(cache=True, nogil=True)
+def _max_ring(ring_ptr):
+    m = 0
+    for j in range(len(ring_ptr) - 1):
+        if ring_ptr[j + 1] - ring_ptr[j] > m:
+            m = ring_ptr[j + 1] - ring_ptr[j]
+    return m
+
+
+@njit(cache=True, nogil=True)
+def _affected_nodes(box, parent, rows, cols):
+    """Nodes whose box grown by one cell contains a changed cell (closed under ancestors)."""
+    nn = len(parent)
+    aff = np.zeros(nn, dtype=np.bool_)
+    for j in range(nn):
+        r0, r1, c0, c1 = box[j, 0] - 1, box[j, 1] + 1, box[j, 2] - 1, box[j, 3] + 1
+        for i in range(len(rows)):
+            if r0 <= rows[i] < r1 and c0 <= cols[i] < c1:
+                aff[j] = True
+                break
+    return aff
+
+
+@njit(cache=True, nogil=True)
+def _compute_set(affected, keep, has_u, child_ptr, child):
+    """Affected nodes plus whole subtrees of their unaffected children without a kept update."""
+    nn = len(affected)
+    comp = affected.copy()
+    stack = np.empty(nn, dtype=np.int64)
+    for j in range(nn):
+        if not affected[j]:
+            continue
+        for ci in range(child_ptr[j], child_ptr[j + 1]):
+            c = child[ci]
+            if affected[c] or keep[c] or not has_u[c]:
+                continue
+            stack[0] = c
+            sp = 1
+            while sp > 0:
+                sp -= 1
+                x = stack[sp]
+                comp[x] = True
+                for cj in range(child_ptr[x], child_ptr[x + 1]):
+                    y = child[cj]
+                    if has_u[y] and not keep[y]:
+                        stack[sp] = y
+                        sp += 1
+    return comp
+
+
