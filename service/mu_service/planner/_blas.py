@@ -30,6 +30,24 @@ def _fn(module: str, name: str, nargs: int):  # type: ignore[no-untyped-def]
 _DPOTRF = _fn("scipy.linalg.cython_lapack", "dpotrf", 5)
 _DTRSM = _fn("scipy.linalg.cython_blas", "dtrsm", 11)
 _DSYRK = _fn("scipy.linalg.cython_blas", "dsyrk", 10)
+_DGEMM = _fn("scipy.linalg.cython_blas", "dgemm", 13)
+
+
+def _fe_functions() -> tuple[object, object, int]:
+    """``feclearexcept``, ``fetestexcept`` (C99, the calling thread's sticky status
+    flags) and this platform's ``FE_UNDERFLOW``; (None, None, 0) when unknown."""
+    under = {"x86_64": 0x10, "AMD64": 0x10, "aarch64": 0x08, "arm64": 0x08}.get(platform.machine(), 0)
+    try:
+        libm = ctypes.CDLL(ctypes.util.find_library("m") or "libm.so.6")
+        proto = ctypes.CFUNCTYPE(ctypes.c_int, ctypes.c_int)
+        clear = proto(ctypes.cast(libm.feclearexcept, _vp).value)
+        test = proto(ctypes.cast(libm.fetestexcept, _vp).value)
+    except (OSError, AttributeError):  # pragma: no cover
+        return None, None, 0
+    return clear, test, under
+
+
+_FE_CLEAR, _FE_TEST, FE_UNDERFLOW = _fe_functions()
 
 
 def _openblas_local_threads() -> Callable[[int], int] | None:

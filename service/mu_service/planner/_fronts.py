@@ -17,7 +17,7 @@ _DC = np.array([d[1] for d in NEIGHBOURS], dtype=np.int64)
 
 @njit(cache=True, nogil=True)
 def _numeric(order, compute, moves, level, dlut, node_ptr, perm, cpos, ring_ptr, ring, child_ptr, child,
-             has_u, keep, Ub, Lb, stack, scratch, where, potrf, trsm, syrk, ws, wd):
+             has_u, keep, Ub, Lb, stack, scratch, where, potrf, trsm, syrk, ws, wd, feclear, fetest, fe_under, uflow):
     """Factor the fronts ``order`` (postorder) where ``compute``; returns -1 or a failed node.
 
     The operator's entries are read off the grid: the diagonal of a free cell is
@@ -102,6 +102,7 @@ def _numeric(order, compute, moves, level, dlut, node_ptr, perm, cpos, ring_ptr,
                     base = (cj - k) * b - k
                     for ii in range(jj, bc):
                         F22[base + rel[ii]] += U[ii + jj * bc]
+        feclear(fe_under)
         if k > 0:
             iv[0] = m
             iv[1] = k
@@ -118,6 +119,7 @@ def _numeric(order, compute, moves, level, dlut, node_ptr, perm, cpos, ring_ptr,
                 syrk(cp, cp + 3, iv[2:].ctypes.data, iv[1:].ctypes.data, dv[1:].ctypes.data, Lr.ctypes.data,
                      iv.ctypes.data, dv.ctypes.data, F22.ctypes.data, iv[2:].ctypes.data)
             chars[0] = ord('L')  # keeps ``chars`` alive past the calls above
+        uflow[j] = fetest(fe_under) != 0
         if has_u[j] and not keep[j]:
             D = stack[sp:sp + b * b]
             for jj in range(b):

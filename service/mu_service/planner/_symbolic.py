@@ -8,12 +8,38 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
+from .operator import NEIGHBOURS
 from .ordering import LEAF, ROW_SEP
 
 
+_DR = np.array([d[0] for d in NEIGHBOURS], dtype=np.int64)
+_DC = np.array([d[1] for d in NEIGHBOURS], dtype=np.int64)
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _touches(moves, r, c, r0, r1, c0, c1):
+    """Whether cell (r, c) (outside the box) has a move into the box [r0, r1) x [c0, c1)."""
+    mv = moves[r, c]
+    if mv == 0:
+        return False
+    for d in range(8):
+        if (mv >> d) & 1:
+            rr = r + _DR[d]
+            cc = c + _DC[d]
+            if r0 <= rr < r1 and c0 <= cc < c1:
+                return True
+    return False
+
+
 @njit(cache=True, nogil=True)
-def _symbolic(free, box, kind, line, parent):
-    """Pivots, rings, children and factor offsets of every node for ``free``."""
+def _symbolic(free, moves, box, kind, line, parent):
+    """Pivots, rings, children and factor offsets of every node for ``free``.
+
+    A node's ring is the free cells outside its box with a move (``moves``, see
+    :func:`.operator.move_mask`) into it: the only cells its Schur complement
+    couples (a free cell next to the box whose box-side neighbours are all
+    blocked would only add a zero row and column to the front).
+    """
     h, w = free.shape
     nn = len(kind)
     node_ptr = np.zeros(nn + 1, dtype=np.int64)
@@ -39,14 +65,14 @@ def _symbolic(free, box, kind, line, parent):
         b = 0
         for c in range(c0 - 1, c1 + 1):
             if 0 <= c < w:
-                if r0 - 1 >= 0 and free[r0 - 1, c]:
+                if r0 - 1 >= 0 and _touches(moves, r0 - 1, c, r0, r1, c0, c1):
                     b += 1
-                if r1 < h and free[r1, c]:
+                if r1 < h and _touches(moves, r1, c, r0, r1, c0, c1):
                     b += 1
         for r in range(r0, r1):
-            if c0 - 1 >= 0 and free[r, c0 - 1]:
+            if c0 - 1 >= 0 and _touches(moves, r, c0 - 1, r0, r1, c0, c1):
                 b += 1
-            if c1 < w and free[r, c1]:
+            if c1 < w and _touches(moves, r, c1, r0, r1, c0, c1):
                 b += 1
         node_ptr[j + 1] = node_ptr[j] + k
         ring_ptr[j + 1] = ring_ptr[j] + b
@@ -77,19 +103,19 @@ def _symbolic(free, box, kind, line, parent):
         q = ring_ptr[j]
         if r0 - 1 >= 0:
             for c in range(c0 - 1, c1 + 1):
-                if 0 <= c < w and free[r0 - 1, c]:
+                if 0 <= c < w and _touches(moves, r0 - 1, c, r0, r1, c0, c1):
                     ring[q] = (r0 - 1) * w + c
                     q += 1
         for r in range(r0, r1):
-            if c0 - 1 >= 0 and free[r, c0 - 1]:
+            if c0 - 1 >= 0 and _touches(moves, r, c0 - 1, r0, r1, c0, c1):
                 ring[q] = r * w + c0 - 1
                 q += 1
-            if c1 < w and free[r, c1]:
+            if c1 < w and _touches(moves, r, c1, r0, r1, c0, c1):
                 ring[q] = r * w + c1
                 q += 1
         if r1 < h:
             for c in range(c0 - 1, c1 + 1):
-                if 0 <= c < w and free[r1, c]:
+                if 0 <= c < w and _touches(moves, r1, c, r0, r1, c0, c1):
                     ring[q] = r1 * w + c
                     q += 1
     # children (in postorder), subtree pivot counts, update-matrix existence

@@ -3,9 +3,9 @@
 The nested-dissection tree of :func:`.ordering.nd_tree` is the assembly tree:
 node ``j`` is a box of the grid; its *pivots* are the free cells of its
 separator line (or, at a leaf, of the whole box) and its *ring* is the free
-cells just outside the box, all of which belong to ancestors' separators.  The
-front of ``j`` is the dense (pivots + ring)² matrix assembled from the operator's
-rows of the pivots and the children's update matrices; a dense partial
+cells just outside the box with a move into it, all of which belong to
+ancestors' separators.  The front of ``j`` is the dense (pivots + ring)²
+matrix assembled from the operator's rows of the pivots and the children's update matrices; a dense partial
 Cholesky (LAPACK ``dpotrf``, BLAS ``dtrsm`` and ``dsyrk``) turns it into the
 factor's columns ``[L11; L21]`` for the pivots and the update matrix
 ``F22 - L21 L21^T`` on the ring, which goes to the parent.  The operator is
@@ -50,7 +50,7 @@ from typing import Callable, Sequence
 
 import numpy as np
 
-from ._blas import _DPOTRF, _DSYRK, _DTRSM, _FlushSubnormals, _blas_threads
+from ._blas import _DPOTRF, _DSYRK, _DTRSM, _FE_CLEAR, _FE_TEST, FE_UNDERFLOW, _FlushSubnormals, _blas_threads
 from ._fronts import _block_list, _copy_list, _count_tiny, _flatten, _numeric, _views
 from ._solves import _ZE, _backward_pos, _forward_pos, _log_to_pos, _output_pos, _path_cells, _solve_plain
 from ._symbolic import _affected_nodes, _compute_set, _stack_need, _symbolic
@@ -112,7 +112,7 @@ class SupernodalFactor:
         self.tree = tree
         self.keep_cells = int(keep_cells)
         (self.node_ptr, self.cells, self.ring_ptr, self.ring, self.child_ptr, self.child, self.sub,
-         self.L_off, self.cpos) = _symbolic(self.free, tree.box, tree.kind, tree.line, tree.parent)
+         self.L_off, self.cpos) = _symbolic(self.free, self.moves, tree.box, tree.kind, tree.line, tree.parent)
         nn = len(tree.kind)
         self.n = n = int(self.node_ptr[-1])
         if _reuse is not None:
@@ -133,6 +133,7 @@ class SupernodalFactor:
         where[self.cells] = np.arange(n)
         self.rpos = where[self.ring]
         self.tiny_node = np.zeros(nn, dtype=np.int64)
+        self.uflow = np.zeros(nn, dtype=np.bool_)
         if _reuse is None:
             # the factor's blocks: views into one flat array
             self.Lb = _block_list(np.empty(int(self.L_off[-1])), self.L_off)
@@ -170,7 +171,7 @@ class SupernodalFactor:
                 bad = _numeric(order, compute, self.moves, self.level, self.dlut, self.node_ptr, self.cells, self.cpos, self.ring_ptr,
                                self.ring, self.child_ptr, self.child, self.has_u, keep, self.Ub,
                                self.Lb if Lb is None else Lb, stack, scratch, where, _DPOTRF, _DTRSM, _DSYRK,
-                               self.weights[0], self.weights[1])
+                               self.weights[0], self.weights[1], _FE_CLEAR, _FE_TEST, FE_UNDERFLOW, self.uflow)
         finally:
             if prev > 0:
                 _blas_threads(prev)
