@@ -237,12 +237,12 @@ def test_one_cell_maze_never_underflows():
     assert occ.shape == (321, 321)
     p = Planner(occ)
     f0 = p.factor
-    assert p.factor_kind == "double" and not f0.exact  # double factor entries underflow
+    # the supernodal factor's fronts that leave double range are extended (tile
+    # exponents): the factor is provably exact, no log-domain fallback
+    assert p.factor_kind == "double" and f0.exact and f0.isext.any()
     goal = (1, 1)
     f = p.field(goal)
-    # the certificate rejected the double factor's field: the planner switched
-    assert p.factor_kind == "log" and p.factor is not f0 and p.factor.exact
-    assert f.method.startswith("log-factor")
+    assert p.factor is f0 and f.method.startswith("double-factor")
     lm = f.log_mu
     assert np.all(np.isfinite(lm[~occ])), "a connected cell got log mu = -inf"
     assert lm[~occ].min() < -20000  # far beyond double range: mu ~ exp(-20000)
@@ -319,16 +319,16 @@ def _certificate(p, log_mu, gmask):
                              p._free_rows, p._free_cols, *p.weights)
 
 
-@pytest.mark.parametrize("cells, width, kind", [(64, 1, "log"), (30, 3, "double")])
-def test_certificate_in_extended_range_matches_the_log_domain_reference(cells, width, kind):
+@pytest.mark.parametrize("cells, width", [(64, 1), (30, 3)])
+def test_certificate_in_extended_range_matches_the_log_domain_reference(cells, width):
     # narrow corridors: most cells underflow double, so most of the certificate
-    # runs in extended exponent range (on the 1-cell maze, past the switch to
-    # extended range for everything)
+    # runs in extended exponent range (on the 1-cell maze, the factor's top
+    # fronts too)
     occ = maze(cells, width, seed=3)
     p = Planner(occ)
     g = (1, 1)
     f = p.field(g)
-    assert p.factor_kind == kind
+    assert p.factor_kind == "double" and p.factor.exact
     from mu_service.planner import _kernels as K
 
     deep = np.isfinite(f.log_mu) & (f.log_mu < -800)

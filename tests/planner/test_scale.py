@@ -237,8 +237,8 @@ def test_updated_outgrown_leaf_and_new_shape_fall_back_to_a_fresh_factor():
 
 
 def test_updated_on_a_log_factor_maze():
-    occ = maze(160, 1, seed=1)  # 321 x 321: the double factor underflows
-    p = Planner(occ)
+    occ = maze(160, 1, seed=1)  # 321 x 321
+    p = Planner(occ, mode="log")
     p.field((1, 1))
     assert p.factor_kind == "log"
     new = occ.copy()
@@ -290,13 +290,22 @@ def test_updated_planner_carries_the_obstacle_distance_forward():
     assert np.array_equal(p.distance, obstacle_distance(occ))  # the old planner keeps its own
 
 
-def test_verify_settles_the_factor_before_any_query():
-    # 1-cell corridors: the double factor's entries underflow and fail the certificate
+def test_verify_settles_the_factor_before_any_query(monkeypatch):
+    # 1-cell corridors: without the floating-point status flags (a platform where
+    # they cannot be read) nothing proves the double factor exact; its entries
+    # underflow and fail the certificate
+    import mu_service.planner.supernodal as S
+
     occ = maze(64, 1, seed=7)
-    p = Planner(occ)
-    assert p.factor_kind == "double" and p.factor.tiny > 0
+    with monkeypatch.context() as m:
+        m.setattr(S, "FE_UNDERFLOW", 0)
+        p = Planner(occ)
+    assert p.factor_kind == "double" and p.factor.tiny > 0 and not p.factor.isext.any()
     assert p.verify() == "log"
     assert p.factor_kind == "log"
+    # with the flags, the extended fronts make it exact: nothing to settle
+    q = Planner(occ)
+    assert q.factor.exact and q.factor.isext.any() and q.verify() == "double"
     # an open map's double factor has nothing to check
     q = Planner(random_obstacles(30, 30, 0.1, seed=1))
     assert q.factor.tiny == 0 and q.verify() == "double"

@@ -8,29 +8,41 @@ import numpy as np
 from numba import njit
 from numba.typed import List
 
+from ._assemble import _assemble_operator
+from ._extended import _front_ext
 from ._symbolic import _max_ring
-from .operator import NEIGHBOURS
-
-_DR = np.array([d[0] for d in NEIGHBOURS], dtype=np.int64)
-_DC = np.array([d[1] for d in NEIGHBOURS], dtype=np.int64)
 
 
 @njit(cache=True, nogil=True)
-def _numeric(order, compute, moves, level, dlut, node_ptr, perm, cpos, ring_ptr, ring, child_ptr, child,
-             has_u, keep, Ub, Lb, stack, scratch, where, potrf, trsm, syrk, ws, wd, feclear, fetest, fe_under, uflow):
+def _numeric(order, compute, sym, op, Ub, Lb, stack, scratch, where, blas, fe, tl, xc, bid, xcount, force_ext,
+             stats, uflow):
     """Factor the fronts ``order`` (postorder) where ``compute``; returns -1 or a failed node.
 
-    The operator's entries are read off the grid: the diagonal of a free cell is
-    ``dlut[level[r, c]]`` (1 without costs), and each move set in ``moves[r, c]`` (see
-    :func:`.operator.move_mask`) is an off-diagonal ``-ws`` (straight) or ``-wd``
-    (diagonal).
+    ``sym = (node_ptr, cells, cpos, ring_ptr, ring, child_ptr, child, has_u, keep)``;
+    ``op = (moves, level, dlut, ws, wd)``: the operator's entries are read off the
+    grid: the diagonal of a free cell is ``dlut[level[r, c]]`` (1 without costs), and
+    each move set in ``moves[r, c]`` (see :func:`.operator.move_mask`) is an
+    off-diagonal ``-ws`` (straight) or ``-wd`` (diagonal).
 
     A front is factorized in place: its pivot columns ``[F11; F21]`` (m x k,
     column-major) in the node's factor block ``Lb[j]``, its ring block ``F22``
     (b x b) in ``Ub[j]`` when the update matrix is kept, else
     in ``scratch`` and then on the ``stack`` of transient update matrices.
     Only lower triangles are used.  Children not in ``compute`` must be kept.
+
+    A front is first factorized in plain double (one ``dpotrf``/``dtrsm``/``dsyrk``)
+    when none of its children is extended; if that raised the underflow flag
+    (or its size reaches ``force_ext``) it is assembled again and factorized in
+    extended range by tiles (:func:`._extended._front_ext`); ``tl``/``xc`` (see
+    :class:`._extended.ExtState`) receive its tile exponents and exceptions, the
+    exceptions going to buffer ``bid`` (count ``xcount[bid]``).
     """
+    node_ptr, perm, cpos, ring_ptr, ring, child_ptr, child, has_u, keep = sym
+    moves, level, dlut, ws, wd = op
+    potrf, trsm, syrk, gemm = blas
+    feclear, fetest, fe_under, sink = fe
+    tile_ptr, tbs, ntks, EL, EL_off, EU, EU_off, isext = tl
+    xbuf, xs, xn, xu, KB, MB, EB = xc
     h, w = moves.shape
     chars = np.array([ord('L'), ord('R'), ord('T'), ord('N')], dtype=np.uint8)
     iv = np.zeros(4, dtype=np.int32)  # m, k, b, info
@@ -40,6 +52,9 @@ def _numeric(order, compute, moves, level, dlut, node_ptr, perm, cpos, ring_ptr,
     # use, and LAPACK then read freed memory ("DPOTRF parameter number 1 had an
     # illegal value", seen intermittently on small maps)
     rel = np.empty(1 + _max_ring(ring_ptr), dtype=np.int64)
+    coff = np.empty(1 + _max_children(child_ptr), dtype=np.int64)
+    E0 = np.zeros((1, 1), dtype=np.int64)  # a plain front: one tile, exponent 0
+    tof0 = np.zeros(1 + _max_front(node_ptr, ring_ptr), dtype=np.int64)
     sp = 0
     for j in order:
         if not compute[j]:
@@ -54,72 +69,127 @@ def _numeric(order, compute, moves, level, dlut, node_ptr, perm, cpos, ring_ptr,
         for t in range(b):
             where[ring[q0 + t]] = k + t
         Ls = Lb[j]
-        Ls[:] = 0.0
         if keep[j]:
             F22 = Ub[j]
         else:
             F22 = scratch[:b * b]
-        for jj in range(b):
-            F22[jj * b + jj:(jj + 1) * b] = 0.0
-        # the operator's rows of the pivots
-        for t in range(k):
-            q = perm[p0 + t]
-            r = q // w
-            c = q - r * w
-            Ls[t + t * m] += dlut[level[r, c]]
-            mv = moves[r, c]
-            for d in range(8):
-                if not (mv >> d) & 1:
-                    continue
-                q2 = (r + _DR[d]) * w + c + _DC[d]
-                if cpos[q2] < p0:
-                    continue  # eliminated in a descendant: assembled there
-                u = where[q2]
-                if u > t:
-                    Ls[u + t * m] -= wd if d >= 4 else ws
-        # children's update matrices (extend-add); transient ones are on the stack
+        # children's update matrices: kept ones in Ub, transient ones on the stack
+        # (they stay readable until this front's own update matrix is pushed)
+        go_ext = m >= force_ext
         for ci in range(child_ptr[j + 1] - 1, child_ptr[j] - 1, -1):
             ch = child[ci]
+            coff[ci - child_ptr[j]] = -1
             if not has_u[ch]:
                 continue
-            cq = ring_ptr[ch]
-            bc = ring_ptr[ch + 1] - cq
-            if keep[ch]:
-                U = Ub[ch]
-            else:
+            if isext[ch]:
+                go_ext = True
+            if not keep[ch]:
+                bc = ring_ptr[ch + 1] - ring_ptr[ch]
                 sp -= bc * bc
-                U = stack[sp:sp + bc * bc]
-            # the child's ring is in elimination order, so are its front positions
-            for t in range(bc):
-                rel[t] = where[ring[cq + t]]
-            for jj in range(bc):
-                cj = rel[jj]
-                if cj < k:
-                    base = cj * m
-                    for ii in range(jj, bc):
-                        Ls[base + rel[ii]] += U[ii + jj * bc]
-                else:
-                    base = (cj - k) * b - k
-                    for ii in range(jj, bc):
-                        F22[base + rel[ii]] += U[ii + jj * bc]
-        feclear(fe_under)
-        if k > 0:
-            iv[0] = m
-            iv[1] = k
-            iv[2] = b
-            iv[3] = 0
-            cp = chars.ctypes.data
-            potrf(cp, iv[1:].ctypes.data, Ls.ctypes.data, iv.ctypes.data, iv[3:].ctypes.data)
-            if iv[3] != 0:
+                coff[ci - child_ptr[j]] = sp
+        if not go_ext:
+            Ls[:] = 0.0
+            for jj in range(b):
+                F22[jj * b + jj:(jj + 1) * b] = 0.0
+            _assemble_operator(Ls, E0, tof0, k, m, p0, perm, cpos, where, moves, level, dlut, ws, wd)
+            # children's update matrices (extend-add)
+            for ci in range(child_ptr[j + 1] - 1, child_ptr[j] - 1, -1):
+                ch = child[ci]
+                if not has_u[ch]:
+                    continue
+                cq = ring_ptr[ch]
+                bc = ring_ptr[ch + 1] - cq
+                o = coff[ci - child_ptr[j]]
+                U = Ub[ch] if o < 0 else stack[o:o + bc * bc]
+                # the child's ring is in elimination order, so are its front positions
+                for t in range(bc):
+                    rel[t] = where[ring[cq + t]]
+                for jj in range(bc):
+                    cj = rel[jj]
+                    if cj < k:
+                        base = cj * m
+                        for ii in range(jj, bc):
+                            Ls[base + rel[ii]] += U[ii + jj * bc]
+                    else:
+                        base = (cj - k) * b - k
+                        for ii in range(jj, bc):
+                            F22[base + rel[ii]] += U[ii + jj * bc]
+            feclear(fe_under)
+            if k > 0:
+                iv[0] = m
+                iv[1] = k
+                iv[2] = b
+                iv[3] = 0
+                cp = chars.ctypes.data
+                potrf(cp, iv[1:].ctypes.data, Ls.ctypes.data, iv.ctypes.data, iv[3:].ctypes.data)
+                if iv[3] != 0:
+                    return j
+                if b > 0:
+                    Lr = Ls[k:]
+                    trsm(cp + 1, cp, cp + 2, cp + 3, iv[2:].ctypes.data, iv[1:].ctypes.data, dv.ctypes.data,
+                         Ls.ctypes.data, iv.ctypes.data, Lr.ctypes.data, iv.ctypes.data)
+                    syrk(cp, cp + 3, iv[2:].ctypes.data, iv[1:].ctypes.data, dv[1:].ctypes.data, Lr.ctypes.data,
+                         iv.ctypes.data, dv.ctypes.data, F22.ctypes.data, iv[2:].ctypes.data)
+                chars[0] = ord('L')  # keeps ``chars`` alive past the calls above
+            if fetest(fe_under) != 0:
+                uflow[j] = True
+                go_ext = True  # something underflowed: redo this front by tiles
+            else:
+                uflow[j] = False
+        isext[j] = go_ext
+        if not go_ext:  # a plain front: exponents 0 (a recomputed node may have been extended)
+            EL[EL_off[j]:EL_off[j + 1]] = 0
+            EU[EU_off[j]:EU_off[j + 1]] = 0
+        xbuf[j] = bid
+        xs[j] = xcount[bid]
+        xn[j] = 0
+        xu[j] = 0
+        if go_ext:
+            nt = tile_ptr[j + 1] - tile_ptr[j]
+            o = tile_ptr[j] + j
+            tb = tbs[o:o + nt + 1]
+            ntk = ntks[j]
+            E = np.empty((nt, nt), dtype=np.int64)
+            lossy = np.empty((nt, nt), dtype=np.int64)
+            xcnt = np.empty((nt, nt), dtype=np.int64)
+            rownz = np.empty((m, max(ntk, 1)), dtype=np.uint8)
+            xk, xm, xe, x1, bad = _front_ext(j, k, b, m, Ls, F22, tb, nt, ntk, E, lossy, xcnt, rownz, coff, where,
+                                             sym, op, Ub, stack, tl, xc, blas, fe, stats)
+            if bad >= 0:
                 return j
-            if b > 0:
-                Lr = Ls[k:]
-                trsm(cp + 1, cp, cp + 2, cp + 3, iv[2:].ctypes.data, iv[1:].ctypes.data, dv.ctypes.data,
-                     Ls.ctypes.data, iv.ctypes.data, Lr.ctypes.data, iv.ctypes.data)
-                syrk(cp, cp + 3, iv[2:].ctypes.data, iv[1:].ctypes.data, dv[1:].ctypes.data, Lr.ctypes.data,
-                     iv.ctypes.data, dv.ctypes.data, F22.ctypes.data, iv[2:].ctypes.data)
-            chars[0] = ord('L')  # keeps ``chars`` alive past the calls above
-        uflow[j] = fetest(fe_under) != 0
+            for K in range(ntk):
+                for I in range(nt):
+                    EL[EL_off[j] + I + nt * K] = E[I, K]
+            nr = nt - ntk
+            for J in range(nr):
+                for I in range(nr):
+                    EU[EU_off[j] + I + nr * J] = E[ntk + I, ntk + J]
+            # the node's exceptions: factor block first, then update matrix (keys sorted)
+            c = xcount[bid]
+            if c + x1 > len(KB[bid]):
+                cap = max(2 * len(KB[bid]), c + x1 + 64)
+                nk = np.empty(cap, dtype=np.int64)
+                nm = np.empty(cap)
+                ne = np.empty(cap, dtype=np.int64)
+                nk[:c] = KB[bid][:c]
+                nm[:c] = MB[bid][:c]
+                ne[:c] = EB[bid][:c]
+                KB[bid] = nk
+                MB[bid] = nm
+                EB[bid] = ne
+            kb = KB[bid]
+            mb = MB[bid]
+            eb = EB[bid]
+            nl = 0
+            for x in range(x1):
+                kb[c + x] = xk[x]
+                mb[c + x] = xm[x]
+                eb[c + x] = xe[x]
+                if (xk[x] >> 32) < ntk * nt:
+                    nl += 1
+            xn[j] = x1
+            xu[j] = nl
+            xcount[bid] = c + x1
         if has_u[j] and not keep[j]:
             D = stack[sp:sp + b * b]
             for jj in range(b):
@@ -127,6 +197,21 @@ def _numeric(order, compute, moves, level, dlut, node_ptr, perm, cpos, ring_ptr,
             sp += b * b
     return -1
 
+
+@njit(cache=True, nogil=True)
+def _max_front(node_ptr, ring_ptr):
+    m = 0
+    for j in range(len(node_ptr) - 1):
+        m = max(m, node_ptr[j + 1] - node_ptr[j] + ring_ptr[j + 1] - ring_ptr[j])
+    return m
+
+
+@njit(cache=True, nogil=True)
+def _max_children(child_ptr):
+    m = 0
+    for j in range(len(child_ptr) - 1):
+        m = max(m, child_ptr[j + 1] - child_ptr[j])
+    return m
 
 
 @njit(cache=True, nogil=True)

@@ -8,6 +8,7 @@ import math
 
 import numpy as np
 from numba import njit
+from numba.typed import List
 
 from . import _kernels as K
 
@@ -22,6 +23,8 @@ _ZE = K.ZERO_YE
 _P2N = np.array([math.ldexp(1.0, -i) for i in range(1101)])
 _HI = 2.0 ** 64
 _LO = 2.0 ** -64
+#: exponent of an all-zero tile (see ._extended.ZERO)
+_ZT = -(1 << 30)
 
 
 @njit(cache=True, nogil=True)
@@ -99,8 +102,130 @@ def _forward_node_exact(j, c0, node_ptr, ring_ptr, rpos, Lb, Xm, Xe):
                 _acc(Xm, Xe, p0 + r if r < k else rpos[q0 + r - k], -lv * mq, eq)
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _node_tiles(j, tl):
+    """(nt, ntk, tile boundaries, offset of the node's factor-block exponents) of node j."""
+    tile_ptr, tbs, ntks, EL, EL_off, EU, EU_off, isext = tl
+    nt = tile_ptr[j + 1] - tile_ptr[j]
+    o = tile_ptr[j] + j
+    return nt, ntks[j], tbs[o:o + nt + 1], EL_off[j]
+
+
 @njit(cache=True, nogil=True)
-def _forward_pos(gp, j0, node_ptr, ring_ptr, rpos, parent, Lb, Xm, Xe, path, yP, yR):
+def _forward_node_ext(j, c0, node_ptr, ring_ptr, rpos, Lb, Xm, Xe, tl, xc):
+    """Node j (extended: tile exponents, exceptions) of ``L w = e_g`` term by term."""
+    p0 = node_ptr[j]
+    k = node_ptr[j + 1] - p0
+    q0 = ring_ptr[j]
+    m = k + ring_ptr[j + 1] - q0
+    Lx = Lb[j]
+    nt, ntk, tb, eo = _node_tiles(j, tl)
+    EL = tl[3]
+    xbuf, xs, xn, xu, KB, MB, EB = xc
+    B = xbuf[j]
+    x0 = xs[j]
+    x1 = x0 + xu[j]
+    K = 0
+    for c in range(c0, k):
+        while tb[K + 1] <= c:
+            K += 1
+        q = p0 + c
+        if Xm[q] == 0.0:
+            continue
+        base = c * m
+        _put(Xm, Xe, q, Xm[q] / Lx[base + c], Xe[q])  # the diagonal tile is in units of 1
+        mq = Xm[q]
+        eq = Xe[q]
+        for I in range(K, nt):
+            E = EL[eo + I + nt * K]
+            if E == _ZT:
+                continue
+            for r in range(max(tb[I], c + 1), tb[I + 1]):
+                lv = Lx[base + r]
+                if lv != 0.0:
+                    fm, fe = math.frexp(-lv)
+                    _acc(Xm, Xe, p0 + r if r < k else rpos[q0 + r - k], fm * mq, eq + E + fe)
+        if x1 > x0:
+            cl = c - tb[K]
+            for x in range(x0, x1):
+                key = KB[B][x]
+                tk = key >> 32
+                if tk // nt == K and ((key >> 16) & 0xFFFF) == cl:
+                    r = tb[tk - K * nt] + (key & 0xFFFF)
+                    _acc(Xm, Xe, p0 + r if r < k else rpos[q0 + r - k], MB[B][x] * mq, eq + EB[B][x])
+
+
+@njit(cache=True, nogil=True)
+def _backward_node_ext(j, node_ptr, ring_ptr, Lb, mP, eP, mR, eR, tl, xc):
+    """Node j (extended) of ``L^T x = z`` term by term: z in (mP, eP) on entry, x on exit;
+    the ring's x in (mR, eR)."""
+    p0 = node_ptr[j]
+    k = node_ptr[j + 1] - p0
+    m = k + ring_ptr[j + 1] - ring_ptr[j]
+    Lx = Lb[j]
+    nt, ntk, tb, eo = _node_tiles(j, tl)
+    EL = tl[3]
+    xbuf, xs, xn, xu, KB, MB, EB = xc
+    B = xbuf[j]
+    x0 = xs[j]
+    x1 = x0 + xu[j]
+    K = ntk - 1
+    for c in range(k - 1, -1, -1):
+        while tb[K] > c:
+            K -= 1
+        base = c * m
+        s = mP[c]
+        Ec = eP[c] if s != 0.0 else _ZE
+        for I in range(K, nt):
+            E = EL[eo + I + nt * K]
+            if E == _ZT:
+                continue
+            for r in range(max(tb[I], c + 1), tb[I + 1]):
+                lv = Lx[base + r]
+                if lv == 0.0:
+                    continue
+                if r < k:
+                    mr = mP[r]
+                    er = eP[r]
+                else:
+                    mr = mR[r - k]
+                    er = eR[r - k]
+                if mr == 0.0:
+                    continue
+                fm, fe = math.frexp(-lv)
+                s, Ec = _add_aligned(s, Ec, fm * mr, er + E + fe)
+                if s > 1e200:
+                    s, e2 = math.frexp(s)
+                    Ec += e2
+        if x1 > x0:
+            cl = c - tb[K]
+            for x in range(x0, x1):
+                key = KB[B][x]
+                tk = key >> 32
+                if tk // nt == K and ((key >> 16) & 0xFFFF) == cl:
+                    r = tb[tk - K * nt] + (key & 0xFFFF)
+                    if r < k:
+                        mr = mP[r]
+                        er = eP[r]
+                    else:
+                        mr = mR[r - k]
+                        er = eR[r - k]
+                    if mr != 0.0:
+                        s, Ec = _add_aligned(s, Ec, MB[B][x] * mr, er + EB[B][x])
+                        if s > 1e200:
+                            s, e2 = math.frexp(s)
+                            Ec += e2
+        if s == 0.0:
+            mP[c] = 0.0
+            eP[c] = _ZE
+        else:
+            mm, e2 = math.frexp(s / Lx[base + c])
+            mP[c] = mm
+            eP[c] = Ec + e2
+
+
+@njit(cache=True, nogil=True)
+def _forward_pos(gp, j0, node_ptr, ring_ptr, rpos, parent, Lb, Xm, Xe, path, yP, yR, tl, xc):
     """``L w = e_gp`` along gp's node and its ancestors (w zero on entry).
 
     Vectors are position-indexed mantissa ``Xm`` and binary exponent ``Xe``.
@@ -128,7 +253,10 @@ def _forward_pos(gp, j0, node_ptr, ring_ptr, rpos, parent, Lb, Xm, Xe, path, yP,
         for t in range(c0, k):
             if Xm[p0 + t] != 0.0 and Xe[p0 + t] > E:
                 E = Xe[p0 + t]
-        if E != _ZE:
+        if E != _ZE and tl[7][j]:
+            redone += 1
+            _forward_node_ext(j, c0, node_ptr, ring_ptr, rpos, Lb, Xm, Xe, tl, xc)
+        elif E != _ZE:
             for t in range(c0, k):
                 d = E - Xe[p0 + t]
                 yP[t] = Xm[p0 + t] * _P2N[d] if d <= 1100 else 0.0
@@ -178,7 +306,7 @@ def _forward_pos(gp, j0, node_ptr, ring_ptr, rpos, parent, Lb, Xm, Xe, path, yP,
 
 
 @njit(cache=True, nogil=True)
-def _backward_pos(node_ptr, ring_ptr, rpos, Lb, Xm, Xe, yP, yR, mR, eR, mP, eP):
+def _backward_pos(node_ptr, ring_ptr, rpos, Lb, Xm, Xe, yP, yR, mR, eR, mP, eP, tl, xc):
     """In-place ``L^T x = z`` (x, z >= 0, position-indexed mantissa/exponent).
 
     Each front runs in double scaled by its largest input exponent; it is
@@ -214,6 +342,13 @@ def _backward_pos(node_ptr, ring_ptr, rpos, Lb, Xm, Xe, yP, yR, mR, eR, mP, eP):
                 E = eP[t]
         if E == _ZE:
             continue  # all inputs zero: the outputs are exactly zero
+        if tl[7][j]:
+            redone += 1
+            _backward_node_ext(j, node_ptr, ring_ptr, Lb, mP, eP, mR, eR, tl, xc)
+            for t in range(k):
+                Xm[p0 + t] = mP[t]
+                Xe[p0 + t] = eP[t]
+            continue
         for t in range(b):
             d = E - eR[t]
             yR[t] = mR[t] * _P2N[d] if d <= 1100 else 0.0
@@ -361,3 +496,26 @@ def _solve_plain(node_ptr, ring_ptr, rpos, Lb, x, yR):
             yP[c] = (yP[c] - s) / Lx[base + c]
 
 
+
+
+@njit(cache=True, nogil=True)
+def _plain_blocks(Lb, node_ptr, ring_ptr, tl):
+    """Lb with every extended node's block as plain doubles (mantissa * 2**E, whatever
+    underflows to 0; exceptions dropped): for the comparison solve only."""
+    out = List()
+    for j in range(len(Lb)):
+        if not tl[7][j]:
+            out.append(Lb[j])
+            continue
+        k = node_ptr[j + 1] - node_ptr[j]
+        m = k + ring_ptr[j + 1] - ring_ptr[j]
+        nt, ntk, tb, eo = _node_tiles(j, tl)
+        a = Lb[j].copy()
+        for K in range(ntk):
+            for I in range(nt):
+                E = tl[3][eo + I + nt * K]
+                for c in range(tb[K], tb[K + 1]):
+                    for r in range(tb[I], tb[I + 1]):
+                        a[r + c * m] = 0.0 if E == _ZT else math.ldexp(a[r + c * m], E)
+        out.append(a)
+    return out

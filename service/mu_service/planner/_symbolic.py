@@ -230,3 +230,60 @@ def _compute_set(affected, keep, has_u, child_ptr, child):
     return comp
 
 
+
+
+@njit(cache=True, nogil=True)
+def _tiles(node_ptr, cells, ring_ptr, ring, w, size, jump):
+    """Tile partition of every front, for the extended-range fronts.
+
+    A front's variables (pivots, then ring, in elimination order) are cut into
+    tiles of at most ``size`` consecutive variables; a tile also ends at the
+    pivot/ring boundary and where two consecutive variables are more than
+    ``jump`` cells apart (Chebyshev), so that a tile covers one stretch of a
+    grid line: the entries of a tile pair then span a bounded range (entries
+    decay with the distance between their cells).  Returns ``tile_ptr`` (per
+    node, into ``tb``), ``tb`` (each node's boundaries, front positions, 0 and
+    ``m`` included) and ``ntk`` (pivot tiles per node).
+    """
+    nn = len(node_ptr) - 1
+    cnt = np.zeros(nn + 1, dtype=np.int64)
+    for stage in range(2):
+        if stage == 1:
+            tile_ptr = np.cumsum(cnt)
+            tb = np.empty(tile_ptr[nn] + nn, dtype=np.int32)
+            ntk = np.zeros(nn, dtype=np.int32)
+        for j in range(nn):
+            p0 = node_ptr[j]
+            k = node_ptr[j + 1] - p0
+            q0 = ring_ptr[j]
+            m = k + ring_ptr[j + 1] - q0
+            t = 0
+            if stage == 1:
+                o = tile_ptr[j] + j
+                tb[o] = 0
+            start = 0
+            prev = -1
+            for i in range(m):
+                cell = cells[p0 + i] if i < k else ring[q0 + i - k]
+                cut = i == k or i - start >= size
+                if not cut and prev >= 0:
+                    dr = abs(cell // w - prev // w)
+                    dc = abs(cell % w - prev % w)
+                    cut = max(dr, dc) > jump
+                if cut and i > 0:
+                    t += 1
+                    if stage == 1:
+                        tb[o + t] = i
+                        if i == k:
+                            ntk[j] = t
+                    start = i
+                prev = cell
+            if m > 0:
+                t += 1
+                if stage == 1:
+                    tb[o + t] = m
+                    if k == m:
+                        ntk[j] = t
+            if stage == 0:
+                cnt[j + 1] = t
+    return tile_ptr, tb, ntk

@@ -50,10 +50,14 @@ from typing import Callable, Sequence
 
 import numpy as np
 
-from ._blas import _DPOTRF, _DSYRK, _DTRSM, _FE_CLEAR, _FE_TEST, FE_UNDERFLOW, _FlushSubnormals, _blas_threads
+from numba import njit
+from numba.typed import List
+
+from ._blas import _DGEMM, _DPOTRF, _DSYRK, _DTRSM, _FE_CLEAR, _FE_TEST, FE_UNDERFLOW, _FlushSubnormals, _blas_threads
 from ._fronts import _block_list, _copy_list, _count_tiny, _flatten, _numeric, _views
-from ._solves import _ZE, _backward_pos, _forward_pos, _log_to_pos, _output_pos, _path_cells, _solve_plain
-from ._symbolic import _affected_nodes, _compute_set, _stack_need, _symbolic
+from ._solves import (_ZE, _backward_pos, _forward_pos, _log_to_pos, _output_pos, _path_cells, _plain_blocks,
+                      _solve_plain)
+from ._symbolic import _affected_nodes, _compute_set, _stack_need, _symbolic, _tiles
 from .ordering import LEAF, NDTree, nd_tree
 
 TINY = 1e-280
@@ -87,11 +91,14 @@ class SupernodalFactor:
 
     kind = "double"
     LEAF = 16
+    #: tile size of the extended-range fronts (variables), and the jump that ends a tile (cells)
+    TILE = 128
+    JUMP = 16
 
     def __init__(self, free: np.ndarray, *, tree: NDTree | None = None, keep_cells: int = 6000,
                  threads: int = 2, progress: Progress | None = None, stencil: str = "uniform",
                  moves: np.ndarray | None = None, level: np.ndarray | None = None,
-                 dlut: np.ndarray | None = None,
+                 dlut: np.ndarray | None = None, tile: int | None = None, _force_ext: int | None = None,
                  _reuse: "tuple[SupernodalFactor, np.ndarray] | None" = None) -> None:
         from .operator import move_mask, stencil_weights
 
@@ -133,18 +140,52 @@ class SupernodalFactor:
         where[self.cells] = np.arange(n)
         self.rpos = where[self.ring]
         self.tiny_node = np.zeros(nn, dtype=np.int64)
+        #: fronts whose plain double factorization raised the underflow flag
         self.uflow = np.zeros(nn, dtype=np.bool_)
+        # tiles of the extended-range fronts (every node's partition; used where needed)
+        self._stats_lock = threading.Lock()
+        self.tile = int(tile or (_reuse[0].tile if _reuse is not None else self.TILE))
+        self._force_ext = int(_force_ext if _force_ext is not None else
+                              (_reuse[0]._force_ext if _reuse is not None else 1 << 62))
+        self.tile_ptr, self.tbs, self.ntk = _tiles(self.node_ptr, self.cells, self.ring_ptr, self.ring, w,
+                                                   self.tile, self.JUMP)
+        nt = np.diff(self.tile_ptr)
+        nr = nt - self.ntk
+        self.EL_off = _offsets(nt * self.ntk)
+        self.EU_off = _offsets(nr * nr)
+        #: [lossy tiles, suspicious entries recomputed, exceptions, exact terms, updates below range]
+        self.ext_stats = np.zeros(8, dtype=np.int64)
         if _reuse is None:
             # the factor's blocks: views into one flat array
             self.Lb = _block_list(np.empty(int(self.L_off[-1])), self.L_off)
+            self.EL = np.zeros(int(self.EL_off[-1]), dtype=np.int32)
+            self.EU = np.zeros(int(self.EU_off[-1]), dtype=np.int32)
+            self.isext = np.zeros(nn, dtype=np.uint8)
+            self.xbuf = np.zeros(nn, dtype=np.int32)
+            self.xs = np.zeros(nn, dtype=np.int64)
+            self.xn = np.zeros(nn, dtype=np.int64)
+            self.xu = np.zeros(nn, dtype=np.int64)
+            self.KB, self.MB, self.EB = List(), List(), List()
+            self.xcount = np.zeros(0, dtype=np.int64)
             self._factor_full(threads, progress)
-            _count_tiny(self.Lb, np.arange(nn), TINY, self.tiny_node)
+            computed = np.arange(nn)
         else:
             old, affected = _reuse
+            # exponents per node (unaffected nodes keep their tiles; offsets may shift)
+            self.EL = _remap(old.EL, old.EL_off, self.EL_off)
+            self.EU = _remap(old.EU, old.EU_off, self.EU_off)
+            self.isext = old.isext.copy()
+            self.xbuf, self.xs, self.xn, self.xu = old.xbuf.copy(), old.xs.copy(), old.xn.copy(), old.xu.copy()
+            self.KB, self.MB, self.EB = _copy_list(old.KB), _copy_list(old.MB), _copy_list(old.EB)
+            self.xcount = old.xcount.copy()
             computed = self._factor_partial(old, affected)
             self.tiny_node[:] = old.tiny_node
+        if FE_UNDERFLOW == 0:  # pragma: no cover - no status flags here: nothing is proven
             _count_tiny(self.Lb, computed, TINY, self.tiny_node)
-        #: factor entries that may have lost relative accuracy to underflow
+        else:
+            self.tiny_node[computed] = 0
+        #: factor entries not proven exact (0 with the underflow flag: every front is
+        #: plain and flag-free, or extended; see :mod:`._extended`)
         self.tiny = int(self.tiny_node.sum())
         self.seconds = time.perf_counter() - t0
         self._local = threading.local()
@@ -158,23 +199,42 @@ class SupernodalFactor:
         np.cumsum(np.where(keep, b2, 0), out=U_off[1:])
         self.Ub = _block_list(np.empty(int(U_off[-1])), U_off)
 
-    def _run(self, order: np.ndarray, compute: np.ndarray, keep: np.ndarray, Lb: object = None) -> None:
+    def _new_buffers(self, n: int) -> int:
+        """Append n exception buffers (one per thread of a run); returns the first id."""
+        first = len(self.KB)
+        for _ in range(n):
+            self.KB.append(np.empty(64, dtype=np.int64))
+            self.MB.append(np.empty(64))
+            self.EB.append(np.empty(64, dtype=np.int64))
+        self.xcount = np.concatenate([self.xcount, np.zeros(n, dtype=np.int64)])
+        return first
+
+    def _run(self, order: np.ndarray, compute: np.ndarray, keep: np.ndarray, Lb: object = None,
+             bid: int = 0) -> None:
         need = _stack_need(order, self.ring_ptr, self.child_ptr, self.child, self.has_u, keep, compute)
         stack = np.empty(max(int(need), 1))
         b = np.diff(self.ring_ptr)[order]
         nk = b[~keep[order]] if len(order) else b
         scratch = np.empty(max(int((nk ** 2).max(initial=1)), 1))
         where = np.empty(self.free.size, dtype=np.int64)
+        stats = np.zeros(8, dtype=np.int64)
+        sym = (self.node_ptr, self.cells, self.cpos, self.ring_ptr, self.ring, self.child_ptr, self.child,
+               self.has_u, keep)
+        op = (self.moves, self.level, self.dlut, float(self.weights[0]), float(self.weights[1]))
+        tl = (self.tile_ptr, self.tbs, self.ntk, self.EL, self.EL_off, self.EU, self.EU_off, self.isext)
+        xc = (self.xbuf, self.xs, self.xn, self.xu, self.KB, self.MB, self.EB)
+        fe = (_FE_CLEAR, _FE_TEST, FE_UNDERFLOW, np.zeros(1))
         prev = _blas_threads(1)
         try:
             with _FlushSubnormals():
-                bad = _numeric(order, compute, self.moves, self.level, self.dlut, self.node_ptr, self.cells, self.cpos, self.ring_ptr,
-                               self.ring, self.child_ptr, self.child, self.has_u, keep, self.Ub,
-                               self.Lb if Lb is None else Lb, stack, scratch, where, _DPOTRF, _DTRSM, _DSYRK,
-                               self.weights[0], self.weights[1], _FE_CLEAR, _FE_TEST, FE_UNDERFLOW, self.uflow)
+                bad = _numeric(order, compute, sym, op, self.Ub, self.Lb if Lb is None else Lb, stack, scratch, where,
+                               (_DPOTRF, _DTRSM, _DSYRK, _DGEMM), fe, tl, xc, bid, self.xcount, self._force_ext,
+                               stats, self.uflow)
         finally:
             if prev > 0:
                 _blas_threads(prev)
+        with self._stats_lock:
+            self.ext_stats += stats
         if bad >= 0:
             from .factor import FactorizationError
 
@@ -215,8 +275,9 @@ class SupernodalFactor:
         self._alloc_u(keep)
         self.keep = keep
         compute = np.ones(nn, dtype=bool)
+        bid = self._new_buffers(threads + 1)
         if threads <= 1 or len(tasks) < 2:
-            self._run(np.arange(nn, dtype=np.int64), compute, keep)
+            self._run(np.arange(nn, dtype=np.int64), compute, keep, bid=bid)
         else:
             bins: list[list[int]] = [[] for _ in range(threads)]
             load = [0.0] * threads
@@ -226,15 +287,15 @@ class SupernodalFactor:
                 load[i] += sub_cost[j]
             errors: list[BaseException] = []
 
-            def work(mine: list[int]) -> None:
+            def work(mine: list[int], tid: int) -> None:
                 try:
                     order = np.concatenate([np.arange(first[j], j + 1) for j in sorted(mine)]) if mine else \
                         np.zeros(0, dtype=np.int64)
-                    self._run(order.astype(np.int64), compute, keep)
+                    self._run(order.astype(np.int64), compute, keep, bid=bid + 1 + tid)
                 except BaseException as e:  # pragma: no cover - re-raised below
                     errors.append(e)
 
-            ths = [threading.Thread(target=work, args=(bn,), daemon=True) for bn in bins]
+            ths = [threading.Thread(target=work, args=(bn, i), daemon=True) for i, bn in enumerate(bins)]
             for t in ths:
                 t.start()
             for t in ths:
@@ -243,7 +304,7 @@ class SupernodalFactor:
                 raise errors[0]
             if progress is not None:
                 progress(0.8)
-            self._run(np.flatnonzero(top).astype(np.int64), compute, keep)
+            self._run(np.flatnonzero(top).astype(np.int64), compute, keep, bid=bid)
 
     def _factor_partial(self, old: "SupernodalFactor", affected: np.ndarray) -> np.ndarray:
         """Recompute the affected fronts; share every other block with ``old``.
@@ -282,7 +343,7 @@ class SupernodalFactor:
         else:
             work = self.Lb
         order = np.flatnonzero(compute).astype(np.int64)
-        self._run(order, compute, keep, work)
+        self._run(order, compute, keep, work, bid=self._new_buffers(1))
         return aff_nodes
 
     def updated(self, free: np.ndarray, changed_rows: np.ndarray, changed_cols: np.ndarray, *,
@@ -298,7 +359,7 @@ class SupernodalFactor:
         """
         aff = _affected_nodes(self.tree.box, self.tree.parent, np.asarray(changed_rows, dtype=np.int64),
                               np.asarray(changed_cols, dtype=np.int64))
-        return SupernodalFactor(free, tree=self.tree, keep_cells=self.keep_cells, stencil=self.stencil,
+        return SupernodalFactor(free, tree=self.tree, keep_cells=self.keep_cells, stencil=self.stencil, tile=self.tile,
                                 moves=moves, level=self.level if level is None else level,
                                 dlut=self.dlut if dlut is None else dlut, _reuse=(self, aff))
 
@@ -335,6 +396,12 @@ class SupernodalFactor:
         """All factor blocks concatenated (node order; for tests and comparisons)."""
         return _flatten(self.Lb, self.L_off)
 
+    def _tl(self) -> tuple[np.ndarray, ...]:
+        return (self.tile_ptr, self.tbs, self.ntk, self.EL, self.EL_off, self.EU, self.EU_off, self.isext)
+
+    def _xc(self) -> tuple[object, ...]:
+        return (self.xbuf, self.xs, self.xn, self.xu, self.KB, self.MB, self.EB)
+
     def _work(self) -> tuple[np.ndarray, ...]:
         w = getattr(self._local, "work", None)
         if w is None:
@@ -349,7 +416,7 @@ class SupernodalFactor:
     def _forward(self, gp: int, Xm: np.ndarray, Xe: np.ndarray) -> tuple[np.ndarray, int]:
         path, yP, yR = self._work()[:3]
         npath, redone = _forward_pos(gp, int(self.node_of[gp]), self.node_ptr, self.ring_ptr, self.rpos,
-                                     self.tree.parent, self.Lb, Xm, Xe, path, yP, yR)
+                                     self.tree.parent, self.Lb, Xm, Xe, path, yP, yR, self._tl(), self._xc())
         self.redone_forward = redone
         return path, npath
 
@@ -384,7 +451,7 @@ class SupernodalFactor:
                     z[idx] = np.logaddexp(z[idx], vals + logc[a])
             _log_to_pos(z, Xm, Xe)
         self.redone = _backward_pos(self.node_ptr, self.ring_ptr, self.rpos, self.Lb, Xm, Xe,
-                                    yP, yR, mR, eR, mP, eP)
+                                    yP, yR, mR, eR, mP, eP, self._tl(), self._xc())
         if len(ps) == 1:
             g = int(ps[0])
             mg, eg = float(Xm[g]), int(Xe[g])
@@ -407,10 +474,28 @@ class SupernodalFactor:
         """Plain double-precision ``A^-1 b`` with the same factor (comparison only)."""
         x = np.asarray(b, dtype=np.float64)[self.perm].copy()  # position order
         with np.errstate(all="ignore"):
-            _solve_plain(self.node_ptr, self.ring_ptr, self.rpos, self.Lb, x, self._work()[2])
+            Lb = _plain_blocks(self.Lb, self.node_ptr, self.ring_ptr, self._tl()) if self.isext.any() else self.Lb
+            _solve_plain(self.node_ptr, self.ring_ptr, self.rpos, Lb, x, self._work()[2])
         out = np.empty(self.n)
         out[self.perm] = x
         return out
+
+
+@njit(cache=True, nogil=True)
+def _remap(old, old_off, new_off):
+    """Per-node arrays laid out by ``new_off``, copied from ``old`` where a node's size is unchanged."""
+    out = np.zeros(new_off[-1], dtype=old.dtype)
+    for j in range(len(new_off) - 1):
+        n = new_off[j + 1] - new_off[j]
+        if n == old_off[j + 1] - old_off[j]:
+            out[new_off[j]:new_off[j + 1]] = old[old_off[j]:old_off[j + 1]]
+    return out
+
+
+def _offsets(sizes: np.ndarray) -> np.ndarray:
+    off = np.zeros(len(sizes) + 1, dtype=np.int64)
+    np.cumsum(sizes, out=off[1:])
+    return off
 
 
 def _combine(fw: list[tuple[np.ndarray, np.ndarray]]) -> np.ndarray:
