@@ -52,6 +52,8 @@ ZERO = -(1 << 30)
 NOLOSS = -(1 << 62)
 #: exponent of zero in the extended accumulators
 _ZA = -(1 << 60)
+#: column-maximum exponent of an all-zero column
+_NOEXP = -(1 << 40)
 #: 2**-i for i = 0..1022 (normal numbers only: a subnormal factor would read as
 #: zero under denormals-are-zero, silently)
 _P2N = np.array([math.ldexp(1.0, -i) for i in range(1023)])
@@ -402,6 +404,9 @@ def _front_ext(j, k, b, m, Ls, F22, tb, nt, ntk, E, lossy, xcnt, rownz, coff, wh
                 u = where[q2]
                 if u > t and E[tof[u], I] < 0:
                     E[tof[u], I] = 0
+    # children: every parent tile pair gets the largest exponent of the entries landing
+    # in it (tile maxima in double per child tile pair, one frexp per tile pair)
+    mxv = np.zeros((nt, nt))
     for ci in range(child_ptr[j], child_ptr[j + 1]):
         ch = child[ci]
         if not has_u[ch]:
@@ -409,32 +414,51 @@ def _front_ext(j, k, b, m, Ls, F22, tb, nt, ntk, E, lossy, xcnt, rownz, coff, wh
         cq = ring_ptr[ch]
         bc = ring_ptr[ch + 1] - cq
         o = coff[ci - child_ptr[j]]
-        if not isext[ch]:
-            lo = tof[where[ring[cq]]]
-            hi = tof[where[ring[cq + bc - 1]]]
-            for J in range(lo, hi + 1):
-                for I in range(J, hi + 1):
-                    if E[I, J] < 0:
-                        E[I, J] = 0
-            continue
-        kc = node_ptr[ch + 1] - node_ptr[ch]
-        ntc = tile_ptr[ch + 1] - tile_ptr[ch]
-        oc = tile_ptr[ch] + ch
-        ntkc = ntks[ch]
-        nrc = ntc - ntkc
+        U = Ub[ch] if o < 0 else stack[o:o + bc * bc]
+        ext = isext[ch]
+        if ext:
+            kc = node_ptr[ch + 1] - node_ptr[ch]
+            ntc = tile_ptr[ch + 1] - tile_ptr[ch]
+            oc = tile_ptr[ch] + ch
+            ntkc = ntks[ch]
+            nrc = ntc - ntkc
+            tb_c = tbs[oc:oc + ntc + 1]
+        else:
+            kc = 0
+            ntc = 1
+            ntkc = 0
+            nrc = 1
+            tb_c = np.array([0, bc], dtype=np.int32)
         for Jc in range(ntkc, ntc):
-            jlo = tof[where[ring[cq + tbs[oc + Jc] - kc]]]
-            jhi = tof[where[ring[cq + tbs[oc + Jc + 1] - 1 - kc]]]
+            t0 = tb_c[Jc] - kc
+            t1 = tb_c[Jc + 1] - kc
+            jlo = tof[where[ring[cq + t0]]]
+            jhi = tof[where[ring[cq + t1 - 1]]]
             for Ic in range(Jc, ntc):
-                ec = EU[EU_off[ch] + (Ic - ntkc) + nrc * (Jc - ntkc)]
+                ec = EU[EU_off[ch] + (Ic - ntkc) + nrc * (Jc - ntkc)] if ext else 0
                 if ec == ZERO:
                     continue
-                ilo = tof[where[ring[cq + tbs[oc + Ic] - kc]]]
-                ihi = tof[where[ring[cq + tbs[oc + Ic + 1] - 1 - kc]]]
+                s0 = tb_c[Ic] - kc
+                s1 = tb_c[Ic + 1] - kc
+                ilo = tof[where[ring[cq + s0]]]
+                ihi = tof[where[ring[cq + s1 - 1]]]
+                for tt in range(t0, t1):
+                    J = tof[where[ring[cq + tt]]]
+                    for t in range(max(s0, tt), s1):
+                        v = abs(U[t + tt * bc])
+                        if v != 0.0:
+                            I = tof[where[ring[cq + t]]]
+                            if v > mxv[I, J]:
+                                mxv[I, J] = v
                 for J in range(jlo, jhi + 1):
                     for I in range(max(ilo, J), ihi + 1):
-                        if ec > E[I, J]:
-                            E[I, J] = ec
+                        if mxv[I, J] != 0.0:
+                            e = ec + math.frexp(mxv[I, J])[1]
+                            if e > E[I, J]:
+                                E[I, J] = e
+                            mxv[I, J] = 0.0
+        if not ext:
+            continue
         xbuf, xs, xn, xu, KB, MB, EB = xc
         B = xbuf[ch]
         for x in range(xs[ch] + xu[ch], xs[ch] + xn[ch]):  # children's exceptions: the largest counts too
@@ -535,6 +559,10 @@ def _front_ext(j, k, b, m, Ls, F22, tb, nt, ntk, E, lossy, xcnt, rownz, coff, wh
     chars = np.array([ord('L'), ord('R'), ord('T'), ord('N')], dtype=np.uint8)
     iv = np.zeros(8, dtype=np.int32)
     dv = np.array([1.0, -1.0, 0.0])
+    mxk = 1
+    for K in range(ntk):
+        mxk = max(mxk, tb[K + 1] - tb[K])
+    cx = np.empty((nt, mxk), dtype=np.int64)
     for K in range(ntk):
         c0 = tb[K]
         nk = tb[K + 1] - c0
@@ -575,49 +603,71 @@ def _front_ext(j, k, b, m, Ls, F22, tb, nt, ntk, E, lossy, xcnt, rownz, coff, wh
                 xk, xm, xe, x1 = _resolve(j, I, K, k, m, b, Ls, F22, tb, nt, ntk, E, lossy, xcnt, rownz, coff, where, sym,
                                           op, Ub, stack, tl, xc, xk, xm, xe, x1, fe, stats)
                 xk, xm, xe, x1 = _absorb(I, K, Ls, off, m, tb, nt, E, xcnt, xk, xm, xe, x1)
-        # rows with a non-zero (or an exception) in this tile column
+        # rows with a non-zero (or an exception) in this tile column, and the
+        # exponent of each column's largest entry per tile (product bounds below)
         for I in range(K, nt):
             for r in range(tb[I], tb[I + 1]):
                 rownz[r, K] = 0
+            for c in range(nk):
+                cx[I, c] = _NOEXP
             if E[I, K] == ZERO and xcnt[I, K] == 0:
                 continue
             for c in range(c0, c0 + nk):
+                mx = 0.0
                 for r in range(max(tb[I], c if I == K else 0), tb[I + 1]):
-                    if Ls[r + c * m] != 0.0:
+                    v = Ls[r + c * m]
+                    if v != 0.0:
                         rownz[r, K] = 1
+                        if abs(v) > mx:
+                            mx = abs(v)
+                if mx != 0.0:
+                    cx[I, c - c0] = math.frexp(mx)[1]
             if xcnt[I, K] > 0:
                 for x in range(x1):
                     key = xk[x]
                     if (key >> 32) == K * nt + I:
                         rownz[tb[I] + (key & 0xFFFF), K] = 1
-        # trailing updates
+        # trailing updates (I, J) -= (I, K) (J, K)^T, in units where the product fits:
+        # every term is at most 2**(E_IK + E_JK + max_c (cx_I[c] + cx_J[c])), and
+        # within a factor nk of it (all terms have one sign)
+        lgk = 1
+        while (1 << lgk) < nk:
+            lgk += 1
         for J in range(K + 1, nt):
-            if E[J, K] == ZERO:
+            if E[J, K] == ZERO and xcnt[J, K] == 0:
                 continue
             nj = tb[J + 1] - tb[J]
             _, offj, _ = _taddr(J, K, ntk, tb, k, m, b)
             for I in range(J, nt):
-                if E[I, K] == ZERO:
+                if E[I, K] == ZERO and xcnt[I, K] == 0:
                     continue
                 ni = tb[I + 1] - tb[I]
                 _, offi, _ = _taddr(I, K, ntk, tb, k, m, b)
                 inf22, off, lda = _taddr(I, J, ntk, tb, k, m, b)
                 A = F22 if inf22 else Ls
-                if E[I, J] == ZERO:
-                    E[I, J] = E[I, K] + E[J, K]
+                Ep = E[I, K] + E[J, K]  # units of the products of the two operands' mantissas
+                bnd = _NOEXP
+                for c in range(nk):
+                    if cx[I, c] != _NOEXP and cx[J, c] != _NOEXP and cx[I, c] + cx[J, c] > bnd:
+                        bnd = cx[I, c] + cx[J, c]
                 if xcnt[I, K] > 0 or xcnt[J, K] > 0:
-                    lossy[I, J] = max(lossy[I, J], E[I, J])
-                d = E[I, K] + E[J, K] - E[I, J]
+                    # an exception's terms are not in the product: below 2**(Ep - 1022)
+                    lossy[I, J] = max(lossy[I, J], Ep)
+                if bnd == _NOEXP:
+                    stats[4] += 1
+                    continue  # no column with a non-zero in both: the product is exactly 0
+                target = max(Ep + bnd + lgk, Ep - 1000)
                 feclear(under)
-                if d > 0:
-                    _scale_tile(A, off, lda, ni, nj, I == J, -d)
-                    E[I, J] += d
-                    d = 0
-                if d < -1022:
-                    lossy[I, J] = max(lossy[I, J], E[I, J])
+                if E[I, J] == ZERO:
+                    E[I, J] = target
+                elif target > E[I, J]:
+                    _scale_tile(A, off, lda, ni, nj, I == J, E[I, J] - target)
+                    E[I, J] = target
+                if Ep + bnd < E[I, J] - 1022:
+                    lossy[I, J] = max(lossy[I, J], E[I, J])  # every term below the destination's range
                     stats[4] += 1
                     continue
-                dv[2] = -_pow2(d)
+                dv[2] = -_pow2(Ep - E[I, J])
                 iv[4] = ni
                 iv[5] = nj
                 iv[6] = lda
@@ -629,7 +679,8 @@ def _front_ext(j, k, b, m, Ls, F22, tb, nt, ntk, E, lossy, xcnt, rownz, coff, wh
                          Ls[offi:].ctypes.data, iv.ctypes.data, Ls[offj:].ctypes.data, iv.ctypes.data,
                          dv.ctypes.data, A[off:].ctypes.data, iv[6:].ctypes.data)
                 if fetest(under) != 0:
-                    lossy[I, J] = max(lossy[I, J], E[I, J])
+                    # products below 2**-1022 in their own units, or results below the destination's
+                    lossy[I, J] = max(lossy[I, J], E[I, J], Ep)
         chars[0] = ord('L')  # keeps ``chars`` alive past the calls above
     # ------------------------------------------------ the update matrix
     for J in range(ntk, nt):
@@ -669,6 +720,8 @@ def _resolve(j, I, J, k, m, b, Ls, F22, tb, nt, ntk, E, lossy, xcnt, rownz, coff
     # suspicious: below 2**-900 of the largest units in which something was lost
     d = lossy[I, J] - 900 - E[I, J] if E[I, J] != ZERO else 0
     thr = np.inf if d >= 0 else _pow2(max(d, -1022))
+    if d > -1022:
+        stats[7] += 1
     for c in range(tb[J], tb[J + 1]):
         for r in range(max(tb[I], c + 1 if I == J else 0), tb[I + 1]):
             pos = off + (r - tb[I]) + (c - tb[J]) * lda
@@ -690,7 +743,9 @@ def _resolve(j, I, J, k, m, b, Ls, F22, tb, nt, ntk, E, lossy, xcnt, rownz, coff
                 am, ae = _pair_sum(am, ae, Ls, m, r, I, c, J, J, tb[J], clim, E, nt, tb, xcnt, xk, xm, xe, x1, fe)
             if am == 0.0:
                 A[pos] = 0.0
+                stats[5] += 1
                 continue
+            stats[6] += 1
             if J < ntk:  # divide by the pivot (diagonal tile, units of 1)
                 am = am / Ls[c + c * m]
             fm, fe2 = math.frexp(am)
