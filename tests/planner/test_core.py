@@ -232,17 +232,23 @@ def test_log_and_double_factors_agree():
 
 # ------------------------------------------------------------- never underflow
 
-def test_one_cell_maze_never_underflows():
+@pytest.mark.parametrize("mode", ["auto", "double"])
+def test_one_cell_maze_never_underflows(mode):
     occ = maze(160, 1, seed=0)  # 321 x 321, 1-cell corridors
     assert occ.shape == (321, 321)
-    p = Planner(occ)
+    p = Planner(occ, mode=mode)
     f0 = p.factor
-    # the supernodal factor's fronts that leave double range are extended (tile
-    # exponents): the factor is provably exact, no log-domain fallback
-    assert p.factor_kind == "double" and f0.exact and f0.isext.any()
+    if mode == "auto":
+        # most entries of the dense fronts are exact zeros here: the scalar
+        # log-domain factor is faster, and chosen up front
+        assert p.factor_kind == "log" and "exact recomputation" in p.factor_choice
+    else:
+        # the supernodal fronts that leave double range are extended (tile exponents)
+        assert p.factor_kind == "double" and f0.isext.any()
+    assert f0.exact
     goal = (1, 1)
     f = p.field(goal)
-    assert p.factor is f0 and f.method.startswith("double-factor")
+    assert p.factor is f0 and f.method.startswith(f"{p.factor_kind}-factor")
     lm = f.log_mu
     assert np.all(np.isfinite(lm[~occ])), "a connected cell got log mu = -inf"
     assert lm[~occ].min() < -20000  # far beyond double range: mu ~ exp(-20000)
@@ -319,16 +325,15 @@ def _certificate(p, log_mu, gmask):
                              p._free_rows, p._free_cols, *p.weights)
 
 
-@pytest.mark.parametrize("cells, width", [(64, 1), (30, 3)])
-def test_certificate_in_extended_range_matches_the_log_domain_reference(cells, width):
+@pytest.mark.parametrize("cells, width, kind", [(64, 1, "log"), (64, 1, "double"), (30, 3, "double")])
+def test_certificate_in_extended_range_matches_the_log_domain_reference(cells, width, kind):
     # narrow corridors: most cells underflow double, so most of the certificate
-    # runs in extended exponent range (on the 1-cell maze, the factor's top
-    # fronts too)
+    # runs in extended exponent range (and so do the factor's top fronts)
     occ = maze(cells, width, seed=3)
-    p = Planner(occ)
+    p = Planner(occ, mode="auto" if kind == "log" else kind)
     g = (1, 1)
     f = p.field(g)
-    assert p.factor_kind == "double" and p.factor.exact
+    assert p.factor_kind == kind and p.factor.exact
     from mu_service.planner import _kernels as K
 
     deep = np.isfinite(f.log_mu) & (f.log_mu < -800)

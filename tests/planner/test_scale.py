@@ -304,7 +304,7 @@ def test_verify_settles_the_factor_before_any_query(monkeypatch):
     assert p.verify() == "log"
     assert p.factor_kind == "log"
     # with the flags, the extended fronts make it exact: nothing to settle
-    q = Planner(occ)
+    q = Planner(occ, mode="double")
     assert q.factor.exact and q.factor.isext.any() and q.verify() == "double"
     # an open map's double factor has nothing to check
     q = Planner(random_obstacles(30, 30, 0.1, seed=1))

@@ -15,7 +15,7 @@ from ._symbolic import _max_ring
 
 @njit(cache=True, nogil=True)
 def _numeric(order, compute, sym, op, Ub, Lb, stack, scratch, where, blas, fe, tl, xc, bid, xcount, force_ext,
-             stats, uflow):
+             stats, uflow, budget, abort):
     """Factor the fronts ``order`` (postorder) where ``compute``; returns -1 or a failed node.
 
     ``sym = (node_ptr, cells, cpos, ring_ptr, ring, child_ptr, child, has_u, keep)``;
@@ -36,6 +36,9 @@ def _numeric(order, compute, sym, op, Ub, Lb, stack, scratch, where, blas, fe, t
     extended range by tiles (:func:`._extended._front_ext`); ``tl``/``xc`` (see
     :class:`._extended.ExtState`) receive its tile exponents and exceptions, the
     exceptions going to buffer ``bid`` (count ``xcount[bid]``).
+
+    Returns -2 (and sets ``abort[0]``) once this run's suspicious entries
+    (``stats[1]``) exceed ``budget``, or when another thread has set ``abort[0]``.
     """
     node_ptr, perm, cpos, ring_ptr, ring, child_ptr, child, has_u, keep = sym
     moves, level, dlut, ws, wd = op
@@ -59,6 +62,8 @@ def _numeric(order, compute, sym, op, Ub, Lb, stack, scratch, where, blas, fe, t
     for j in order:
         if not compute[j]:
             continue
+        if abort[0]:
+            return -2
         p0 = node_ptr[j]
         k = node_ptr[j + 1] - p0
         q0 = ring_ptr[j]
@@ -157,6 +162,9 @@ def _numeric(order, compute, sym, op, Ub, Lb, stack, scratch, where, blas, fe, t
                                              sym, op, Ub, stack, tl, xc, blas, fe, stats)
             if bad >= 0:
                 return j
+            if stats[1] > budget:
+                abort[0] = 1
+                return -2
             for K in range(ntk):
                 for I in range(nt):
                     EL[EL_off[j] + I + nt * K] = E[I, K]

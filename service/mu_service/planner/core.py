@@ -1,10 +1,14 @@
 """The μ-planner: one factorization per map, an exact field per goal, greedy ascent.
 
 Factorization (see :mod:`.supernodal`): a multifrontal Cholesky over the grid's
-nested-dissection box tree with dense BLAS-3 fronts, in double precision; every
-field from it is accepted on its residual certificate, and a map whose
-certificate fails (1-cell mazes: factor entries underflow) switches once to the
-scalar log-domain LDL^T of :mod:`.factor`.
+nested-dissection box tree with dense BLAS-3 fronts, in double precision, and
+fronts whose entries leave double range in extended range (tiles with binary
+exponents, :mod:`._extended`): the factor is provably exact at any map size.
+On mazes with 1-2 cell corridors (most front entries are exact zeros) the
+scalar log-domain LDL^T of :mod:`.factor` is faster and is used instead
+(:data:`MAZE_FRACTION`).  Every field is still accepted on its residual
+certificate; a factor that is not provably exact (no floating-point status
+flags on the platform) switches to the log-domain factor when one fails.
 
 Map updates (for the service)::
 
@@ -41,7 +45,7 @@ from .errors import (
 )
 from .factor import Factorization
 from .field import Field
-from .supernodal import SupernodalFactor, TreeOutgrown
+from .supernodal import ExtendedBudgetExceeded, SupernodalFactor, TreeOutgrown
 from .metrics import obstacle_distance, obstacle_distance_updated
 from .costs import DEFAULT_COST_WEIGHT, as_cost_array, blocked_by_cost, check_cost_weight, cost_levels, diagonal_table
 from .operator import CORNER_RULES, STENCILS, build_operator, free_index, move_mask
@@ -53,6 +57,11 @@ Cell = tuple[int, int]
 #: The default corner rule: a diagonal step needs one of its two orthogonal cells free
 #: (no robot fits between two diagonally touching blocked cells).
 DEFAULT_CORNERS = "no-squeeze"
+
+#: ``mode="auto"``: a map on which more than this fraction of the supernodal factor's
+#: entries needs an exact recomputation (1-2 cell mazes: mostly exact zeros) gets the
+#: scalar log-domain factor instead, which is faster there (bench/results/scale.md)
+MAZE_FRACTION = 0.01
 
 
 def _as_cell(value: Any, what: str) -> Cell:
@@ -102,10 +111,12 @@ class Planner:
     ``grid`` is a :class:`~mu_service.planner.grid.GridMap` (or any object with a
     boolean ``occupied`` array, or the array itself; True = blocked).
 
-    ``mode``: ``"auto"`` (= ``"double"``, the supernodal factor with the
-    log-domain fallback), ``"log"`` (the scalar log-domain factor from the
-    start) or ``"scalar"`` (the previous core's scalar double LDL^T, kept as a
-    reference).  :meth:`updated` builds the planner of a new map version.
+    ``mode``: ``"auto"`` (the supernodal factor, or the scalar log-domain factor
+    on 1-2 cell mazes where it is faster: :attr:`factor_choice` says why),
+    ``"double"`` (the supernodal factor always), ``"log"`` (the scalar
+    log-domain factor from the start) or ``"scalar"`` (the previous core's
+    scalar double LDL^T, kept as a reference).  :meth:`updated` builds the
+    planner of a new map version.
 
     K1 < K2 are the paper's obstacle and goal measures.  The path does not
     depend on them (``log_mu`` is their affine normalisation), but they are kept
@@ -170,14 +181,23 @@ class Planner:
         self._index: np.ndarray | None = None
         self._rowcol: tuple[np.ndarray, np.ndarray] | None = None
         self.factor: Any = None
+        #: why this factor (empty: the default for the mode)
+        self.factor_choice = ""
         if _factor is not None:
             self.factor = _factor
         elif self.n_free:
             if mode in ("auto", "double"):
-                # multifrontal Cholesky by dense fronts (see .supernodal)
+                # multifrontal Cholesky by dense fronts (see .supernodal), extended range where needed
                 keep: dict[str, Any] = {} if self.keep_cells is None else {"keep_cells": self.keep_cells}
-                self.factor = SupernodalFactor(self.free, progress=progress, stencil=stencil, moves=self.moves,
-                                               level=self.level, dlut=self.dlut, **keep)
+                try:
+                    self.factor = SupernodalFactor(self.free, progress=progress, stencil=stencil, moves=self.moves,
+                                                   level=self.level, dlut=self.dlut,
+                                                   max_suspicious=MAZE_FRACTION if mode == "auto" else None, **keep)
+                except ExtendedBudgetExceeded as e:
+                    # 1-2 cell mazes: the scalar log-domain factor is faster (bench/results/scale.md)
+                    self.factor_choice = f"log: {e}"
+                    self.factor = Factorization(self._operator(), nested_dissection(self.free), mode="log",
+                                                progress=progress)
             else:
                 # the scalar up-looking LDL^T: the log-domain factor ("log") and
                 # its double-precision twin kept as a reference ("scalar")

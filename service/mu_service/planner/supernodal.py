@@ -70,6 +70,15 @@ class TreeOutgrown(ValueError):
     """A map update made a leaf of the kept tree too large; build a new tree."""
 
 
+class ExtendedBudgetExceeded(RuntimeError):
+    """More factor entries needed an exact recomputation than ``max_suspicious`` allows.
+
+    On mazes with 1-2 cell corridors most entries of the dense fronts are exact
+    zeros between cells that the box does not connect; the scalar log-domain
+    LDL^T (:mod:`.factor`) exploits that sparsity and is faster there
+    (bench/results/scale.md)."""
+
+
 class SupernodalFactor:
     """``A = L L^T`` of the μ-planner operator of a grid, by dense fronts.
 
@@ -98,7 +107,8 @@ class SupernodalFactor:
     def __init__(self, free: np.ndarray, *, tree: NDTree | None = None, keep_cells: int = 6000,
                  threads: int = 2, progress: Progress | None = None, stencil: str = "uniform",
                  moves: np.ndarray | None = None, level: np.ndarray | None = None,
-                 dlut: np.ndarray | None = None, tile: int | None = None, _force_ext: int | None = None,
+                 dlut: np.ndarray | None = None, tile: int | None = None, max_suspicious: float | None = None,
+                 _force_ext: int | None = None,
                  _reuse: "tuple[SupernodalFactor, np.ndarray] | None" = None) -> None:
         from .operator import move_mask, stencil_weights
 
@@ -144,6 +154,11 @@ class SupernodalFactor:
         self.uflow = np.zeros(nn, dtype=np.bool_)
         # tiles of the extended-range fronts (every node's partition; used where needed)
         self._stats_lock = threading.Lock()
+        #: give up (ExtendedBudgetExceeded) when more than this fraction of the entries
+        #: needs an exact recomputation (None: never)
+        self.max_suspicious = max_suspicious
+        self._budget = (1 << 62) if max_suspicious is None else int(max_suspicious * int(self.L_off[-1]))
+        self._abort = np.zeros(1, dtype=np.uint8)
         self.tile = int(tile or (_reuse[0].tile if _reuse is not None else self.TILE))
         self._force_ext = int(_force_ext if _force_ext is not None else
                               (_reuse[0]._force_ext if _reuse is not None else 1 << 62))
@@ -229,12 +244,17 @@ class SupernodalFactor:
             with _FlushSubnormals():
                 bad = _numeric(order, compute, sym, op, self.Ub, self.Lb if Lb is None else Lb, stack, scratch, where,
                                (_DPOTRF, _DTRSM, _DSYRK, _DGEMM), fe, tl, xc, bid, self.xcount, self._force_ext,
-                               stats, self.uflow)
+                               stats, self.uflow, self._budget, self._abort)
         finally:
             if prev > 0:
                 _blas_threads(prev)
         with self._stats_lock:
             self.ext_stats += stats
+        if bad == -2:
+            raise ExtendedBudgetExceeded(
+                f"{int(self.ext_stats[1])} factor entries needed an exact recomputation, more than "
+                f"{self.max_suspicious:.1%} of {self.nnz}: a map with long 1-2 cell corridors, cheaper in the "
+                "scalar log-domain factor")
         if bad >= 0:
             from .factor import FactorizationError
 
@@ -522,5 +542,5 @@ def _combine(fw: list[tuple[np.ndarray, np.ndarray]]) -> np.ndarray:
         return np.log(c)
 
 
-__all__ = ["SupernodalFactor", "TreeOutgrown", "TINY"]
+__all__ = ["SupernodalFactor", "TreeOutgrown", "ExtendedBudgetExceeded", "TINY"]
 
