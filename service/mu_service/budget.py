@@ -227,8 +227,12 @@ def estimate_map(free: np.ndarray, *, threads: int = 2) -> MapEstimate:
     h, w = free.shape
     cells = h * w
     tree = nd_tree(free, S.SupernodalFactor.LEAF, keep_empty=True)
+    from mu_service.planner.operator import move_mask
+
+    # rings hold the cells with a move into their box: every corner rule's moves are a
+    # subset of "allow"'s, so this bounds every planner of the map
     node_ptr, perm, ring_ptr, ring, child_ptr, child, sub, L_off, cpos = S._symbolic(
-        free, tree.box, tree.kind, tree.line, tree.parent)
+        free, move_mask(free, "allow"), tree.box, tree.kind, tree.line, tree.parent)
     nn = len(tree.kind)
     n = int(node_ptr[-1])
     nring = len(ring)

@@ -312,11 +312,17 @@ def test_an_update_that_may_outgrow_the_tree_needs_room_for_a_fresh_factor(berli
             engine.close()
 
 
-def test_a_switch_to_the_log_factor_is_admitted_on_its_exact_size():
+def test_a_switch_to_the_log_factor_is_admitted_on_its_exact_size(monkeypatch):
     """A 1-cell maze's double factor fails its certificate at verify(): the switch to
-    the log-domain factor is admitted first, on the size of its L, or refused."""
+    the log-domain factor is admitted first, on the size of its L, or refused.
+
+    With the floating-point status flags the extended-range factor is provably exact
+    and never switches; without them (simulated here) it may, and the guard matters."""
+    import mu_service.planner.supernodal as S
     from mu_service.budget import _log_factor_bytes
     from mu_service.planner.generate import maze
+
+    monkeypatch.setattr(S, "FE_UNDERFLOW", 0)
 
     occ = maze(60, 1, seed=0)  # 121 x 121
     grid = GridMap.from_array(occ)

@@ -196,6 +196,7 @@ class Planner:
                 except ExtendedBudgetExceeded as e:
                     # 1-2 cell mazes: the scalar log-domain factor is faster (bench/results/scale.md)
                     self.factor_choice = f"log: {e}"
+                if self.factor is None:  # built outside the except clause: the attempt is freed first
                     self.factor = Factorization(self._operator(), nested_dissection(self.free), mode="log",
                                                 progress=progress)
             else:

@@ -16,10 +16,17 @@ are read straight off the grid.
 ``L`` and of every update matrix is <= 0, so the off-diagonal recurrences
 (triangular solves, Schur updates) only *add* terms of one sign, whatever
 blocking order BLAS uses.  The off-diagonals therefore keep full componentwise
-relative accuracy unless they leave double range; entries below
-:data:`~.factor.TINY` are counted (:attr:`tiny`), and the planner then checks
-every field's residual certificate (and falls back to the log-domain factor
-when one fails, as before).
+relative accuracy unless they leave double range.  Every front is first
+factorized in plain double with flush-to-zero on; when that raised the
+thread's underflow flag (or a child is extended) it is done again by tiles with
+binary exponents (:mod:`._extended`), where every loss is detected and the
+entries it could affect are recomputed exactly: the factor is exact entry by
+entry (:attr:`exact`, ``tiny == 0``).  Without the status flags (an unknown
+platform) nothing is proven: entries below :data:`TINY` are counted in
+:attr:`tiny` and the planner checks the certificates as before.
+``max_suspicious`` makes the factorization give up
+(:class:`ExtendedBudgetExceeded`) on maps where the dense fronts are mostly
+exact zeros (1-2 cell mazes), for which the scalar factor is faster.
 
 Solves are exact at any magnitude: vectors are kept as mantissa and binary
 exponent per unknown, indexed by elimination position (a front's pivots are
@@ -30,8 +37,9 @@ order keeps full relative accuracy).  A front is accepted when every output is
 at least 2^-900 of that scale (anything lost to underflow is then below 2^-140
 relative) or an exact zero, i.e. every one of its terms has a zero factor (the
 cells cut off from the goal); a front that fails the test is redone term by
-term with per-entry exponents.  The forward substitution only visits the
-goal's node and its ancestors.
+term with per-entry exponents, and so is every extended front (its entries
+carry tile exponents and exceptions).  The forward substitution only visits
+the goal's node and its ancestors.
 
 Partial refactorization (:meth:`SupernodalFactor.updated`): the tree geometry
 (boxes, separator lines) is kept across map versions and every cell of the grid
@@ -386,7 +394,7 @@ class SupernodalFactor:
     # ------------------------------------------------------------------ info
     @property
     def exact(self) -> bool:
-        """True when no factor entry came near underflow."""
+        """True when every factor entry is proven exact (see the module docstring)."""
         return self.tiny == 0
 
     @property
