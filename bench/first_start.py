@@ -58,6 +58,7 @@ def one_start(cache: str) -> dict[str, float | bool]:
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--out", default=str(ROOT / "bench" / "results" / "first_start.md"))
+    p.add_argument("--label", default="")
     args = p.parse_args(argv)
     with tempfile.TemporaryDirectory() as cache:
         runs = [one_start(cache), one_start(cache)]
@@ -70,7 +71,7 @@ def main(argv: list[str] | None = None) -> int:
     print(text)
     load = os.getloadavg()
     with open(args.out, "a", encoding="utf-8") as f:
-        f.write(f"\n### {time.strftime('%Y-%m-%d %H:%M')}\n\n{platform.platform()}, {os.cpu_count()} CPUs, "
+        f.write(f"\n### {time.strftime('%Y-%m-%d %H:%M')} {args.label}\n\n{platform.platform()}, {os.cpu_count()} CPUs, "
                 f"load average {load[0]:.2f} {load[1]:.2f} {load[2]:.2f}; `python bench/first_start.py`\n\n"
                 f"{text}\n")
     return 0

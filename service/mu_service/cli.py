@@ -326,6 +326,18 @@ def warm_kernels(say: Any) -> float:
         planner.plan((0, 0), (4, 5), field=planner.field((4, 5)))
         planner.verify()
         _hot.warm()
+        # and the service's own request path, the cached-plan shortcut included (its
+        # kernels take other argument types than the planner's)
+        from mu_schemas import packb
+        from mu_service.engine import Engine
+
+        engine = Engine(cache_mb=1)
+        try:
+            engine.add_map("warm-up", grid, planner=planner)
+            for cached_only in (False, True):
+                engine.handle("plan", "warm-up", packb({"start": [0, 0], "goal": [4, 5]}), cached_only=cached_only)
+        finally:
+            engine.close()
     finally:
         done.set()
     return time.perf_counter() - t0
