@@ -165,3 +165,13 @@ def test_planned_paths_are_valid_and_a_blocked_cell_invalidates_them(corners):
             occ2[mid] = True
             r = check_path(plan.cells, occ2, corners=corners)
             assert len(plan.cells) // 2 in r.invalid
+
+
+def test_a_path_of_far_jumps_is_refused_before_any_work():
+    occ = np.zeros((50, 60), bool)
+    jumps = [(0.0, 0.0), (49.0, 59.0)] * 300
+    with pytest.raises(InvalidRequest, match="grid lines"):
+        check_path(jumps, occ, continuous=True)
+    # a dense path across the map is fine
+    line = [(t * 49 / 500, t * 59 / 500) for t in range(501)]
+    assert check_path(line, occ, continuous=True).valid

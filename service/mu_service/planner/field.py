@@ -18,8 +18,10 @@ class Field:
     cells and cells not connected to the goal.
 
     ``residual`` is the exactness certificate: the maximum over free non-goal
-    cells of |logsumexp(log_mu of the 8 neighbours) - log 8 - log_mu|, i.e. how
-    far the returned field is from being harmonic, in relative terms.
+    cells of |log((1 - k) * sum_j w_j u_j) - log u|, the sum over the cell's
+    moves under the map's corner rule (weights 1/8 each for the paper's stencil)
+    and k its absorption (0 without costs), i.e. how far the returned field is
+    from satisfying its operator's equation, in relative terms.
     """
 
     log_mu: np.ndarray

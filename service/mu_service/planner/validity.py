@@ -364,6 +364,15 @@ def check_path(path: Sequence[Sequence[float]] | np.ndarray, occupied: np.ndarra
     code = np.zeros(n, dtype=np.int64)
     step = np.zeros(n, dtype=np.int64)
     if continuous:
+        # the traversal's work is the grid lines the steps cross: bounded, so that a
+        # path of far jumps cannot hold a worker (a robot's poses are close together)
+        d = np.abs(np.diff(pts, axis=0))
+        work = float(np.minimum(d[:, 0], h + 2).sum() + np.minimum(d[:, 1], w + 2).sum()) if n > 1 else 0.0
+        limit = 4.0 * (n + h + w)
+        if work > limit:
+            raise InvalidRequest(f"the path's steps cross {work:.0f} grid lines, more than the {limit:.0f} a "
+                                 f"path of {n} poses on a {h}x{w} map may (4 x (poses + height + width)): "
+                                 "send poses closer together")
         ts = np.empty(2 * (h + w) + 8)
         met = _check_segments(pts, occ, unk, eff, dist, float(radius_cells), int(max_cost), unk_obstacle, rule,
                               code, step, ts)
