@@ -76,6 +76,25 @@ SMOOTH_MAPS = [ROOT / "maps" / n for n in ("local_minimum.png", "cave.png", "sca
     SHARED / n for n in ("den312d.map", "room-64-64-8.map", "random-64-64-10.map", "warehouse-10-20-10-2-1.map")]
 
 
+READING_MOVINGAI = [
+    "Reading: Moving AI's optimal lengths assume its own rule, \"forbid\" (no corner cutting).  Under"
+    " \"allow\" and \"no-squeeze\" a path can beat the published optimum only by cutting corners, which"
+    " both allow (\"allow\" also squeezes between two blocked cells and reaches cells Moving AI keeps in"
+    " other components, through diagonal gaps); under \"forbid\" no path cuts a corner, none is shorter"
+    " than the optimum, and the cells each goal's field reaches are exactly its 4-connected component, as"
+    " under \"no-squeeze\" (an allowed diagonal there always has a free orthogonal cell).  The"
+    " μ-planner does not minimise length: its field is a harmonic function (the probability that a random"
+    " walk reaches the goal), so its ascent prefers wide passages; the median ratio is about 1.05, with a"
+    " long tail on the street maps, where a wide avenue beats a narrow shortcut.",
+]
+READING_WAREHOUSE = [
+    "Reading: with Nav2's default profile the cost-aware paths meet less than half the binary paths' cost"
+    " for a few per cent more length.  With a 1 m inflation radius every 1.5 m aisle costs at least 65 in"
+    " its middle, a floor no path avoids, so the ratio stays above 0.5 there although the paths keep"
+    " further from the racks.",
+]
+
+
 def uptime() -> str:
     try:
         return " ".join(f"{v:.2f}" for v in os.getloadavg())
@@ -210,7 +229,7 @@ def movingai(per_scen: int, log) -> list[str]:  # type: ignore[no-untyped-def]
                  for r in RULES]
         out.append(f"| {fam} | {n} | " + " | ".join(cells) + " |")
     out += ["", "Longest path relative to its optimum: " + "; ".join(
-        f"`{r}` {worst[r][0]:.3f} ({worst[r][1]})" for r in RULES) + "."]
+        f"`{r}` {worst[r][0]:.3f} ({worst[r][1]})" for r in RULES) + ".", ""] + READING_MOVINGAI
     return out
 
 
@@ -272,7 +291,7 @@ def warehouse_costs(pairs: int, log) -> list[str]:  # type: ignore[no-untyped-de
                      f"{100 * overhead.max():.1f} %"
                      + (f"; the middle of a 1.5 m aisle already costs {floor:.0f} here, for any path" if floor else "")
                      + ".")
-    return out + [""] + notes
+    return out + [""] + notes + [""] + READING_WAREHOUSE
 
 
 # ------------------------------------------------------------- 3. smooth
