@@ -25,8 +25,14 @@ def test_quick_run_writes_the_warehouse_and_smooth_tables(tmp_path):
 
 
 def test_scen_reading_and_families(tmp_path):
-    sys.path.insert(0, str(ROOT / "bench"))
-    import path_quality as pq
+    import importlib.util
+
+    # loaded from its file: bench/ is not put on sys.path (its modules' names, e.g.
+    # service.py, would shadow others for the rest of the session)
+    spec = importlib.util.spec_from_file_location("bench_path_quality", SCRIPT)
+    assert spec is not None and spec.loader is not None
+    pq = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(pq)
 
     scen = tmp_path / "x.map.scen"
     scen.write_text("version 1\n" + "".join(

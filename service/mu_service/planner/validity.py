@@ -93,6 +93,8 @@ def _traverse(p: tuple[float, float], q: tuple[float, float]) -> tuple[list[tupl
             cells.append((r - 1, c))
         if x0 == c:
             cells.append((r, c - 1))
+        if y0 == r and x0 == c:  # a corner point: all four cells
+            cells.append((r - 1, c - 1))
         return cells, corners
     # walk the grid lines crossed, in order of the parameter t along the segment
     ts = {0.0, 1.0}
