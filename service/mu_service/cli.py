@@ -467,6 +467,14 @@ def main(argv: list[str] | None = None) -> int:
                       f"{g.n_free} free, resolution {g.resolution} m, corners {corners}{costs}, version {slot.version}"
                       f"{' (resumed from ' + args.state_dir + ')' if args.state_dir and slot.version else ''}, "
                       f"ready in {time.perf_counter() - t0:.2f} s")
+            if args.memory_mb is not None:
+                mem = engine.budget.map_report(name) or {}
+                kc = mem.get("keep_cells")
+                out.print(f"mu-service: map [bold]{name}[/] holds {mib(mem.get('resident_bytes', 0))} "
+                          f"(estimated {mib(mem.get('estimate_bytes') or 0)} with the factorization), "
+                          + (f"update matrices kept for subtrees of {kc}+ free cells "
+                             f"({mib(mem.get('kept_update_bytes', 0))})" if kc is not None
+                             else "no update matrices kept (every update refactorizes the map)"))
             if stop.is_set():
                 engine.close()
                 return 0
