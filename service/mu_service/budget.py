@@ -114,8 +114,10 @@ class MapEstimate:
     update_peak_bytes: dict[int, int]
     #: one concurrent field solve: per-thread scratch and the field itself
     solve_bytes: int
+    #: of which the scratch each thread keeps per planner once it has solved on it
     #: one cached field
     field_bytes: int
+    scratch_bytes: int = 0
     #: False for :meth:`unknown`
     known: bool = True
 
@@ -252,10 +254,11 @@ def estimate_map(free: np.ndarray, *, threads: int = 2) -> MapEstimate:
     service = 2 * cells
     base = 8 * int(L_off[-1]) + index + planner + service
     # one field solve: the padded u scratch and the factor's work vectors, kept per
-    # thread, plus the field (log mu, goal mask) and the solve's extended vectors
+    # thread and per planner, plus the field (log mu, goal mask), the solve's extended
+    # vectors, the ascent's path buffer (n_free + 1 cells) and the certificate's temporaries
     mx = int(max(k.max(initial=1), b.max(initial=1)))
-    # and the ascent's path buffer (n_free + 1 cells) and the certificate's temporaries
-    solve = 8 * (h + 2) * (w + 2) + 8 * nn + 8 * 7 * mx + 16 * n + 9 * cells + 16 * n + 16 * n + 9 * cells
+    scratch = 8 * (h + 2) * (w + 2) + 8 * nn + 8 * 7 * mx + 16 * n
+    solve = scratch + 9 * cells + 16 * n + 16 * n + 9 * cells
     fieldb = 9 * cells
     kept: dict[int, int] = {}
     fpeak: dict[int, int] = {}
@@ -280,6 +283,7 @@ def estimate_map(free: np.ndarray, *, threads: int = 2) -> MapEstimate:
     del node_ptr, perm, ring_ptr, ring, child_ptr, child, sub, L_off, cpos, tree
     return MapEstimate(height=h, width=w, n_free=n, base_bytes=int(base), kept_bytes=kept,
                        factor_peak_bytes=fpeak, update_peak_bytes=upeak, solve_bytes=int(solve),
+                       scratch_bytes=int(scratch),
                        field_bytes=int(fieldb))
 
 
@@ -369,14 +373,16 @@ class Budget:
         total = self.baseline + (self.cache_request if self.cache_explicit else 0)
         if not maps:
             return total
+        # every thread keeps a scratch per planner (maps and variants) it solved on,
+        # and one solve at a time per thread allocates the rest
         ests = [a.est for a in maps.values()]
-        total += self.workers * max(e.solve_bytes for e in ests)
+        total += self.workers * max(e.solve_bytes - e.scratch_bytes for e in ests)
         transient = 0
         for a in maps.values():
-            total += a.resident()
+            total += a.resident() + self.workers * a.est.scratch_bytes
             transient = max(transient, a.est.transient(a.keep), a.pending)
             for res, tr in a.variants.values():
-                total += res
+                total += res + self.workers * a.est.scratch_bytes
                 transient = max(transient, tr)
         return total + transient
 
