@@ -347,13 +347,19 @@ def _factorize(engine: Any, name: str, grid: Any, console: Any, corners: str = "
                cost_weight: float = 3.0) -> Any:
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
-    with Progress(TextColumn("factorizing [bold]{task.description}"), BarColumn(),
+    label = f"{name} ({grid.height}x{grid.width})"
+    with Progress(TextColumn("{task.fields[what]} [bold]{task.description}"), BarColumn(),
                   TextColumn("{task.percentage:>3.0f}%"), TimeElapsedColumn(), TextColumn("eta"),
                   TimeRemainingColumn(), console=console, transient=True) as progress:
-        task = progress.add_task(f"{name} ({grid.height}x{grid.width})", total=1.0)
-        slot = engine.add_map(name, grid, progress=lambda done: progress.update(task, completed=float(done)),
-                              corners=corners, cost_weight=cost_weight)
-        progress.update(task, completed=1.0)
+        task = progress.add_task(label, total=1.0, what="factorizing")
+
+        def report(done: float) -> None:
+            if done >= 1.0:  # then verify(): certificates, perhaps a switch to the log-domain factor
+                progress.update(task, completed=None, total=None, what="checking the factor of")
+            else:
+                progress.update(task, completed=float(done))
+
+        slot = engine.add_map(name, grid, progress=report, corners=corners, cost_weight=cost_weight)
     return slot
 
 
