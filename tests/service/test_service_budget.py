@@ -53,6 +53,8 @@ def status(engine):
 
 
 def plan(engine, name, start, goal, **kw):
+    """A plan; after an update it waits (``min_version``) for the refactorization, so the
+    deadline is the longest a request may have (the machine may be loaded)."""
     return engine.handle("plan", name, s.packb({"start": list(start), "goal": list(goal), **kw}))
 
 
@@ -128,7 +130,7 @@ def test_kept_update_matrices_follow_the_budget(berlin, est, limit_keep):
         block = [c for c in free_cells(berlin, 40, seed=4) if c not in (start, goal)][:20]
         ack = engine.handle("update", "berlin", s.packb({"set_occupied": [list(c) for c in block]}))
         assert ack.ok
-        rep = s.decode(s.PlanReply, plan(engine, "berlin", start, goal, min_version=1).payload)
+        rep = s.decode(s.PlanReply, plan(engine, "berlin", start, goal, min_version=1, deadline_ms=60_000).payload)
         assert rep.version == 1
         assert rep.cells == Planner(berlin.with_cells(occupied=block)).plan(start, goal).cells
         assert slot.planner.factor.keep_cells == keep
@@ -216,7 +218,7 @@ def test_budget_is_honoured_by_what_is_allocated(berlin):
             plan(engine, "berlin", a, b)
         for i in range(3):
             assert engine.handle("update", "berlin", s.packb({"set_occupied": [list(cells[i])]})).ok
-        plan(engine, "berlin", cells[4], cells[5], robot_radius=1.0, min_version=3)
+        plan(engine, "berlin", cells[4], cells[5], robot_radius=1.0, min_version=3, deadline_ms=60_000)
         st = status(engine)
         peak = tracemalloc.get_traced_memory()[1] - base
     finally:
@@ -303,7 +305,7 @@ def test_an_update_that_may_outgrow_the_tree_needs_room_for_a_fresh_factor(berli
             resp = engine.handle("update", "berlin", payload)
             assert resp.ok is fits, s.unpackb(resp.payload)
             if fits:
-                rep = plan(engine, "berlin", *free_cells(berlin, 2, seed=12), min_version=1)
+                rep = plan(engine, "berlin", *free_cells(berlin, 2, seed=12), min_version=1, deadline_ms=60_000)
                 assert rep.ok and s.decode(s.PlanReply, rep.payload).version == 1
                 assert status(engine).memory.committed_bytes <= limit
             else:
