@@ -15,7 +15,7 @@ from ._symbolic import _max_ring
 
 @njit(cache=True, nogil=True)
 def _numeric(order, compute, sym, op, Ub, Lb, stack, scratch, where, blas, fe, tl, xc, bid, xcount, force_ext,
-             stats, uflow, budget, abort):
+             stats, uflow, budget, abort, sp_io):
     """Factor the fronts ``order`` (postorder) where ``compute``; returns -1 or a failed node.
 
     ``sym = (node_ptr, cells, cpos, ring_ptr, ring, child_ptr, child, has_u, keep)``;
@@ -35,7 +35,8 @@ def _numeric(order, compute, sym, op, Ub, Lb, stack, scratch, where, blas, fe, t
     (or its size reaches ``force_ext``) it is assembled again and factorized in
     extended range by tiles (:func:`._extended._front_ext`); ``tl``/``xc`` (see
     :class:`._extended.ExtState`) receive its tile exponents and exceptions, the
-    exceptions going to buffer ``bid`` (count ``xcount[bid]``).
+    exceptions going to buffer ``bid`` (count ``xcount[bid]``).  ``sp_io[0]``: the
+    stack's height on entry and exit (an order may run in several calls).
 
     Returns -2 (and sets ``abort[0]``) once this run's suspicious entries
     (``stats[1]``) exceed ``budget``, or when another thread has set ``abort[0]``.
@@ -58,7 +59,7 @@ def _numeric(order, compute, sym, op, Ub, Lb, stack, scratch, where, blas, fe, t
     coff = np.empty(1 + _max_children(child_ptr), dtype=np.int64)
     E0 = np.zeros((1, 1), dtype=np.int64)  # a plain front: one tile, exponent 0
     tof0 = np.zeros(1 + _max_front(node_ptr, ring_ptr), dtype=np.int64)
-    sp = 0
+    sp = sp_io[0]
     for j in order:
         if not compute[j]:
             continue
@@ -203,6 +204,7 @@ def _numeric(order, compute, sym, op, Ub, Lb, stack, scratch, where, blas, fe, t
             for jj in range(b):
                 D[jj * b + jj:(jj + 1) * b] = F22[jj * b + jj:(jj + 1) * b]
             sp += b * b
+    sp_io[0] = sp
     return -1
 
 

@@ -136,6 +136,7 @@ class Planner:
         cost_weight: float = DEFAULT_COST_WEIGHT,
         cost: Any = None,
         keep_cells: int | None = None,
+        log_guard: Callable[["Planner", np.ndarray], None] | None = None,
         _factor: Any = None,
     ) -> None:
         if corners not in CORNER_RULES:
@@ -197,8 +198,10 @@ class Planner:
                     # 1-2 cell mazes: the scalar log-domain factor is faster (bench/results/scale.md)
                     self.factor_choice = f"log: {e}"
                 if self.factor is None:  # built outside the except clause: the attempt is freed first
-                    self.factor = Factorization(self._operator(), nested_dissection(self.free), mode="log",
-                                                progress=progress)
+                    perm = nested_dissection(self.free)
+                    if log_guard is not None:
+                        log_guard(self, perm)  # may refuse (a memory budget)
+                    self.factor = Factorization(self._operator(), perm, mode="log", progress=progress)
             else:
                 # the scalar up-looking LDL^T: the log-domain factor ("log") and
                 # its double-precision twin kept as a reference ("scalar")
@@ -206,6 +209,8 @@ class Planner:
                 perm = nested_dissection(self.free)
                 self.factor = Factorization(A, perm, mode="log" if mode == "log" else "double",
                                             progress=progress)
+        #: called with (planner, elimination order) before any log-domain factor is built
+        self.log_guard = log_guard
         if self.factor is not None:
             self._set_positions(self.factor.perm)
         self.factor_seconds = time.perf_counter() - t0
@@ -339,6 +344,46 @@ class Planner:
                    if self.factor is not None else grids)
 
     @property
+    def peak_bytes(self) -> int:
+        """Accounted high-water mark of the factorization that built this planner (its
+        factor's ``peak_bytes`` beside the planner's masks; a log-domain factor: its size)."""
+        grids = self.occupied.nbytes * 2 + self.moves.nbytes + self.level.nbytes
+        f = self.factor
+        if f is None:
+            return grids
+        if hasattr(f, "peak_bytes"):
+            return int(f.peak_bytes + grids)
+        # the scalar factor: its arrays, plus the operator, its permuted copy and the
+        # symbolic analysis it is built from (about 400 bytes per unknown)
+        return int(self.nbytes + 400 * self.n_free)
+
+    @classmethod
+    def estimate_bytes(cls, grid: Any, *, keep_cells: "int | Sequence[int] | None" = None,
+                       corners: str = DEFAULT_CORNERS, threads: int = 2, cost: Any = None) -> Any:
+        """Memory of ``Planner(grid, keep_cells=..., corners=...)`` before anything large
+        is allocated (:class:`._memory.PlannerEstimate`: ``resident``, ``peak``,
+        ``kept_updates``, ``update_peak``, ``solve``, ``seconds``), from the symbolic
+        analysis only; ``keep_cells`` a sequence gives a dict per threshold."""
+        from ._memory import PlannerEstimate
+
+        occ = np.ascontiguousarray(np.asarray(getattr(grid, "occupied", grid)), dtype=bool)
+        cost_arr, level = _cost_layer(grid, cost, occ.shape)
+        if cost_arr is not None:
+            occ = occ | blocked_by_cost(cost_arr, bool(getattr(grid, "unknown_as_free", False)))
+        free = ~occ
+        h, w = occ.shape
+        kc: Any = 6000 if keep_cells is None else keep_cells
+        est = SupernodalFactor.estimate(free, moves=move_mask(free, corners), keep_cells=kc, threads=threads)
+        n = int(np.count_nonzero(free))
+        grids = 4 * h * w
+        planner = 16 * n + 4 * n + 8 * (h + 1) + 8 * (h + 2) * (w + 2) + grids
+
+        def one(e: Any) -> Any:
+            return PlannerEstimate(factor=e, planner=planner, grids=grids)
+
+        return {k: one(e) for k, e in est.items()} if isinstance(est, dict) else one(est)
+
+    @property
     def distance(self) -> np.ndarray:
         """Obstacle distance of every cell (cells; border counts as boundary)."""
         if self._distance is None:
@@ -415,6 +460,8 @@ class Planner:
     def _switch_to_log(self, failed: Factorization) -> None:
         with self._lock:
             if self.factor is failed:
+                if self.log_guard is not None:
+                    self.log_guard(self, failed.perm)
                 A = self._operator()
                 # same elimination order, so the unknowns' grid positions stay valid
                 factor = Factorization(A, failed.perm, mode="log")

@@ -65,10 +65,15 @@ from ._blas import _DGEMM, _DPOTRF, _DSYRK, _DTRSM, _FE_CLEAR, _FE_TEST, FE_UNDE
 from ._fronts import _block_list, _copy_list, _count_tiny, _flatten, _numeric, _views
 from ._solves import (_ZE, _backward_pos, _forward_pos, _log_to_pos, _output_pos, _path_cells, _plain_blocks,
                       _solve_plain)
+from ._memory import FactorEstimate, index_bytes, plan, transient_bytes, _update_path_entries
+from ._memory import Progress as _Progress
+from ._memory import chunks as _chunks
 from ._symbolic import _affected_nodes, _compute_set, _stack_need, _symbolic, _tiles
 from .ordering import LEAF, NDTree, nd_tree
 
 TINY = 1e-280
+#: bytes per grid cell of the constructor's temporaries (symbolic scratch) counted in the peaks
+_CTOR_TEMP = 16
 
 Progress = Callable[[float], None]
 
@@ -157,6 +162,7 @@ class SupernodalFactor:
         where = np.empty(self.free.size, dtype=np.int64)
         where[self.cells] = np.arange(n)
         self.rpos = where[self.ring]
+        del where, cidx  # before the factorization's peak
         self.tiny_node = np.zeros(nn, dtype=np.int64)
         #: fronts whose plain double factorization raised the underflow flag
         self.uflow = np.zeros(nn, dtype=np.bool_)
@@ -210,6 +216,13 @@ class SupernodalFactor:
         #: factor entries not proven exact (0 with the underflow flag: every front is
         #: plain and flag-free, or extended; see :mod:`._extended`)
         self.tiny = int(self.tiny_node.sum())
+        per = self._transients
+        transient = per[0] if len(per) == 1 else max(sum(per[:-1]), per[-1])
+        #: accounted high-water mark of the factorization that built this factor (bytes):
+        #: its arrays at the end plus the transients that were alive at once (a factor
+        #: made by :meth:`updated`: what it added beside the old factor)
+        self.peak_bytes = int((self.nbytes if _reuse is None else self._index_nbytes() + self.update_bytes)
+                              + transient + _CTOR_TEMP * self.free.size)
         self.seconds = time.perf_counter() - t0
         self._local = threading.local()
         if progress is not None:
@@ -233,7 +246,10 @@ class SupernodalFactor:
         return first
 
     def _run(self, order: np.ndarray, compute: np.ndarray, keep: np.ndarray, Lb: object = None,
-             bid: int = 0) -> None:
+             bid: int = 0, report: "_Progress | None" = None, secs: np.ndarray | None = None) -> int:
+        """Factor ``order`` (postorder) in this thread; returns the bytes of its transient
+        arrays (update-matrix stack, scratch front, scatter map).  With ``report``, the
+        order runs in pieces of about 1/200 of the expected time, each reported."""
         need = _stack_need(order, self.ring_ptr, self.child_ptr, self.child, self.has_u, keep, compute)
         stack = np.empty(max(int(need), 1))
         b = np.diff(self.ring_ptr)[order]
@@ -247,12 +263,20 @@ class SupernodalFactor:
         tl = (self.tile_ptr, self.tbs, self.ntk, self.EL, self.EL_off, self.EU, self.EU_off, self.isext)
         xc = (self.xbuf, self.xs, self.xn, self.xu, self.KB, self.MB, self.EB)
         fe = (_FE_CLEAR, _FE_TEST, FE_UNDERFLOW, np.zeros(1))
+        sp = np.zeros(1, dtype=np.int64)
+        pieces = [(order, 0.0)] if report is None or secs is None else _chunks(order, secs, report.total / 200)
         prev = _blas_threads(1)
+        bad = -1
         try:
             with _FlushSubnormals():
-                bad = _numeric(order, compute, sym, op, self.Ub, self.Lb if Lb is None else Lb, stack, scratch, where,
-                               (_DPOTRF, _DTRSM, _DSYRK, _DGEMM), fe, tl, xc, bid, self.xcount, self._force_ext,
-                               stats, self.uflow, self._budget, self._abort)
+                for piece, t in pieces:
+                    bad = _numeric(piece, compute, sym, op, self.Ub, self.Lb if Lb is None else Lb, stack, scratch,
+                                   where, (_DPOTRF, _DTRSM, _DSYRK, _DGEMM), fe, tl, xc, bid, self.xcount,
+                                   self._force_ext, stats, self.uflow, self._budget, self._abort, sp)
+                    if bad != -1:
+                        break
+                    if report is not None:
+                        report.add(t)
         finally:
             if prev > 0:
                 _blas_threads(prev)
@@ -268,71 +292,42 @@ class SupernodalFactor:
 
             raise FactorizationError(f"front {bad} is not positive definite: "
                                      "the operator is not a nonsingular M-matrix")
+        return int(stack.nbytes + scratch.nbytes + where.nbytes)
 
     def _factor_full(self, threads: int, progress: Progress | None) -> None:
-        nn = len(self.tree.kind)
-        parent = self.tree.parent
-        # cost estimate per node: dense flops of the front
-        k = np.diff(self.node_ptr).astype(np.float64)
-        b = np.diff(self.ring_ptr).astype(np.float64)
-        cost = k ** 3 / 3 + k * k * b + k * b * b + b * b + 50.0
-        sub_cost = cost.copy()
-        first = np.arange(nn)  # first descendant in postorder
-        for j in range(nn):
-            p = parent[j]
-            if p >= 0:
-                sub_cost[p] += sub_cost[j]
-                first[p] = min(first[p], first[j])
-        keep = self.keep.copy()
-        top = np.zeros(nn, dtype=bool)
-        tasks = [int(j) for j in np.flatnonzero(parent < 0)]
-        if threads > 1:
-            # split the most expensive subtrees until the work balances over the threads
-            while True:
-                tasks.sort(key=lambda j: -sub_cost[j])
-                big = tasks[0]
-                kids = self.child[self.child_ptr[big]:self.child_ptr[big + 1]]
-                if len(kids) == 0 or (len(tasks) >= 4 * threads and sub_cost[big] < 0.25 * sub_cost[tasks].sum()):
-                    break
-                tasks.pop(0)
-                top[big] = True
-                tasks.extend(int(c) for c in kids)
-                if len(tasks) > 64:
-                    break
-        keep[tasks] = self.has_u[tasks]  # the top fronts read the tasks' updates from Ux
-        self._alloc_u(keep)
-        self.keep = keep
-        compute = np.ones(nn, dtype=bool)
-        bid = self._new_buffers(threads + 1)
-        if threads <= 1 or len(tasks) < 2:
-            self._run(np.arange(nn, dtype=np.int64), compute, keep, bid=bid)
-        else:
-            bins: list[list[int]] = [[] for _ in range(threads)]
-            load = [0.0] * threads
-            for j in sorted(tasks, key=lambda j: -sub_cost[j]):
-                i = int(np.argmin(load))
-                bins[i].append(j)
-                load[i] += sub_cost[j]
-            errors: list[BaseException] = []
+        p = plan(self.tree.parent, self.child_ptr, self.child, self.node_ptr, self.ring_ptr, self.has_u, self.keep,
+                 threads)
+        self.keep = p.keep
+        self._alloc_u(p.keep)
+        compute = np.ones(len(self.tree.kind), dtype=bool)
+        bid = self._new_buffers(len(p.orders))
+        report = _Progress(progress, float(p.seconds.sum()))
+        if len(p.orders) == 1:
+            self._transients = [self._run(p.orders[0], compute, p.keep, bid=bid, report=report, secs=p.seconds)]
+            return
+        errors: list[BaseException] = []
+        self._transients = [0] * len(p.orders)
 
-            def work(mine: list[int], tid: int) -> None:
-                try:
-                    order = np.concatenate([np.arange(first[j], j + 1) for j in sorted(mine)]) if mine else \
-                        np.zeros(0, dtype=np.int64)
-                    self._run(order.astype(np.int64), compute, keep, bid=bid + 1 + tid)
-                except BaseException as e:  # pragma: no cover - re-raised below
-                    errors.append(e)
+        def work(tid: int) -> None:
+            try:
+                self._transients[tid] = self._run(p.orders[tid], compute, p.keep, bid=bid + 1 + tid, report=report,
+                                                  secs=p.seconds)
+            except BaseException as e:  # pragma: no cover - re-raised below
+                self._abort[0] = 1
+                # without its traceback: the thread's frames would otherwise keep this
+                # factor's arrays alive (a cycle) until a garbage collection
+                errors.append(e.with_traceback(None))
 
-            ths = [threading.Thread(target=work, args=(bn, i), daemon=True) for i, bn in enumerate(bins)]
-            for t in ths:
-                t.start()
-            for t in ths:
-                t.join()
-            if errors:
-                raise errors[0]
-            if progress is not None:
-                progress(0.8)
-            self._run(np.flatnonzero(top).astype(np.int64), compute, keep, bid=bid)
+        ths = [threading.Thread(target=work, args=(i,), daemon=True) for i in range(len(p.orders) - 1)]
+        for t in ths:
+            t.start()
+        for t in ths:
+            t.join()
+        if errors:
+            # raised without a name: no cycle exception -> traceback -> this frame -> exception,
+            # which would keep the failed factor's arrays until a garbage collection
+            raise errors.pop()
+        self._transients[-1] = self._run(p.orders[-1], compute, p.keep, bid=bid, report=report, secs=p.seconds)
 
     def _factor_partial(self, old: "SupernodalFactor", affected: np.ndarray) -> np.ndarray:
         """Recompute the affected fronts; share every other block with ``old``.
@@ -371,7 +366,9 @@ class SupernodalFactor:
         else:
             work = self.Lb
         order = np.flatnonzero(compute).astype(np.int64)
-        self._run(order, compute, keep, work, bid=self._new_buffers(1))
+        self._transients = [self._run(order, compute, keep, work, bid=self._new_buffers(1))]
+        # new blocks of this factor (the rest is shared with ``old``) and the work columns
+        self.update_bytes = 8 * int(offL[-1] + offU[-1] + (offR[-1] if redo_nodes.size else 0))
         return aff_nodes
 
     def updated(self, free: np.ndarray, changed_rows: np.ndarray, changed_cols: np.ndarray, *,
@@ -407,18 +404,83 @@ class SupernodalFactor:
         """Entries of the kept update matrices (for partial refactorization)."""
         return int((np.diff(self.ring_ptr) ** 2)[self.keep].sum())
 
+    def _index_nbytes(self) -> int:
+        arrays = (self.L_off, self.node_ptr, self.cells, self.ring_ptr, self.ring,
+                  self.child_ptr, self.child, self.sub, self.cpos, self.rpos, self.perm, self.iperm, self.node_of,
+                  self.has_u, self.keep, self.tiny_node, self.tree.box, self.tree.kind, self.tree.line,
+                  self.tree.parent, self.moves, self.level, self.dlut, self.tile_ptr, self.tbs, self.ntk,
+                  self.EL_off, self.EU_off, self.EL, self.EU, self.isext, self.xbuf, self.xs, self.xn, self.xu,
+                  self.uflow, self.ext_stats)
+        return int(sum(a.nbytes for a in arrays))
+
+    @property
+    def exception_bytes(self) -> int:
+        """Memory of the exception buffers (extended fronts' values below their tiles' range)."""
+        return int(sum(a.nbytes for a in self.KB) + sum(a.nbytes for a in self.MB) + sum(a.nbytes for a in self.EB))
+
+    @property
+    def kept_bytes(self) -> int:
+        """Memory of the kept update matrices (partial refactorization)."""
+        return 8 * self.update_entries
+
     @property
     def nbytes(self) -> int:
-        """Memory of the factor, kept update matrices and index arrays.
+        """Memory of the factor, kept update matrices, exceptions and index arrays.
 
         A factor made by :meth:`updated` shares its unaffected blocks with the
         one it came from; they are counted in both.
         """
-        arrays = (self.L_off, self.node_ptr, self.cells, self.ring_ptr, self.ring,
-                  self.child_ptr, self.child, self.sub, self.cpos, self.rpos, self.perm, self.iperm, self.node_of,
-                  self.has_u, self.keep, self.tiny_node, self.tree.box, self.tree.kind, self.tree.line,
-                  self.tree.parent, self.moves, self.level, self.dlut)
-        return int(sum(a.nbytes for a in arrays)) + 8 * (self.nnz + self.update_entries)
+        return self._index_nbytes() + self.exception_bytes + 8 * self.nnz + self.kept_bytes
+
+    @classmethod
+    def estimate(cls, free: np.ndarray, *, moves: np.ndarray | None = None, keep_cells: "int | Sequence[int]" = 6000,
+                 threads: int = 2, tile: int | None = None) -> "FactorEstimate | dict[int, FactorEstimate]":
+        """The memory of ``SupernodalFactor(free, moves=moves, keep_cells=...)`` before
+        anything large is allocated: the nested-dissection tree and the symbolic
+        analysis only (about 100 bytes per cell, released on return).
+
+        ``keep_cells`` may be a sequence: one estimate per threshold (a dict), from
+        one symbolic pass.  The figures are the factor's own arrays, computed from
+        the same plan the factorization follows (:mod:`._memory`); exceptions (a few
+        kB) are not included.  A 1-2 cell maze in ``Planner(mode="auto")`` may end
+        on the scalar log-domain factor instead, which is smaller there.
+        """
+        from .operator import move_mask
+
+        free = np.ascontiguousarray(free, dtype=np.bool_)
+        h, w = free.shape
+        moves = move_mask(free) if moves is None else np.ascontiguousarray(moves, dtype=np.uint8)
+        tree = nd_tree(free, cls.LEAF, keep_empty=True)
+        node_ptr, cells, ring_ptr, ring, child_ptr, child, sub, L_off, cpos = _symbolic(
+            free, moves, tree.box, tree.kind, tree.line, tree.parent)
+        tile_ptr, tbs, ntk = _tiles(node_ptr, cells, ring_ptr, ring, w, int(tile or cls.TILE), cls.JUMP)
+        nn = len(tree.kind)
+        n = int(node_ptr[-1])
+        b = np.diff(ring_ptr)
+        b2 = b.astype(np.int64) ** 2
+        nt = np.diff(tile_ptr)
+        nr = nt - ntk
+        has_u = (b > 0) & (sub > 0)
+        index = index_bytes(h, w, n, nn, len(ring), len(child), int(tile_ptr[-1]), int((nt * ntk).sum()),
+                            int((nr * nr).sum()))
+        factor = 8 * int(L_off[-1]) + index + 64 * 24 * (threads + 2)
+        Lsz = np.diff(L_off)
+        k = np.diff(node_ptr)
+        mx = int(max(k.max(initial=1), b.max(initial=1)))
+        solve = 8 * (nn + 1) + 8 * 6 * mx + 32 * n
+        single = int(_stack_need(np.arange(nn, dtype=np.int64), ring_ptr, child_ptr, child, has_u,
+                                 has_u & (sub >= np.iinfo(np.int64).max), np.ones(nn, dtype=np.bool_)))
+        out: dict[int, FactorEstimate] = {}
+        choices = [int(keep_cells)] if isinstance(keep_cells, (int, np.integer)) else [int(x) for x in keep_cells]
+        for kc in choices:
+            p = plan(tree.parent, child_ptr, child, node_ptr, ring_ptr, has_u, has_u & (sub >= kc), threads)
+            transient, one = transient_bytes(p, h * w)
+            path = int(_update_path_entries(tree.parent, child_ptr, child, Lsz, b2, has_u, p.keep))
+            upd = index + 8 * path + 8 * (min(single, int(sum(p.stacks))) + max(p.scratch) + h * w)
+            out[kc] = FactorEstimate(keep_cells=kc, free_cells=n, factor=factor, kept_updates=8 * int(b2[p.keep].sum()),
+                                     transient=transient + _CTOR_TEMP * h * w, update_peak=upd + _CTOR_TEMP * h * w,
+                                     solve=solve, seconds=float(p.seconds.sum()))
+        return out[choices[0]] if isinstance(keep_cells, (int, np.integer)) else out
 
     def entries(self) -> np.ndarray:
         """All factor blocks concatenated (node order; for tests and comparisons)."""
