@@ -75,11 +75,17 @@ def test_log_guard_runs_before_the_log_domain_factor_and_may_refuse():
     seen: list[tuple[int, int]] = []
 
     def guard(planner: Planner, perm: np.ndarray) -> None:
-        assert planner.factor is None  # nothing large built yet
+        # the constructor asks before building anything large; updated() asks with the old
+        # planner (the new log factor would be built beside it)
+        assert planner.factor is None or planner.factor_kind == "log"
         seen.append((planner.n_free, len(perm)))
 
     p = Planner(occ, log_guard=guard)
     assert p.factor_kind == "log" and seen == [(p.n_free, p.n_free)]
+    new = occ.copy()
+    new[1, 2] = ~new[1, 2]
+    q = p.updated(new)  # a maze update builds a new log-domain factor: asked first too
+    assert q.factor_kind == "log" and len(seen) == 2 and seen[1][1] == q.n_free and q.log_guard is guard
 
     class Refused(MemoryError):
         pass

@@ -289,7 +289,8 @@ class Planner:
         if cost is None and getattr(grid_or_occupied, "cost", None) is None and not hasattr(grid_or_occupied, "level"):
             cost = self.cost  # a bare occupancy: the cost layer stays
         kw: dict[str, Any] = dict(k1=self.k1, k2=self.k2, stencil=self.stencil, corners=self.corners,
-                                  cost_weight=self.cost_weight, cost=cost, keep_cells=self.keep_cells)
+                                  cost_weight=self.cost_weight, cost=cost, keep_cells=self.keep_cells,
+                                  log_guard=self.log_guard)
         if occ.shape != self.shape or self.factor is None or not np.any(~occ):
             return Planner(grid_or_occupied, mode=self.mode, **kw)
         new_cost, level = _cost_layer(grid_or_occupied, cost, occ.shape)
@@ -315,8 +316,11 @@ class Planner:
             except TreeOutgrown:
                 factor = None
         elif self.factor.kind == "log":
+            perm = nested_dissection(free)
+            if self.log_guard is not None:  # a new log factor beside this one (same size to ~the change)
+                self.log_guard(self, perm)
             A = self._operator(free, move_mask(free, self.corners), level)
-            factor = Factorization(A, nested_dissection(free), mode="log")
+            factor = Factorization(A, perm, mode="log")
         if factor is None:
             p = Planner(grid_or_occupied, mode=self.mode, **kw)
         else:
