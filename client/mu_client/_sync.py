@@ -407,7 +407,7 @@ class PlannerClient(BaseClient):
         ``rects`` are :class:`mu_schemas.Rect`, ``(r0, c0, r1, c1[, occupied])`` or
         ``{"r0": .., "c0": .., "r1": .., "c1": .., "cost": C}`` (a cost rectangle);
         ``set_cost`` are ``(row, col, cost)`` triples (Nav2 units: 253/254, and 255
-        unless unknown cells are free, block the cell, other costs free it);
+        unless unknown cells are free, block the cell; no cost frees one: set_free does);
         ``grid`` replaces the whole grid (2-D array, nonzero = occupied), and with
         it ``cost`` the cost layer (2-D uint8 array).  With
         ``base_version`` it applies only if the map is at that version (else

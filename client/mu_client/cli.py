@@ -306,7 +306,8 @@ def update_main(argv: Sequence[str] | None = None) -> int:
                    help="set a cell (or an inclusive rectangle) free; repeatable")
     p.add_argument("--cost", action="append", default=[], metavar="R,C[:R2,C2]=COST",
                    help="set the Nav2 cost (0-255) of a cell or an inclusive rectangle; 253/254 (and 255 "
-                        "unless the map plans unknown cells as free) block it, other costs free it; repeatable")
+                        "unless the map plans unknown cells as free) block it; a cost never frees a cell "
+                        "(--free does); repeatable")
     p.add_argument("--grid", metavar="FILE", help="replace the whole grid by this map file")
     p.add_argument("--base-version", type=int, help="apply only if the map is at this version")
     p.add_argument("--no-ack", action="store_true", help="publish fire-and-forget instead of waiting for the ack")

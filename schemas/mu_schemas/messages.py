@@ -416,7 +416,8 @@ class Rect(BaseModel):
 
     It sets the cells occupied or free (``occupied``), or, with ``cost``, sets their
     cost (then ``occupied`` must not be given): a blocking cost (253, 254, and 255
-    unless the map plans unknown cells as free) blocks them, any other frees them.
+    unless the map plans unknown cells as free) blocks them; a graded cost frees no
+    cell (walls under it stay).
     """
 
     model_config = ConfigDict(extra="forbid")
@@ -489,9 +490,10 @@ class MapUpdate(Message):
     (and the version increments by one) or none of it does.  A cell both set occupied
     and set free (directly or through rectangles) is a contradiction and rejected, and
     so is a cell given two different costs, or a cost that blocks it (253, 254, 255
-    unless unknown cells are free) while it is set free, or one that frees it while it
-    is set occupied.  A cost update blocks or frees its cells as its value says; freeing
-    a cell whose cost blocks it resets that cost to 0.
+    unless unknown cells are free) while it is set free.  A blocking cost blocks its
+    cell; a cost never frees one (painting graded costs over an area keeps its walls):
+    only ``set_free`` (or a free rectangle) does, and freeing a cell whose cost blocks
+    it resets that cost to 0 unless the update gives it a graded one.
     """
 
     map: StrictStr | None = None

@@ -4,9 +4,11 @@ Pure numpy, no I/O.  Every check happens before anything changes, so a rejected
 update leaves the map untouched.
 
 Costs (Nav2 units) and occupancy stay consistent: a cost update blocks its cells
-when the cost does (253, 254, and 255 unless unknown cells are free) and frees them
-otherwise; a cell set free (or freed by a whole-grid replacement) whose cost blocks
-it gets cost 0.  A cell set occupied keeps its cost (the occupancy blocks it).
+when the cost does (253, 254, and 255 unless unknown cells are free), but a cost
+never frees a cell: painting graded costs over an area keeps its walls.  A cell is
+freed only by ``set_free`` (or a rectangle with ``occupied: false``, or a whole-grid
+replacement); one whose cost blocks it then gets cost 0, unless the same update gives
+it a graded cost.  A cell set occupied keeps its cost (the occupancy blocks it).
 """
 
 from __future__ import annotations
@@ -146,16 +148,13 @@ def apply_update(current: np.ndarray, update: MapUpdate, *, cost: np.ndarray | N
         given = cost_set >= 0
         if given.any():
             blocks = given & _blocking(np.where(given, cost_set, 0).astype(np.uint8), unknown_as_free)
-            frees = given & ~blocks
-            for mask, other, what in ((blocks, free, "a cost that blocks it"), (frees, occ, "a cost that frees it")):
-                bad = mask & other
-                if bad.any():
-                    r, c = (int(v) for v in np.argwhere(bad)[0])
-                    raise UpdateRejected(
-                        f"contradictory update: cell ({r}, {c}) is set {'free' if other is free else 'occupied'} "
-                        f"and given {what} ({int(cost_set[r, c])})", {"cell": [r, c]})
-            occ |= blocks
-            free |= frees
+            bad = blocks & free
+            if bad.any():
+                r, c = (int(v) for v in np.argwhere(bad)[0])
+                raise UpdateRejected(
+                    f"contradictory update: cell ({r}, {c}) is set free and given a cost that blocks it "
+                    f"({int(cost_set[r, c])})", {"cell": [r, c]})
+            occ |= blocks  # a blocking cost blocks; a graded one frees nothing (walls stay)
         new = cur.copy()
         new[occ] = True
         new[free] = False

@@ -85,26 +85,32 @@ def test_a_cost_band_pushed_by_update_is_avoided(engine):
     assert info.cost_hash == ack.cost_hash
 
 
-def test_blocking_costs_block_and_other_costs_free(engine):
+def test_blocking_costs_block_and_no_cost_frees_a_cell(engine):
     ack = ok_ack(update(engine, "room", set_cost=[[5, 5, 254], [5, 6, 253], [5, 7, 255], [5, 8, 100]]))
     assert ack.changed == 3 and ack.cost_changed == 4
     g = engine.maps["room"].grid
     assert g.occupied[5, 5:8].all() and not g.occupied[5, 8] and g.cost[5, 8] == 100
     assert err(plan(engine, "room", (0, 0), (5, 5), min_version=ack.version)).name == "GOAL_OCCUPIED"
-    # a free cost frees an occupied cell; set_free resets a blocking cost to 0
-    ack = ok_ack(update(engine, "room", set_cost=[[5, 5, 10]], set_free=[[5, 6]]))
+    # a graded cost frees nothing: the cell keeps blocked, the layer records the cost
+    ack = ok_ack(update(engine, "room", set_cost=[[5, 5, 10]], set_occupied=[[9, 9]]))
     g = engine.maps["room"].grid
-    assert not g.occupied[5, 5] and g.cost[5, 5] == 10
+    assert g.occupied[5, 5] and g.cost[5, 5] == 10 and ack.changed == 1 and ack.cost_changed == 1
+    # ... nor does painting a cost rectangle over walls
+    ack = ok_ack(update(engine, "room", rects=[{"r0": 8, "c0": 8, "r1": 10, "c1": 10, "cost": 120}]))
+    assert engine.maps["room"].grid.occupied[9, 9] and ack.changed == 0 and ack.cost_changed == 9
+    # set_free frees: a blocking cost is reset to 0, a graded one given with it stays
+    ack = ok_ack(update(engine, "room", set_free=[[5, 5], [5, 6]], set_cost=[[5, 5, 30]]))
+    g = engine.maps["room"].grid
+    assert not g.occupied[5, 5] and g.cost[5, 5] == 30
     assert not g.occupied[5, 6] and g.cost[5, 6] == 0
     assert ack.changed == 2 and ack.cost_changed == 2
     _, ev = engine.events[-1]
     assert sorted(map(tuple, ev.freed)) == [(5, 5), (5, 6)]
-    assert sorted(map(tuple, ev.costs)) == [(5, 5, 10), (5, 6, 0)]
+    assert sorted(map(tuple, ev.costs)) == [(5, 5, 30), (5, 6, 0)]
 
 
 @pytest.mark.parametrize("upd, what", [
     ({"set_free": [[3, 3]], "set_cost": [[3, 3, 254]]}, "set free and given a cost that blocks it"),
-    ({"set_occupied": [[3, 3]], "set_cost": [[3, 3, 0]]}, "set occupied and given a cost that frees it"),
     ({"set_cost": [[3, 3, 10], [3, 3, 11]]}, "given the costs 10 and 11"),
     ({"rects": [{"r0": 0, "c0": 0, "r1": 4, "c1": 4, "cost": 7}], "set_cost": [[3, 3, 8]]},
      "given the costs 7 and 8"),
