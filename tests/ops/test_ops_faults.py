@@ -161,7 +161,7 @@ def test_kill_9_under_load_keeps_every_acknowledged_update(bench, tmp_path):
         assert errors["bad plan"] == 0
         assert all(a[2] in ("acked", "not-sent", "unknown") for a in attempts), attempts
         # Replay the attempts: an acknowledged update's previous_version says how many
-        # updates were applied before it, which settles the (at most one) update whose
+        # versions were applied before it (a no-op update makes none), which settles the (at most one) update whose
         # outcome was unknown at the kill.  Every acknowledged version must survive with
         # exactly its grid, and versions continue across the restart.
         grid = np.array(CAVE.occupied)
@@ -179,8 +179,13 @@ def test_kill_9_under_load_keeps_every_acknowledged_update(bench, tmp_path):
                     grid[c] = o
                 applied += extra
                 pending = []
-                grid[cell] = occupied
-                applied += 1
+                if ack.version == ack.previous_version:  # type: ignore[attr-defined]
+                    # a no-op (an update lost at the kill broke the alternation): the
+                    # cell was already in that state, and no version was made
+                    assert bool(grid[cell]) == occupied and ack.changed == 0, (cell, ack)  # type: ignore[attr-defined]
+                else:
+                    grid[cell] = occupied
+                    applied += 1
                 assert ack.version == applied  # type: ignore[attr-defined]
                 assert ack.free_space_hash == CAVE.with_grid(grid).free_space_hash()  # type: ignore[attr-defined]
         last = [a[3] for a in attempts if a[2] == "acked"][-1]
