@@ -9,7 +9,7 @@
 # Robots connect to tls://<docker host>:7447 with their own identity (a copy of
 # docker/secrets/robot-1.json5, with "router" resolving to this host, or
 # --connect tls/<host>:7447) and the fleet CA.  What each identity may do is in
-# docker/zenoh/router-secure.json5: robots only plan and read map info; only the mapper
+# docker/zenoh/router-secure.json5: robots only plan, read map info and check paths; only the mapper
 # changes maps.  For a plain router on your own machine, with nothing of this, use the
 # LOCAL DEVELOPMENT file instead: docker/compose.local-dev.yaml.
 name: mu-planner

@@ -104,6 +104,8 @@ def test_the_default_router_denies_a_robots_update(fleet):
     assert ok
     (ok, plan), = ask(robot, "mu/maps/work/plan", {"start": [45, 10], "goal": [10, 53]})
     assert ok and plan["version"] == before["version"]
+    (ok, check), = ask(robot, "mu/maps/work/validate", {"path": plan["cells"]})  # and check paths (Fleet)
+    assert ok and check["valid"], check
     upd = {"set_occupied": [[44, 8]]}
     assert ask(robot, "mu/maps/work/update", upd, timeout=3) == []  # dropped by the router
     robot.put("mu/maps/work/update", msgpack.packb(upd), encoding=ENC)

@@ -108,9 +108,10 @@ def test_example_configs_cover_plain_tls_usrpwd_and_acl():
     robots = next(p for p in acl["policies"] if p["subjects"] == ["robots"])
     queries = [k for rid in robots["rules"] for k in rules[rid]["key_exprs"]
                if "query" in rules[rid]["messages"] and "ingress" in rules[rid]["flows"]]
-    # robots query plans and info only: on the shared keys, or on one replica's keys
-    assert sorted(queries) == ["mu/maps/*/info", "mu/maps/*/plan",
-                               "mu/replicas/*/maps/*/info", "mu/replicas/*/maps/*/plan"]
+    # robots query plans, info and path validity only: on the shared keys, or on one replica's keys
+    assert sorted(queries) == ["mu/maps/*/info", "mu/maps/*/plan", "mu/maps/*/validate",
+                               "mu/replicas/*/maps/*/info", "mu/replicas/*/maps/*/plan",
+                               "mu/replicas/*/maps/*/validate"]
     tls = json.loads(zenoh.Config.from_file(str(ZCONF / "router-tls.json5")).get_json("transport/link/tls"))
     assert tls["enable_mtls"] is True and tls["root_ca_certificate"] and tls["listen_certificate"]
     usr = json.loads(zenoh.Config.from_file(str(ZCONF / "router-usrpwd.json5")).get_json("transport/auth/usrpwd"))
