@@ -201,7 +201,7 @@ def run_map(name: str, repeat: int, n_starts: int, check: bool) -> dict[str, Any
     n = int((~occ).sum())
     res["n_free"] = n
     t0 = time.perf_counter()
-    est = estimate_map(~occ)
+    est = estimate_map(occ)
     res["estimate_s"] = time.perf_counter() - t0
     res["estimate_peak"] = est.total(KEEP_DEFAULT)
     res["estimate_resident"] = est.resident(KEEP_DEFAULT)

@@ -26,8 +26,8 @@ Without a budget (``memory_mb=None``) nothing is refused and the choices are the
 defaults (``keep_cells`` 6000, the requested cache), but the estimates and the
 accounting are still reported in ``mu/status``.
 
-The estimate (:func:`estimate_map`) is computed here from the supernodal factor's
-symbolic analysis; the planner's own accounting replaces it where it exists.
+The estimate (:func:`estimate_map`) is the planner's own (``Planner.estimate_bytes``,
+from the factor's symbolic analysis) plus what the service builds beside it.
 """
 
 from __future__ import annotations
@@ -141,166 +141,56 @@ class MapEstimate:
         return self.resident(keep) + self.factor_peak_bytes[keep]
 
 
-def _njit() -> Any:
-    from numba import njit
+def estimate_map(grid: Any, *, threads: int = 2) -> MapEstimate:
+    """The memory a :class:`~mu_service.planner.Planner` of ``grid`` (a GridMap, or an
+    occupancy array) and the service's arrays for it will take, for every kept-update
+    choice of :data:`KEEP_CHOICES`.
 
-    return njit(cache=True, nogil=True)
-
-
-def _update_path_bytes_py(parent: np.ndarray, child_ptr: np.ndarray, child: np.ndarray, Lsz: np.ndarray,
-                          b2: np.ndarray, has_u: np.ndarray, keep: np.ndarray) -> int:
-    """Worst leaf-to-root path of a partial refactorization: entries it allocates.
-
-    Every front on the path gets new factor columns (and a new update matrix when it is
-    kept); each child off the path whose update matrix is not kept is recomputed,
-    recursively down to kept descendants, into work columns of its own size.
+    The planner's own estimate (:meth:`Planner.estimate_bytes`: one symbolic pass,
+    nothing large allocated; the corner rule ``"allow"`` bounds every rule), plus what
+    the service and the planner build later: the grid (occupied and unknown masks), the
+    lazily built free-cell index and obstacle distance, a field solve's transient.
     """
-    nn = len(parent)
-    redo = np.zeros(nn, dtype=np.int64)   # entries recomputed to regenerate j's update
-    best = np.zeros(nn, dtype=np.int64)   # worst path from j down to a leaf
-    for j in range(nn):  # postorder: children first
-        s = 0
-        bm = 0
-        for ci in range(child_ptr[j], child_ptr[j + 1]):
-            c = child[ci]
-            rc = redo[c] if (has_u[c] and not keep[c]) else 0
-            s += rc
-            d = best[c] - rc
-            if d > bm:
-                bm = d
-        redo[j] = Lsz[j] + s
-        best[j] = Lsz[j] + (b2[j] if keep[j] else 0) + s + bm
-    top = 0
-    for j in range(nn):
-        if parent[j] < 0 and best[j] > top:
-            top = best[j]
-    return top
+    from mu_service.planner import Planner
 
-
-_update_path_bytes = None
-
-
-def _path_bytes(*args: np.ndarray) -> int:
-    global _update_path_bytes
-    if _update_path_bytes is None:
-        _update_path_bytes = _njit()(_update_path_bytes_py)
-    return int(_update_path_bytes(*args))
-
-
-def _thread_tasks(parent: np.ndarray, child_ptr: np.ndarray, child: np.ndarray, k: np.ndarray, b: np.ndarray,
-                  threads: int) -> np.ndarray:
-    """The subtree roots the factorization splits between its threads (their update
-    matrices are kept whatever the threshold); the rule of
-    ``SupernodalFactor._factor_full``."""
-    nn = len(parent)
-    kf, bf = k.astype(np.float64), b.astype(np.float64)
-    sub_cost = kf ** 3 / 3 + kf * kf * bf + kf * bf * bf + bf * bf + 50.0
-    for j in range(nn):  # postorder
-        if parent[j] >= 0:
-            sub_cost[parent[j]] += sub_cost[j]
-    tasks = [int(j) for j in np.flatnonzero(parent < 0)]
-    if threads > 1:
-        while True:
-            tasks.sort(key=lambda j: -sub_cost[j])
-            big = tasks[0]
-            kids = child[child_ptr[big]:child_ptr[big + 1]]
-            if len(kids) == 0 or (len(tasks) >= 4 * threads and sub_cost[big] < 0.25 * sub_cost[tasks].sum()):
-                break
-            tasks.pop(0)
-            tasks.extend(int(c) for c in kids)
-            if len(tasks) > 64:
-                break
-    if threads <= 1 or len(tasks) < 2:
-        return np.zeros(0, dtype=np.int64)
-    return np.asarray(tasks, dtype=np.int64)
-
-
-def estimate_map(free: np.ndarray, *, threads: int = 2) -> MapEstimate:
-    """The memory a :class:`~mu_service.planner.Planner` of ``free`` will take.
-
-    Runs the supernodal factor's symbolic analysis only (about 40 bytes per cell,
-    released on return); every figure is computed from the front sizes and the
-    arrays the factor, the planner and the service build.
-    """
-    from mu_service.planner import supernodal as S
-    from mu_service.planner.ordering import nd_tree
-
-    free = np.ascontiguousarray(free, dtype=bool)
-    h, w = free.shape
+    occ = np.asarray(getattr(grid, "occupied", grid), dtype=bool)
+    h, w = occ.shape
     cells = h * w
-    tree = nd_tree(free, S.SupernodalFactor.LEAF, keep_empty=True)
-    from mu_service.planner.operator import move_mask
-
-    # rings hold the cells with a move into their box: every corner rule's moves are a
-    # subset of "allow"'s, so this bounds every planner of the map
-    node_ptr, perm, ring_ptr, ring, child_ptr, child, sub, L_off, cpos = S._symbolic(
-        free, move_mask(free, "allow"), tree.box, tree.kind, tree.line, tree.parent)
-    nn = len(tree.kind)
-    n = int(node_ptr[-1])
-    nring = len(ring)
-    k = np.diff(node_ptr)
-    b = np.diff(ring_ptr)
-    b2 = b.astype(np.int64) ** 2
-    Lsz = np.diff(L_off)
-    has_u = (b > 0) & (sub > 0)
-    tree_bytes = sum(int(a.nbytes) for a in (tree.box, tree.kind, tree.line, tree.parent))
-    # the factor's index arrays (SupernodalFactor.nbytes) and its per-cell masks
-    index = (8 * (5 * (nn + 1)) + 8 * n + 12 * nring + 4 * len(child) + 8 * nn * 2 + 2 * nn + 8 * cells
-             + 16 * n + 4 * n + 3 * cells + 2048 + tree_bytes)
-    # the planner: positions (plain, padded), the certificate's row scan, masks (occupied,
-    # free, moves, level), the lazily built free-cell index and obstacle distance (padded)
-    planner = 16 * n + 4 * n + 8 * (h + 1) + 4 * cells + 8 * cells + 8 * (h + 2) * (w + 2)
-    # the service: the grid (occupied + unknown masks)
-    service = 2 * cells
-    base = 8 * int(L_off[-1]) + index + planner + service
-    # one field solve: the padded u scratch and the factor's work vectors, kept per
-    # thread and per planner, plus the field (log mu, goal mask), the solve's extended
-    # vectors, the ascent's path buffer (n_free + 1 cells) and the certificate's temporaries
-    mx = int(max(k.max(initial=1), b.max(initial=1)))
-    scratch = 8 * (h + 2) * (w + 2) + 8 * nn + 8 * 7 * mx + 16 * n
-    solve = scratch + 9 * cells + 16 * n + 16 * n + 9 * cells
-    fieldb = 9 * cells
-    kept: dict[int, int] = {}
-    fpeak: dict[int, int] = {}
-    upeak: dict[int, int] = {}
-    tasks = _thread_tasks(tree.parent, child_ptr, child, k, b, threads)
-    for kc in KEEP_CHOICES:
-        keep = has_u & (sub >= kc)
-        keep[tasks] = has_u[tasks]  # the threads' subtree roots hand their updates to the top fronts
-        kept[kc] = 8 * int(b2[keep].sum())
-        nk = b2[has_u & ~keep]
-        # per factorization thread: the update-matrix stack, one scratch front and the
-        # scatter map; the stack is bounded by the whole order's (one thread's share is less)
-        stack = int(S._stack_need(np.arange(nn, dtype=np.int64), ring_ptr, child_ptr, child, has_u, keep,
-                                  np.ones(nn, dtype=np.bool_)))
-        per_thread = 8 * (stack + int(nk.max(initial=1)) + cells)
-        # plus the symbolic analysis and the constructor's per-cell temporaries
-        fpeak[kc] = threads * per_thread + index + 16 * cells
-        path = _path_bytes(tree.parent, child_ptr, child, Lsz, b2, has_u, keep)
-        # an update: a new factor's index arrays and masks, new blocks on the path, the
-        # recomputed work columns, one thread's working set
-        upeak[kc] = index - tree_bytes + 8 * path + per_thread + 16 * cells
-    del node_ptr, perm, ring_ptr, ring, child_ptr, child, sub, L_off, cpos, tree
-    return MapEstimate(height=h, width=w, n_free=n, base_bytes=int(base), kept_bytes=kept,
-                       factor_peak_bytes=fpeak, update_peak_bytes=upeak, solve_bytes=int(solve),
-                       scratch_bytes=int(scratch),
-                       field_bytes=int(fieldb))
+    est = Planner.estimate_bytes(grid, keep_cells=KEEP_CHOICES, corners="allow", threads=threads)
+    e0 = est[KEEP_CHOICES[0]]
+    n = int(e0.free_cells)
+    pad = 8 * (h + 2) * (w + 2)
+    # later: the service's grid masks, the free-cell index (int64), the obstacle distance
+    later = 2 * cells + 8 * cells + pad
+    base = e0.resident - e0.kept_updates + later
+    # a thread keeps, per planner it solved on, the factor's work vectors and a padded
+    # u (the planner's estimate holds one padded u already); a solve allocates the
+    # extended vectors, the field (log mu, goal mask), the ascent's path buffer
+    # (n_free + 1 cells) and the certificate's temporaries
+    scratch = int(e0.solve) + pad
+    solve = scratch + 16 * n + 9 * cells + 16 * n + 9 * cells
+    return MapEstimate(
+        height=h, width=w, n_free=n, base_bytes=int(base),
+        kept_bytes={k: int(e.kept_updates) for k, e in est.items()},
+        factor_peak_bytes={k: int(e.peak - e.resident) for k, e in est.items()},
+        update_peak_bytes={k: int(e.update_peak) for k, e in est.items()},
+        solve_bytes=int(solve), scratch_bytes=int(scratch), field_bytes=9 * cells)
 
 
 #: bytes per free cell that building the scalar log-domain factor's symbolic analysis
 #: takes (the operator, its permuted copy, their int64 index arrays): the first stage
-#: of a switch to it (see :meth:`Budget.guard`)
+#: of building it (see :meth:`Budget.log_guard`)
 LOG_SYMBOLIC_BYTES_PER_CELL = 400
 
 
-def _log_factor_bytes(planner: Any, failed: Any) -> int:
+def _log_factor_bytes(planner: Any, perm: np.ndarray) -> int:
     """Bytes the planner's switch to the log-domain factor allocates: the exact size
     of its L from the elimination tree's column counts, plus its per-cell arrays and
     the operator it is built from (provisional, until the planner reports it)."""
     from mu_service.planner import _kernels as K
 
     A = planner._operator()
-    perm = np.asarray(failed.perm, dtype=np.int64)
+    perm = np.asarray(perm, dtype=np.int64)
     C = A[perm][:, perm].tocsc()
     C.sort_indices()
     n = C.shape[0]
@@ -467,66 +357,64 @@ class Budget:
                         + (f", the least field cache {mib(self._floor(trial))}" if self._floor(trial) else ""), old)
             raise self._refusal("the maps together", self._required(trial) - self._required(self.maps), "", self.maps)
 
-    def estimate(self, free: np.ndarray) -> MapEstimate:
+    def estimate(self, grid: Any) -> MapEstimate:
         """:func:`estimate_map` with a budget; :meth:`MapEstimate.unknown` without one."""
         if self.limit is None:
-            h, w = free.shape
-            return MapEstimate.unknown(h, w, int(np.count_nonzero(free)))
-        return estimate_map(free)
+            occ = np.asarray(getattr(grid, "occupied", grid), dtype=bool)
+            h, w = occ.shape
+            return MapEstimate.unknown(h, w, int(occ.size - np.count_nonzero(occ)))
+        return estimate_map(grid)
 
     def admit_grids(self, maps: "list[tuple[str, Any]]") -> int:
         """:meth:`admit` of grids (GridMaps or occupancy arrays): estimates them first."""
-        entries = []
-        for name, grid in maps:
-            occ = np.asarray(getattr(grid, "occupied", grid), dtype=bool)
-            entries.append((name, self.estimate(~occ)))
-        return self.admit(entries)
+        return self.admit([(name, self.estimate(grid)) for name, grid in maps])
 
     def keep_of(self, name: str) -> int:
         with self._lock:
             return self.maps[name].keep
 
-    def guard(self, planner: Any, what: str, record: "Callable[[Any], None] | None" = None) -> None:
-        """Make ``planner``'s switch to the log-domain factor ask the budget first.
+    def log_guard(self, what: str, grow: "Callable[[int], None]") -> "Callable[[Any, np.ndarray], None] | None":
+        """The ``Planner(log_guard=)`` of a map or variant: admits a log-domain factor.
 
-        A double factor with entries near underflow (``factor.tiny > 0``) switches to
-        the scalar log-domain factor when a field fails its certificate (in
-        ``verify()`` or any later ``field()``); the switch allocates a new factor beside
-        the old one.  With a budget its symbolic analysis is admitted first
-        (:data:`LOG_SYMBOLIC_BYTES_PER_CELL`), then the factor's exact size
-        (:func:`_log_factor_bytes`); the switch raises :class:`MemoryBudgetExceeded`
-        instead when either does not fit (the field request gets ``MEMORY_BUDGET_EXCEEDED``, the planner keeps
-        its double factor), and runs one at a time with the other factorizations.
-        ``record(planner)`` is called after a switch (the new sizes).
+        The planner calls it before it builds a log-domain factor (the constructor's
+        choice on mazes, a switch after a failed certificate, a maze's update): its
+        symbolic analysis is admitted first (:data:`LOG_SYMBOLIC_BYTES_PER_CELL`),
+        then its exact size (:func:`_log_factor_bytes`); either not fitting raises
+        :class:`MemoryBudgetExceeded`, before anything is allocated.  ``grow(bytes)``
+        accounts what was admitted until the planner's own figures replace it.
+        None without a budget.
         """
-        switch = getattr(planner, "_switch_to_log", None)
-        f = getattr(planner, "factor", None)
-        if (self.limit is None or switch is None or f is None or getattr(f, "kind", "") != "double"
-                or not getattr(f, "tiny", 0) or getattr(switch, "_budget_guard", False)):
-            return
+        if self.limit is None:
+            return None
 
-        def guarded(failed: Any) -> None:
+        def guard(planner: Any, perm: np.ndarray) -> None:
             n = int(planner.n_free)
             with self.heavy:
                 for stage, need in (("its symbolic analysis", LOG_SYMBOLIC_BYTES_PER_CELL * n), ("", 0)):
                     if not stage:  # the exact size, once the symbolic analysis fits
-                        need, stage = _log_factor_bytes(planner, failed), "the factor"
+                        need, stage = _log_factor_bytes(planner, perm), "the factor"
                     with self._lock:
                         assert self.limit is not None
                         if self._required(self.maps) + need > self.limit:
-                            raise self._refusal(
-                                f"{what}: a field failed its certificate on the double factor ({f.tiny} "
-                                f"entries near underflow), and the log-domain factor it needs", need, stage)
-                switch(failed)
-            if record is not None:
-                record(planner)
+                            raise self._refusal(f"{what}: the log-domain factor", need, stage)
+                grow(need)
 
-        guarded._budget_guard = True  # type: ignore[attr-defined]
-        planner._switch_to_log = guarded
+        return guard
+
+    def map_guard(self, name: str) -> "Callable[[Any, np.ndarray], None] | None":
+        """:meth:`log_guard` of map ``name`` (what it admits stays accounted until the
+        next :meth:`factorized`)."""
+
+        def grow(need: int) -> None:
+            with self._lock:
+                acc = self.maps.get(name)
+                if acc is not None:
+                    acc.pending = max(acc.pending, need)
+
+        return self.log_guard(f"map {name!r}", grow)
 
     def factorized(self, name: str, planner: Any) -> None:
-        """Record what a newly built planner of map ``name`` reports (and :meth:`guard` it)."""
-        self.guard(planner, f"map {name!r}", lambda p: self.factorized(name, p))
+        """Record what a newly built planner of map ``name`` reports."""
         with self._lock:
             a = self.maps.get(name)
             if a is None:
@@ -540,9 +428,9 @@ class Budget:
         """Account a map whose planner was built outside the service (``add_map(planner=)``)."""
         with self._lock:
             if name not in self.maps:
-                occ = np.asarray(planner.occupied, dtype=bool)
                 keep = int(getattr(getattr(planner, "factor", None), "keep_cells", KEEP_DEFAULT))
-                self.maps[name] = _MapAccount(self.estimate(~occ), keep if keep in KEEP_CHOICES else KEEP_DEFAULT)
+                self.maps[name] = _MapAccount(self.estimate(planner.occupied),
+                                              keep if keep in KEEP_CHOICES else KEEP_DEFAULT)
             self.factorized(name, planner)
 
     def check_update(self, name: str, occupied: np.ndarray, freed: int) -> None:
@@ -564,7 +452,7 @@ class Budget:
                 if acc is not None:
                     acc.freed += freed
                 return
-        est = estimate_map(~np.asarray(occupied, dtype=bool))
+        est = estimate_map(np.asarray(occupied, dtype=bool))
         with self._lock:
             acc = self.maps.get(name)
             if acc is None:
@@ -618,19 +506,26 @@ class Budget:
                         f"the footprint variant of map {name!r} for a {radius:g} m robot ({stencil} stencil)",
                         need, "its own factor on the inflated grid, no update matrices kept")
 
-    def variant_built(self, name: str, key: Any, planner: Any) -> None:
-        """Record a footprint variant's planner (and :meth:`guard` it)."""
+    def variant_guard(self, name: str, key: Any) -> "Callable[[Any, np.ndarray], None] | None":
+        """:meth:`log_guard` of a footprint variant (what it admits joins the variant's bytes)."""
         radius, stencil = key if isinstance(key, tuple) and len(key) == 2 else (key, "")
 
-        def record(p: Any) -> None:
+        def grow(need: int) -> None:
             with self._lock:
                 acc = self.maps.get(name)
                 if acc is not None and key in acc.variants:
                     res, tr = acc.variants[key]
-                    acc.variants[key] = (max(res, int(getattr(p, "nbytes", 0))), tr)
+                    acc.variants[key] = (res + need, tr)
 
-        self.guard(planner, f"the {radius:g} m {stencil} variant of map {name!r}", record)
-        record(planner)
+        return self.log_guard(f"the {radius:g} m {stencil} variant of map {name!r}", grow)
+
+    def variant_built(self, name: str, key: Any, planner: Any) -> None:
+        """Record a footprint variant's planner."""
+        with self._lock:
+            acc = self.maps.get(name)
+            if acc is not None and key in acc.variants:
+                res, tr = acc.variants[key]
+                acc.variants[key] = (max(res, int(getattr(planner, "nbytes", 0))), tr)
 
     def drop_variant(self, name: str, key: Any) -> None:
         with self._lock:

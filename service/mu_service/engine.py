@@ -219,13 +219,13 @@ class MapSlot:
             if have is None:
                 # admitted on its own estimate, before anything large is allocated;
                 # least recently used variants make room (see mu_service.budget)
-                keep = budget.admit_variant(self.name, key, budget.estimate(~occ),
+                keep = budget.admit_variant(self.name, key, budget.estimate(vgrid),
                                             evict=lambda: self.engine._evict_variant(self, key))
             try:
                 with budget.heavy:
                     planner = have[1].updated(vgrid) if have is not None else \
                         build_planner(vgrid, keep_cells=keep, stencil=stencil, corners=base.corners,
-                                      cost_weight=base.cost_weight)
+                                      cost_weight=base.cost_weight, log_guard=budget.variant_guard(self.name, key))
             except BaseException:
                 if have is None:
                     budget.drop_variant(self.name, key)
@@ -319,7 +319,8 @@ class MapSlot:
                 # One at a time under a budget: their transient is reserved once
                 with self.engine.budget.heavy:
                     planner = (previous.updated(grid) if previous is not None
-                               else Planner(grid, corners=self.corners, cost_weight=self.cost_weight))
+                               else Planner(grid, corners=self.corners, cost_weight=self.cost_weight,
+                                            log_guard=self.engine.budget.map_guard(self.name)))
                 self.engine.budget.factorized(self.name, planner)
             except Exception:
                 log.exception("refactorization of %r version %d failed", self.name, version)
@@ -426,14 +427,15 @@ class Engine:
             keep = self.admit([(name, grid)])[name]
             try:
                 with self.budget.heavy:
+                    # under a budget, any log-domain factor (a maze, a switch) is admitted
+                    # first on its exact size (budget.log_guard)
                     planner = build_planner(grid, keep_cells=keep, progress=progress,
                                             corners=self.corners if corners is None else corners,
-                                            cost_weight=self.cost_weight if cost_weight is None else cost_weight)
-                    # a double factor near underflow (very large open maps, narrow mazes) is
-                    # checked now, so that a switch to the log-domain factor happens at load
-                    # time rather than inside the first plan query that needs it; under a
-                    # budget the switch is refused when it does not fit (budget.guard)
-                    self.budget.factorized(name, planner)
+                                            cost_weight=self.cost_weight if cost_weight is None else cost_weight,
+                                            log_guard=self.budget.map_guard(name))
+                    # a factor that is not provably exact is checked now, so that a switch
+                    # to the log-domain factor happens at load time rather than inside the
+                    # first plan query that needs it
                     planner.verify()
             except BaseException:
                 self.budget.forget(name)

@@ -34,7 +34,7 @@ def berlin():
 
 @pytest.fixture(scope="module")
 def est(berlin):
-    return estimate_map(~berlin.occupied)
+    return estimate_map(berlin)
 
 
 def engine_for(limit_bytes, **kw):
@@ -71,7 +71,7 @@ def test_estimate_is_cheap_and_covers_the_planner(berlin, est):
     # estimating allocates a small fraction of what the factor will take
     tracemalloc.start()
     try:
-        estimate_map(~berlin.occupied)
+        estimate_map(berlin)
         peak = tracemalloc.get_traced_memory()[1]
     finally:
         tracemalloc.stop()
@@ -169,9 +169,10 @@ def test_footprint_variants_are_admitted_dropped_and_refused():
     from mu_service.planner.footprint import inflate, radius_to_cells
 
     grid = GridMap.load(CAVE.parent / "scattered.yaml")
-    est = estimate_map(~grid.occupied)
-    sizes = [estimate_map(~inflate(grid.occupied, radius_to_cells(r, grid.resolution))).resident(1000)
-             for r in (0.05, 0.1)]
+    est = estimate_map(grid)
+    # a variant costs its planner and each thread's solve scratch on it (2 threads)
+    sizes = [estimate_map(inflate(grid.occupied, radius_to_cells(r, grid.resolution))).resident(1000)
+             + 2 * est.scratch_bytes for r in (0.05, 0.1)]
     floor = 4 * est.field_bytes  # a default cache's floor
     engine = engine_for(need(est, 1000) + floor + max(sizes) + min(sizes) // 2)
     engine.add_map("field", grid)
@@ -314,26 +315,20 @@ def test_an_update_that_may_outgrow_the_tree_needs_room_for_a_fresh_factor(berli
             engine.close()
 
 
-def test_a_switch_to_the_log_factor_is_admitted_on_its_exact_size(monkeypatch):
-    """A 1-cell maze's double factor fails its certificate at verify(): the switch to
-    the log-domain factor is admitted first, on the size of its L, or refused.
-
-    With the floating-point status flags the extended-range factor is provably exact
-    and never switches; without them (simulated here) it may, and the guard matters."""
-    import mu_service.planner.supernodal as S
+def test_a_log_domain_factor_is_admitted_on_its_exact_size():
+    """A 1-cell maze gets the scalar log-domain factor (the planner's choice on mazes):
+    under a budget it is admitted first, on the size of its L (the planner's log_guard
+    hook, before anything is allocated for it), or refused."""
     from mu_service.budget import _log_factor_bytes
     from mu_service.planner.generate import maze
 
-    monkeypatch.setattr(S, "FE_UNDERFLOW", 0)
-
     occ = maze(60, 1, seed=0)  # 121 x 121
     grid = GridMap.from_array(occ)
-    est = estimate_map(~occ)
-    probe = Planner(occ)
-    double = probe.factor
-    if probe.verify() != "log":
-        pytest.skip("the planner's factor of this maze no longer switches to the log-domain factor")
-    log_bytes = _log_factor_bytes(probe, double)
+    est = estimate_map(grid)
+    seen = []
+    probe = Planner(occ, log_guard=lambda planner, perm: seen.append(_log_factor_bytes(planner, perm)))
+    assert probe.factor_kind == "log" and len(seen) == 1
+    log_bytes = seen[0]
     tight = min(need(est, k) for k in KEEP_CHOICES)
     engine = engine_for(tight, cache_mb=0)
     with pytest.raises(MemoryBudgetExceeded, match="log-domain factor") as info:
