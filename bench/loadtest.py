@@ -17,6 +17,20 @@ fleet also runs paced at ``--paced-rate`` requests per robot per second (the tar
 setting: 100 robots x 30 Hz offer 3,000 plans/s; 100 closed-loop robots cannot have
 p99 <= 5 ms at 3,000 plans/s, by Little's law).  The large map
 is skipped when its file is absent.  Writes a markdown table to ``--out``.
+
+**Dynamic maps** (issue 16), the update-rate dimension:
+
+    python bench/loadtest.py --dynamic [--rates 0,1,4,16] [--sizes 512,1024] [--duration 20]
+                             [--label after] [--service-args "..."]
+
+For each map size (``--big`` itself, and the same map with every cell split into k x k
+for the larger sizes) and each update rate, a fresh ``mu-service`` and ``mu-loadtest
+--robots 100 --rate 5 --goals 32 --update-rate R`` (obstacles where robots drive, some
+cutting their paths: see mu_client.loadtest).  The rows are stored under ``--label`` in
+``bench/results/loadtest_dynamic.json`` and every stored label is printed as its own
+table in the dynamic-maps section of ``--out`` (between two HTML comments; the rest of
+the file is kept), so that "before" and "after" sit side by side.  Run it under
+``flock -x /tmp/quiet.lock`` for figures that are committed.
 """
 
 from __future__ import annotations
@@ -43,12 +57,13 @@ def free_port() -> int:
         return int(s.getsockname()[1])
 
 
-def start_service(name: str, path: Path, log: Path) -> tuple[subprocess.Popen[bytes], str]:
+def start_service(name: str, path: Path, log: Path, extra: list[str] | None = None) -> tuple[subprocess.Popen[bytes], str]:
     port = free_port()
     ep = f"tcp/127.0.0.1:{port}"
     fh = open(log, "wb")
     proc = subprocess.Popen([sys.executable, "-m", "mu_service", "--map", f"{name}={path}", "--listen", ep,
-                             "--log-level", "WARNING"], cwd=ROOT, stdout=fh, stderr=subprocess.STDOUT)
+                             "--log-level", "WARNING", *(extra or [])], cwd=ROOT, stdout=fh,
+                            stderr=subprocess.STDOUT)
     from mu_client import NoService, PlannerClient
 
     with PlannerClient(ep) as c:
@@ -64,9 +79,9 @@ def start_service(name: str, path: Path, log: Path) -> tuple[subprocess.Popen[by
 
 
 def run_one(ep: str, name: str, robots: int, duration: float, update_rate: float, out: Path,
-            rate: float = 0.0) -> dict[str, Any]:
+            rate: float = 0.0, goals: int = 8) -> dict[str, Any]:
     args = [sys.executable, "-m", "mu_client.loadtest", "--map", name, "--robots", str(robots),
-            "--duration", str(duration), "--goals", "8", "--json", str(out), "--connect", ep, "--quiet",
+            "--duration", str(duration), "--goals", str(goals), "--json", str(out), "--connect", ep, "--quiet",
             "--timeout", "10"]
     if rate > 0:
         args += ["--rate", str(rate)]
@@ -101,8 +116,150 @@ def table(rows: list[dict[str, Any]]) -> str:
     return "\n".join(out)
 
 
+# ------------------------------------------------------------ dynamic maps
+DYN_BEGIN, DYN_END = "<!-- dynamic-maps:begin -->", "<!-- dynamic-maps:end -->"
+DYN_JSON = ROOT / "bench" / "results" / "loadtest_dynamic.json"
+
+
+def write_movingai(occ: Any, path: Path) -> None:
+    """``occ`` (True = blocked) as a Moving AI octile map."""
+    import numpy as np
+
+    rows = np.where(occ, ord("@"), ord(".")).astype(np.uint8)
+    h, w = occ.shape
+    body = "\n".join(r.tobytes().decode("ascii") for r in rows)
+    path.write_text(f"type octile\nheight {h}\nwidth {w}\nmap\n{body}\n", encoding="ascii")
+
+
+def dynamic_maps(big: Path, tmp: Path, sizes: list[int]) -> list[tuple[str, Path]]:
+    """Berlin_0_512 itself (512²) and the same city at twice the resolution (1024²: every
+    cell split into 2x2)."""
+    import numpy as np
+
+    from mu_client.grids import load_grid
+
+    out = []
+    occ = load_grid(big)
+    for n in sizes:
+        k = n // occ.shape[0]
+        if k <= 1:
+            out.append((f"berlin-{occ.shape[0]}", big))
+            continue
+        path = tmp / f"{big.stem}_x{k}.map"
+        write_movingai(np.kron(occ, np.ones((k, k), dtype=bool)), path)
+        out.append((f"berlin-{n}", path))
+    return out
+
+
+def dyn_row(rep: dict[str, Any], load: tuple[float, float]) -> dict[str, Any]:
+    """The figures of one dynamic run, as stored in DYN_JSON."""
+    svc = rep.get("service") or {}
+    return {
+        "map": f"{rep['map_shape'][0]}x{rep['map_shape'][1]}", "update_hz": rep["update_rate_hz"],
+        "offered": rep["offered_per_s"], "plans_per_s": rep["throughput"], "served": rep["served_fraction"],
+        "p50": rep["latency_ms"]["p50"], "p99": rep["latency_ms"]["p99"], "max": rep["latency_ms"]["max"],
+        "behind": rep.get("field_versions_behind"), "staleness_ms": svc.get("staleness_ms"),
+        "fields_per_s": svc.get("fields_per_s"), "refactor": svc.get("refactor"),
+        "updates": rep["updates"]["applied"] if rep["updates"] else 0,
+        "placed": rep["updates"]["placed"] if rep["updates"] else None,
+        "errors": rep["errors"], "invalid": rep["invalid_plans"], "ok": rep["exit_status"] == 0,
+        "load": list(load),
+    }
+
+
+def _fmt(v: Any, spec: str = "g", none: str = "–") -> str:
+    return none if v is None else format(v, spec)
+
+
+def dyn_table(rows: list[dict[str, Any]]) -> str:
+    head = ("| map | updates/s (applied) | plans/s of offered | p50 ms | p99 ms | max ms | "
+            "field versions behind p50 / p99 / max | field staleness ms p50 / p99 / max | fields computed/s | "
+            "refactorizations (versions absorbed: mean / max) | errors | invalid | load avg |\n"
+            "|---|---|---|---:|---:|---:|---|---|---:|---|---|---:|---|")
+    out = [head]
+    for r in rows:
+        b, st, rf = r["behind"], r["staleness_ms"], r["refactor"]
+        behind = "0 (by rule)" if b is None else f"{b['p50']:g} / {b['p99']:g} / {b['max']:g}"
+        stale = "0 (by rule)" if st is None else f"{st['p50']:.0f} / {st['p99']:.0f} / {st['max']:.0f}"
+        refac = "–" if rf is None else f"{rf['count']} ({rf['absorbed_mean']:.1f} / {rf['absorbed_max']})"
+        errs = ", ".join(f"{k} {v}" for k, v in r["errors"].items()) or "0"
+        served = f"{r['plans_per_s']:,.0f} of {r['offered']:,.0f} ({r['served']:.1%})"
+        out.append(f"| {r['map']} | {r['update_hz']:g} ({r['updates']}) | {served} | {r['p50']:.2f} | "
+                   f"{r['p99']:.2f} | {r['max']:.0f} | {behind} | {stale} | {_fmt(r['fields_per_s'], '.1f')} | "
+                   f"{refac} | {errs} | {r['invalid']}{'' if r['ok'] else ' (FAILED)'} | "
+                   f"{r['load'][0]:.1f} → {r['load'][1]:.1f} |")
+    return "\n".join(out)
+
+
+def dynamic(args: argparse.Namespace) -> int:
+    """The update-rate dimension (issue 16): Berlin 512² and 1024², 100 robots x 5 Hz,
+    32 goal stations, updates at each of ``--rates``; figures stored under ``--label``."""
+    if not args.big.is_file():
+        print(f"the dynamic-maps bench needs {args.big}", file=sys.stderr)
+        return 2
+    tmp = Path(tempfile.mkdtemp(prefix="mu-loadtest-dyn-"))
+    rates = [float(v) for v in args.rates.split(",")]
+    sizes = [int(v) for v in args.sizes.split(",")]
+    extra = args.service_args.split() if args.service_args else []
+    rows = []
+    for name, path in dynamic_maps(args.big, tmp, sizes):
+        for upd in rates:
+            proc, ep = start_service(name, path, tmp / f"{name}-{upd:g}.log", extra)
+            try:
+                load0 = os.getloadavg()[0]
+                print(f"== {name} at {upd:g} updates/s on {ep} (load average {load0:.2f})", flush=True)
+                rep = run_one(ep, name, args.dyn_robots, args.duration, upd, tmp / f"{name}-{upd:g}.json",
+                              rate=args.dyn_rate, goals=args.dyn_goals)
+                rows.append(dyn_row(rep, (load0, os.getloadavg()[0])))
+            finally:
+                proc.terminate()
+                proc.wait(timeout=30)
+    store = json.loads(DYN_JSON.read_text()) if DYN_JSON.is_file() else {}
+    store[args.label] = {
+        "command": " ".join(["python", "bench/loadtest.py", *sys.argv[1:]]),
+        "commit": subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True,
+                                 text=True).stdout.strip(),
+        "when": time.strftime("%Y-%m-%d %H:%M"), "rows": rows,
+    }
+    DYN_JSON.write_text(json.dumps(store, indent=1) + "\n", encoding="utf-8")
+    section = [DYN_BEGIN, "## Dynamic maps: the update-rate dimension (issue 16)", "",
+               f"`mu-loadtest --robots {args.dyn_robots} --rate {args.dyn_rate:g} --goals {args.dyn_goals} "
+               f"--duration {args.duration:g} --update-rate R` against a fresh `mu-service` per row, on "
+               "`Berlin_0_512.map` (512²) and the same city at twice the resolution (1024²: each cell split "
+               "into 2x2).  Obstacles (up to 3x3 cells, at most 4 at a time, added and removed) appear where "
+               "robots drive: a quarter on a path a robot just received, the rest 1-3 cells beside one.  "
+               "*plans/s of offered*: successful plans per second against robots x rate; *field versions "
+               "behind*: per plan, its version minus the version of the field it climbed; *field "
+               "staleness*: the service's own measure of how long the climbed field had been superseded; "
+               "*fields computed/s*: field solves of the service (on demand and in the background); "
+               "*invalid*: paths blocked in the version they state, or older than a version acknowledged "
+               "before the request was sent.  *load avg*: the 1-minute load average before and after the "
+               "run (2 cores; service and load generator share them).", ""]
+    for label, run in store.items():
+        section += [f"### {label}", "", f"`{run['command']}` at {run['commit']} ({run['when']})", "",
+                    dyn_table(run["rows"]), ""]
+    section.append(DYN_END)
+    text = args.out.read_text(encoding="utf-8") if args.out.is_file() else ""
+    if DYN_BEGIN in text and DYN_END in text:
+        text = text[:text.index(DYN_BEGIN)] + "\n".join(section) + text[text.index(DYN_END) + len(DYN_END):]
+    else:
+        text = text.rstrip("\n") + "\n\n" + "\n".join(section) + "\n"
+    args.out.write_text(text, encoding="utf-8")
+    print(dyn_table(rows))
+    return 0 if all(r["ok"] for r in rows) else 1
+
+
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--dynamic", action="store_true",
+                   help="run the update-rate dimension (issue 16) instead: see --rates, --sizes, --label")
+    p.add_argument("--rates", default="0,1,4,16", help="--dynamic: update rates (Hz)")
+    p.add_argument("--sizes", default="512,1024", help="--dynamic: map sizes (Berlin_0_512, scaled up)")
+    p.add_argument("--label", default="after", help="--dynamic: the name of this set of rows")
+    p.add_argument("--service-args", default="", help="--dynamic: extra mu-service options")
+    p.add_argument("--dyn-robots", type=int, default=100)
+    p.add_argument("--dyn-rate", type=float, default=5.0)
+    p.add_argument("--dyn-goals", type=int, default=32)
     p.add_argument("--duration", type=float, default=15.0)
     p.add_argument("--robots", default="1,10,100")
     p.add_argument("--update-rate", type=float, default=2.0)
@@ -115,6 +272,8 @@ def main() -> int:
     p.add_argument("--out", type=Path, default=ROOT / "bench" / "results" / "loadtest.md")
     p.add_argument("--json", type=Path)
     args = p.parse_args()
+    if args.dynamic:
+        return dynamic(args)
     robots = [int(v) for v in args.robots.split(",")]
     maps = [("cave", ROOT / "maps" / "cave.png")]
     if args.big.is_file():
@@ -158,6 +317,9 @@ def main() -> int:
         "passage.\n\n" + table(rows) + "\n"
     )
     args.out.parent.mkdir(parents=True, exist_ok=True)
+    old = args.out.read_text(encoding="utf-8") if args.out.is_file() else ""
+    if DYN_BEGIN in old and DYN_END in old:  # keep the dynamic-maps section
+        text += "\n" + old[old.index(DYN_BEGIN):old.index(DYN_END) + len(DYN_END)] + "\n"
     args.out.write_text(text, encoding="utf-8")
     if args.json:
         args.json.write_text(json.dumps(rows, indent=2) + "\n", encoding="utf-8")

@@ -18,25 +18,34 @@ many times per second; without it, as fast as it can (one request in flight per 
 Before the clock starts, one plan per station warms the field cache, so without
 updates the test measures cached-goal plans.
 
-**Concurrent updates.**  With ``--update-rate HZ``, the main process adds random small
+**Concurrent updates.**  With ``--update-rate HZ``, the main process adds small
 obstacles (rectangles up to ``--obstacle-size`` cells a side, on free cells, never on a
-station) and removes them again, keeping at most ``--max-obstacles`` at a time.  Each
-update is *acknowledged* and sent with ``base_version`` = the version it was computed
-on, so the grid of every version is known exactly; the free-space hash of each ack is
-checked against the reconstruction.  Outstanding obstacles are removed at the end.
+station) and removes them again, keeping at most ``--max-obstacles`` at a time.  They
+appear where a robot's sensor would see them: each worker sends the path of a recent
+plan twice a second, and each obstacle lands on one of those paths (a share
+``--cut-fraction``, default a quarter: it cuts a path in use) or 1-3 cells beside it
+(random free cells only until the first path comes).  Each update is *acknowledged* and
+sent with ``base_version`` = the version it was computed on, so the grid of every
+version is known exactly; the free-space hash of each ack is checked against the
+reconstruction.  Outstanding obstacles are removed at the end.
 
 **Validation.**  Every returned path must run from the requested start to the goal by
 8-neighbour moves, and is checked, cell by cell, against the grid of the version the
 reply claims, rebuilt from the initial grid plus the acknowledged updates
-(:class:`mu_client.grids.VersionHistory`).  The initial grid comes over the wire (a
+(:class:`mu_client.grids.VersionHistory`); a reply whose version is older than one
+acknowledged before the request was sent is invalid too.  The initial grid comes over the wire (a
 grid query: the newest version's occupancy and its free-space hash), so the load test
 runs from any directory and any host; with ``--grid-file`` it is read from that file
 instead and must have the service's free-space hash (``--reset-grid`` then makes the
 file's grid the current version with an acknowledged whole-grid update).
 
-**Report.**  A live progress line, then a table: requests, plans, throughput, p50 / p95
-/ p99 / max round-trip latency, errors by code, invalid plans.  ``--json`` writes the
-same as JSON (``throughput``, ``latency_ms``, ``errors``, ``invalid_plans``, ...).
+**Report.**  A live progress line, then a table: requests, plans, throughput (and,
+with ``--rate``, the share of the offered robots x rate served), p50 / p95 / p99 / max
+round-trip latency, errors by code, invalid plans, how many versions each plan's field
+was behind the version the plan is valid in (when the service reports ``field_version``)
+and the fields the service computed meanwhile (from ``mu/status`` before and after).
+``--json`` writes the same as JSON (``throughput``, ``latency_ms``, ``errors``,
+``invalid_plans``, ``field_versions_behind``, ``service``, ...).
 
 **Exit status.**  0 when every plan was valid, every plan could be checked, and no
 unexpected error happened; 1 otherwise; 2 on bad usage or an unusable map.  Expected
@@ -48,6 +57,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import collections
 import json
 import multiprocessing as mp
 import os
@@ -106,6 +116,11 @@ class WorkerResult:
     latency_ms: bytes = b""
     service_ms: bytes = b""
     invalid_examples: list[dict[str, Any]] = field(default_factory=list)
+    #: per plan: its version minus the version of the field it climbed (uint16; empty
+    #: when the service does not report ``field_version``)
+    behind: bytes = b""
+    #: plans whose version was older than one acknowledged before they were sent
+    older_than_acked: int = 0
     versions: tuple[int, int] = (0, 0)
     fatal: str | None = None
 
@@ -123,6 +138,9 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
                    help="acknowledged map updates per second (default 0: none)")
     p.add_argument("--obstacle-size", type=int, default=3, help="largest obstacle side in cells (default 3)")
     p.add_argument("--max-obstacles", type=int, default=4, help="obstacles present at once at most (default 4)")
+    p.add_argument("--cut-fraction", type=float, default=0.25, metavar="F",
+                   help="share of obstacles placed on a robot's recent path (the others appear 1-3 cells "
+                        "beside one; default 0.25)")
     p.add_argument("--processes", type=int, default=0,
                    help="worker processes (default: half the CPU count, at least 2)")
     p.add_argument("--grid-file", help="start from this map file's grid instead of the service's (default: "
@@ -147,6 +165,8 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
         p.error("--robots and --goals must be >= 1, --duration > 0, rates >= 0")
     if args.processes < 0 or args.obstacle_size < 1 or args.max_obstacles < 1:
         p.error("--processes >= 0, --obstacle-size and --max-obstacles >= 1")
+    if not 0.0 <= args.cut_fraction <= 1.0:
+        p.error("--cut-fraction must be within [0, 1]")
     return args
 
 
@@ -203,6 +223,9 @@ async def _worker(cfg: LoadConfig, inbox: Any, outbox: Any) -> None:
     latencies: list[float] = []
     service_ms: list[float] = []
     pending: list[tuple[int, tuple[tuple[int, int], ...]]] = []
+    behind: list[int] = []
+    #: the cells of a recent plan, sent with the progress (the updater's sensor model)
+    recent: list[Any] = [None]
 
     def check(version: int, cells: tuple[tuple[int, int], ...]) -> None:
         bad = history.blocked_cells(cells, version)
@@ -286,6 +309,7 @@ async def _worker(cfg: LoadConfig, inbox: Any, outbox: Any) -> None:
                         break
                     start = rng.choice(pool)
                 res.requests += 1
+                acked = history.latest  # every version this worker knows was acknowledged
                 t = time.perf_counter()
                 try:
                     plan: Plan = await client.plan(cfg.map, start, goal)
@@ -298,6 +322,18 @@ async def _worker(cfg: LoadConfig, inbox: Any, outbox: Any) -> None:
                 service_ms.append(plan.timings.total_ms)
                 res.plans += 1
                 res.cache_hits += plan.cache_hit
+                fv = getattr(plan, "field_version", None)
+                if fv is not None:
+                    behind.append(plan.version - fv)
+                if len(plan.cells) > 8:
+                    recent[0] = plan.cells
+                if plan.version < acked:
+                    res.invalid += 1
+                    res.older_than_acked += 1
+                    if len(res.invalid_examples) < 5:
+                        res.invalid_examples.append({"version": plan.version, "acknowledged": acked,
+                                                     "reason": "older than a version acknowledged before "
+                                                               "the request was sent"})
                 if plan.version == history.latest and fast_valid(plan.cells, start, goal, latest_blocked()):
                     here = plan.goal
                     continue
@@ -319,6 +355,9 @@ async def _worker(cfg: LoadConfig, inbox: Any, outbox: Any) -> None:
             while True:
                 await asyncio.sleep(_PROGRESS_S)
                 outbox.put(("progress", cfg.wid, res.requests, res.plans, sum(res.errors.values()), res.invalid))
+                if recent[0] is not None:
+                    outbox.put(("path", cfg.wid, recent[0]))
+                    recent[0] = None
 
         ticker = asyncio.ensure_future(progress())
         await asyncio.gather(*(robot(r) for r in cfg.robots))
@@ -335,6 +374,7 @@ async def _worker(cfg: LoadConfig, inbox: Any, outbox: Any) -> None:
         client.close()
     res.latency_ms = np.asarray(latencies, dtype=np.float32).tobytes()
     res.service_ms = np.asarray(service_ms, dtype=np.float32).tobytes()
+    res.behind = np.clip(np.asarray(behind, dtype=np.int64), 0, 65535).astype(np.uint16).tobytes()
     outbox.put(("result", res))
 
 
@@ -345,8 +385,16 @@ class Updater:
 
     def __init__(self, client: PlannerClient, map: str, history: VersionHistory, rate: float,
                  stations: Sequence[tuple[int, int]], size: int, max_obstacles: int, seed: int,
-                 inboxes: Sequence[Any]) -> None:
+                 inboxes: Sequence[Any], cut_fraction: float = 0.25) -> None:
         self.client = client
+        #: recent robots' paths (the workers send one each per progress tick): obstacles
+        #: appear next to them, as a robot's sensor would see them, and a share
+        #: ``cut_fraction`` on them (cutting a path in use)
+        self.paths: collections.deque[Sequence[tuple[int, int]]] = collections.deque(maxlen=32)
+        self.cut_fraction = cut_fraction
+        #: obstacles placed on a recent path / beside one / anywhere (before any path came)
+        self.placed = {"cut": 0, "near": 0, "random": 0}
+        self._kind = "random"
         self.map = map
         self.history = history
         self.rate = rate
@@ -387,6 +435,7 @@ class Updater:
                 if cells:
                     if self.apply(cells, []):
                         self.outstanding.append(cells)
+                        self.placed[self._kind] += 1
             else:
                 cells = self.outstanding[0]
                 if self.apply([], cells):
@@ -399,6 +448,46 @@ class Updater:
             self.outstanding.pop(0)
 
     def _new_obstacle(self) -> list[tuple[int, int]]:
+        paths = list(self.paths)
+        if paths:
+            cells = self._sensed_obstacle(self.rng.choice(paths))
+            if cells:
+                return cells
+        return self._random_obstacle()
+
+    def _sensed_obstacle(self, path: Sequence[tuple[int, int]]) -> list[tuple[int, int]]:
+        """A rectangle on ``path`` (a share ``cut_fraction`` of the time) or 1-3 cells beside
+        it, on cells free now and not on a station; [] when none fits after a few tries."""
+        cur = self.history.current()
+        h, w = cur.shape
+        rng = self.rng
+        on_path = set(path)
+        for _ in range(16):
+            if len(path) < 3:
+                return []
+            r, c = path[rng.randrange(1, len(path) - 1)]  # not the path's start or goal
+            dr, dc = rng.randint(1, self.size), rng.randint(1, self.size)
+            cut = rng.random() < self.cut_fraction
+            if cut:  # the rectangle covers the path cell
+                r0, c0 = r - rng.randrange(dr), c - rng.randrange(dc)
+            else:  # its nearest side 1-3 cells from the path cell
+                gap = rng.randint(1, 3)
+                side = rng.randrange(4)
+                r0 = (r - gap - dr + 1 if side == 0 else r + gap if side == 1 else r - rng.randrange(dr))
+                c0 = (c - gap - dc + 1 if side == 2 else c + gap if side == 3 else c - rng.randrange(dc))
+            cells = [(rr, cc) for rr in range(max(0, r0), min(h, r0 + dr)) for cc in range(max(0, c0), min(w, c0 + dc))
+                     if not cur[rr, cc] and not self.protect[rr, cc]]
+            if not cells:
+                continue
+            if cut and (r, c) not in cells:
+                continue
+            if not cut and on_path.intersection(cells):
+                continue
+            self._kind = "cut" if cut else "near"
+            return cells
+        return []
+
+    def _random_obstacle(self) -> list[tuple[int, int]]:
         cur = self.history.current()
         h, w = cur.shape
         free = np.argwhere(~cur & ~self.protect)
@@ -408,6 +497,7 @@ class Updater:
         dr, dc = self.rng.randint(1, self.size), self.rng.randint(1, self.size)
         cells = [(r, c) for r in range(r0, min(h, r0 + dr)) for c in range(c0, min(w, c0 + dc))
                  if not cur[r, c] and not self.protect[r, c]]
+        self._kind = "random"
         return cells
 
     def apply(self, occupy: list[tuple[int, int]], free: list[tuple[int, int]]) -> bool:
@@ -487,6 +577,30 @@ def _percentiles(values: np.ndarray) -> dict[str, float]:
     p50, p95, p99 = np.percentile(values, [50, 95, 99])
     return {"p50": float(p50), "p95": float(p95), "p99": float(p99), "max": float(values.max()),
             "mean": float(values.mean())}
+
+
+def _map_status(client: PlannerClient, name: str) -> dict[str, Any] | None:
+    """The service's status (as plain data) with ``map`` = the entry of map ``name``;
+    None when the status cannot be read (e.g. forbidden by the deployment's ACL)."""
+    try:
+        st = client.status()
+    except MuError:
+        return None
+    doc = st.model_dump(mode="python")
+    doc["map"] = next((m for m in doc["maps"] if m["name"] == name), {})
+    return doc
+
+
+def _service_report(s0: dict[str, Any] | None, s1: dict[str, Any] | None, elapsed: float) -> dict[str, Any] | None:
+    """What the service did during the run, from its status before and after."""
+    if s0 is None or s1 is None or elapsed <= 0:
+        return None
+    computed = s1["cache"]["computed"] - s0["cache"]["computed"]
+    out: dict[str, Any] = {
+        "fields_computed": computed, "fields_per_s": computed / elapsed,
+        "updates_applied": s1["map"].get("updates_applied", 0) - s0["map"].get("updates_applied", 0),
+    }
+    return out
 
 
 def _initial_grid(client: PlannerClient, args: argparse.Namespace, say: Any) -> tuple[np.ndarray, int]:
@@ -576,7 +690,8 @@ def run(args: argparse.Namespace) -> tuple[dict[str, Any], int]:
         updater = None
         if args.update_rate > 0:
             updater = Updater(client, args.map, history, args.update_rate, stations, args.obstacle_size,
-                              args.max_obstacles, args.seed, inboxes)
+                              args.max_obstacles, args.seed, inboxes, args.cut_fraction)
+        status0 = _map_status(client, args.map)
         t0 = time.time() + 0.2
         for box in inboxes:
             box.put(("start", t0))
@@ -598,6 +713,9 @@ def run(args: argparse.Namespace) -> tuple[dict[str, Any], int]:
                     break
             if msg[0] == "progress":
                 progress[msg[1]] = msg[2:]
+            elif msg[0] == "path":
+                if updater is not None:
+                    updater.paths.append(msg[2])
             elif msg[0] == "done":
                 done.add(msg[1])
             elif msg[0] == "result":
@@ -617,6 +735,7 @@ def run(args: argparse.Namespace) -> tuple[dict[str, Any], int]:
                       f"errors {errs:<6,} invalid {inval:<4} v{ver}   ", end="", file=sys.stderr, flush=True)
                 last_line = now
         elapsed = time.monotonic() - started
+        status1 = _map_status(client, args.map)
         if not args.quiet:
             print(file=sys.stderr)
         if updater is not None:
@@ -654,6 +773,9 @@ def run(args: argparse.Namespace) -> tuple[dict[str, Any], int]:
     plans = sum(r.plans for r in results.values())
     invalid = sum(r.invalid for r in results.values())
     unverified = sum(r.unverified for r in results.values())
+    behind = np.concatenate([np.frombuffer(r.behind, dtype=np.uint16) for r in results.values()] or
+                            [np.zeros(0, np.uint16)]).astype(np.float64)
+    offered = args.robots * args.rate * elapsed if args.rate > 0 else None
     unexpected = sum(n for name, n in errors.items() if name not in allowed)
     fatal = [f"worker {r.wid}: {r.fatal}" for r in results.values() if r.fatal]
     missing = nproc - len(results)
@@ -663,15 +785,25 @@ def run(args: argparse.Namespace) -> tuple[dict[str, Any], int]:
         "update_rate_hz": args.update_rate,
         "requests": requests, "plans": plans,
         "throughput": plans / elapsed if elapsed > 0 else 0.0,
+        "offered_per_s": None if offered is None else args.robots * args.rate,
+        "served_fraction": None if not offered else plans / offered,
         "latency_ms": _percentiles(lat), "service_latency_ms": _percentiles(svc),
         "cache_hit_rate": (sum(r.cache_hits for r in results.values()) / plans) if plans else 0.0,
         "errors": dict(sorted(errors.items())), "unexpected_errors": unexpected,
         "invalid_plans": invalid, "unverified_plans": unverified,
+        "older_than_acknowledged": sum(r.older_than_acked for r in results.values()),
+        # versions between each plan's field and the version it is valid in (None: the
+        # service does not report field versions)
+        "field_versions_behind": None if behind.size == 0 else {
+            "p50": float(np.percentile(behind, 50)), "p99": float(np.percentile(behind, 99)),
+            "max": float(behind.max()), "mean": float(behind.mean()),
+            "stale_share": float(np.count_nonzero(behind) / behind.size)},
+        "service": _service_report(status0, status1, elapsed),
         "invalid_examples": [e for r in results.values() for e in r.invalid_examples][:5],
         "versions": {"first": v0, "last_checked": history.latest, "final": final_info.version},
         "updates": None if updater is None else {
             "applied": updater.applied, "failed": updater.failed, "hash_mismatches": updater.hash_mismatches,
-            "tracking_lost": updater.lost},
+            "tracking_lost": updater.lost, "placed": dict(updater.placed)},
         "worker_failures": fatal + ([f"{missing} worker(s) sent no result"] if missing else []),
     }
     failed = (invalid > 0 or unexpected > 0 or unverified > 0 or bool(report["worker_failures"])
@@ -692,16 +824,30 @@ def format_table(rep: dict[str, Any]) -> str:
         ("duration", f"{rep['duration_s']:.1f} s"),
         ("requests", f"{rep['requests']:,}"),
         ("plans", f"{rep['plans']:,} ({rep['cache_hit_rate']:.1%} cache hits)"),
-        ("throughput", f"{rep['throughput']:,.0f} plans/s"),
+        ("throughput", f"{rep['throughput']:,.0f} plans/s" + (
+            f" of {rep['offered_per_s']:,.0f} offered ({rep['served_fraction']:.1%})" if rep["offered_per_s"] else "")),
         ("latency p50 / p95 / p99 / max", f"{lat['p50']:.2f} / {lat['p95']:.2f} / {lat['p99']:.2f} / "
                                           f"{lat['max']:.2f} ms"),
         ("service time p50 / p99", f"{svc['p50']:.2f} / {svc['p99']:.2f} ms"),
         ("errors", ", ".join(f"{k} {v}" for k, v in rep["errors"].items()) or "none"),
         ("unexpected errors", str(rep["unexpected_errors"])),
-        ("invalid plans", str(rep["invalid_plans"])),
+        ("invalid plans", str(rep["invalid_plans"]) + (
+            f" ({rep['older_than_acknowledged']} older than an acknowledged version)"
+            if rep["older_than_acknowledged"] else "")),
         ("unverified plans", str(rep["unverified_plans"])),
         ("versions", f"{rep['versions']['first']} .. {rep['versions']['last_checked']}"),
     ]
+    if rep["updates"]:
+        pl = rep["updates"]["placed"]
+        rows.insert(5, ("obstacles placed", f"{pl['cut']} on a robot's path, {pl['near']} beside one, "
+                                            f"{pl['random']} at random"))
+    fb = rep["field_versions_behind"]
+    if fb is not None:
+        rows.append(("field versions behind p50 / p99 / max", f"{fb['p50']:g} / {fb['p99']:g} / {fb['max']:g} "
+                                                              f"({fb['stale_share']:.1%} of plans on an older field)"))
+    if rep["service"] is not None:
+        rows.append(("fields computed", f"{rep['service']['fields_computed']:,} "
+                                        f"({rep['service']['fields_per_s']:.1f}/s)"))
     if rep["updates"] and rep["updates"]["tracking_lost"]:
         rows.append(("tracking lost", rep["updates"]["tracking_lost"]))
     for f in rep["worker_failures"]:
