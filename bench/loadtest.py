@@ -202,7 +202,15 @@ def dynamic(args: argparse.Namespace) -> int:
     sizes = [int(v) for v in args.sizes.split(",")]
     extra = args.service_args.split() if args.service_args else []
     rows = []
-    for name, path in dynamic_maps(args.big, tmp, sizes):
+    maps = dynamic_maps(args.big, tmp, sizes)
+    if args.warmup > 0:  # numba compiles the update kernels once (on disk): not in a measured row
+        proc, ep = start_service(maps[0][0], maps[0][1], tmp / "warmup.log", extra)
+        try:
+            run_one(ep, maps[0][0], 20, args.warmup, 4.0, tmp / "warmup.json", rate=5.0, goals=4)
+        finally:
+            proc.terminate()
+            proc.wait(timeout=30)
+    for name, path in maps:
         for upd in rates:
             proc, ep = start_service(name, path, tmp / f"{name}-{upd:g}.log", extra)
             try:
@@ -260,6 +268,8 @@ def main() -> int:
     p.add_argument("--dyn-robots", type=int, default=100)
     p.add_argument("--dyn-rate", type=float, default=5.0)
     p.add_argument("--dyn-goals", type=int, default=32)
+    p.add_argument("--warmup", type=float, default=6.0,
+                   help="--dynamic: seconds of a discarded run first (numba compiles the update kernels)")
     p.add_argument("--duration", type=float, default=15.0)
     p.add_argument("--robots", default="1,10,100")
     p.add_argument("--update-rate", type=float, default=2.0)

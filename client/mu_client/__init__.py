@@ -40,7 +40,7 @@ from .errors import (
     ZenohError,
     error_for_code,
 )
-from .fleet import Fleet, RobotState
+from .fleet import Fleet, RobotState, VersionChange
 from .replicas import ReplicaSet
 from .grids import VersionHistory, field_array, free_space_hash, grid_array
 
@@ -53,6 +53,7 @@ __all__ = [
     "AsyncWatch",
     "Fleet",
     "RobotState",
+    "VersionChange",
     "ReplicaSet",
     "Plan",
     "PlanSpec",

@@ -453,12 +453,13 @@ class AsyncPlannerClient(BaseClient):
                    coords: Coords = "cell", timeout: float | None = None, min_version: int | None = None,
                    id: RequestId | None = None, robot_radius: float | None = None, robot: str | None = None,
                    tolerance: float | None = None, smooth: bool = False, stencil: str = "uniform",
-                   goal_yaw: float | None = None) -> Plan:
+                   goal_yaw: float | None = None, fresh: bool = False) -> Plan:
         """See :meth:`mu_client.PlannerClient.plan`."""
         return await self._execute(self._plan_call(map, start, goal, goals=goals, coords=coords,
                                                    timeout=timeout, min_version=min_version, id=id,
                                                    robot_radius=robot_radius, robot=robot, tolerance=tolerance,
-                                                   smooth=smooth, stencil=stencil, goal_yaw=goal_yaw))
+                                                   smooth=smooth, stencil=stencil, goal_yaw=goal_yaw,
+                                                   fresh=fresh))
 
     async def plan_many(self, requests: Iterable[PlanSpec | PlanRequest | Mapping[str, Any] | Sequence[Any]], *,
                         timeout: float | None = None, return_exceptions: bool = False) -> list[Any]:

@@ -115,7 +115,9 @@ class Plan:
     pose; the last one the goal yaw asked for, else the approach direction); ``poses``
     gives ``(x, y, yaw)`` triples.  With ``smooth``: ``smooth_world`` and
     ``smooth_yaw``.  ``length``, ``d_min`` and ``d_avg`` are in cells (``*_m`` in
-    metres).  ``latency_ms`` is the round trip measured by the client.
+    metres).  ``latency_ms`` is the round trip measured by the client.  ``version`` is
+    the map version the path is valid in (the newest when the service answered);
+    ``field_version`` the version of the field it climbed (None from older services).
     """
 
     map: str
@@ -138,6 +140,7 @@ class Plan:
     smooth_yaw: tuple[float, ...] | None = None
     robot_radius: float = 0.0
     stencil: str = "uniform"
+    field_version: int | None = None
 
     @property
     def poses(self) -> tuple[tuple[float, float, float], ...]:
@@ -157,7 +160,7 @@ class Plan:
             id=reply.id, latency_ms=latency_ms, yaw=tuple(reply.yaw),
             smooth_world=None if reply.smooth_world is None else tuple(reply.smooth_world),
             smooth_yaw=None if reply.smooth_yaw is None else tuple(reply.smooth_yaw),
-            robot_radius=reply.robot_radius, stencil=reply.stencil,
+            robot_radius=reply.robot_radius, stencil=reply.stencil, field_version=reply.field_version,
         )
 
     @property
@@ -185,7 +188,7 @@ class Plan:
     def to_dict(self) -> dict[str, Any]:
         """Plain data (JSON-friendly), as ``mu-plan --json`` prints it."""
         return {
-            "map": self.map, "map_version": self.version, "id": self.id,
+            "map": self.map, "map_version": self.version, "field_version": self.field_version, "id": self.id,
             "cells": [list(c) for c in self.cells], "world": [list(p) for p in self.world],
             "yaw": list(self.yaw),
             "smooth_world": None if self.smooth_world is None else [list(p) for p in self.smooth_world],
@@ -231,6 +234,7 @@ class PlanSpec:
     smooth: bool = False
     stencil: str = "uniform"
     goal_yaw: float | None = None
+    fresh: bool = False
 
 
 def _int_like(v: Any) -> Any:
@@ -404,6 +408,7 @@ def _decode_plan(data: bytes, latency_ms: float) -> Plan:
                 d_min=f["d_min"], d_avg=f["d_avg"], resolution=f["resolution"], cache_hit=f["cache_hit"],
                 timings=Timings.model_construct(**f["timings"]), id=f["id"], latency_ms=latency_ms,
                 yaw=tuple(f["yaw"]), robot_radius=f["robot_radius"], stencil=f["stencil"],
+                field_version=f["field_version"],
             )
     return Plan.from_reply(decode(PlanReply, data), latency_ms)
 
@@ -454,12 +459,12 @@ class BaseClient:
                    coords: Coords = "cell", timeout: float | None = None, min_version: int | None = None,
                    id: RequestId | None = None, robot_radius: float | None = None, robot: str | None = None,
                    tolerance: float | None = None, smooth: bool = False, stencil: str = "uniform",
-                   goal_yaw: float | None = None) -> Call[Plan]:
+                   goal_yaw: float | None = None, fresh: bool = False) -> Call[Plan]:
         self._check_open()
         t, zt = self._timeouts(timeout)
         deadline_ms = min(t * 1e3, limits.MAX_DEADLINE_MS)
         plain = (robot_radius is None and robot is None and tolerance is None and smooth is False
-                 and stencil == "uniform")
+                 and stencil == "uniform" and fresh is False)
         if coords == "cell" and goals is None and goal is not None and plain:
             # the common request: packed without the model when it is valid as is
             simple = _simple_plan(start, goal, id, deadline_ms, min_version, goal_yaw)
@@ -480,7 +485,7 @@ class BaseClient:
                 goals=None if goals is None else [_xy(g, coords) for g in goals],
                 coords=coords, id=id, min_version=min_version, deadline_ms=deadline_ms,
                 robot_radius=robot_radius, robot=robot, tolerance=tolerance, smooth=smooth,
-                stencil=stencil, goal_yaw=goal_yaw,  # type: ignore[arg-type]
+                stencil=stencil, goal_yaw=goal_yaw, fresh=fresh,  # type: ignore[arg-type]
             )
         except (ValidationError, ValueError, TypeError, IndexError) as exc:
             raise _invalid(exc, "plan request") from None
@@ -494,7 +499,8 @@ class BaseClient:
             return self._plan_call(spec.map, spec.start, spec.goal, goals=spec.goals, coords=spec.coords,
                                    timeout=timeout, min_version=spec.min_version, id=spec.id,
                                    robot_radius=spec.robot_radius, robot=spec.robot, tolerance=spec.tolerance,
-                                   smooth=spec.smooth, stencil=spec.stencil, goal_yaw=spec.goal_yaw)
+                                   smooth=spec.smooth, stencil=spec.stencil, goal_yaw=spec.goal_yaw,
+                                   fresh=spec.fresh)
         if isinstance(spec, Mapping):
             kw = dict(spec)
             return self._plan_call(timeout=kw.pop("timeout", timeout), **kw)

@@ -274,7 +274,7 @@ class PlannerClient(BaseClient):
              coords: Coords = "cell", timeout: float | None = None, min_version: int | None = None,
              id: RequestId | None = None, robot_radius: float | None = None, robot: str | None = None,
              tolerance: float | None = None, smooth: bool = False, stencil: str = "uniform",
-             goal_yaw: float | None = None) -> Plan:
+             goal_yaw: float | None = None, fresh: bool = False) -> Plan:
         """Plan from ``start`` to ``goal`` (or the nearest of ``goals``) on ``map``.
 
         ``coords="world"`` takes ``[x, y]`` metres instead of ``[row, col]`` cells.
@@ -282,12 +282,15 @@ class PlannerClient(BaseClient):
         ``robot_radius`` (metres) or ``robot`` (a profile of the service) inflate the
         obstacles; ``tolerance`` (metres) replaces a blocked goal by the nearest free
         cell; ``smooth`` adds a smooth path; ``stencil`` picks the event weights;
-        ``goal_yaw`` (radians) is the last pose's heading (see :class:`Plan`).
+        ``goal_yaw`` (radians) is the last pose's heading (see :class:`Plan`).  The path
+        is free in the map's newest version (``plan.version``); it may climb the field
+        of an older one (``plan.field_version``) unless ``fresh``, which waits for the
+        newest version's field.
         """
         return self._execute(self._plan_call(map, start, goal, goals=goals, coords=coords, timeout=timeout,
                                              min_version=min_version, id=id, robot_radius=robot_radius,
                                              robot=robot, tolerance=tolerance, smooth=smooth, stencil=stencil,
-                                             goal_yaw=goal_yaw))
+                                             goal_yaw=goal_yaw, fresh=fresh))
 
     def plan_many(self, requests: Iterable[PlanSpec | PlanRequest | Mapping[str, Any] | Sequence[Any]], *,
                   timeout: float | None = None, return_exceptions: bool = False) -> list[Any]:

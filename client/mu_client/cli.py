@@ -165,6 +165,9 @@ def _plan_parser() -> argparse.ArgumentParser:
                    help="event weights (default uniform: the paper's 1/8)")
     g.add_argument("--goal-yaw", type=float, metavar="RAD",
                    help="heading at the goal (radians, world frame); default: the approach direction")
+    g.add_argument("--fresh", action="store_true",
+                   help="climb the newest map version's field, waiting for it (default: a field of an older "
+                        "version may be used, within the service's bounds; the path is free in the newest)")
     v = p.add_argument_group("validity check (instead of planning)")
     v.add_argument("--validate", metavar="FILE",
                    help="check a path on the map's newest version instead of planning: a JSON file from "
@@ -208,7 +211,8 @@ def plan_main(argv: Sequence[str] | None = None) -> int:
                                goals=goals if len(goals) > 1 else None,
                                coords="world" if args.world else "cell", min_version=args.min_version,
                                robot_radius=args.robot_radius, robot=args.robot, tolerance=args.tolerance,
-                               smooth=args.smooth, stencil=args.stencil, goal_yaw=args.goal_yaw)
+                               smooth=args.smooth, stencil=args.stencil, goal_yaw=args.goal_yaw,
+                               fresh=args.fresh)
             if args.png:
                 render_plan_png(client, plan, args.png)
     except MuError as exc:
@@ -216,7 +220,8 @@ def plan_main(argv: Sequence[str] | None = None) -> int:
     if args.json:
         print(json.dumps(plan.to_dict()))
     else:
-        print(f"{plan.map} v{plan.version}: {plan.n_steps} steps from {list(plan.start)} to {list(plan.goal)}, "
+        fv = "" if plan.field_version in (None, plan.version) else f" (field of v{plan.field_version})"
+        print(f"{plan.map} v{plan.version}{fv}: {plan.n_steps} steps from {list(plan.start)} to {list(plan.goal)}, "
               f"length {plan.length:.2f} cells ({plan.length_m:.2f} m), d_min {plan.d_min:.2f}, "
               f"d_avg {plan.d_avg:.2f}; {'cached' if plan.cache_hit else 'solved'}, "
               f"service {plan.timings.total_ms:.2f} ms, round trip {plan.latency_ms:.2f} ms")

@@ -18,6 +18,13 @@ validates every robot's path and re-plans those that fail.
 
 All re-planning happens on one background thread, in version order, with
 ``plan_many`` (one concurrent burst per version), never on a Zenoh thread.
+
+For each version it processes, the fleet records a :class:`VersionChange`: how many
+robots the version affected (their paths became invalid: a newly blocked cell, or the
+service's validation said so), which they were, and how many robots without a plan were
+retried.
+:meth:`Fleet.changes` lists the recent ones, :meth:`Fleet.affected` looks one up, and
+``on_version(change)`` is called with each once its re-plans are done.
 """
 
 from __future__ import annotations
@@ -36,12 +43,13 @@ from ._base import XY, Coords, Plan, PlanSpec, path_touches
 from ._sync import PlannerClient, Watch
 from .errors import MuError, PlanError
 
-__all__ = ["Fleet", "RobotState"]
+__all__ = ["Fleet", "RobotState", "VersionChange"]
 
 log = logging.getLogger("mu_client.fleet")
 
 RobotId = Hashable
 ReplanCallback = Callable[[RobotId, "Plan | None", "MuError | None"], None]
+VersionCallback = Callable[["VersionChange"], None]
 
 
 @dataclass
@@ -65,6 +73,26 @@ class RobotState:
 
 
 @dataclass(frozen=True)
+class VersionChange:
+    """What one map version did to the fleet."""
+
+    version: int
+    #: Robots whose current path the version invalidated: it visits a cell the version
+    #: made occupied, or the service found it invalid (costs changed on it, a truncated
+    #: event, or after a resync).
+    affected: int
+    #: Robots that had no plan (their last attempt failed) and were retried.
+    retried: int
+    #: The robots in the fleet when the version was processed.
+    robots: int
+    #: The ids of the affected robots.
+    affected_ids: tuple[RobotId, ...] = ()
+    #: True when the fleet re-read the map (restart or missed events) rather than
+    #: following an event: every path was validated.
+    resync: bool = False
+
+
+@dataclass(frozen=True)
 class _Change:
     version: int
     occupied: frozenset[tuple[int, int]]
@@ -75,17 +103,20 @@ class Fleet:
     """Plans for many robots on ``map``, kept current as the map changes.
 
     ``on_replan(robot_id, plan, error)`` is called (on the fleet's thread) after each
-    re-plan caused by a map change or a restart.  Use it as a context manager or call
-    :meth:`close`; closing the fleet does not close the client.
+    re-plan caused by a map change or a restart, and ``on_version(change)`` (a
+    :class:`VersionChange`) once a version's re-plans are done.  Use it as a context
+    manager or call :meth:`close`; closing the fleet does not close the client.
     """
 
     def __init__(self, client: PlannerClient, map: str, *, coords: Coords = "cell",
                  on_replan: ReplanCallback | None = None, timeout: float | None = None,
-                 history: int = 1024, max_cost: int = 254) -> None:
+                 history: int = 1024, max_cost: int = 254, on_version: VersionCallback | None = None) -> None:
         self.client = client
         self.map = map
         self.coords: Coords = coords
         self.on_replan = on_replan
+        self.on_version = on_version
+        self._changes: collections.deque[VersionChange] = collections.deque(maxlen=history)
         self.timeout = timeout
         #: a path through a cell of this cost or more is re-planned (validate's max_cost)
         self.max_cost = int(max_cost)
@@ -190,6 +221,19 @@ class Fleet:
         with self._lock:
             self._robots.pop(robot_id, None)
 
+    def changes(self) -> list[VersionChange]:
+        """The most recent versions processed (up to ``history``), oldest first."""
+        with self._lock:
+            return list(self._changes)
+
+    def affected(self, version: int) -> int | None:
+        """How many robots ``version`` affected, or None if it is not (or no longer) known."""
+        with self._lock:
+            for ch in reversed(self._changes):
+                if ch.version == version:
+                    return ch.affected
+        return None
+
     def wait_version(self, version: int, timeout: float = 10.0) -> bool:
         """Block until the fleet has processed ``version`` and finished re-planning for it."""
         deadline = time.monotonic() + timeout
@@ -264,19 +308,32 @@ class Fleet:
         with self._lock:
             self._log.append(change)
             self._version, self._hash = ev.version, (ev.free_space_hash, ev.cost_hash)
-            dirty, doubtful = [], []
+            hit: list[RobotId] = []
+            retry: list[RobotId] = []
+            doubtful: list[RobotId] = []
             for rid, st in self._robots.items():
                 if st.plan is None:
-                    dirty.append(rid)  # failed before: the change may have opened a way
+                    retry.append(rid)  # failed before: the change may have opened a way
                 elif st.plan.version < ev.version and path_touches(st.plan.cells, st.plan.cell_set, occ):
-                    dirty.append(rid)  # a path cell became occupied: certainly invalid
+                    hit.append(rid)  # a path cell became occupied: certainly invalid
                 elif st.plan.version < ev.version and (path_touches(st.plan.cells, st.plan.cell_set, costly, bbox)):
                     doubtful.append(rid)  # costs changed on it, or a truncated change: ask
                 else:
                     st.valid_version = ev.version
-        dirty += self._invalid(doubtful, ev.version)
-        if dirty:
-            self._replan(dirty, ev.version)
+            n = len(self._robots)
+        hit += self._invalid(doubtful, ev.version)
+        if hit or retry:
+            self._replan(hit + retry, ev.version)
+        self._record(VersionChange(ev.version, len(hit), len(retry), n, tuple(hit)))
+
+    def _record(self, change: VersionChange) -> None:
+        with self._lock:
+            self._changes.append(change)
+        if self.on_version is not None:
+            try:
+                self.on_version(change)
+            except Exception:
+                log.exception("on_version callback failed")
 
     def _invalid(self, robot_ids: Sequence[RobotId], version: int) -> list[RobotId]:
         """Those of ``robot_ids`` whose current path the service finds invalid now
@@ -321,9 +378,11 @@ class Fleet:
             self._log.clear()
             failed = [rid for rid, st in self._robots.items() if st.plan is None]
             planned = [rid for rid, st in self._robots.items() if st.plan is not None]
-        dirty = failed + self._invalid(planned, info.version)
-        if dirty:
-            self._replan(dirty, info.version)
+            n = len(self._robots)
+        hit = self._invalid(planned, info.version)
+        if failed or hit:
+            self._replan(failed + hit, info.version)
+        self._record(VersionChange(info.version, len(hit), len(failed), n, tuple(hit), resync=True))
 
     def _replan(self, robot_ids: Sequence[RobotId], min_version: int | None) -> None:
         with self._lock:

@@ -184,7 +184,7 @@ def _shape_error(cells: Sequence[tuple[int, int]], start: tuple[int, int], goal:
 
 
 def _path_ok(cells: Sequence[tuple[int, int]], start: tuple[int, int], goal: tuple[int, int],
-             blocked: frozenset[tuple[int, int]], h: int, w: int) -> bool:
+             blocked: frozenset[tuple[int, int]] | set[tuple[int, int]], h: int, w: int) -> bool:
     """The per-plan check of the hot loop: True only when ``_shape_error`` finds
     nothing and no cell is blocked in (or outside) the ``h`` x ``w`` grid whose
     blocked cells are ``blocked``; False means "look closer" (the full checks,
@@ -238,17 +238,15 @@ async def _worker(cfg: LoadConfig, inbox: Any, outbox: Any) -> None:
         return _shape_error(plan.cells, start, goal)
 
     h, w = history.shape
-    blocked_cache: list[Any] = [frozenset(), None]
+    #: the blocked cells of the latest known version, kept up to date by each delta
+    #: (rebuilding it per version cost ~50 ms of a 512² map's 100k cells, at every version)
+    blocked_now: set[tuple[int, int]] = set(map(tuple, np.argwhere(history.current()).tolist()))
 
-    def latest_blocked() -> frozenset[tuple[int, int]]:
-        """The blocked cells of the latest known version (rebuilt when it changes)."""
-        if blocked_cache[1] != history.latest:
-            blocked_cache[0] = frozenset(map(tuple, np.argwhere(history.current()).tolist()))
-            blocked_cache[1] = history.latest
-        return blocked_cache[0]  # type: ignore[no-any-return]
+    def latest_blocked() -> set[tuple[int, int]]:
+        return blocked_now
 
     def fast_valid(cells: tuple[tuple[int, int], ...], start: tuple[int, int], goal: tuple[int, int],
-                   blocked: frozenset[tuple[int, int]]) -> bool:
+                   blocked: set[tuple[int, int]]) -> bool:
         return _path_ok(cells, start, goal, blocked, h, w)
 
     def on_message(msg: tuple[Any, ...]) -> None:  # on the loop
@@ -258,6 +256,8 @@ async def _worker(cfg: LoadConfig, inbox: Any, outbox: Any) -> None:
         elif kind == "delta":
             _, version, occ, freed = msg
             history.apply(version, occ, freed)
+            blocked_now.update(map(tuple, occ))
+            blocked_now.difference_update(map(tuple, freed))
             still = []
             for v, cells in pending:
                 if history.known(v):
@@ -322,9 +322,8 @@ async def _worker(cfg: LoadConfig, inbox: Any, outbox: Any) -> None:
                 service_ms.append(plan.timings.total_ms)
                 res.plans += 1
                 res.cache_hits += plan.cache_hit
-                fv = getattr(plan, "field_version", None)
-                if fv is not None:
-                    behind.append(plan.version - fv)
+                if plan.field_version is not None:
+                    behind.append(plan.version - plan.field_version)
                 if len(plan.cells) > 8:
                     recent[0] = plan.cells
                 if plan.version < acked:
@@ -596,10 +595,23 @@ def _service_report(s0: dict[str, Any] | None, s1: dict[str, Any] | None, elapse
     if s0 is None or s1 is None or elapsed <= 0:
         return None
     computed = s1["cache"]["computed"] - s0["cache"]["computed"]
+    m0, m1 = s0["map"], s1["map"]
     out: dict[str, Any] = {
         "fields_computed": computed, "fields_per_s": computed / elapsed,
-        "updates_applied": s1["map"].get("updates_applied", 0) - s0["map"].get("updates_applied", 0),
+        "updates_applied": m1.get("updates_applied", 0) - m0.get("updates_applied", 0),
+        "refactor": None, "staleness_ms": None, "refreshed": None,
     }
+    if "refactorizations" in m1 and m0.get("refactorizations") is not None:
+        n = m1["refactorizations"] - m0["refactorizations"]
+        absorbed = m1["versions_absorbed"] - m0["versions_absorbed"]
+        out["refactor"] = {"count": n, "versions": absorbed, "absorbed_mean": absorbed / n if n else 0.0,
+                           "absorbed_max": m1["absorbed_max"]}
+    f0, f1 = s0.get("freshness"), s1.get("freshness")
+    if f0 is not None and f1 is not None:
+        # the service's window of its most recent 8192 plans (most of a run at 500/s)
+        out["staleness_ms"] = dict(f1["ms_behind"])
+        out["refreshed"] = f1["refreshed"] - f0["refreshed"]
+        out["stale_plans"] = f1["stale_plans"] - f0["stale_plans"]
     return out
 
 
@@ -845,9 +857,17 @@ def format_table(rep: dict[str, Any]) -> str:
     if fb is not None:
         rows.append(("field versions behind p50 / p99 / max", f"{fb['p50']:g} / {fb['p99']:g} / {fb['max']:g} "
                                                               f"({fb['stale_share']:.1%} of plans on an older field)"))
-    if rep["service"] is not None:
-        rows.append(("fields computed", f"{rep['service']['fields_computed']:,} "
-                                        f"({rep['service']['fields_per_s']:.1f}/s)"))
+    sv = rep["service"]
+    if sv is not None:
+        rows.append(("fields computed", f"{sv['fields_computed']:,} ({sv['fields_per_s']:.1f}/s)"
+                     + (f", {sv['refreshed']:,} in the background" if sv.get("refreshed") is not None else "")))
+        if sv.get("refactor"):
+            rf = sv["refactor"]
+            rows.append(("refactorizations", f"{rf['count']} for {rf['versions']} versions "
+                                             f"(mean {rf['absorbed_mean']:.1f}, max {rf['absorbed_max']} each)"))
+        if sv.get("staleness_ms"):
+            st = sv["staleness_ms"]
+            rows.append(("field staleness p50 / p99 / max", f"{st['p50']:.0f} / {st['p99']:.0f} / {st['max']:.0f} ms"))
     if rep["updates"] and rep["updates"]["tracking_lost"]:
         rows.append(("tracking lost", rep["updates"]["tracking_lost"]))
     for f in rep["worker_failures"]:

@@ -34,7 +34,7 @@ _BIG = 2**63
 #: keys a simple PlanRequest may carry (each optional key only with its default value)
 _PLAN_KEYS = frozenset({
     "protocol", "map", "start", "goal", "goals", "coords", "robot_radius", "robot", "tolerance",
-    "stencil", "id", "deadline_ms", "min_version", "smooth", "goal_yaw",
+    "stencil", "id", "deadline_ms", "min_version", "smooth", "goal_yaw", "fresh",
 })
 
 
@@ -69,7 +69,7 @@ def simple_plan_request(obj: Any) -> SimplePlan | None:
     (0, MAX_DEADLINE_MS]; ``min_version`` None or an int >= 0; ``goal_yaw`` None or a
     finite int/float (within 2**63 for an int); ``goals``, ``robot``,
     ``robot_radius`` and ``tolerance`` absent or None; ``coords`` absent or "cell";
-    ``stencil`` absent or "uniform"; ``smooth`` absent or False.
+    ``stencil`` absent or "uniform"; ``smooth`` and ``fresh`` absent or False.
     """
     if type(obj) is not dict or not _PLAN_KEYS.issuperset(obj):
         return None
@@ -90,7 +90,7 @@ def simple_plan_request(obj: Any) -> SimplePlan | None:
     stencil = get("stencil", "uniform")
     if type(stencil) is not str or stencil != "uniform":
         return None
-    if get("smooth", False) is not False:
+    if get("smooth", False) is not False or get("fresh", False) is not False:
         return None
     name = get("map")
     if name is not None and type(name) is not str:
@@ -136,7 +136,8 @@ def pack_plan_request(start: tuple[int, int], goal: tuple[int, int], *, id: int 
     model (same bytes).
 
     The caller guarantees the arguments are valid for the model (see
-    :func:`simple_plan_request`); the field order is the model's.
+    :func:`simple_plan_request`); the field order is the model's (``fresh``, False,
+    is left out, as the model's serializer leaves it out).
     """
     out = msgpack.packb({
         "protocol": PROTOCOL_VERSION, "goal": goal, "goals": None, "coords": "cell",
@@ -149,8 +150,8 @@ def pack_plan_request(start: tuple[int, int], goal: tuple[int, int], *, id: int 
 
 
 #: keys of a PlanReply as the service sends it, in its order
-_REPLY_KEYS = ("protocol", "map", "id", "version", "cells", "world", "start", "goal", "n_steps", "length",
-               "d_min", "d_avg", "resolution", "cache_hit", "timings", "robot_radius", "smooth_world",
+_REPLY_KEYS = ("protocol", "map", "id", "version", "field_version", "cells", "world", "start", "goal", "n_steps",
+               "length", "d_min", "d_avg", "resolution", "cache_hit", "timings", "robot_radius", "smooth_world",
                "stencil", "yaw", "smooth_yaw")
 _TIMING_KEYS = frozenset({"queued_ms", "solve_ms", "total_ms"})
 
@@ -165,7 +166,7 @@ def plan_reply_fields(obj: Any) -> dict[str, Any] | None:
     """The fields of a decoded PlanReply map of the service's plain form, else None.
 
     The plain form has exactly the service's keys with ``smooth_world`` and
-    ``smooth_yaw`` None, and finite yaws; every
+    ``smooth_yaw`` None, finite yaws and ``field_version`` an int; every
     field has the type the model requires (cells and world points as lists of pairs).
     Returned values are converted as the model converts them: cells to int tuples,
     world points to float tuples, numbers to float where the model has float fields.
@@ -176,8 +177,8 @@ def plan_reply_fields(obj: Any) -> dict[str, Any] | None:
         vals = [obj[k] for k in _REPLY_KEYS]
     except KeyError:
         return None
-    (protocol, name, rid, version, cells, world, start, goal, n_steps, length, d_min, d_avg, resolution,
-     cache_hit, timings, robot_radius, smooth_world, stencil, yaw, smooth_yaw) = vals
+    (protocol, name, rid, version, field_version, cells, world, start, goal, n_steps, length, d_min, d_avg,
+     resolution, cache_hit, timings, robot_radius, smooth_world, stencil, yaw, smooth_yaw) = vals
     if type(protocol) is not int or protocol != PROTOCOL_VERSION or type(name) is not str:
         return None
     if rid is not None and not (type(rid) is int or (type(rid) is str and len(rid) <= MAX_ID_LENGTH)):
@@ -185,6 +186,8 @@ def plan_reply_fields(obj: Any) -> dict[str, Any] | None:
     # pydantic's lax int accepts int-valued floats too; only plain ints are taken here
     if type(version) is not int or type(n_steps) is not int or type(cache_hit) is not bool:
         return None
+    if type(field_version) is not int:
+        return None  # None (an older service) and anything unusual: the model decides
     if type(stencil) is not str or smooth_world is not None or smooth_yaw is not None or type(yaw) is not list:
         return None
     tyaw = []
@@ -218,7 +221,8 @@ def plan_reply_fields(obj: Any) -> dict[str, Any] | None:
             return None
         tworld.append((float(x), float(y)))
     return {
-        "protocol": protocol, "map": name, "id": rid, "version": version, "cells": tcells, "world": tworld,
+        "protocol": protocol, "map": name, "id": rid, "version": version, "field_version": field_version,
+        "cells": tcells, "world": tworld,
         "start": s, "goal": g, "n_steps": n_steps, "length": float(length), "d_min": float(d_min),
         "d_avg": float(d_avg), "resolution": float(resolution), "cache_hit": cache_hit,
         "timings": {k: float(timings[k]) for k in ("queued_ms", "solve_ms", "total_ms")},

@@ -27,6 +27,8 @@ from pydantic import (
     StrictBytes,
     StrictInt,
     StrictStr,
+    SerializerFunctionWrapHandler,
+    model_serializer,
     model_validator,
 )
 
@@ -76,6 +78,8 @@ __all__ = [
     "CacheStatus",
     "QueueStatus",
     "LatencyStatus",
+    "StalenessStatus",
+    "FreshnessStatus",
     "Status",
     "ErrorReply",
     "ValidateRequest",
@@ -188,11 +192,24 @@ class PlanRequest(_GoalsMixin):
     #: the last pose's yaw.  Without it the last pose keeps the approach direction (as
     #: Nav2's ``use_final_approach_orientation``).
     goal_yaw: Annotated[float, Field(allow_inf_nan=False)] | None = None
+    #: Climb the field of the map's newest version, waiting for it (its factorization
+    #: and field solve) if needed.  By default (False) the service may answer from the
+    #: field of an older version, within its staleness bounds, as long as the path is
+    #: free in the newest version (``field_version`` in the reply says which field).
+    #: Sent only when true, so that requests stay valid for services that predate it.
+    fresh: StrictBool = False
 
     @model_validator(mode="after")
     def _check_start(self) -> "PlanRequest":
         _check_coord_mode(self.coords, "start", self.start)
         return self
+
+    @model_serializer(mode="wrap")
+    def _drop_default_fresh(self, handler: SerializerFunctionWrapHandler) -> dict[str, Any]:
+        out: dict[str, Any] = handler(self)
+        if out.get("fresh") is False:
+            del out["fresh"]
+        return out
 
 
 class Timings(BaseModel):
@@ -212,8 +229,13 @@ class PlanReply(Message):
 
     map: str
     id: RequestId | None = None
-    #: The map version the plan was computed on.
+    #: The map version the path is valid in: the newest applied version when the reply
+    #: was built (every cell free in it, as every version acknowledged before the
+    #: request was sent).
     version: int
+    #: The map version whose field the path climbed (<= ``version``; equal with
+    #: ``fresh``).  None from services that predate it.
+    field_version: int | None = None
     #: The path, start first, goal last.
     cells: list[Cell]
     #: World points (metres) of the cell centres of ``cells``.
@@ -578,6 +600,11 @@ class MapStatus(BaseModel):
     factor_bytes: int
     updates_applied: int
     memory: MapMemory | None = None
+    #: Refactorizations made since start, the versions they covered (a burst of updates
+    #: is coalesced into one), and the most versions one covered.
+    refactorizations: int = 0
+    versions_absorbed: int = 0
+    absorbed_max: int = 0
 
 
 class CacheStatus(BaseModel):
@@ -635,6 +662,40 @@ class MemoryStatus(BaseModel):
     peak_rss_bytes: int
     #: Maps and variants refused with MEMORY_BUDGET_EXCEEDED so far.
     refused: int
+class StalenessStatus(BaseModel):
+    """p50 / p99 / max over the most recent plans."""
+
+    model_config = ConfigDict(extra="forbid")
+    p50: float
+    p99: float
+    max: float
+
+
+class FreshnessStatus(BaseModel):
+    """How old the fields that plans climb may be and are (valid-now consistency)."""
+
+    model_config = ConfigDict(extra="forbid")
+    #: The bounds: a field at most this many versions behind the map's newest, and
+    #: superseded at most this long ago, may be climbed (else a newer one is solved).
+    max_stale_versions: int
+    max_stale_ms: float
+    #: Background refresh: the share of one core it may use (0: off), fields it
+    #: solved (of which after a path crossed a newly blocked cell), their CPU time,
+    #: cached fields older than their map's newest factorized version, and those
+    #: marked for refresh first.
+    cpu_share: float
+    refreshed: int
+    urgent_refreshed: int
+    cpu_seconds: float
+    pending: int
+    urgent_pending: int
+    #: Plans since start, and those that climbed an older version's field.
+    plans: int
+    stale_plans: int
+    #: How far behind the map's newest version the climbed fields were, over the most
+    #: recent 8192 plans: versions, and milliseconds since they were superseded.
+    versions_behind: StalenessStatus
+    ms_behind: StalenessStatus
 
 
 class Status(Message):
@@ -649,6 +710,8 @@ class Status(Message):
     requests: dict[str, dict[str, int]]
     latency_ms: LatencyStatus
     memory: MemoryStatus | None = None
+    #: None from services that predate it.
+    freshness: FreshnessStatus | None = None
 
 
 class ErrorReply(Message):

@@ -15,7 +15,7 @@ import math
 import numpy as np
 from numba import njit
 
-__all__ = ["path_reply_arrays", "pack_path", "path_buffer_size", "pose_yaws"]
+__all__ = ["path_reply_arrays", "diagonals_clear", "pack_path", "path_buffer_size", "pose_yaws"]
 
 
 def path_buffer_size(m: int) -> int:
@@ -84,12 +84,35 @@ def yaws_of(points, goal_yaw) -> list[float]:  # type: ignore[no-untyped-def]
     return out.tolist()  # type: ignore[no-any-return]
 
 
+@njit(cache=True, nogil=True)
+def diagonals_clear(cells, m, occ, rule):  # type: ignore[no-untyped-def]
+    """True when every diagonal move of ``cells[:m]`` is allowed by the corner rule
+    ``rule`` (the index of ``operator.CORNER_RULES``: 0 allow, 1 no-squeeze: not between
+    two blocked cells, 2 forbid: not past any blocked cell) in the occupancy ``occ``.
+    The cells themselves are checked by :func:`path_reply_arrays`."""
+    if rule == 0:
+        return True
+    for k in range(1, m):
+        r0 = cells[k - 1, 0]
+        c0 = cells[k - 1, 1]
+        r1 = cells[k, 0]
+        c1 = cells[k, 1]
+        if r0 != r1 and c0 != c1:
+            a = occ[r1, c0]
+            b = occ[r0, c1]
+            if (rule == 1 and a and b) or (rule == 2 and (a or b)):
+                return False
+    return True
+
+
 def warm() -> None:
     """Compile (or load from numba's cache) before the first request needs it."""
     cells = np.zeros((2, 2), dtype=np.int64)
     cells[1, 1] = 1
     world = np.empty((2, 2))
-    path_reply_arrays(cells, 2, np.ones((2, 2)), np.zeros((2, 2), dtype=np.bool_), 0.0, 0.0, 1.0, 2, world)
+    occ = np.zeros((2, 2), dtype=np.bool_)
+    path_reply_arrays(cells, 2, np.ones((2, 2)), occ, 0.0, 0.0, 1.0, 2, world)
+    diagonals_clear(cells, 2, occ, 1)
     pack_path(cells, 2, world.view(np.int64), np.empty(64, dtype=np.uint8))
     yaws_of([(0.0, 0.0), (1.0, 1.0)], None)
 

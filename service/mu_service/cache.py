@@ -1,9 +1,16 @@
 """The field cache: an LRU bounded in bytes, with single-flight computation.
 
-Keys are ``(map, version, goals)``.  Concurrent :meth:`FieldCache.get_or_compute`
+Keys are ``(map, version, goals, ...)``.  Concurrent :meth:`FieldCache.get_or_compute`
 calls for the same missing key run the computation once; the others wait for it
 (counted as ``coalesced``).  A value larger than the whole capacity is returned but
 not kept.
+
+With a ``family`` function (key -> (family, version)), the cache keeps at most one
+entry per family, the newest version's: inserting a newer version replaces the older
+entry, and a value older than the kept one is returned but not kept.
+:meth:`FieldCache.newest` finds a family's entry whatever its version.  The engine's
+families are a map's fields of one goal set for one robot footprint and stencil, so a
+field stays usable (see the engine's consistency rule) until a newer one replaces it.
 """
 
 from __future__ import annotations
@@ -52,13 +59,17 @@ def _nbytes(value: Any) -> int:
 
 
 class FieldCache:
-    def __init__(self, capacity_bytes: int, sizeof: Callable[[Any], int] = _nbytes) -> None:
+    def __init__(self, capacity_bytes: int, sizeof: Callable[[Any], int] = _nbytes,
+                 family: Callable[[Hashable], tuple[Hashable, int]] | None = None) -> None:
         if capacity_bytes < 0:
             raise ValueError("cache capacity must be >= 0")
         self.capacity_bytes = int(capacity_bytes)
         self._sizeof = sizeof
+        self._family = family
         self._lock = threading.Lock()
         self._items: OrderedDict[Hashable, tuple[Any, int]] = OrderedDict()
+        #: family -> (key, version) of its one entry (with ``family``)
+        self._newest: dict[Hashable, tuple[Hashable, int]] = {}
         self._flights: dict[Hashable, _Flight] = {}
         self._bytes = 0
         self.hits = self.misses = self.coalesced = self.computed = self.evictions = 0
@@ -80,6 +91,21 @@ class FieldCache:
         peek with ``get(key, count=True)``."""
         item = self._items.get(key)
         return None if item is None else item[0]
+
+    def newest(self, family: Hashable) -> tuple[Hashable, Any] | None:
+        """``(key, value)`` of the family's entry, or None; like :meth:`peek`, without
+        the lock, counting or touching the LRU order (two dict reads, each atomic under
+        the GIL; an entry replaced in between reads as None)."""
+        kv = self._newest.get(family)
+        if kv is None:
+            return None
+        item = self._items.get(kv[0])
+        return None if item is None else (kv[0], item[0])
+
+    def families(self) -> list[tuple[Hashable, Hashable, int]]:
+        """``(family, key, version)`` of every family's entry."""
+        with self._lock:
+            return [(fam, k, v) for fam, (k, v) in self._newest.items()]
 
     def get_or_compute(self, key: Hashable, compute: Callable[[], Any],
                        deadline: float | None = None) -> tuple[Any, bool]:
@@ -131,14 +157,24 @@ class FieldCache:
         size = self._sizeof(value)
         if size > self.capacity_bytes:
             return
+        if self._family is not None:
+            fam, version = self._family(key)
+            have = self._newest.get(fam)
+            if have is not None:
+                if have[1] > version:
+                    return  # a newer version of the family is kept
+                if have[0] != key:
+                    self._drop(have[0])
+            self._newest[fam] = (key, version)
         old = self._items.pop(key, None)
         if old is not None:
             self._bytes -= old[1]
         self._items[key] = (value, size)
         self._bytes += size
         while self._bytes > self.capacity_bytes and self._items:
-            _, (_, s) = self._items.popitem(last=False)
+            k, (_, s) = self._items.popitem(last=False)
             self._bytes -= s
+            self._forget(k)
             self.evictions += 1
 
     def resize(self, capacity_bytes: int) -> None:
@@ -148,17 +184,31 @@ class FieldCache:
         with self._lock:
             self.capacity_bytes = int(capacity_bytes)
             while self._bytes > self.capacity_bytes and self._items:
-                _, (_, s) = self._items.popitem(last=False)
+                k, (_, s) = self._items.popitem(last=False)
                 self._bytes -= s
+                self._forget(k)
                 self.evictions += 1
+
+    def _forget(self, key: Hashable) -> None:
+        """Drop ``key``'s family record (the entry itself is gone already)."""
+        if self._family is not None:
+            fam = self._family(key)[0]
+            have = self._newest.get(fam)
+            if have is not None and have[0] == key:
+                del self._newest[fam]
+
+    def _drop(self, key: Hashable) -> None:
+        item = self._items.pop(key, None)
+        if item is not None:
+            self._bytes -= item[1]
+        self._forget(key)
 
     def purge(self, predicate: Callable[[Hashable], bool]) -> int:
         """Drop every entry whose key satisfies ``predicate``; returns how many."""
         with self._lock:
             dead = [k for k in self._items if predicate(k)]
             for k in dead:
-                _, s = self._items.pop(k)
-                self._bytes -= s
+                self._drop(k)
             return len(dead)
 
     def stats(self) -> CacheStats:

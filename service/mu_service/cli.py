@@ -4,6 +4,7 @@
                [--listen EP ...] [--connect EP ...] [--state-dir DIR] [--workers N]
                [--cache-mb MB] [--memory-mb MB] [--queue-size N] [--log-level LEVEL]
                [--corners RULE] [--cost-weight W] [--map-option NAME:KEY=VALUE ...]
+               [--max-stale-versions N] [--max-stale-ms MS] [--refresh-cpu SHARE]
 
 A map given as ``PATH`` is named after the file stem (``maps/cave.png`` -> ``cave``).
 An image with a ROS map YAML of the same stem beside it (``maps/cave.yaml`` whose
@@ -104,6 +105,14 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                    help="bounded request queue; beyond it queries get OVERLOADED")
     p.add_argument("--deadline-ms", type=float, default=5000.0,
                    help="deadline of requests that give none (ms)")
+    p.add_argument("--max-stale-versions", type=int, default=64, metavar="N",
+                   help="a plan may climb the field of a map version at most N versions behind the newest "
+                        "(its path is always free in the newest; default 64, 0: newest only)")
+    p.add_argument("--max-stale-ms", type=float, default=5000.0, metavar="MS",
+                   help="... and superseded at most MS milliseconds ago (default 5000)")
+    p.add_argument("--refresh-cpu", type=float, default=0.75, metavar="SHARE",
+                   help="share of one core the background refresh of cached fields may use "
+                        "(default 0.75; 0: fields are only re-solved when a plan needs them)")
     p.add_argument("--no-replicas", action="store_true",
                    help="serve only the shared keys: no per-replica keys, no leader election or "
                         "replica sync (an instance that must never take part in a replica set)")
@@ -131,6 +140,14 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         p.error("--workers and --queue-size must be >= 1, --cache-mb >= 0, --deadline-ms > 0, --memory-mb > 0")
     if not 0 <= args.cost_weight <= 20:
         p.error(f"--cost-weight must be in [0, 20], got {args.cost_weight}")
+    from mu_service.refresh import INSTALL_HISTORY
+
+    if not 0 <= args.max_stale_versions <= INSTALL_HISTORY:
+        p.error(f"--max-stale-versions must be within 0..{INSTALL_HISTORY}, got {args.max_stale_versions}")
+    if not (args.max_stale_ms >= 0 and args.max_stale_ms < float("inf")):
+        p.error(f"--max-stale-ms must be a finite number >= 0, got {args.max_stale_ms}")
+    if not 0.0 <= args.refresh_cpu <= 1.0:
+        p.error(f"--refresh-cpu must be within [0, 1], got {args.refresh_cpu}")
     return args
 
 
@@ -450,7 +467,9 @@ def main(argv: list[str] | None = None) -> int:
     try:
         engine = Engine(cache_mb=args.cache_mb, state_dir=args.state_dir, default_deadline_ms=args.deadline_ms,
                         robots=robots, memory_mb=args.memory_mb, workers=args.workers, corners=args.corners,
-                        cost_weight=args.cost_weight, set_aside_bad_state=args.set_aside_bad_state)
+                        cost_weight=args.cost_weight, set_aside_bad_state=args.set_aside_bad_state,
+                        max_stale_versions=args.max_stale_versions, max_stale_ms=args.max_stale_ms,
+                        refresh_cpu=args.refresh_cpu)
     except MemoryBudgetExceeded as exc:
         console.print(f"mu-service: error: {exc}")
         return 2

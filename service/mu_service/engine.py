@@ -5,20 +5,38 @@
 bytes of the reply or of an ``ErrorReply``).  It never raises.  The Zenoh layer
 (:mod:`mu_service.server`) only moves bytes in and out.
 
-Consistency rule (documented in docs/protocol.md):
+Consistency rule (documented in docs/protocol.md), "valid now":
 
 * Updates of a map are applied one at a time, in arrival order, by one applier thread
   per map; each is validated completely before anything changes, then persisted (with
   ``--state-dir``), then installed as the map's newest version, then acknowledged and
   announced on the events key.
-* A background thread refactors the newest installed version (coalescing a burst of
-  updates into one factorization).
-* A plan is computed only on the factor of the newest installed version: start and
-  goal are checked on the newest grid, then the request waits (bounded by its deadline,
-  else TIMEOUT) until that version's factor is ready.  Just before the reply is built,
-  the path is checked against the newest grid once more; if an update that landed in
-  the meantime occupies a path cell, the plan is recomputed on the newer version.
-  The reply's ``version`` is the version whose factor and field produced the path.
+* A background thread refactors the newest installed version, coalescing the versions
+  installed meanwhile into one factorization (``refactorizations`` and
+  ``versions_absorbed`` in status).
+* Start and goals are checked on the newest grid.  A plan then climbs the newest cached
+  field of its goal(s) that is within the staleness bounds
+  (:class:`mu_service.refresh.StalenessBounds`), else a field solved on the newest
+  factorized version (waiting for that version's factor only when even it is beyond the
+  bounds).  Just before the reply is built, the path is checked against the newest grid:
+  a cell blocked there, or a diagonal step its corner rule forbids there, and the plan
+  is recomputed on a field of the version that blocked it or newer (waiting for that
+  version's factor if need be); so it is when a path cell's cost rose since the field's
+  version, and when an older field does not reach the start (then on the newest
+  version's field: NO_VALID_PATH comes only from it).  So a path is never handed out
+  that is blocked in the newest version at the time of the check.  The reply's
+  ``version`` is that newest version (the path is valid in it, and it is >= every
+  version acknowledged before the request arrived), and ``field_version`` the version
+  of the field the path climbed.  ``fresh: true`` asks for the field of the newest
+  version at arrival and waits for it.
+* Background refresh (:class:`mu_service.refresh.Refresher`) re-solves cached fields on
+  the newest factor, so that plans seldom need to.
+* Metrics (``d_min``, ``d_avg``) use the obstacle distances of the newest factorized
+  version (computed once per refactorization, off the request path).
+
+Around the engine: :mod:`mu_service.slot` (one map's versions, factor and threads),
+:mod:`mu_service.refresh` (staleness bounds and background refresh),
+:mod:`mu_service.cache` (the field cache), :mod:`mu_service.responses`.
 """
 
 from __future__ import annotations
@@ -26,13 +44,10 @@ from __future__ import annotations
 import io
 import logging
 import math
-import queue
-from collections import OrderedDict
 import threading
 import time
 import traceback
-from dataclasses import dataclass
-from typing import Any, Callable, Sequence
+from typing import Any, Callable, NamedTuple, Sequence
 
 import numpy as np
 
@@ -58,6 +73,9 @@ from mu_service import _hot
 from mu_service.planner import _kernels
 from mu_service.budget import Budget, MemoryBudgetExceeded, baseline_now, build_planner
 from mu_service.cache import CacheTimeout, FieldCache
+from mu_service.refresh import CachedField, Refresher, StalenessBounds, StaleWindow, family_of
+from mu_service.responses import Response, ServiceError
+from mu_service.slot import MapSlot
 from mu_service.stats import Stats
 from mu_service.store import StateError, StateStore, set_aside
 from mu_service.updates import UpdateRejected, apply_update
@@ -68,28 +86,11 @@ log = logging.getLogger("mu_service")
 
 DEFAULT_DEADLINE_MS = 5000.0
 _SQRT2 = float(np.sqrt(2.0))
-#: msgpack map16 header of a PlanReply's 20 entries, and two of its keys (see _plan_fast)
-_REPLY_MAP20 = b"\xde\x00\x14"
+#: msgpack map16 header of a PlanReply's 21 entries, and two of its keys (see _plan_fast)
+_REPLY_MAP21 = b"\xde\x00\x15"
 _K_CELLS = packb("cells")
 _K_WORLD = packb("world")
 _MAX_REPLAN = 8
-
-
-@dataclass(frozen=True)
-class Response:
-    ok: bool
-    payload: bytes
-    outcome: str = "OK"
-
-
-class ServiceError(Exception):
-    def __init__(self, code: ErrorCode, message: str, details: dict[str, Any] | None = None,
-                 version: int | None = None) -> None:
-        super().__init__(message)
-        self.code = code
-        self.message = message
-        self.details = details or {}
-        self.version = version
 
 
 def _error_bytes(code: ErrorCode, message: str, *, details: dict[str, Any] | None = None,
@@ -127,219 +128,20 @@ class _NotCached(Exception):
     """Internal: a cached_only request needs work that may take long."""
 
 
-class MapSlot:
-    """One served map: its newest grid and version, its ready factor, its threads."""
+class _Solved(NamedTuple):
+    """What Engine._solve found for a plan or field request."""
 
-    def __init__(self, engine: "Engine", name: str, grid: Any, version: int, planner: Any,
-                 update_capacity: int = 256) -> None:
-        self.engine = engine
-        self.name = name
-        #: the map's corner rule and cost weight (its planners carry them)
-        self.corners: str = planner.corners
-        self.cost_weight: float = planner.cost_weight
-        #: (version, obstacle distance) of the newest grid a validate query needed
-        self._distance: tuple[int, np.ndarray] | None = None
-        self._distance_lock = threading.Lock()
-        self.lock = threading.Lock()
-        self.cond = threading.Condition(self.lock)
-        self.grid = grid
-        self.version = version
-        self.planner = planner
-        self.ready_version = version
-        self.failed_version = -1
-        self.updates_applied = 0
-        #: planner variants: (robot radius (m), stencil) -> (version, planner on the
-        #: inflated grid with that stencil, component labels)
-        self.variants: "OrderedDict[tuple[float, str], tuple[int, Any, np.ndarray]]" = OrderedDict()
-        self.variant_lock = threading.Lock()
-        #: (update payload, respond) items; a callable instead of a payload is a replica
-        #: sync step (mu_service.replicas), run here so it is ordered with the updates
-        self.updates: queue.Queue[tuple[bytes | Callable[[], None], Callable[[Response], None] | None] | None] = \
-            queue.Queue(maxsize=update_capacity)
-        self._stop = False
-        self._threads = [
-            threading.Thread(target=self._applier, name=f"mu-apply-{name}", daemon=True),
-            threading.Thread(target=self._refactorer, name=f"mu-factor-{name}", daemon=True),
-        ]
-
-    # ---------------------------------------------------------------- state
-    def start(self) -> None:
-        for t in self._threads:
-            t.start()
-
-    def stop(self) -> None:
-        with self.cond:
-            self._stop = True
-            self.cond.notify_all()
-        try:
-            self.updates.put_nowait(None)
-        except queue.Full:
-            pass
-        for t in self._threads:
-            if t.is_alive():
-                t.join(timeout=5)
-
-    def snapshot(self) -> tuple[Any, int]:
-        with self.lock:
-            return self.grid, self.version
-
-    def wait_ready(self, version: int, deadline: float) -> tuple[Any, int]:
-        """The planner of a version >= ``version``, waiting for it until ``deadline``."""
-        with self.cond:
-            while self.ready_version < version:
-                if self._stop:
-                    raise ServiceError(ErrorCode.UNKNOWN, "service is shutting down")
-                remaining = deadline - time.monotonic()
-                if remaining <= 0:
-                    raise ServiceError(
-                        ErrorCode.TIMEOUT,
-                        f"map {self.name!r} version {version} is still being factorized "
-                        f"(ready: {self.ready_version})", version=version)
-                self.cond.wait(remaining)
-            return self.planner, self.ready_version
-
-    def variant(self, radius_m: float, base: Any, version: int,
-                stencil: str = "uniform") -> tuple[Any, np.ndarray]:
-        """(planner, component labels) of the grid inflated by ``radius_m``, with
-        ``stencil``, at ``version``; built on first use (incrementally from an
-        older version when there is one) and kept for at most
-        MAX_ROBOT_VARIANTS (radius, stencil) pairs."""
-        from mu_service.planner.footprint import components, inflate, radius_to_cells
-
-        key = (radius_m, stencil)
-        budget = self.engine.budget
-        with self.variant_lock:
-            have = self.variants.get(key)
-            if have is not None and have[0] == version:
-                self.variants.move_to_end(key)
-                return have[1], have[2]
-            grid = base.grid
-            occ = inflate(grid.occupied, radius_to_cells(radius_m, float(grid.resolution)))
-            vgrid = grid.with_grid(occ) if hasattr(grid, "with_grid") else occ  # the cost layer stays
-            if have is None:
-                # admitted on its own estimate, before anything large is allocated;
-                # least recently used variants make room (see mu_service.budget)
-                keep = budget.admit_variant(self.name, key, budget.estimate(vgrid),
-                                            evict=lambda: self.engine._evict_variant(self, key))
-            try:
-                with budget.heavy:
-                    planner = have[1].updated(vgrid) if have is not None else \
-                        build_planner(vgrid, keep_cells=keep, stencil=stencil, corners=base.corners,
-                                      cost_weight=base.cost_weight, log_guard=budget.variant_guard(self.name, key))
-            except BaseException:
-                if have is None:
-                    budget.drop_variant(self.name, key)
-                raise
-            finally:
-                self.engine.cache.resize(budget.cache_bytes)  # variants squeeze a default cache
-            budget.variant_built(self.name, key, planner)
-            labels = components(planner.free, planner.corners)
-            self.variants[key] = (version, planner, labels)
-            self.variants.move_to_end(key)
-            while len(self.variants) > limits.MAX_ROBOT_VARIANTS:
-                budget.drop_variant(self.name, self.variants.popitem(last=False)[0])
-            return planner, labels
-
-    def distance_of(self, grid: Any, version: int) -> np.ndarray:
-        """The obstacle distance of ``grid`` (this slot's ``version``), kept for the newest one."""
-        from mu_service.planner.metrics import obstacle_distance
-
-        with self._distance_lock:
-            have = self._distance
-            if have is not None and have[0] == version:
-                return have[1]  # type: ignore[no-any-return]
-            with self.lock:
-                planner, ready = self.planner, self.ready_version
-            d = planner.distance if ready == version and planner is not None else obstacle_distance(grid.occupied)
-            self._distance = (version, d)
-            return d
-
-    def path_clear(self, cells: Sequence[tuple[int, int]] | np.ndarray) -> bool:
-        """True when no path cell is occupied in the newest installed grid."""
-        arr = np.asarray(cells, dtype=np.int64).reshape(-1, 2)
-        occ = self.grid.occupied
-        return not bool(occ[arr[:, 0], arr[:, 1]].any())
-
-    # -------------------------------------------------------------- updates
-    def submit(self, payload: bytes | Callable[[], None], respond: Callable[[Response], None] | None) -> bool:
-        try:
-            self.updates.put_nowait((payload, respond))
-            return True
-        except queue.Full:
-            return False
-
-    def _applier(self) -> None:
-        while True:
-            item = self.updates.get()
-            if item is None:
-                return
-            payload, respond = item
-            if callable(payload):  # a replica sync step
-                try:
-                    payload()
-                except Exception:
-                    log.exception("replica sync step of %r failed", self.name)
-                continue
-            resp = self.engine._apply_update(self, payload)
-            if respond is not None:
-                try:
-                    respond(resp)
-                except Exception:  # the transport failed; the update stands
-                    log.exception("failed to send an update acknowledgement")
-            elif not resp.ok:
-                try:
-                    reason = str(unpackb(resp.payload).get("message", ""))
-                except Exception:
-                    reason = ""
-                log.warning("published update to %r rejected: %s: %s", self.name, resp.outcome, reason)
-
-    def install(self, grid: Any, version: int) -> None:
-        with self.cond:
-            self.grid = grid
-            self.version = version
-            self.updates_applied += 1
-            self.cond.notify_all()
-
-    def _refactorer(self) -> None:
-        from mu_service.planner import Planner
-
-        while True:
-            with self.cond:
-                while not self._stop and (self.ready_version >= self.version
-                                          or self.failed_version == self.version):
-                    self.cond.wait()
-                if self._stop:
-                    return
-                grid, version = self.grid, self.version
-                previous = self.planner
-            t0 = time.perf_counter()
-            try:
-                # incremental: only the fronts touched by the changed cells are
-                # refactorized (Planner.updated); a fresh factorization otherwise.
-                # One at a time under a budget: their transient is reserved once
-                with self.engine.budget.heavy:
-                    planner = (previous.updated(grid) if previous is not None
-                               else Planner(grid, corners=self.corners, cost_weight=self.cost_weight,
-                                            log_guard=self.engine.budget.map_guard(self.name)))
-                self.engine.budget.factorized(self.name, planner)
-            except Exception:
-                log.exception("refactorization of %r version %d failed", self.name, version)
-                with self.cond:
-                    self.failed_version = version
-                continue
-            with self.cond:
-                self.planner = planner
-                self.ready_version = version
-                self.cond.notify_all()
-            self.engine.cache.purge(lambda k: k[0] == self.name and k[1] < version)
-            # map updates apply to every variant in use (robot radii, stencils)
-            for radius, stencil in list(self.variants):
-                try:
-                    self.variant(radius, planner, version, stencil)
-                except Exception:
-                    log.exception("refreshing the %g m %s variant of %r failed", radius, stencil, self.name)
-            log.info("map %r version %d factorized in %.3fs", self.name, version,
-                     time.perf_counter() - t0)
+    grid: Any  # the newest grid when the request was checked ...
+    version: int  # ... and its version
+    planner: Any  # the planner the goals were resolved on (newest factor, or its variant)
+    field: Any
+    field_version: int
+    free: np.ndarray  # the free and move masks of the field's own version (the ascent's)
+    moves: np.ndarray
+    hit: bool  # no field was solved for this request
+    start: tuple[int, int] | None
+    solve_ms: float
+    family: tuple[Any, ...]  # the field's cache family (map, goals, radius, stencil)
 
 
 class Engine:
@@ -350,7 +152,8 @@ class Engine:
                  update_capacity: int = 256, robots: dict[str, float] | None = None,
                  memory_mb: float | None = None, workers: int = 1, baseline_bytes: int | None = None,
                  corners: str | None = None, cost_weight: float | None = None,
-                 set_aside_bad_state: bool = False) -> None:
+                 set_aside_bad_state: bool = False, max_stale_versions: int = 64, max_stale_ms: float = 5000.0,
+                 refresh_cpu: float = 0.75) -> None:
         #: an unusable state file is renamed aside (never deleted) instead of stopping add_map
         self.set_aside_bad_state = set_aside_bad_state
         from mu_service.planner.core import DEFAULT_CORNERS
@@ -371,7 +174,14 @@ class Engine:
                              baseline_bytes=baseline_now() if baseline_bytes is None else int(baseline_bytes),
                              workers=workers + 1,  # the workers and one more (the refactorer's caller)
                              cache_bytes=None if cache_mb is None else int(cache_mb * (1 << 20)))
-        self.cache = FieldCache(self.budget.cache_bytes)
+        #: one field per map, goal set, radius and stencil: the newest version's
+        self.cache = FieldCache(self.budget.cache_bytes, family=family_of)
+        #: how far behind the newest version a climbed field may be
+        self.bounds = StalenessBounds(int(max_stale_versions), float(max_stale_ms))
+        #: how far behind the fields of recent plans were
+        self.staleness = StaleWindow()
+        #: background re-solving of cached fields (refresh_cpu: share of one core; 0: off)
+        self.refresher = Refresher(self, cpu_share=float(refresh_cpu))
         self.stats = Stats()
         self.store = StateStore(state_dir) if state_dir else None
         self.default_deadline_ms = float(default_deadline_ms)
@@ -389,6 +199,7 @@ class Engine:
         from mu_service.planner import validity
 
         validity.warm()  # the validate query's kernels, loaded before the first query
+        self.refresher.start()
 
     # ------------------------------------------------------------ lifecycle
     def add_map(self, name: str, grid: Any, *, progress: Callable[[float], None] | None = None,
@@ -484,6 +295,7 @@ class Engine:
         return False
 
     def close(self) -> None:
+        self.refresher.stop()
         for slot in self.maps.values():
             slot.stop()
 
@@ -706,9 +518,12 @@ class Engine:
         except PlannerError as exc:
             raise ServiceError(ErrorCode.from_name(exc.code), str(exc), version=version) from None
 
-    def _solve(self, slot: MapSlot, req: Any, start_value: Any, arrived: float,
-               deadline: float) -> tuple[Any, Any, Any, int, bool, tuple[int, int] | None, float]:
-        """Shared by plan and field: -> (grid, planner, field, version, hit, start, solve_ms)."""
+    def _solve(self, slot: MapSlot, req: Any, start_value: Any, arrived: float, deadline: float,
+               need: int | None = None) -> "_Solved":
+        """Shared by plan and field: the field to climb (see the module docstring).
+
+        ``need``: the oldest acceptable field version (``fresh``, or the newest version
+        after a path crossed a cell blocked in it); its factor is waited for."""
         from mu_service.planner import PlannerError
 
         if req.map is not None and req.map != slot.name:
@@ -737,9 +552,13 @@ class Engine:
         else:
             self._check_cells(slot, grid, version, start, goals, req.coords, given)
         fast = getattr(self._cached_only, "flag", False)
-        if fast and slot.ready_version < version:
-            raise _NotCached()
-        planner, rv = slot.wait_ready(version, deadline)
+        now = time.monotonic()
+        with slot.lock:
+            planner, rv = slot.planner, slot.ready_version
+        if need is not None and rv < need:  # wait for the factor of the version needed
+            if fast:
+                raise _NotCached()
+            planner, rv = slot.wait_ready(need, deadline)
         labels = None
         stencil = getattr(req, "stencil", "uniform")
         if fast and (radius > 0 or stencil != "uniform"):
@@ -752,41 +571,89 @@ class Engine:
                                    version=rv) from None
         if radius > 0 or tol_cells > 0:
             goals = self._footprint_goals(slot, grid, planner, labels, start, goals, radius, tol_cells, rv)
-        key = (slot.name, rv, tuple(goals), radius, stencil)
+        family = (slot.name, tuple(goals), radius, stencil)
+        self.refresher.demand(family)
         t0 = time.perf_counter()
-        cached = self.cache.get(key, count=True) if fast else None
-        if fast and cached is None:
-            raise _NotCached()
-        try:
-            if cached is not None:
-                field, hit = cached, True
-            else:
-                field, hit = self.cache.get_or_compute(key, lambda: planner.field(goals), deadline)
-        except CacheTimeout as exc:
-            raise ServiceError(ErrorCode.TIMEOUT, str(exc), version=rv) from None
-        except PlannerError as exc:  # MEMORY_BUDGET_EXCEEDED: a switch to the log factor refused
-            raise ServiceError(ErrorCode.from_name(exc.code), str(exc), _budget_details(exc), version=rv) from None
-        return grid, planner, field, rv, hit, start, (time.perf_counter() - t0) * 1e3
+        cf: CachedField | None = None
+        hit = True
+        got = self.cache.newest(family)
+        if got is not None:
+            key, have = got
+            fv = key[1]  # type: ignore[index]
+            if (need is None or fv >= need) and self.bounds.ok(slot, fv, version, now) \
+                    and self.cache.get(key, count=True) is not None:
+                cf = have
+        if cf is None:
+            if fast:
+                raise _NotCached()
+            if not self.bounds.ok(slot, rv, version, now):
+                # even the newest factor is beyond the bounds: wait for the newest version's
+                planner, rv = slot.wait_ready(version, deadline)
+                if radius > 0 or stencil != "uniform":
+                    planner, labels = slot.variant(radius, planner, rv, stencil)
+            key, fv = (slot.name, rv, tuple(goals), radius, stencil), rv
+            try:
+                cf, hit = self.cache.get_or_compute(key, lambda: CachedField.solve(planner, goals), deadline)
+            except CacheTimeout as exc:
+                raise ServiceError(ErrorCode.TIMEOUT, str(exc), version=rv) from None
+            except PlannerError as exc:  # MEMORY_BUDGET_EXCEEDED: a switch to the log factor refused
+                raise ServiceError(ErrorCode.from_name(exc.code), str(exc), _budget_details(exc),
+                                   version=rv) from None
+        assert cf is not None
+        return _Solved(grid, version, planner, cf.field, fv, cf.free, cf.moves, hit, start,
+                       (time.perf_counter() - t0) * 1e3, family)
 
     def _plan(self, slot: MapSlot, req: PlanRequest, arrived: float) -> bytes:
-        from mu_service.planner import PlannerError
+        from mu_service.planner.path import ascend_array, make_plan
 
         started = time.monotonic()
         deadline = self._deadline(arrived, req.deadline_ms)
+        need = slot.snapshot()[1] if req.fresh else None
         for _attempt in range(_MAX_REPLAN):
-            grid, planner, field, rv, hit, start, solve_ms = self._solve(slot, req, req.start, arrived, deadline)
+            sv = self._solve(slot, req, req.start, arrived, deadline, need)
+            field, start = sv.field, sv.start
+            assert start is not None
             t1 = time.perf_counter()
-            try:
-                plan = planner.plan(start, list(field.goals), field=field)
-            except PlannerError as exc:
-                raise ServiceError(ErrorCode.from_name(exc.code), str(exc), version=rv) from None
-            solve_ms += (time.perf_counter() - t1) * 1e3
-            if slot.path_clear(plan.array):
+            if not math.isfinite(field.log_mu[start]):
+                if sv.field_version < sv.version:
+                    need = sv.version  # only the newest version's field may say NO_VALID_PATH
+                    continue
+                goal = str(field.goals[0]) if len(field.goals) == 1 else f"set of {len(field.goals)} cells"
+                raise ServiceError(ErrorCode.NO_VALID_PATH, f"start {start} is not connected to the goal {goal}",
+                                   version=sv.version)
+            cells = ascend_array(field, sv.moves, start)
+            if cells is None:  # excluded by the maximum principle
+                raise ServiceError(ErrorCode.NO_VALID_PATH, f"greedy ascent from {start} stalled "
+                                   f"(field residual {field.residual:.3g})", version=sv.version)
+            # the newest version as the reply is built: the path must be free in it, and
+            # the field within the bounds of it (else climb a newer field: next attempt)
+            grid, version = slot.snapshot()
+            costlier = slot.costlier_since(cells)
+            if costlier > sv.field_version:
+                # costs rose on the path since its field: climb a field that knows them
+                self.refresher.invalid(sv.family)
+                need = costlier
+                continue
+            if slot.path_clear(cells, grid):
+                now = time.monotonic()
+                if not self.bounds.ok(slot, sv.field_version, version, now):
+                    continue
+                distance = slot.metric_distance()
+                if distance is None:
+                    if getattr(self._cached_only, "flag", False):
+                        raise _NotCached()  # the first obstacle distance: a worker computes it
+                    distance = slot.distance(version, grid)
+                plan = make_plan(cells, field, distance)
+                solve_ms = sv.solve_ms + (time.perf_counter() - t1) * 1e3
+                self.staleness.record(*self.bounds.behind(slot, sv.field_version, version, now))
                 break
-            hit = False  # a newer version occupied a path cell: plan again on it
+            # the field's path crosses a cell blocked since: climb a field of the
+            # version that blocked it, or newer
+            self.refresher.invalid(sv.family)
+            need = max(sv.field_version + 1, slot.blocked_since(cells, grid))
         else:
             raise ServiceError(ErrorCode.TIMEOUT, "the map changed under every attempt to plan",
-                               version=rv)
+                               version=sv.version)
         queued_ms = (started - arrived) * 1e3
         total_ms = (time.monotonic() - arrived) * 1e3
         world = _world_points(grid, plan.array)
@@ -795,14 +662,15 @@ class Engine:
         if req.smooth:
             from mu_service.planner.smooth import smooth_path
 
-            pts = smooth_path(field, planner.free, plan.cells, moves=planner.moves)
+            pts = smooth_path(field, sv.free, plan.cells, moves=sv.moves)
             smooth_world = [list(grid.cell_to_world(y, x)) for y, x in pts]
             smooth_yaw = _hot.yaws_of(smooth_world, req.goal_yaw)
         return packb({
-            "protocol": PROTOCOL_VERSION, "map": slot.name, "id": req.id, "version": rv,
+            "protocol": PROTOCOL_VERSION, "map": slot.name, "id": req.id, "version": version,
+            "field_version": sv.field_version,
             "cells": plan.cells, "world": world, "start": plan.start, "goal": plan.goal,
             "n_steps": int(plan.n_steps), "length": float(plan.length), "d_min": float(plan.d_min),
-            "d_avg": float(plan.d_avg), "resolution": float(grid.resolution), "cache_hit": bool(hit),
+            "d_avg": float(plan.d_avg), "resolution": float(grid.resolution), "cache_hit": bool(sv.hit and _attempt == 0),
             "timings": {"queued_ms": queued_ms, "solve_ms": solve_ms, "total_ms": total_ms},
             "robot_radius": self._radius(req), "smooth_world": smooth_world, "stencil": req.stencil,
             "yaw": yaw, "smooth_yaw": smooth_yaw,
@@ -812,12 +680,13 @@ class Engine:
         """The reply of a simple plan request whose goal field is cached, or None.
 
         The shortcut of ``handle(kind="plan", cached_only=True)`` for requests of the
-        form :func:`mu_schemas.fastpath.simple_plan_request` accepts, whose newest
-        map version is factorized, whose goal field is cached and whose plan
-        succeeds on the first attempt.  Everything else (every error included)
-        returns None and takes the model path, which answers it as before.  When it
-        answers, the reply is the one :meth:`_plan` builds (same fields, values and
-        order; tests/service/test_fastpath.py), and the same counters are updated.
+        form :func:`mu_schemas.fastpath.simple_plan_request` accepts, whose goal has a
+        cached field within the staleness bounds, whose newest version's obstacle
+        distance is known, and whose path is free in the newest version.  Everything
+        else (every error included) returns None and takes the model path, which
+        answers it as before.  When it answers, the reply is the one :meth:`_plan`
+        builds (same fields, values and order; tests/service/test_fastpath.py), and the
+        same counters are updated.
         """
         started = time.monotonic()
         slot = self.maps.get(map_name) if map_name is not None else None
@@ -834,8 +703,8 @@ class Engine:
         if started > arrived + ms / 1e3:
             return None  # TIMEOUT: the model path says so
         with slot.lock:
-            grid, version, planner, rv = slot.grid, slot.version, slot.planner, slot.ready_version
-        if rv != version or (req.min_version is not None and version < req.min_version):
+            grid, version = slot.grid, slot.version
+        if req.min_version is not None and version < req.min_version:
             return None
         occ = grid.occupied
         h, w = occ.shape
@@ -845,21 +714,35 @@ class Engine:
         ox, oy, yaw = grid.origin
         if yaw != 0.0:
             return None
+        now = time.monotonic()
+        distance = slot.metric_distance()
+        if distance is None:
+            return None  # a worker computes the first one
         t0 = time.perf_counter()
-        key = (slot.name, rv, ((gr, gc),), 0.0, "uniform")
-        field = self.cache.peek(key)
-        if field is None or not math.isfinite(field.log_mu[sr, sc]):
+        family = (slot.name, ((gr, gc),), 0.0, "uniform")
+        self.refresher.demand(family)
+        got = self.cache.newest(family)
+        if got is None:
             return None
-        n = planner.n_free + 1
+        key, cf = got
+        fv = key[1]  # type: ignore[index]
+        if not self.bounds.ok(slot, fv, version, now):
+            return None
+        field = cf.field
+        if not math.isfinite(field.log_mu[sr, sc]):
+            return None
+        n = int(field.log_mu.size) + 1
         cells = np.empty((n, 2), dtype=np.int64)
-        m = _kernels.ascend(field.log_mu, planner.moves, field.goal_mask, sr, sc, n, cells)
+        m = _kernels.ascend(field.log_mu, cf.moves, field.goal_mask, sr, sc, n, cells)
         if m < 1:
             return None  # stalled: the model path reports it
         world = np.empty((m, 2))
         n_steps, n_diag, d_min, d_sum, connected, clear = _hot.path_reply_arrays(
-            cells, m, planner.distance, slot.grid.occupied, ox, oy, grid.resolution, h, world)
-        if not (connected and clear):
-            return None  # a newer version occupies the path: the model path plans again
+            cells, m, distance, occ, ox, oy, grid.resolution, h, world)
+        if not (connected and clear and _hot.diagonals_clear(cells, m, occ, slot.corner_rule)):
+            return None  # blocked in the newest version: the model path climbs a newer field
+        if slot.cost_raised_since is not None and slot.costlier_since(cells, m) > fv:
+            return None  # costs rose on the path since its field: the model path climbs a newer one
         if self.cache.get(key, count=True) is None:  # the hit, counted once (as the model path does)
             return None  # evicted meanwhile: the model path decides
         yaw = np.empty(m)
@@ -867,11 +750,13 @@ class Engine:
         buf = np.empty(_hot.path_buffer_size(m), dtype=np.uint8)
         end_cells, end_world = _hot.pack_path(cells, m, world.view(np.int64), buf)
         solve_ms = (time.perf_counter() - t0) * 1e3
+        self.staleness.record(*self.bounds.behind(slot, fv, version, now))
         view = memoryview(buf)
         # the bytes of packb() of _plan's reply dict, built in three parts: maps are
         # packed entry by entry, so the entries of a smaller dict (its 1-byte fixmap
         # header dropped) are the same bytes; cells and world come from pack_path
-        head = packb({"protocol": PROTOCOL_VERSION, "map": slot.name, "id": req.id, "version": rv})
+        head = packb({"protocol": PROTOCOL_VERSION, "map": slot.name, "id": req.id, "version": version,
+                      "field_version": fv})
         tail = packb({
             "start": (sr, sc), "goal": (int(cells[m - 1, 0]), int(cells[m - 1, 1])),
             "n_steps": int(n_steps), "length": float((n_steps - n_diag) + _SQRT2 * n_diag),
@@ -882,7 +767,7 @@ class Engine:
             "robot_radius": 0.0, "smooth_world": None, "stencil": "uniform",
             "yaw": yaw.tolist(), "smooth_yaw": None,
         })
-        data = b"".join((_REPLY_MAP20, head[1:], _K_CELLS, view[:end_cells], _K_WORLD,
+        data = b"".join((_REPLY_MAP21, head[1:], _K_CELLS, view[:end_cells], _K_WORLD,
                          view[end_cells:end_world], tail[1:]))
         self.stats.record("plan", "OK", (time.monotonic() - arrived) * 1e3)
         return Response(True, data, "OK")
@@ -897,7 +782,8 @@ class Engine:
         if oh * ow > limits.MAX_FIELD_CELLS:
             raise ServiceError(ErrorCode.INVALID_REQUEST,
                                f"field of {oh}x{ow} cells exceeds {limits.MAX_FIELD_CELLS}; downsample more")
-        grid, _planner, field, rv, hit, _s, solve_ms = self._solve(slot, req, None, arrived, deadline)
+        sv = self._solve(slot, req, None, arrived, deadline)
+        field, rv, hit, solve_ms = sv.field, sv.field_version, sv.hit, sv.solve_ms
         sub = np.ascontiguousarray(field.log_mu[::k, ::k])
         if req.format == "f32":
             data = sub.astype("<f4").tobytes()
@@ -946,12 +832,16 @@ class Engine:
             with slot.lock:
                 grid, version, ready, planner, applied = (slot.grid, slot.version, slot.ready_version,
                                                           slot.planner, slot.updates_applied)
+                refactorizations, absorbed, absorbed_max = (slot.refactorizations, slot.versions_absorbed,
+                                                            slot.absorbed_max)
             h, w = grid.shape
             maps.append({"name": slot.name, "version": version, "ready_version": ready,
                          "height": int(h), "width": int(w), "n_free": int(grid.n_free),
                          "factor_seconds": float(getattr(planner, "factor_seconds", 0.0)),
                          "factor_bytes": int(getattr(planner, "nbytes", 0)),
-                         "updates_applied": applied, "memory": self.budget.map_report(slot.name)})
+                         "updates_applied": applied, "memory": self.budget.map_report(slot.name),
+                         "refactorizations": refactorizations, "versions_absorbed": absorbed,
+                         "absorbed_max": absorbed_max})
         return packb({
             "protocol": PROTOCOL_VERSION, "instance": self.instance,
             "uptime_s": time.monotonic() - self.started, "maps": maps,
@@ -961,6 +851,8 @@ class Engine:
             "queue": {"depth": depth, "capacity": capacity, "workers": workers, "busy": busy},
             "requests": self.stats.counts(), "latency_ms": self.stats.latency(),
             "memory": self.budget.report(),
+            "freshness": {"max_stale_versions": self.bounds.max_versions, "max_stale_ms": self.bounds.max_ms,
+                          **self.refresher.status(), **self.staleness.summary()},
         })
 
     # ------------------------------------------------------------- updates

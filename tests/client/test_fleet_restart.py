@@ -28,7 +28,8 @@ def test_fleet_replans_only_the_robots_whose_paths_were_touched(client, cave_gri
         with lock:
             calls.append(rid)
 
-    with Fleet(client, "fleet", on_replan=on_replan) as fleet:
+    versions: list[mc.VersionChange] = []
+    with Fleet(client, "fleet", on_replan=on_replan, on_version=versions.append) as fleet:
         n = 12
         for i in range(n):
             start, goal = rng.sample(cells, 2)
@@ -49,10 +50,17 @@ def test_fleet_replans_only_the_robots_whose_paths_were_touched(client, cave_gri
             if i != victim:
                 assert st[i].replans == 0 and st[i].plan is plans[i] and st[i].valid_version == ack.version
 
+        # the version's count of affected robots: the victim only
+        ch = fleet.changes()[-1]
+        assert (ch.version, ch.affected, ch.affected_ids, ch.retried, ch.robots, ch.resync) == \
+            (ack.version, 1, (victim,), 0, n, False)
+        assert versions == [ch] and fleet.affected(ack.version) == 1
+
         # a change that touches no path: nobody re-plans
         ack2 = client.update_map("fleet", set_occupied=[far])
         assert fleet.wait_version(ack2.version, 30)
         assert calls == [victim]
+        assert fleet.affected(ack2.version) == 0 and versions[-1].version == ack2.version
 
         # occupying a robot's goal: its re-plan fails and is kept as its error ...
         other = next(i for i in range(n) if i != victim)
@@ -67,6 +75,10 @@ def test_fleet_replans_only_the_robots_whose_paths_were_touched(client, cave_gri
         s_other = fleet.state(other)
         assert s_other.plan is not None and s_other.plan.goal == goal and s_other.error is None
         assert set(calls) == {victim, other} and fleet.resyncs == 0
+        current = {i: st[victim].plan if i == victim else plans[i] for i in range(n)}
+        assert fleet.affected(ack3.version) == sum(goal in p.cell_set for p in current.values())
+        assert (fleet.affected(ack4.version), versions[-1].retried) == (0, 1)
+        assert [c.version for c in fleet.changes()] == [ack.version, ack2.version, ack3.version, ack4.version]
         # a new goal for a robot plans at once from its reported position
         fleet.move(victim, st[victim].plan.cells[1])
         p = fleet.set_goal(victim, cells[0])

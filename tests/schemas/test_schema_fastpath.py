@@ -49,6 +49,7 @@ FIELDS = {
     "smooth": st.one_of(st.booleans(), st.sampled_from([0, 1, "false"]), scalars),
     "goal_yaw": st.one_of(st.none(), st.floats(allow_nan=True, allow_infinity=True), ints,
                           st.sampled_from([0, -0.0, 3.14159, BIG, BIG + 1, True])),
+    "fresh": st.one_of(st.booleans(), st.sampled_from([0, 1, "false"]), scalars),
     "extra": scalars,
 }
 
@@ -149,7 +150,8 @@ def test_pack_plan_request_is_the_model_encoding(start, goal, rid, deadline, min
 # ------------------------------------------------------------------ replies
 def reply_obj(**over):
     obj = {
-        "protocol": 1, "map": "cave", "id": None, "version": 3, "cells": [[1, 2], [2, 3], [3, 3]],
+        "protocol": 1, "map": "cave", "id": None, "version": 3, "field_version": 2,
+        "cells": [[1, 2], [2, 3], [3, 3]],
         "world": [[0.125, 2.875], [0.175, 2.825], [0.175, 2.775]], "start": [1, 2], "goal": [3, 3],
         "n_steps": 2, "length": 2.414213562373095, "d_min": 1.0, "d_avg": 1.4714045207910316,
         "resolution": 0.05, "cache_hit": True,
@@ -187,6 +189,7 @@ def test_plain_reply_takes_the_fast_path():
 REPLY_MUTATIONS = {
     "protocol": st.one_of(st.sampled_from([0, 2, 1.0, True]), scalars),
     "map": scalars, "id": ids, "version": st.one_of(ints, scalars, st.just(3.0)),
+    "field_version": st.one_of(ints, scalars, st.just(2.0), st.none()),
     "cells": st.one_of(st.lists(cells, max_size=3), scalars),
     "world": st.one_of(st.lists(st.one_of(st.lists(scalars, max_size=3),
                                           st.lists(st.floats(), min_size=2, max_size=2)), max_size=3), scalars),
@@ -221,6 +224,21 @@ def test_plan_reply_fields_never_accepts_what_the_model_would_not(obj):
     wire = on_the_wire(obj)
     if wire is not None:
         check_reply(wire)
+
+
+def test_replies_of_older_services_without_field_version_take_the_model_path():
+    old = reply_obj()
+    del old["field_version"]
+    assert plan_reply_fields(old) is None
+    assert s.PlanReply.model_validate(old).field_version is None
+
+
+def test_fresh_is_sent_only_when_true():
+    plain = s.unpackb(s.encode(s.PlanRequest(start=(1, 2), goal=(3, 4))))
+    assert "fresh" not in plain  # a service that predates it accepts the request
+    assert s.unpackb(s.encode(s.PlanRequest(start=(1, 2), goal=(3, 4), fresh=True)))["fresh"] is True
+    assert simple_plan_request({"start": [1, 2], "goal": [3, 4], "fresh": True}) is None
+    assert simple_plan_request({"start": [1, 2], "goal": [3, 4], "fresh": False}) is not None
 
 
 @pytest.mark.parametrize("value", [math.inf, -math.inf, math.nan])

@@ -130,8 +130,9 @@ def test_kept_update_matrices_follow_the_budget(berlin, est, limit_keep):
         block = [c for c in free_cells(berlin, 40, seed=4) if c not in (start, goal)][:20]
         ack = engine.handle("update", "berlin", s.packb({"set_occupied": [list(c) for c in block]}))
         assert ack.ok
-        rep = s.decode(s.PlanReply, plan(engine, "berlin", start, goal, min_version=1, deadline_ms=60_000).payload)
-        assert rep.version == 1
+        # (fresh: the field of version 1 itself, not one of version 0 that avoids the block)
+        rep = s.decode(s.PlanReply, plan(engine, "berlin", start, goal, min_version=1, fresh=True, deadline_ms=60_000).payload)
+        assert rep.version == 1 and rep.field_version == 1
         assert rep.cells == Planner(berlin.with_cells(occupied=block)).plan(start, goal).cells
         assert slot.planner.factor.keep_cells == keep
     finally:

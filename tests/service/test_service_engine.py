@@ -168,10 +168,12 @@ def test_updates_increment_versions_and_plans_avoid_new_obstacles(engine, cave, 
     assert (ack.version, ack.previous_version, ack.changed, ack.id) == (1, 0, 1, "u1")
     assert events[-1].version == 1 and events[-1].occupied == [mid] and events[-1].bbox == (*mid, *mid)
     rep = plan(engine, start=list(start), goal=list(goal))
+    around = None
     if rep.ok:
         rep = s.decode(s.PlanReply, rep.payload)
         assert rep.version == 1 and mid not in rep.cells
         assert rep.cells == Planner(cave.with_cells(occupied=[mid])).plan(start, goal).cells
+        around = rep.cells
     else:
         assert err(rep).code is s.ErrorCode.NO_VALID_PATH
     # whole-grid replacement back to the original
@@ -179,8 +181,12 @@ def test_updates_increment_versions_and_plans_avoid_new_obstacles(engine, cave, 
     ack = ok(engine.handle("update", "cave", s.packb({"grid": grid})), s.UpdateAck)
     assert ack.version == 2 and ack.free_space_hash == cave.free_space_hash() and ack.changed == 1
     assert events[-1].freed == [mid]
+    # valid now: the field of version 1 still gives a path free in version 2 ...
     rep = ok(plan(engine, start=list(start), goal=list(goal)), s.PlanReply)
-    assert rep.version == 2 and rep.cells == path
+    assert rep.version == 2 and rep.cells == (path if rep.field_version == 2 else around)
+    # ... and fresh asks for version 2's field: the original path again
+    rep = ok(plan(engine, start=list(start), goal=list(goal), fresh=True), s.PlanReply)
+    assert rep.version == 2 and rep.field_version == 2 and rep.cells == path
     # the same replacement as bits (the form of grids beyond 16 MiB as bytes): blocks mid again
     bits = np.packbits(cave.with_cells(occupied=[mid]).occupied, axis=None).tobytes()
     ack = ok(engine.handle("update", "cave", s.packb({"grid": {"height": cave.height, "width": cave.width,

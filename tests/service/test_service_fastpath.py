@@ -231,3 +231,62 @@ def test_kernel_flags_a_jump():
     world = np.empty((2, 2))
     out = _hot.path_reply_arrays(cells, 2, np.ones((3, 3)), np.zeros((3, 3), dtype=bool), 0.0, 0.0, 1.0, 3, world)
     assert out[4] is False or not out[4]
+
+
+def test_stale_fields_answer_alike_on_both_paths(cave, cave_planner, goals):
+    """After an update, cached fields of version 0 serve plans valid in version 1: the
+    shortcut and the model path give the same replies (field_version 0, version 1),
+    and both decline the starts whose path the update blocked."""
+    e = Engine(cache_mb=16, refresh_cpu=0.0)
+    try:
+        e.add_map("cave", cave, planner=cave_planner)
+        for g in goals:
+            e.handle("plan", "cave", s.packb({"start": list(g), "goal": list(g)}))
+        cells = [tuple(int(v) for v in c) for c in free_cells(cave)]
+        block = cells[len(cells) // 2]
+        ack = s.decode(s.UpdateAck, e.handle("update", "cave", s.packb({"set_occupied": [list(block)]})).payload)
+        slot = e.maps["cave"]
+        slot.wait_ready(ack.version, __import__("time").monotonic() + 60)
+        stale = declined = 0
+        for g in goals:
+            for st_ in cells[::5]:
+                if st_ == block:
+                    continue
+                fast, slow, took = both(e, s.packb({"start": list(st_), "goal": list(g), "id": 3}))
+                assert_same(fast, slow)
+                if took:
+                    rep = s.decode(s.PlanReply, fast.payload)
+                    assert (rep.version, rep.field_version) == (1, 0) and tuple(block) not in rep.cells
+                    stale += 1
+                elif fast is None:
+                    declined += 1
+        assert stale > 0 and declined > 0
+    finally:
+        e.close()
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.integers(0, 2**32), st.integers(2, 40), st.sampled_from([0, 1, 2]))
+def test_diagonal_check_matches_the_move_mask(seed, m, rule):
+    """``_hot.diagonals_clear`` says what ``operator.move_mask`` of the same grid says
+    about each diagonal step of a walk on free cells."""
+    from mu_service.planner.operator import CORNER_RULES, NEIGHBOURS, move_mask
+
+    rng = np.random.default_rng(seed)
+    occ = rng.random((9, 11)) < 0.35
+    free = np.argwhere(~occ)
+    if len(free) == 0:
+        return
+    path = [tuple(int(v) for v in free[rng.integers(len(free))])]
+    for _ in range(m - 1):
+        r, c = path[-1]
+        nxt = [(r + dr, c + dc) for dr, dc in NEIGHBOURS if 0 <= r + dr < 9 and 0 <= c + dc < 11
+               and not occ[r + dr, c + dc]]
+        if not nxt:
+            break
+        path.append(nxt[rng.integers(len(nxt))])
+    cells = np.asarray(path, dtype=np.int64)
+    moves = move_mask(~occ, CORNER_RULES[rule])
+    want = all(moves[a[0], a[1]] >> NEIGHBOURS.index((b[0] - a[0], b[1] - a[1])) & 1
+               for a, b in zip(path, path[1:]))
+    assert bool(_hot.diagonals_clear(cells, len(cells), occ, rule)) == want

@@ -57,8 +57,8 @@ def test_an_update_between_the_solve_and_the_path_check_is_planned_around(engine
                                                                           monkeypatch):
     """Deterministic: the update lands after the field is solved and the path is about
     to be extracted on the old version.  The invariant: every path cell is free in
-    the version the reply states.  The rule today (#12; #16 may change how): a path
-    crossing a cell the newest version occupies is planned again on that version."""
+    the version the reply states.  The rule (#12, #16): a path crossing a cell the
+    newest version occupies is planned again on a field of a version that knows it."""
     start, goal, old_path, cell, new_planner = _detour_pair(cave, cave_planner)
     solve = engine._solve
     acks = []
@@ -94,7 +94,9 @@ def test_an_update_off_the_path_keeps_the_reply(engine, cave, cave_planner, monk
 
     monkeypatch.setattr(engine, "_solve", solve_then_update)
     rep = ok(plan(engine, start=list(start), goal=list(goal)), s.PlanReply)
-    assert rep.cells == old_path and rep.version == 0  # free in version 0, and in version 1 too
+    # free in version 0, and in version 1 too: valid now, the reply states the newest
+    # version it was checked against (#16), and the field it climbed
+    assert rep.cells == old_path and (rep.version, rep.field_version) == (1, 0)
 
 
 def test_a_no_op_update_is_acknowledged_with_the_current_version(engine, cave, tmp_path):

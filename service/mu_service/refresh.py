@@ -1,0 +1,295 @@
+"""Fields across map versions: staleness bounds, background refresh, staleness figures.
+
+Under the engine's valid-now rule (see :mod:`mu_service.engine`) a plan may climb the
+field of an older map version, as long as its path is free in the newest version.  This
+module decides which older fields may still be used and keeps them fresh:
+
+* :class:`StalenessBounds`: a field may be used while its version is at most
+  ``max_versions`` versions behind the map's newest and was superseded (the next
+  version installed) at most ``max_ms`` milliseconds ago.  Beyond either bound it is
+  never used: the plan computes a newer one first.
+* :class:`Refresher`: one background thread for every map of an engine.  It re-solves
+  cached fields on their map's newest factorized version: first those whose ascent
+  just crossed a newly blocked cell, then those past half a bound (oldest first), then
+  by requests (counts with a half-life) times time behind: the most requested first,
+  and none starves.  It spends at most
+  ``cpu_share`` of one core (it sleeps in proportion to the CPU time each solve took),
+  so that the rest is left to plans.  Fields nobody asked for lately are left to age
+  out of the cache.
+* :class:`StaleWindow`: how far behind (versions, milliseconds) the fields of recent
+  plans were, for ``mu/status``.
+
+Field cache keys are ``(map, version, goals, radius, stencil)``; their *family* is the
+key without the version (:func:`family_of`), and the cache keeps the newest version of
+each family only.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any, Hashable
+
+import numpy as np
+
+if TYPE_CHECKING:
+    from mu_service.engine import Engine
+    from mu_service.slot import MapSlot
+
+__all__ = ["CachedField", "StalenessBounds", "StaleWindow", "Refresher", "family_of"]
+
+log = logging.getLogger("mu_service")
+
+#: install times kept per map (versions further behind count as beyond any bound)
+INSTALL_HISTORY = 1024
+
+
+def family_of(key: Hashable) -> tuple[Hashable, int]:
+    """``(family, version)`` of a field cache key ``(map, version, goals, radius, stencil)``."""
+    k: Any = key
+    return (k[0], *k[2:]), int(k[1])
+
+
+@dataclass(frozen=True, eq=False)
+class CachedField:
+    """A cached field and what climbing it needs: its own version's masks."""
+
+    field: Any
+    #: the (H, W) free mask and move mask (corner rule) of the planner that solved it
+    #: (its version's, inflated for a robot radius); the ascent walks on them, so the
+    #: path is the one that version gives (arrays the planner holds anyway)
+    free: np.ndarray
+    moves: np.ndarray
+
+    @classmethod
+    def solve(cls, planner: Any, goals: Any) -> "CachedField":
+        return cls(planner.field(list(goals)), planner.free, planner.moves)
+
+    @property
+    def nbytes(self) -> int:
+        return int(self.field.nbytes)
+
+
+@dataclass(frozen=True)
+class StalenessBounds:
+    """How far behind the map's newest version a field may be and still be climbed."""
+
+    max_versions: int = 64
+    max_ms: float = 5000.0
+
+    def __post_init__(self) -> None:
+        if not (0 <= self.max_versions <= INSTALL_HISTORY):
+            raise ValueError(f"max_versions must be within 0..{INSTALL_HISTORY}, got {self.max_versions}")
+        if not (self.max_ms >= 0 and np.isfinite(self.max_ms)):
+            raise ValueError(f"max_ms must be a finite number >= 0, got {self.max_ms}")
+
+    def behind(self, slot: "MapSlot", field_version: int, version: int, now: float) -> tuple[int, float]:
+        """(versions, milliseconds) the field of ``field_version`` is behind ``version``:
+        the milliseconds since the version after it was installed (inf if not known)."""
+        if field_version >= version:
+            return 0, 0.0
+        t = slot.installed_at.get(field_version + 1)
+        return version - field_version, (np.inf if t is None else max(0.0, (now - t) * 1e3))
+
+    def ok(self, slot: "MapSlot", field_version: int, version: int, now: float) -> bool:
+        if field_version >= version:
+            return True
+        v, ms = self.behind(slot, field_version, version, now)
+        return v <= self.max_versions and ms <= self.max_ms
+
+    def used(self, slot: "MapSlot", field_version: int, version: int, now: float) -> float:
+        """The larger share of either bound the field has used (0 = fresh, 1 = at a bound)."""
+        v, ms = self.behind(slot, field_version, version, now)
+        if v == 0:
+            return 0.0
+        return max(v / max(self.max_versions, 1e-9), ms / max(self.max_ms, 1e-9))
+
+
+class StaleWindow:
+    """Versions and milliseconds behind of the fields of the most recent plans."""
+
+    def __init__(self, window: int = 8192) -> None:
+        self._lock = threading.Lock()
+        self._v = np.zeros(window, dtype=np.float64)
+        self._ms = np.zeros(window, dtype=np.float64)
+        self._n = 0
+        #: plans answered from an older version's field, and all plans
+        self.stale = 0
+        self.total = 0
+
+    def record(self, versions: int, ms: float) -> None:
+        with self._lock:
+            i = self._n % self._v.size
+            self._v[i] = versions
+            self._ms[i] = ms
+            self._n += 1
+            self.total += 1
+            if versions:
+                self.stale += 1
+
+    def summary(self) -> dict[str, Any]:
+        with self._lock:
+            n = min(self._n, self._v.size)
+            v, ms = self._v[:n].copy(), self._ms[:n].copy()
+            stale, total = self.stale, self.total
+
+        def pct(a: np.ndarray) -> dict[str, float]:
+            if a.size == 0:
+                return {"p50": 0.0, "p99": 0.0, "max": 0.0}
+            p50, p99 = np.percentile(a, [50, 99])
+            return {"p50": float(p50), "p99": float(p99), "max": float(a.max())}
+        return {"plans": total, "stale_plans": stale, "versions_behind": pct(v), "ms_behind": pct(ms)}
+
+
+class Refresher:
+    """Re-solves cached fields on their map's newest factor, in the background."""
+
+    def __init__(self, engine: "Engine", cpu_share: float = 0.75, half_life_s: float = 10.0) -> None:
+        if not (0.0 <= cpu_share <= 1.0):
+            raise ValueError(f"the refresh CPU share must be within [0, 1], got {cpu_share}")
+        self.engine = engine
+        self.cpu_share = float(cpu_share)
+        self.half_life_s = float(half_life_s)
+        self._cond = threading.Condition()
+        self._stop = False
+        #: requests per family since the last decay (incremented without a lock, from
+        #: the request path: a lost increment only shifts a priority)
+        self._hits: dict[Hashable, int] = {}
+        self._demand: dict[Hashable, float] = {}
+        self._decayed = time.monotonic()
+        self._urgent: set[Hashable] = set()
+        #: fields solved here, the CPU seconds they took, and how many were urgent
+        self.refreshed = 0
+        self.cpu_seconds = 0.0
+        self.urgent_refreshed = 0
+        self._thread: threading.Thread | None = None
+
+    # ------------------------------------------------------------ control
+    def start(self) -> None:
+        if self.cpu_share > 0 and self._thread is None:
+            self._thread = threading.Thread(target=self._run, name="mu-refresh", daemon=True)
+            self._thread.start()
+
+    def stop(self) -> None:
+        with self._cond:
+            self._stop = True
+            self._cond.notify_all()
+        if self._thread is not None:
+            self._thread.join(timeout=5)
+
+    def demand(self, family: Hashable) -> None:
+        """A plan asked for ``family`` (called on every plan, on the hot path)."""
+        hits = self._hits
+        hits[family] = hits.get(family, 0) + 1
+
+    def invalid(self, family: Hashable) -> None:
+        """``family``'s field gave a path through a newly blocked cell: refresh it first."""
+        with self._cond:
+            self._urgent.add(family)
+            self._cond.notify_all()
+
+    def wake(self) -> None:
+        """A map has a newer factorization."""
+        with self._cond:
+            self._cond.notify_all()
+
+    def pending(self) -> int:
+        """Cached fields older than their map's newest factorized version."""
+        n = 0
+        for fam, _key, v in self.engine.cache.families():
+            slot = self.engine.maps.get(fam[0])  # type: ignore[index]
+            if slot is not None and v < slot.ready_version:
+                n += 1
+        return n
+
+    def status(self) -> dict[str, Any]:
+        return {"cpu_share": self.cpu_share, "refreshed": self.refreshed, "urgent_refreshed": self.urgent_refreshed,
+                "cpu_seconds": self.cpu_seconds, "pending": self.pending(), "urgent_pending": len(self._urgent)}
+
+    # ------------------------------------------------------------ the thread
+    def _decay(self, now: float) -> None:
+        dt = now - self._decayed
+        if dt < 1.0:
+            return
+        self._decayed = now
+        f = 0.5 ** (dt / self.half_life_s)
+        hits, self._hits = self._hits, {}
+        demand = {fam: d * f for fam, d in self._demand.items() if d * f >= 0.01}
+        for fam, n in hits.items():
+            demand[fam] = demand.get(fam, 0.0) + n
+        self._demand = demand
+
+    def _next(self) -> tuple["MapSlot", Hashable, Hashable] | None:
+        """(slot, family, key of its cached entry) of the most pressing refresh, or None."""
+        now = time.monotonic()
+        self._decay(now)
+        bounds = self.engine.bounds
+        best: tuple[tuple[int, int, float], Any] | None = None
+        for fam, key, v in self.engine.cache.families():
+            slot = self.engine.maps.get(fam[0])  # type: ignore[index]
+            if slot is None:
+                continue
+            if v >= slot.ready_version:
+                if fam in self._urgent:
+                    with self._cond:
+                        self._urgent.discard(fam)
+                continue
+            urgent = fam in self._urgent
+            demand = self._demand.get(fam, 0.0) + self._hits.get(fam, 0)
+            if not urgent and demand < 0.05:
+                continue  # nobody asks for it: let it age out of the cache
+            used = bounds.used(slot, v, slot.version, now)
+            _vb, ms = bounds.behind(slot, v, slot.version, now)
+            # past half a bound: oldest first; else requests x time behind (the most
+            # requested first, and none starves)
+            due = used >= 0.5
+            score = (int(urgent), int(due), -float(v) if due else demand * (1.0 + min(ms, 1e12)))
+            if best is None or score > best[0]:
+                best = (score, (slot, fam, key))
+        return None if best is None else best[1]
+
+    def _run(self) -> None:
+        engine = self.engine
+        while True:
+            with self._cond:
+                if self._stop:
+                    return
+            job = None
+            try:
+                job = self._next()
+            except Exception:
+                log.exception("field refresh: choosing the next field failed")
+            if job is None:
+                with self._cond:
+                    if not self._stop:
+                        self._cond.wait(0.25)
+                continue
+            slot, fam, old_key = job
+            t0 = time.thread_time()
+            try:
+                self._refresh(slot, fam, old_key)
+            except Exception as exc:  # e.g. the goal became occupied: drop the field
+                log.debug("field refresh of %r failed (%s); dropping it", fam, exc)
+                engine.cache.purge(lambda k: k == old_key)
+            used = time.thread_time() - t0
+            self.cpu_seconds += used
+            if self.cpu_share < 1.0:
+                with self._cond:
+                    if not self._stop:
+                        self._cond.wait(used * (1.0 / self.cpu_share - 1.0))
+
+    def _refresh(self, slot: "MapSlot", fam: Hashable, old_key: Hashable) -> None:
+        with slot.lock:
+            planner, rv = slot.planner, slot.ready_version
+        _name, goals, radius, stencil = fam  # type: ignore[misc]
+        if radius > 0 or stencil != "uniform":
+            planner, _labels = slot.variant(radius, planner, rv, stencil)
+        key = (slot.name, rv, goals, radius, stencil)
+        urgent = fam in self._urgent
+        self.engine.cache.get_or_compute(key, lambda: CachedField.solve(planner, goals))
+        with self._cond:
+            self._urgent.discard(fam)
+        self.refreshed += 1
+        self.urgent_refreshed += int(urgent)

@@ -1,0 +1,358 @@
+"""One served map: its versions, its factor, its updates and its threads.
+
+:class:`MapSlot` holds a map's newest installed grid and version, the newest ready
+factorization (``planner`` at ``ready_version``), the robot-footprint variants, what
+the valid-now rule needs per version (install times, the version each blocked cell was
+blocked in, the obstacle distance), and two threads: the applier (updates one at a
+time, in order, through :meth:`Engine._apply_update <mu_service.engine.Engine>`) and
+the refactorer (the newest version, coalescing the versions installed meanwhile).
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import threading
+import time
+from collections import OrderedDict
+from typing import TYPE_CHECKING, Any, Callable, Sequence
+
+import numpy as np
+
+from mu_schemas import ErrorCode, limits, unpackb
+from mu_service.budget import build_planner
+from mu_service.refresh import INSTALL_HISTORY
+from mu_service.responses import Response, ServiceError
+
+if TYPE_CHECKING:
+    from mu_service.engine import Engine
+
+__all__ = ["MapSlot"]
+
+log = logging.getLogger("mu_service")
+
+
+class MapSlot:
+    """One served map: its newest grid and version, its ready factor, its threads."""
+
+    def __init__(self, engine: "Engine", name: str, grid: Any, version: int, planner: Any,
+                 update_capacity: int = 256) -> None:
+        self.engine = engine
+        self.name = name
+        #: the map's corner rule and cost weight (its planners carry them)
+        self.corners: str = planner.corners
+        self.cost_weight: float = planner.cost_weight
+        self.lock = threading.Lock()
+        self.cond = threading.Condition(self.lock)
+        self.grid = grid
+        self.version = version
+        self.planner = planner
+        self.ready_version = version
+        self.failed_version = -1
+        self.updates_applied = 0
+        #: version -> when it was installed (monotonic s), the last INSTALL_HISTORY
+        #: versions: how long a field of an older version has been superseded
+        self.installed_at: dict[int, float] = {version: time.monotonic()}
+        #: refactorizations made, the versions they covered (a burst of updates is
+        #: coalesced into one), and the most one covered
+        self.refactorizations = 0
+        self.versions_absorbed = 0
+        self.absorbed_max = 0
+        #: held by the refactorer while it factorizes; whoever holds it holds
+        #: refactorization back (the versions installed meanwhile are then absorbed
+        #: into the next one)
+        self.refactor_lock = threading.Lock()
+        #: (version, occupancy, obstacle distance) of the newest version whose distance
+        #: is known (the metrics of a reply use its version's)
+        self._dist: tuple[int, np.ndarray, np.ndarray] | None = None
+        self._dist_lock = threading.Lock()
+        #: the version in which each blocked cell became blocked (0: from the start)
+        self.occupied_since = np.zeros(np.shape(grid.occupied), dtype=np.int64)
+        #: the version in which each cell's cost last rose (None until a cost rises):
+        #: a path through it climbed a field that did not know
+        self.cost_raised_since: np.ndarray | None = None
+        #: planner variants: (robot radius (m), stencil) -> (version, planner on the
+        #: inflated grid with that stencil, component labels)
+        self.variants: "OrderedDict[tuple[float, str], tuple[int, Any, np.ndarray]]" = OrderedDict()
+        self.variant_lock = threading.Lock()
+        #: (update payload, respond) items; a callable instead of a payload is a replica
+        #: sync step (mu_service.replicas), run here so it is ordered with the updates
+        self.updates: queue.Queue[tuple[bytes | Callable[[], None], Callable[[Response], None] | None] | None] = \
+            queue.Queue(maxsize=update_capacity)
+        self._stop = False
+        self._threads = [
+            threading.Thread(target=self._applier, name=f"mu-apply-{name}", daemon=True),
+            threading.Thread(target=self._refactorer, name=f"mu-factor-{name}", daemon=True),
+        ]
+
+    # ---------------------------------------------------------------- state
+    def start(self) -> None:
+        for t in self._threads:
+            t.start()
+        threading.Thread(target=self._first_distance, name=f"mu-distance-{self.name}", daemon=True).start()
+
+    def _first_distance(self) -> None:
+        try:
+            grid, version = self.snapshot()
+            self.distance(version, grid)
+        except Exception:
+            log.exception("obstacle distance of %r failed", self.name)
+
+    def stop(self) -> None:
+        with self.cond:
+            self._stop = True
+            self.cond.notify_all()
+        try:
+            self.updates.put_nowait(None)
+        except queue.Full:
+            pass
+        for t in self._threads:
+            if t.is_alive():
+                t.join(timeout=5)
+
+    def snapshot(self) -> tuple[Any, int]:
+        with self.lock:
+            return self.grid, self.version
+
+    def wait_ready(self, version: int, deadline: float) -> tuple[Any, int]:
+        """The planner of a version >= ``version``, waiting for it until ``deadline``."""
+        with self.cond:
+            while self.ready_version < version:
+                if self._stop:
+                    raise ServiceError(ErrorCode.UNKNOWN, "service is shutting down")
+                remaining = deadline - time.monotonic()
+                if remaining <= 0:
+                    raise ServiceError(
+                        ErrorCode.TIMEOUT,
+                        f"map {self.name!r} version {version} is still being factorized "
+                        f"(ready: {self.ready_version})", version=version)
+                self.cond.wait(remaining)
+            return self.planner, self.ready_version
+
+    def variant(self, radius_m: float, base: Any, version: int,
+                stencil: str = "uniform") -> tuple[Any, np.ndarray]:
+        """(planner, component labels) of the grid inflated by ``radius_m``, with
+        ``stencil``, at ``version``; built on first use (incrementally from an
+        older version when there is one) and kept for at most
+        MAX_ROBOT_VARIANTS (radius, stencil) pairs."""
+        from mu_service.planner.footprint import components, inflate, radius_to_cells
+
+        key = (radius_m, stencil)
+        budget = self.engine.budget
+        with self.variant_lock:
+            have = self.variants.get(key)
+            if have is not None and have[0] == version:
+                self.variants.move_to_end(key)
+                return have[1], have[2]
+            grid = base.grid
+            occ = inflate(grid.occupied, radius_to_cells(radius_m, float(grid.resolution)))
+            vgrid = grid.with_grid(occ) if hasattr(grid, "with_grid") else occ  # the cost layer stays
+            if have is None:
+                # admitted on its own estimate, before anything large is allocated;
+                # least recently used variants make room (see mu_service.budget)
+                keep = budget.admit_variant(self.name, key, budget.estimate(vgrid),
+                                            evict=lambda: self.engine._evict_variant(self, key))
+            try:
+                with budget.heavy:
+                    planner = have[1].updated(vgrid) if have is not None else \
+                        build_planner(vgrid, keep_cells=keep, stencil=stencil, corners=base.corners,
+                                      cost_weight=base.cost_weight, log_guard=budget.variant_guard(self.name, key))
+            except BaseException:
+                if have is None:
+                    budget.drop_variant(self.name, key)
+                raise
+            finally:
+                self.engine.cache.resize(budget.cache_bytes)  # variants squeeze a default cache
+            budget.variant_built(self.name, key, planner)
+            labels = components(planner.free, planner.corners)
+            self.variants[key] = (version, planner, labels)
+            self.variants.move_to_end(key)
+            while len(self.variants) > limits.MAX_ROBOT_VARIANTS:
+                budget.drop_variant(self.name, self.variants.popitem(last=False)[0])
+            return planner, labels
+
+    def path_clear(self, cells: Sequence[tuple[int, int]] | np.ndarray, grid: Any = None) -> bool:
+        """True when no path cell is occupied in ``grid`` (default: the newest installed)
+        and every diagonal step is allowed there by the map's corner rule."""
+        from mu_service import _hot
+
+        arr = np.ascontiguousarray(np.asarray(cells, dtype=np.int64).reshape(-1, 2))
+        occ = np.asarray((self.grid if grid is None else grid).occupied, dtype=np.bool_)
+        if occ[arr[:, 0], arr[:, 1]].any():
+            return False
+        return bool(_hot.diagonals_clear(arr, len(arr), occ, self.corner_rule))
+
+    @property
+    def corner_rule(self) -> int:
+        """The index in ``operator.CORNER_RULES`` of the map's corner rule."""
+        from mu_service.planner.operator import CORNER_RULES
+
+        return CORNER_RULES.index(self.corners)
+
+    def distance(self, version: int, grid: Any) -> np.ndarray:
+        """The obstacle distance of ``grid`` (the grid of ``version``), updated from the
+        last one computed around the cells that differ."""
+        from mu_service.planner.metrics import obstacle_distance, obstacle_distance_updated
+
+        d = self._dist
+        if d is not None and d[0] == version:
+            return d[2]
+        with self._dist_lock:
+            d = self._dist
+            if d is not None and d[0] == version:
+                return d[2]
+            occ = np.asarray(grid.occupied, dtype=bool)
+            if d is None or d[1].shape != occ.shape:
+                dist = obstacle_distance(occ)
+            else:
+                rows, cols = np.nonzero(d[1] != occ)
+                dist = obstacle_distance_updated(d[2], occ, rows, cols) if rows.size else d[2]
+            if d is None or version > d[0]:
+                self._dist = (version, occ, dist)
+            return dist
+
+    def blocked_since(self, cells: np.ndarray, grid: Any) -> int:
+        """The newest version that blocked one of ``cells`` (or a corner cell of one of
+        their diagonal steps) of those blocked in ``grid``: a field of that version or
+        later avoids them all."""
+        arr = np.asarray(cells, dtype=np.int64).reshape(-1, 2)
+        if len(arr) > 1:  # and the corner cells of the diagonal steps (the corner rule)
+            a, b = arr[:-1], arr[1:]
+            diag = (a[:, 0] != b[:, 0]) & (a[:, 1] != b[:, 1])
+            arr = np.concatenate([arr, np.stack([b[diag, 0], a[diag, 1]], axis=1),
+                                  np.stack([a[diag, 0], b[diag, 1]], axis=1)])
+        hit = np.asarray(grid.occupied)[arr[:, 0], arr[:, 1]]
+        return int(self.occupied_since[arr[hit, 0], arr[hit, 1]].max()) if hit.any() else 0
+
+    def costlier_since(self, cells: np.ndarray, m: int | None = None) -> int:
+        """The newest version that raised the cost of one of ``cells[:m]`` (0: none did)."""
+        since = self.cost_raised_since
+        if since is None:
+            return 0
+        arr = np.asarray(cells, dtype=np.int64).reshape(-1, 2)[:m]
+        return int(since[arr[:, 0], arr[:, 1]].max()) if len(arr) else 0
+
+    def distance_of(self, grid: Any, version: int) -> np.ndarray:
+        """The obstacle distance of ``grid`` (this slot's ``version``); see :meth:`distance`."""
+        return self.distance(version, grid)
+
+    def metric_distance(self) -> np.ndarray | None:
+        """The obstacle distance the metrics of replies use: that of the newest
+        factorized version (the refactorer computes it before it publishes the factor),
+        or None before the first one."""
+        d = self._dist
+        return None if d is None else d[2]
+
+    # -------------------------------------------------------------- updates
+    def submit(self, payload: bytes | Callable[[], None], respond: Callable[[Response], None] | None) -> bool:
+        try:
+            self.updates.put_nowait((payload, respond))
+            return True
+        except queue.Full:
+            return False
+
+    def _applier(self) -> None:
+        while True:
+            item = self.updates.get()
+            if item is None:
+                return
+            payload, respond = item
+            if callable(payload):  # a replica sync step
+                try:
+                    payload()
+                except Exception:
+                    log.exception("replica sync step of %r failed", self.name)
+                continue
+            resp = self.engine._apply_update(self, payload)
+            if respond is not None:
+                try:
+                    respond(resp)
+                except Exception:  # the transport failed; the update stands
+                    log.exception("failed to send an update acknowledgement")
+            elif not resp.ok:
+                try:
+                    reason = str(unpackb(resp.payload).get("message", ""))
+                except Exception:
+                    reason = ""
+                log.warning("published update to %r rejected: %s: %s", self.name, resp.outcome, reason)
+
+    def install(self, grid: Any, version: int) -> None:
+        """Make ``grid`` the newest version (applier thread), noting which cells it blocks."""
+        occ = np.asarray(grid.occupied, dtype=bool)
+        old = self.grid.occupied
+        if occ.shape == old.shape:
+            self.occupied_since[occ & ~old] = version
+        else:  # pragma: no cover - versions keep the map's shape
+            self.occupied_since = np.where(occ, version, 0).astype(np.int64)
+        cost, before = getattr(grid, "cost", None), getattr(self.grid, "cost", None)
+        if cost is not None and self.cost_weight > 0 and np.shape(cost) == occ.shape:
+            raised = cost > before if before is not None and np.shape(before) == occ.shape else cost > 0
+            if raised.any():
+                if self.cost_raised_since is None:
+                    self.cost_raised_since = np.zeros(occ.shape, dtype=np.int64)
+                self.cost_raised_since[raised] = version
+        now = time.monotonic()
+        with self.cond:
+            self.grid = grid
+            self.version = version
+            self.updates_applied += 1
+            self.installed_at[version] = now
+            if len(self.installed_at) > INSTALL_HISTORY:
+                for v in [v for v in self.installed_at if v < version - INSTALL_HISTORY]:
+                    del self.installed_at[v]
+            self.cond.notify_all()
+
+    def _refactorer(self) -> None:
+        from mu_service.planner import Planner
+
+        while True:
+            with self.cond:
+                while not self._stop and (self.ready_version >= self.version
+                                          or self.failed_version == self.version):
+                    self.cond.wait()
+                if self._stop:
+                    return
+            with self.refactor_lock:
+                with self.cond:  # the newest version once the lock is ours: a burst is one refactorization
+                    if self._stop:
+                        return
+                    grid, version = self.grid, self.version
+                    previous, before = self.planner, self.ready_version
+                    if before >= version:
+                        continue
+                t0 = time.perf_counter()
+                try:
+                    # incremental: only the fronts touched by the changed cells are
+                    # refactorized (Planner.updated); a fresh factorization otherwise.
+                    # One at a time under a budget: their transient is reserved once
+                    with self.engine.budget.heavy:
+                        planner = (previous.updated(grid) if previous is not None
+                                   else Planner(grid, corners=self.corners, cost_weight=self.cost_weight,
+                                                log_guard=self.engine.budget.map_guard(self.name)))
+                    self.engine.budget.factorized(self.name, planner)
+                    # the metrics' obstacle distance, once per refactorization, published
+                    # with the factor (off the request path)
+                    self.distance(version, grid)
+                except Exception:
+                    log.exception("refactorization of %r version %d failed", self.name, version)
+                    with self.cond:
+                        self.failed_version = version
+                    continue
+                with self.cond:
+                    self.planner = planner
+                    self.ready_version = version
+                    self.refactorizations += 1
+                    self.versions_absorbed += version - before
+                    self.absorbed_max = max(self.absorbed_max, version - before)
+                    self.cond.notify_all()
+            # the cached fields of older versions stay: the newest of each goal is used
+            # within the staleness bounds, and replaced by a newer one when solved
+            self.engine.refresher.wake()
+            # map updates apply to every variant in use (robot radii, stencils)
+            for radius, stencil in list(self.variants):
+                try:
+                    self.variant(radius, planner, version, stencil)
+                except Exception:
+                    log.exception("refreshing the %g m %s variant of %r failed", radius, stencil, self.name)
+            log.info("map %r version %d factorized in %.3fs", self.name, version,
+                     time.perf_counter() - t0)

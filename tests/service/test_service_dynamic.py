@@ -1,0 +1,382 @@
+"""Dynamic maps (issue 16): valid-now consistency, staleness bounds, refresh, coalescing.
+
+A plan may climb the field of an older map version, but its path must be free in the
+version its reply states, and that version is the newest one when the reply is built.
+The tests hold the refactorer back with ``MapSlot.refactor_lock`` (never with sleeps)
+where they need a version whose factor is not ready yet.
+"""
+
+from __future__ import annotations
+
+import random
+import threading
+import time
+
+import numpy as np
+import pytest
+import zenoh
+
+import mu_schemas as s
+from mu_client.grids import VersionHistory
+from mu_service.engine import Engine
+from mu_service.planner import Planner
+
+from svc_helpers import CAVE, free_cells, reachable_pairs
+
+ENC = zenoh.Encoding(s.MSGPACK_ENCODING)
+
+
+def ok(resp, model=s.PlanReply):
+    assert resp is not None and resp.ok, s.unpackb(resp.payload) if resp is not None else None
+    return s.decode(model, resp.payload)
+
+
+def plan(engine, start, goal, **kw):
+    return engine.handle("plan", "cave", s.packb({"start": list(start), "goal": list(goal), **kw}))
+
+
+def update(engine, **upd):
+    return ok(engine.handle("update", "cave", s.packb(upd)), s.UpdateAck)
+
+
+def status(engine):
+    return s.decode(s.Status, engine.handle("status", None, b"").payload)
+
+
+@pytest.fixture
+def engine(cave, cave_planner):
+    # no background refresh: which field a plan climbs is then up to the test
+    e = Engine(cache_mb=16, refresh_cpu=0.0)
+    e.add_map("cave", cave, planner=cave_planner)
+    yield e
+    e.close()
+
+
+def wait_factor(engine, version):
+    slot = engine.maps["cave"]
+    slot.wait_ready(version, time.monotonic() + 60)
+
+
+def off_paths(cave, paths, rng):
+    """A free cell at least 3 cells from every path."""
+    near = np.zeros(cave.occupied.shape, dtype=bool)
+    for p in paths:
+        for r, c in p:
+            near[max(0, r - 3):r + 4, max(0, c - 3):c + 4] = True
+    cells = [tuple(int(v) for v in c) for c in np.argwhere(~cave.occupied & ~near)]
+    return rng.choice(cells)
+
+
+def test_stale_field_crossing_a_new_obstacle_is_answered_from_the_fresh_field(engine, cave, cave_planner):
+    (a, g), (b, h) = reachable_pairs(cave, cave_planner, 2, seed=21, min_steps=25)
+    first = ok(plan(engine, a, g))
+    other = ok(plan(engine, b, h))
+    cut = first.cells[len(first.cells) // 2]
+    assert cut not in other.cells
+    ack = update(engine, set_occupied=[list(cut)], base_version=0)
+    wait_factor(engine, ack.version)
+    new = cave.with_cells(occupied=[cut])
+    # the cached field of version 0 would lead through the new obstacle: the shortcut
+    # declines (a worker takes it), and the answer climbs version 1's field
+    assert engine.handle("plan", "cave", s.packb({"start": list(a), "goal": list(g)}), cached_only=True) is None
+    before = engine.cache.stats().computed
+    rep = ok(plan(engine, a, g))
+    assert (rep.version, rep.field_version) == (1, 1) and cut not in rep.cells
+    assert rep.cells == Planner(new).plan(a, g).cells
+    assert not rep.cache_hit and engine.cache.stats().computed == before + 1
+    # the other goal's path does not cross it: answered at once from version 0's field,
+    # valid in version 1, by the shortcut and the model path alike
+    fast = engine.handle("plan", "cave", s.packb({"start": list(b), "goal": list(h)}), cached_only=True)
+    stale = ok(fast)
+    assert (stale.version, stale.field_version) == (1, 0) and stale.cells == other.cells and stale.cache_hit
+    assert not any(new.occupied[r, c] for r, c in stale.cells)
+    engine.fast_path = False
+    try:
+        model = ok(plan(engine, b, h))
+    finally:
+        engine.fast_path = True
+    assert (model.version, model.field_version, model.cells) == (1, 0, stale.cells)
+    fr = status(engine).freshness
+    assert fr.stale_plans >= 2 and fr.versions_behind.max == 1
+
+
+def squeezes(occ, cells):
+    """Diagonal steps of ``cells`` between two blocked cells (the no-squeeze corner rule)."""
+    return [(a, b) for a, b in zip(cells, cells[1:])
+            if a[0] != b[0] and a[1] != b[1] and occ[b[0], a[1]] and occ[a[0], b[1]]]
+
+
+def test_a_stale_path_squeezing_between_new_obstacles_is_not_handed_out(engine, cave, cave_planner):
+    """The corner rule of the newest version holds too: blocking the two corner cells
+    of a diagonal step (not the path's own cells) makes the stale path invalid."""
+    assert engine.maps["cave"].planner.corners == "no-squeeze"
+    for a, g in reachable_pairs(cave, cave_planner, 40, seed=61, min_steps=15):
+        path = ok(plan(engine, a, g)).cells
+        on = set(path)
+        step = next(((p, q) for p, q in zip(path, path[1:]) if p[0] != q[0] and p[1] != q[1]
+                     and not cave.occupied[q[0], p[1]] and not cave.occupied[p[0], q[1]]
+                     and (q[0], p[1]) not in on and (p[0], q[1]) not in on), None)
+        if step is not None:
+            break
+    else:
+        pytest.skip("no diagonal step with two free corner cells off the path")
+    (p, q) = step
+    corners = [(q[0], p[1]), (p[0], q[1])]
+    ack = update(engine, set_occupied=[list(c) for c in corners])
+    wait_factor(engine, ack.version)
+    new = cave.with_cells(occupied=corners)
+    assert squeezes(new.occupied, path)  # the version-0 path would squeeze between them
+    assert engine.handle("plan", "cave", s.packb({"start": list(a), "goal": list(g)}), cached_only=True) is None
+    resp = plan(engine, a, g)
+    if resp.ok:
+        rep = ok(resp)
+        assert (rep.version, rep.field_version) == (1, 1) and not squeezes(new.occupied, rep.cells)
+        assert not any(new.occupied[r, c] for r, c in rep.cells)
+        assert rep.cells == Planner(new).plan(a, g).cells
+    else:
+        assert s.decode(s.ErrorReply, resp.payload).name == "NO_VALID_PATH"
+
+
+def test_a_stale_field_that_cannot_reach_the_start_is_not_the_last_word(engine, cave, cave_planner):
+    """A start cut off from the goal in an older version but not in the newest one:
+    the older field says 'unreachable', the newest field finds the path."""
+    (a, g), = reachable_pairs(cave, cave_planner, 1, seed=4, min_steps=20)
+    path = ok(plan(engine, a, g)).cells
+    ring = [(a[0] + dr, a[1] + dc) for dr in (-1, 0, 1) for dc in (-1, 0, 1) if (dr or dc)]
+    ring = [c for c in ring if 0 <= c[0] < cave.height and 0 <= c[1] < cave.width and not cave.occupied[c]]
+    ack = update(engine, set_occupied=[list(c) for c in ring])  # wall the start in
+    wait_factor(engine, ack.version)
+    assert s.decode(s.ErrorReply, plan(engine, a, g).payload).name == "NO_VALID_PATH"  # field of version 1
+    slot = engine.maps["cave"]
+    with slot.refactor_lock:  # version 2 opens the wall again; its factor is held back
+        ack = update(engine, set_free=[list(c) for c in ring])
+        done: list = []
+        t = threading.Thread(target=lambda: done.append(plan(engine, a, g)))
+        t.start()
+        t.join(0.5)
+        assert t.is_alive()  # version 1's field does not reach the start: it waits for version 2's
+    t.join(60)
+    rep = ok(done[0])
+    assert (rep.version, rep.field_version) == (2, 2) and rep.cells == path
+
+
+def test_fresh_waits_for_the_newest_field(engine, cave, cave_planner):
+    (a, g), = reachable_pairs(cave, cave_planner, 1, seed=8, min_steps=20)
+    path = ok(plan(engine, a, g)).cells
+    far = off_paths(cave, [path], random.Random(1))
+    slot = engine.maps["cave"]
+    with slot.refactor_lock:  # version 1 is installed, its factorization held back
+        ack = update(engine, set_occupied=[list(far)])
+        assert slot.ready_version == 0
+        # by default: at once, from version 0's field, valid in version 1
+        rep = ok(plan(engine, a, g))
+        assert (rep.version, rep.field_version, rep.cells) == (1, 0, path)
+        box: list = []
+        t = threading.Thread(target=lambda: box.append(plan(engine, a, g, fresh=True)))
+        t.start()
+        t.join(0.5)
+        assert t.is_alive() and not box  # fresh: waits for version 1's factor and field
+    t.join(60)
+    rep = ok(box[0])
+    assert (rep.version, rep.field_version) == (ack.version, ack.version)
+    assert rep.cells == Planner(cave.with_cells(occupied=[far])).plan(a, g).cells
+
+
+def test_coalescing_queued_updates_into_one_refactorization(engine, cave, cave_planner):
+    rng = random.Random(3)
+    (a, g), = reachable_pairs(cave, cave_planner, 1, seed=12, min_steps=20)
+    ok(plan(engine, a, g))
+    slot = engine.maps["cave"]
+    before = (slot.refactorizations, slot.versions_absorbed)
+    grid = cave
+    cells = [tuple(int(v) for v in c) for c in free_cells(cave)]
+    with slot.refactor_lock:
+        for _ in range(6):
+            c = rng.choice([c for c in cells if not grid.occupied[c] and c not in (a, g)])
+            update(engine, set_occupied=[list(c)])
+            grid = grid.with_cells(occupied=[c])
+        assert slot.ready_version == 0 and slot.version == 6
+    wait_factor(engine, 6)
+    assert (slot.refactorizations - before[0], slot.versions_absorbed - before[1]) == (1, 6)
+    st = next(m for m in status(engine).maps if m.name == "cave")
+    assert st.refactorizations == slot.refactorizations and st.absorbed_max >= 6
+    # the coalesced factor is the final version's: same fields and plans as a fresh planner
+    ref = Planner(grid)
+    got, want = slot.planner.field(g).log_mu, ref.field(g).log_mu
+    assert np.array_equal(np.isfinite(got), np.isfinite(want))
+    assert np.allclose(got[np.isfinite(got)], want[np.isfinite(want)], rtol=1e-9, atol=1e-12)
+    if np.isfinite(want[a]):
+        rep = ok(plan(engine, a, g, fresh=True))
+        assert (rep.version, rep.field_version) == (6, 6) and rep.cells == ref.plan(a, g).cells
+
+
+@pytest.mark.parametrize("bounds", [{"max_stale_versions": 2}, {"max_stale_ms": 0.0}])
+def test_staleness_bounds_hold_under_a_burst_of_updates(cave, cave_planner, bounds):
+    e = Engine(cache_mb=16, refresh_cpu=0.0, **bounds)
+    try:
+        e.add_map("cave", cave, planner=cave_planner)
+        pairs = reachable_pairs(cave, cave_planner, 6, seed=31, min_steps=10)
+        paths = [ok(plan(e, a, g)).cells for a, g in pairs]
+        rng = random.Random(7)
+        replies: list = []
+        stop = threading.Event()
+
+        def planner_thread(seed):
+            r = random.Random(seed)
+            while not stop.is_set():
+                a, g = r.choice(pairs)
+                resp = plan(e, a, g)
+                if resp.ok:
+                    replies.append(s.decode(s.PlanReply, resp.payload))
+
+        threads = [threading.Thread(target=planner_thread, args=(i,)) for i in range(3)]
+        for t in threads:
+            t.start()
+        slot = e.maps["cave"]
+        try:
+            for i in range(12):  # a burst, partly while refactorization is held back
+                far = off_paths(cave, paths, rng)
+                if i % 4 == 0:
+                    with slot.refactor_lock:
+                        update(e, set_occupied=[list(far)])
+                        update(e, set_free=[list(far)])
+                else:
+                    update(e, set_occupied=[list(far)])
+        finally:
+            stop.set()
+            for t in threads:
+                t.join(60)
+        assert len(replies) > 12
+        mv = bounds.get("max_stale_versions", 64)
+        assert all(0 <= r.version - r.field_version <= mv for r in replies)
+        fr = status(e).freshness
+        assert fr.max_stale_versions == mv and fr.versions_behind.max <= mv
+        if "max_stale_ms" in bounds:
+            assert all(r.field_version == r.version for r in replies) and fr.ms_behind.max == 0.0
+    finally:
+        e.close()
+
+
+def test_background_refresh_brings_requested_fields_to_the_newest_version(cave, cave_planner):
+    e = Engine(cache_mb=16, refresh_cpu=1.0)
+    try:
+        e.add_map("cave", cave, planner=cave_planner)
+        pairs = reachable_pairs(cave, cave_planner, 3, seed=41, min_steps=10)
+        paths = [ok(plan(e, a, g)).cells for a, g in pairs]
+        far = off_paths(cave, paths, random.Random(2))
+        ack = update(e, set_occupied=[list(far)])
+        slot = e.maps["cave"]
+        slot.wait_ready(ack.version, time.monotonic() + 60)
+        # every requested field is re-solved on version 1 in the background: wait for
+        # the refresher's count (event-driven: its counter, polled)
+        deadline = time.monotonic() + 60
+        while e.refresher.refreshed < len(pairs) and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert e.refresher.refreshed >= len(pairs)
+        for (a, g), p in zip(pairs, paths):
+            rep = ok(plan(e, a, g))
+            assert (rep.version, rep.field_version) == (1, 1) and rep.cache_hit
+        assert status(e).freshness.refreshed >= len(pairs) and status(e).freshness.pending == 0
+    finally:
+        e.close()
+
+
+# ------------------------------------------------------------- over Zenoh
+@pytest.mark.parametrize("refresh", ["0.5", "0"])
+def test_racing_plans_and_acknowledged_updates(fresh_hub, cave, cave_planner, refresh):
+    """Plans race a stream of acknowledged updates (some cut the paths just handed out):
+    every reply's path is free in the version it states, and that version is at least
+    the newest one acknowledged before the query was sent.  With and without background
+    refresh (without it, most answers climb an older version's field)."""
+    svc = fresh_hub.service([f"race={CAVE}"], "--workers", "2", "--refresh-cpu", refresh,
+                            "--max-stale-ms", "60000")
+    sess = fresh_hub.session
+    try:
+        history = VersionHistory(cave.occupied, 0)
+        lock = threading.Lock()
+        pairs = reachable_pairs(cave, cave_planner, 8, seed=51, min_steps=15)
+        goals = {g for _a, g in pairs} | {a for a, _g in pairs}
+        recent: list = [p.cells for p in (cave_planner.plan(a, g) for a, g in pairs)]
+        done = threading.Event()
+        results: list = []
+        errors: list = []
+        answered = threading.Condition()
+
+        def query(key, obj):
+            replies = list(sess.get(key, payload=s.packb(obj), encoding=ENC, timeout=30.0))
+            assert len(replies) == 1
+            r = replies[0]
+            return ("ok", s.unpackb(r.ok.payload.to_bytes())) if r.ok is not None else \
+                ("err", s.unpackb(r.err.payload.to_bytes()))
+
+        def planner_thread(seed):
+            rng = random.Random(seed)
+            while not done.is_set():
+                a, g = rng.choice(pairs)
+                with lock:
+                    acked = history.latest
+                kind, body = query(s.plan_key("race"), {"start": list(a), "goal": list(g)})
+                if kind == "ok":
+                    rep = s.PlanReply.model_validate(body)
+                    results.append((acked, a, g, rep))
+                    with lock:
+                        recent.append(rep.cells)
+                else:
+                    errors.append(body["name"])
+                with answered:
+                    answered.notify_all()
+
+        threads = [threading.Thread(target=planner_thread, args=(i,)) for i in range(4)]
+        for t in threads:
+            t.start()
+        rng = random.Random(9)
+        outstanding: list = []
+        try:
+            for _ in range(30):
+                with lock:
+                    base, cur = history.latest, history.current().copy()
+                    path = rng.choice(recent[-16:])
+                if outstanding and (len(outstanding) >= 3 or rng.random() < 0.3):
+                    occ, free = [], outstanding.pop(0)
+                else:
+                    r, c = path[rng.randrange(1, len(path) - 1)]  # cut a path just handed out
+                    occ = [(rr, cc) for rr in (r, r + 1) for cc in (c, c + 1)
+                           if rr < cave.height and cc < cave.width and not cur[rr, cc] and (rr, cc) not in goals]
+                    free = []
+                    if not occ:
+                        continue
+                    outstanding.append(occ)
+                kind, body = query(s.update_key("race"), {"set_occupied": [list(x) for x in occ],
+                                                          "set_free": [list(x) for x in free], "base_version": base})
+                assert kind == "ok", body
+                ack = s.UpdateAck.model_validate(body)
+                with lock:
+                    history.apply(ack.version, occ, free)
+                    assert ack.free_space_hash == _hash(history.current())
+                # let a few plans race this version before the next update
+                n = len(results) + len(errors)
+                with answered:
+                    assert answered.wait_for(lambda: len(results) + len(errors) >= n + 6, 60)
+        finally:
+            done.set()
+            for t in threads:
+                t.join(60)
+        assert len(results) > 30 and set(errors) <= {"START_OCCUPIED", "GOAL_OCCUPIED", "NO_VALID_PATH"}
+        bad = []
+        for acked, a, g, rep in results:
+            steps = np.abs(np.diff(np.asarray(rep.cells), axis=0)).max(axis=1) if len(rep.cells) > 1 else []
+            if (rep.version < acked or not history.known(rep.version) or history.blocked_cells(rep.cells, rep.version)
+                    or rep.cells[0] != a or rep.cells[-1] != g or not all(x == 1 for x in steps)
+                    or rep.field_version > rep.version):
+                bad.append((acked, rep.version, rep.field_version))
+        assert not bad, bad[:5]
+        if refresh == "0":  # the rule was exercised: answers climbed an older version's field
+            assert any(rep.field_version < rep.version for *_x, rep in results)
+    finally:
+        assert svc.stop() == 0, svc.output()
+
+
+def _hash(occupied):
+    from mu_client.grids import free_space_hash
+
+    return free_space_hash(occupied)
