@@ -57,13 +57,19 @@ def free_port() -> int:
         return int(s.getsockname()[1])
 
 
-def start_service(name: str, path: Path, log: Path, extra: list[str] | None = None) -> tuple[subprocess.Popen[bytes], str]:
+def start_service(name: str, path: Path, log: Path, extra: list[str] | None = None,
+                  service_root: Path | None = None) -> tuple[subprocess.Popen[bytes], str]:
+    """``mu-service`` for one map on a free port; with ``service_root``, the service of
+    another checkout (its packages first on PYTHONPATH; the load test stays this one's)."""
     port = free_port()
     ep = f"tcp/127.0.0.1:{port}"
     fh = open(log, "wb")
+    env = dict(os.environ)
+    if service_root is not None:
+        env["PYTHONPATH"] = os.pathsep.join(str(service_root / d) for d in ("service", "schemas", "client"))
     proc = subprocess.Popen([sys.executable, "-m", "mu_service", "--map", f"{name}={path}", "--listen", ep,
-                             "--log-level", "WARNING", *(extra or [])], cwd=ROOT, stdout=fh,
-                            stderr=subprocess.STDOUT)
+                             "--log-level", "WARNING", *(extra or [])], cwd=service_root or ROOT, stdout=fh,
+                            stderr=subprocess.STDOUT, env=env)
     from mu_client import NoService, PlannerClient
 
     with PlannerClient(ep) as c:
@@ -79,10 +85,12 @@ def start_service(name: str, path: Path, log: Path, extra: list[str] | None = No
 
 
 def run_one(ep: str, name: str, robots: int, duration: float, update_rate: float, out: Path,
-            rate: float = 0.0, goals: int = 8) -> dict[str, Any]:
+            rate: float = 0.0, goals: int = 8, grid_file: Path | None = None) -> dict[str, Any]:
     args = [sys.executable, "-m", "mu_client.loadtest", "--map", name, "--robots", str(robots),
             "--duration", str(duration), "--goals", str(goals), "--json", str(out), "--connect", ep, "--quiet",
             "--timeout", "10"]
+    if grid_file is not None:
+        args += ["--grid-file", str(grid_file)]
     if rate > 0:
         args += ["--rate", str(rate)]
     if update_rate > 0:
@@ -203,21 +211,23 @@ def dynamic(args: argparse.Namespace) -> int:
     extra = args.service_args.split() if args.service_args else []
     rows = []
     maps = dynamic_maps(args.big, tmp, sizes)
+    root = args.service_root
     if args.warmup > 0:  # numba compiles the update kernels once (on disk): not in a measured row
-        proc, ep = start_service(maps[0][0], maps[0][1], tmp / "warmup.log", extra)
+        proc, ep = start_service(maps[0][0], maps[0][1], tmp / "warmup.log", extra, root)
         try:
-            run_one(ep, maps[0][0], 20, args.warmup, 4.0, tmp / "warmup.json", rate=5.0, goals=4)
+            run_one(ep, maps[0][0], 20, args.warmup, 4.0, tmp / "warmup.json", rate=5.0, goals=4,
+                    grid_file=maps[0][1])
         finally:
             proc.terminate()
             proc.wait(timeout=30)
     for name, path in maps:
         for upd in rates:
-            proc, ep = start_service(name, path, tmp / f"{name}-{upd:g}.log", extra)
+            proc, ep = start_service(name, path, tmp / f"{name}-{upd:g}.log", extra, root)
             try:
                 load0 = os.getloadavg()[0]
                 print(f"== {name} at {upd:g} updates/s on {ep} (load average {load0:.2f})", flush=True)
                 rep = run_one(ep, name, args.dyn_robots, args.duration, upd, tmp / f"{name}-{upd:g}.json",
-                              rate=args.dyn_rate, goals=args.dyn_goals)
+                              rate=args.dyn_rate, goals=args.dyn_goals, grid_file=path)
                 rows.append(dyn_row(rep, (load0, os.getloadavg()[0])))
             finally:
                 proc.terminate()
@@ -225,7 +235,7 @@ def dynamic(args: argparse.Namespace) -> int:
     store = json.loads(DYN_JSON.read_text()) if DYN_JSON.is_file() else {}
     store[args.label] = {
         "command": " ".join(["python", "bench/loadtest.py", *sys.argv[1:]]),
-        "commit": subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True,
+        "commit": subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=root or ROOT, capture_output=True,
                                  text=True).stdout.strip(),
         "when": time.strftime("%Y-%m-%d %H:%M"), "rows": rows,
     }
@@ -265,6 +275,9 @@ def main() -> int:
     p.add_argument("--sizes", default="512,1024", help="--dynamic: map sizes (Berlin_0_512, scaled up)")
     p.add_argument("--label", default="after", help="--dynamic: the name of this set of rows")
     p.add_argument("--service-args", default="", help="--dynamic: extra mu-service options")
+    p.add_argument("--service-root", type=Path,
+                   help="--dynamic: run the service of this checkout (e.g. a worktree of main before a "
+                        "change); the load test is always this one's")
     p.add_argument("--dyn-robots", type=int, default=100)
     p.add_argument("--dyn-rate", type=float, default=5.0)
     p.add_argument("--dyn-goals", type=int, default=32)

@@ -164,6 +164,7 @@ class Refresher:
         self.refreshed = 0
         self.cpu_seconds = 0.0
         self.urgent_refreshed = 0
+        self._working = False
         self._thread: threading.Thread | None = None
 
     # ------------------------------------------------------------ control
@@ -194,6 +195,30 @@ class Refresher:
         """A map has a newer factorization."""
         with self._cond:
             self._cond.notify_all()
+
+    def wait_idle(self, timeout: float = 60.0) -> bool:
+        """Block until the refresher has nothing to do (no field it would refresh now)
+        and is not solving one; False after ``timeout`` seconds.  With refresh off,
+        True at once."""
+        if self._thread is None:
+            return True
+        deadline = time.monotonic() + timeout
+        with self._cond:
+            while self._working or self._has_work():
+                remaining = deadline - time.monotonic()
+                if remaining <= 0:
+                    return False
+                self._cond.wait(min(remaining, 0.02))
+            return True
+
+    def _has_work(self) -> bool:
+        for fam, _key, v in self.engine.cache.families():
+            slot = self.engine.maps.get(fam[0])  # type: ignore[index]
+            if slot is None or v >= slot.ready_version:
+                continue
+            if fam in self._urgent or self._demand.get(fam, 0.0) + self._hits.get(fam, 0) >= 0.05:
+                return True
+        return False
 
     def pending(self) -> int:
         """Cached fields older than their map's newest factorized version."""
@@ -268,11 +293,16 @@ class Refresher:
                 continue
             slot, fam, old_key = job
             t0 = time.thread_time()
+            self._working = True
             try:
                 self._refresh(slot, fam, old_key)
             except Exception as exc:  # e.g. the goal became occupied: drop the field
                 log.debug("field refresh of %r failed (%s); dropping it", fam, exc)
                 engine.cache.purge(lambda k: k == old_key)
+            finally:
+                with self._cond:
+                    self._working = False
+                    self._cond.notify_all()
             used = time.thread_time() - t0
             self.cpu_seconds += used
             if self.cpu_share < 1.0:

@@ -66,8 +66,9 @@ class MapSlot:
         #: is known (the metrics of a reply use its version's)
         self._dist: tuple[int, np.ndarray, np.ndarray] | None = None
         self._dist_lock = threading.Lock()
-        #: the version in which each blocked cell became blocked (0: from the start)
-        self.occupied_since = np.zeros(np.shape(grid.occupied), dtype=np.int64)
+        #: cell -> the version that blocked it, for the cells blocked by updates since
+        #: the start (and still blocked): which field knows a blocked path cell
+        self.occupied_since: dict[tuple[int, int], int] = {}
         #: the version in which each cell's cost last rose (None until a cost rises):
         #: a path through it climbed a field that did not know
         self.cost_raised_since: np.ndarray | None = None
@@ -89,14 +90,6 @@ class MapSlot:
     def start(self) -> None:
         for t in self._threads:
             t.start()
-        threading.Thread(target=self._first_distance, name=f"mu-distance-{self.name}", daemon=True).start()
-
-    def _first_distance(self) -> None:
-        try:
-            grid, version = self.snapshot()
-            self.distance(version, grid)
-        except Exception:
-            log.exception("obstacle distance of %r failed", self.name)
 
     def stop(self) -> None:
         with self.cond:
@@ -222,7 +215,8 @@ class MapSlot:
             arr = np.concatenate([arr, np.stack([b[diag, 0], a[diag, 1]], axis=1),
                                   np.stack([a[diag, 0], b[diag, 1]], axis=1)])
         hit = np.asarray(grid.occupied)[arr[:, 0], arr[:, 1]]
-        return int(self.occupied_since[arr[hit, 0], arr[hit, 1]].max()) if hit.any() else 0
+        since = self.occupied_since
+        return max((since.get((int(r), int(c)), 0) for r, c in arr[hit]), default=0)
 
     def costlier_since(self, cells: np.ndarray, m: int | None = None) -> int:
         """The newest version that raised the cost of one of ``cells[:m]`` (0: none did)."""
@@ -239,7 +233,7 @@ class MapSlot:
     def metric_distance(self) -> np.ndarray | None:
         """The obstacle distance the metrics of replies use: that of the newest
         factorized version (the refactorer computes it before it publishes the factor),
-        or None before the first one."""
+        or None before the first one (the first plan after start computes it)."""
         d = self._dist
         return None if d is None else d[2]
 
@@ -281,9 +275,12 @@ class MapSlot:
         occ = np.asarray(grid.occupied, dtype=bool)
         old = self.grid.occupied
         if occ.shape == old.shape:
-            self.occupied_since[occ & ~old] = version
-        else:  # pragma: no cover - versions keep the map's shape
-            self.occupied_since = np.where(occ, version, 0).astype(np.int64)
+            since = self.occupied_since
+            for r, c in np.argwhere(occ & ~old).tolist():
+                since[(r, c)] = version
+            if since:
+                for r, c in np.argwhere(old & ~occ).tolist():
+                    since.pop((r, c), None)
         cost, before = getattr(grid, "cost", None), getattr(self.grid, "cost", None)
         if cost is not None and self.cost_weight > 0 and np.shape(cost) == occ.shape:
             raised = cost > before if before is not None and np.shape(before) == occ.shape else cost > 0

@@ -45,7 +45,7 @@ def engine(cave):
 
 
 def quiesce(engine):
-    """Wait until no map is being refactorized.
+    """Wait until no map is being refactorized and no field refreshed.
 
     tracemalloc.start()/stop() while another thread allocates without the GIL (the
     refactorer's numba kernels do) can crash CPython 3.11, so tracing only starts
@@ -53,6 +53,7 @@ def quiesce(engine):
     """
     for slot in engine.maps.values():
         slot.wait_ready(slot.version, time.monotonic() + 60)
+    assert engine.refresher.wait_idle(60)  # nor a cached field being re-solved in the background
 
 
 def handle(engine, kind, name, payload):
