@@ -608,6 +608,8 @@ class Engine:
 
         started = time.monotonic()
         deadline = self._deadline(arrived, req.deadline_ms)
+        if getattr(self._cached_only, "flag", False) and slot.metric_distance() is None:
+            raise _NotCached()  # the first obstacle distance: a worker computes it
         need = slot.snapshot()[1] if req.fresh else None
         for _attempt in range(_MAX_REPLAN):
             sv = self._solve(slot, req, req.start, arrived, deadline, need)
@@ -640,8 +642,6 @@ class Engine:
                     continue
                 distance = slot.metric_distance()
                 if distance is None:
-                    if getattr(self._cached_only, "flag", False):
-                        raise _NotCached()  # the first obstacle distance: a worker computes it
                     distance = slot.distance(version, grid)
                 plan = make_plan(cells, field, distance)
                 solve_ms = sv.solve_ms + (time.perf_counter() - t1) * 1e3
