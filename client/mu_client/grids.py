@@ -18,6 +18,9 @@ import numpy as np
 
 from mu_schemas import FieldReply, MapGrid
 
+#: the corner rules of ``MapInfo.corners`` (as ``mu_service.planner.operator.CORNER_RULES``)
+CORNER_RULES: tuple[str, ...] = ("allow", "no-squeeze", "forbid")
+
 __all__ = ["free_space_hash", "field_array", "grid_array", "load_grid", "VersionHistory"]
 
 
@@ -153,33 +156,56 @@ class VersionHistory:
 
     def blocked_cells(self, cells: Sequence[Sequence[int]], version: int) -> list[tuple[int, int]]:
         """The cells of ``cells`` that are blocked (or outside the map) in ``version``."""
+        arr = np.asarray(cells, dtype=np.int64).reshape(-1, 2)
+        bad = self._blocked(arr, version)
+        return [(int(a), int(b)) for a, b in arr[bad]]
+
+    def _blocked(self, arr: np.ndarray, version: int) -> np.ndarray:
+        """Per row of the (n, 2) int array ``arr``: blocked in ``version``, or outside the map."""
         if not self.known(version):
             raise KeyError(version)
-        arr = np.asarray(cells, dtype=np.int64).reshape(-1, 2)
-        if arr.size == 0:
-            return []
         h, w = self.base.shape
+        out = np.ones(len(arr), dtype=bool)
+        if len(arr) == 0:
+            return out
         r, c = arr[:, 0], arr[:, 1]
-        inside = (r >= 0) & (r < h) & (c >= 0) & (c < w)
-        bad: list[tuple[int, int]] = [(int(a), int(b)) for a, b in arr[~inside]]
-        r, c = r[inside], c[inside]
-        ever = self._ever[r, c]
-        base_hit = self.base[r, c] & ~ever
-        bad.extend((int(a), int(b)) for a, b in zip(r[base_hit], c[base_hit]))
-        for a, b in zip(r[ever], c[ever]):
-            rc = (int(a), int(b))
+        inside = np.flatnonzero((r >= 0) & (r < h) & (c >= 0) & (c < w))
+        ri, ci = r[inside], c[inside]
+        out[inside] = self.base[ri, ci]
+        for k in inside[self._ever[ri, ci]]:
+            rc = (int(r[k]), int(c[k]))
             state = bool(self.base[rc])
             for v, s in self._changes[rc]:
                 if v > version:
                     break
                 state = s
-            if state:
-                bad.append(rc)
-        return bad
+            out[k] = state
+        return out
 
-    def path_valid(self, cells: Sequence[Sequence[int]], version: int) -> bool:
-        """True when no cell of ``cells`` is blocked in ``version`` (KeyError if unknown)."""
-        return not self.blocked_cells(cells, version)
+    def corner_violations(self, cells: Sequence[Sequence[int]], version: int,
+                          corners: str = "no-squeeze") -> list[int]:
+        """The indices ``k`` of the diagonal steps ``cells[k-1] -> cells[k]`` that the corner
+        rule ``corners`` forbids in ``version`` (the service's rule, see ``MapInfo.corners``):
+        ``"no-squeeze"``, between two blocked cells; ``"forbid"``, past any blocked cell;
+        ``"allow"``, none.  Steps that are not diagonal are not looked at."""
+        if corners not in CORNER_RULES:
+            raise ValueError(f"unknown corner rule {corners!r}; expected one of {list(CORNER_RULES)}")
+        arr = np.asarray(cells, dtype=np.int64).reshape(-1, 2)
+        if corners == "allow" or len(arr) < 2:
+            return []
+        d = np.diff(arr, axis=0)
+        k = np.flatnonzero((d[:, 0] != 0) & (d[:, 1] != 0))  # step k -> cells[k], cells[k + 1]
+        if k.size == 0:
+            return []
+        a = self._blocked(np.stack([arr[k + 1, 0], arr[k, 1]], axis=1), version)  # (r1, c0)
+        b = self._blocked(np.stack([arr[k, 0], arr[k + 1, 1]], axis=1), version)  # (r0, c1)
+        bad = (a & b) if corners == "no-squeeze" else (a | b)
+        return [int(i) + 1 for i in k[bad]]
+
+    def path_valid(self, cells: Sequence[Sequence[int]], version: int, corners: str = "allow") -> bool:
+        """True when no cell of ``cells`` is blocked in ``version`` and, with ``corners``
+        (a corner rule), no diagonal step breaks it there (KeyError if unknown)."""
+        return not self.blocked_cells(cells, version) and not self.corner_violations(cells, version, corners)
 
     def stats(self) -> dict[str, Any]:
         return {"base_version": self.base_version, "latest": self.latest,

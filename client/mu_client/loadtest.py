@@ -32,8 +32,10 @@ reconstruction.  Outstanding obstacles are removed at the end.
 **Validation.**  Every returned path must run from the requested start to the goal by
 8-neighbour moves, and is checked, cell by cell, against the grid of the version the
 reply claims, rebuilt from the initial grid plus the acknowledged updates
-(:class:`mu_client.grids.VersionHistory`); a reply whose version is older than one
-acknowledged before the request was sent is invalid too.  The initial grid comes over the wire (a
+(:class:`mu_client.grids.VersionHistory`), and each diagonal step against the map's
+corner rule (``MapInfo.corners``: under "no-squeeze" no step between two cells blocked
+in that version, under "forbid" none past a blocked cell); a reply whose version is
+older than one acknowledged before the request was sent is invalid too.  The initial grid comes over the wire (a
 grid query: the newest version's occupancy and its free-space hash), so the load test
 runs from any directory and any host; with ``--grid-file`` it is read from that file
 instead and must have the service's free-space hash (``--reset-grid`` then makes the
@@ -102,6 +104,8 @@ class LoadConfig:
     pool: np.ndarray
     base: np.ndarray
     base_version: int
+    #: the map's corner rule (``MapInfo.corners``): a diagonal step it forbids is invalid
+    corners: str = "no-squeeze"
 
 
 @dataclass
@@ -184,13 +188,16 @@ def _shape_error(cells: Sequence[tuple[int, int]], start: tuple[int, int], goal:
 
 
 def _path_ok(cells: Sequence[tuple[int, int]], start: tuple[int, int], goal: tuple[int, int],
-             blocked: frozenset[tuple[int, int]] | set[tuple[int, int]], h: int, w: int) -> bool:
+             blocked: frozenset[tuple[int, int]] | set[tuple[int, int]], h: int, w: int,
+             corners: str = "no-squeeze") -> bool:
     """The per-plan check of the hot loop: True only when ``_shape_error`` finds
-    nothing and no cell is blocked in (or outside) the ``h`` x ``w`` grid whose
-    blocked cells are ``blocked``; False means "look closer" (the full checks,
-    ``_shape_error`` and ``VersionHistory.blocked_cells``, then decide and report)."""
+    nothing, no cell is blocked in (or outside) the ``h`` x ``w`` grid whose
+    blocked cells are ``blocked``, and no diagonal step breaks the corner rule
+    ``corners`` there; False means "look closer" (the full checks, :func:`_path_problem`,
+    then decide and report)."""
     if not cells or cells[0] != start or cells[-1] != goal:
         return False
+    squeeze, forbid = corners == "no-squeeze", corners == "forbid"
     pr, pc = start
     if start in blocked or not (0 <= pr < h and 0 <= pc < w):
         return False
@@ -200,8 +207,28 @@ def _path_ok(cells: Sequence[tuple[int, int]], start: tuple[int, int], goal: tup
         if not (-1 <= dr <= 1 and -1 <= dc <= 1) or (dr == 0 and dc == 0) or rc in blocked \
                 or not (0 <= r < h and 0 <= c < w):
             return False
+        if dr and dc and (squeeze or forbid):
+            a, b = (r, pc) in blocked, (pr, c) in blocked
+            if (a and b) or (forbid and (a or b)):
+                return False
         pr, pc = r, c
     return True
+
+
+def _path_problem(history: VersionHistory, cells: Sequence[tuple[int, int]], version: int,
+                  corners: str) -> dict[str, Any] | None:
+    """Why a path (already a chain of 8-neighbour moves) is invalid in ``version`` of
+    ``history``: the cells blocked there, or the diagonal steps the map's corner rule
+    ``corners`` forbids there (a step between two blocked cells under "no-squeeze",
+    past any blocked cell under "forbid"); None when it is valid."""
+    bad = history.blocked_cells(cells, version)
+    if bad:
+        return {"version": version, "blocked": bad[:10], "n_cells": len(cells)}
+    steps = history.corner_violations(cells, version, corners)
+    if steps:
+        return {"version": version, "corner_rule": corners, "n_cells": len(cells),
+                "steps": [[list(cells[k - 1]), list(cells[k])] for k in steps[:5]]}
+    return None
 
 
 # ------------------------------------------------------------------ worker
@@ -228,11 +255,11 @@ async def _worker(cfg: LoadConfig, inbox: Any, outbox: Any) -> None:
     recent: list[Any] = [None]
 
     def check(version: int, cells: tuple[tuple[int, int], ...]) -> None:
-        bad = history.blocked_cells(cells, version)
-        if bad:
+        why = _path_problem(history, cells, version, cfg.corners)
+        if why is not None:
             res.invalid += 1
             if len(res.invalid_examples) < 5:
-                res.invalid_examples.append({"version": version, "blocked": bad[:10], "n_cells": len(cells)})
+                res.invalid_examples.append(why)
 
     def shape_error(plan: Plan, start: tuple[int, int], goal: tuple[int, int]) -> str | None:
         return _shape_error(plan.cells, start, goal)
@@ -247,7 +274,7 @@ async def _worker(cfg: LoadConfig, inbox: Any, outbox: Any) -> None:
 
     def fast_valid(cells: tuple[tuple[int, int], ...], start: tuple[int, int], goal: tuple[int, int],
                    blocked: set[tuple[int, int]]) -> bool:
-        return _path_ok(cells, start, goal, blocked, h, w)
+        return _path_ok(cells, start, goal, blocked, h, w, cfg.corners)
 
     def on_message(msg: tuple[Any, ...]) -> None:  # on the loop
         kind = msg[0]
@@ -660,6 +687,7 @@ def run(args: argparse.Namespace) -> tuple[dict[str, Any], int]:
     nproc = max(1, min(nproc, args.robots))
     with client_from_args(args) as client:
         grid, v0 = _initial_grid(client, args, say)
+        corners = client.map_info(args.map).corners  # the map's rule for diagonal steps
         history = VersionHistory(grid, v0)
         region = _largest_region(grid)
         if len(region) < 2:
@@ -681,7 +709,7 @@ def run(args: argparse.Namespace) -> tuple[dict[str, Any], int]:
         procs = []
         for w in range(nproc):
             cfg = LoadConfig(w, args.connect, args.zenoh_config, args.map, robots[w::nproc], args.duration,
-                             args.rate, args.timeout, args.seed, stations, region, grid, v0)
+                             args.rate, args.timeout, args.seed, stations, region, grid, v0, corners)
             pr = ctx.Process(target=_worker_entry, args=(cfg, inboxes[w], outbox), name=f"mu-loadtest-{w}",
                              daemon=True)
             pr.start()
@@ -792,7 +820,7 @@ def run(args: argparse.Namespace) -> tuple[dict[str, Any], int]:
     fatal = [f"worker {r.wid}: {r.fatal}" for r in results.values() if r.fatal]
     missing = nproc - len(results)
     report: dict[str, Any] = {
-        "map": args.map, "map_shape": list(grid.shape), "robots": args.robots, "processes": nproc,
+        "map": args.map, "map_shape": list(grid.shape), "corners": corners, "robots": args.robots, "processes": nproc,
         "duration_s": elapsed, "rate_hz": args.rate or None, "goals": len(stations),
         "update_rate_hz": args.update_rate,
         "requests": requests, "plans": plans,
@@ -831,6 +859,7 @@ def format_table(rep: dict[str, Any]) -> str:
         ("robots / processes", f"{rep['robots']} / {rep['processes']}"),
         ("rate per robot", f"{rep['rate_hz']:g} Hz" if rep["rate_hz"] else "as fast as possible"),
         ("goal stations", str(rep["goals"])),
+        ("corner rule", str(rep["corners"])),
         ("updates", f"{rep['update_rate_hz']:g} Hz, {rep['updates']['applied']} applied"
          if rep["updates"] else "none"),
         ("duration", f"{rep['duration_s']:.1f} s"),

@@ -149,10 +149,11 @@ def test_plain_reply_plan_is_equal_and_typed():
 
 # ------------------------------------------------------------ load test check
 @settings(max_examples=1500, deadline=None)
-@given(st.integers(0, 2**32), st.integers(1, 12), st.sampled_from(["walk", "jump", "stay", "wrong_end", "empty"]))
-def test_loadtest_fast_check_agrees_with_the_full_checks(seed, m, kind):
+@given(st.integers(0, 2**32), st.integers(1, 12), st.sampled_from(["walk", "jump", "stay", "wrong_end", "empty"]),
+       st.sampled_from(["no-squeeze", "forbid", "allow"]))
+def test_loadtest_fast_check_agrees_with_the_full_checks(seed, m, kind, corners):
     from mu_client.grids import VersionHistory
-    from mu_client.loadtest import _path_ok, _shape_error
+    from mu_client.loadtest import _path_ok, _path_problem, _shape_error
 
     rng = np.random.default_rng(seed)
     h, w = 6, 7
@@ -170,8 +171,55 @@ def test_loadtest_fast_check_agrees_with_the_full_checks(seed, m, kind):
     cells = tuple(path) if kind != "empty" else ()
     start = path[0]
     goal = path[-1] if kind != "wrong_end" else (path[-1][0], path[-1][1] + 1)
-    full_ok = _shape_error(cells, start, goal) is None and not hist.blocked_cells(cells, 0)
-    assert _path_ok(cells, start, goal, blocked, h, w) == full_ok
+    full_ok = _shape_error(cells, start, goal) is None and _path_problem(hist, cells, 0, corners) is None
+    assert _path_ok(cells, start, goal, blocked, h, w, corners) == full_ok
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.integers(0, 2**32), st.sampled_from(["no-squeeze", "forbid", "allow"]))
+def test_loadtest_corner_check_is_the_operators_rule(seed, corners):
+    """Every diagonal step between two free cells: the load test's check forbids it
+    exactly when the service's operator (``move_mask``) has no such move."""
+    from mu_client.grids import VersionHistory
+    from mu_service.planner.operator import NEIGHBOURS, move_mask
+
+    rng = np.random.default_rng(seed)
+    occ = rng.random((6, 7)) < 0.4
+    mask = move_mask(~occ, corners)
+    hist = VersionHistory(occ, 0)
+    for r, c in np.argwhere(~occ).tolist():
+        for d, (dr, dc) in enumerate(NEIGHBOURS):
+            rr, cc = r + dr, c + dc
+            if dr and dc and 0 <= rr < 6 and 0 <= cc < 7 and not occ[rr, cc]:
+                allowed = bool(mask[r, c] >> d & 1)
+                assert (hist.corner_violations([(r, c), (rr, cc)], 0, corners) == []) == allowed
+
+
+@pytest.mark.parametrize("corners, squeeze_ok, cut_ok", [("no-squeeze", False, True), ("forbid", False, False),
+                                                         ("allow", True, True)])
+def test_loadtest_counts_a_corner_cutting_path_invalid(corners, squeeze_ok, cut_ok):
+    """A diagonal step between two blocked cells (no-squeeze) or past a blocked cell
+    (forbid) is invalid in the version whose grid blocks them, and only there; the
+    path's own cells are all free."""
+    from mu_client.grids import VersionHistory
+    from mu_client.loadtest import _path_ok, _path_problem
+
+    occ = np.zeros((4, 4), dtype=bool)
+    occ[0, 1] = True  # version 0: one corner of the step (0, 0) -> (1, 1) blocked
+    hist = VersionHistory(occ, 0)
+    hist.apply(1, occupied=[(1, 0)])  # version 1: both corners blocked
+    hist.apply(2, freed=[(0, 1), (1, 0)])  # version 2: none
+    path = ((0, 0), (1, 1), (2, 2), (3, 3))
+    for version, ok in ((0, cut_ok), (1, squeeze_ok), (2, True)):
+        grid = hist.grid(version)
+        blocked = set(map(tuple, np.argwhere(grid).tolist()))
+        assert not any(grid[rc] for rc in path)
+        why = _path_problem(hist, path, version, corners)
+        assert (why is None) == ok and _path_ok(path, path[0], path[-1], blocked, 4, 4, corners) == ok
+        if not ok:
+            assert why["corner_rule"] == corners and why["steps"] == [[[0, 0], [1, 1]]]
+    with pytest.raises(ValueError, match="corner rule"):
+        hist.corner_violations(path, 0, "squeeze")
 
 
 # ------------------------------------------------------------ reply inbox

@@ -285,7 +285,8 @@ def test_background_refresh_brings_requested_fields_to_the_newest_version(cave, 
 @pytest.mark.parametrize("refresh", ["0.5", "0"])
 def test_racing_plans_and_acknowledged_updates(fresh_hub, cave, cave_planner, refresh):
     """Plans race a stream of acknowledged updates (some cut the paths just handed out):
-    every reply's path is free in the version it states, and that version is at least
+    every reply's path is free in the version it states (its cells, and its diagonal
+    steps by the map's no-squeeze corner rule), and that version is at least
     the newest one acknowledged before the query was sent.  With and without background
     refresh (without it, most answers climb an older version's field)."""
     svc = fresh_hub.service([f"race={CAVE}"], "--workers", "2", "--refresh-cpu", refresh,
@@ -339,9 +340,16 @@ def test_racing_plans_and_acknowledged_updates(fresh_hub, cave, cave_planner, re
                 if outstanding and (len(outstanding) >= 3 or rng.random() < 0.3):
                     occ, free = [], outstanding.pop(0)
                 else:
-                    r, c = path[rng.randrange(1, len(path) - 1)]  # cut a path just handed out
-                    occ = [(rr, cc) for rr in (r, r + 1) for cc in (c, c + 1)
-                           if rr < cave.height and cc < cave.width and not cur[rr, cc] and (rr, cc) not in goals]
+                    k = rng.randrange(1, len(path) - 1)
+                    (r, c), (r1, c1) = path[k], path[k + 1]
+                    if r != r1 and c != c1 and rng.random() < 0.5:
+                        # close the two corners of a diagonal step just handed out (its
+                        # own cells stay free: only the corner rule makes it invalid)
+                        occ = [(r1, c), (r, c1)]
+                    else:  # cut a path just handed out
+                        occ = [(rr, cc) for rr in (r, r + 1) for cc in (c, c + 1)
+                               if rr < cave.height and cc < cave.width]
+                    occ = [x for x in occ if not cur[x] and x not in goals]
                     free = []
                     if not occ:
                         continue
@@ -366,6 +374,7 @@ def test_racing_plans_and_acknowledged_updates(fresh_hub, cave, cave_planner, re
         for acked, a, g, rep in results:
             steps = np.abs(np.diff(np.asarray(rep.cells), axis=0)).max(axis=1) if len(rep.cells) > 1 else []
             if (rep.version < acked or not history.known(rep.version) or history.blocked_cells(rep.cells, rep.version)
+                    or history.corner_violations(rep.cells, rep.version, "no-squeeze")
                     or rep.cells[0] != a or rep.cells[-1] != g or not all(x == 1 for x in steps)
                     or rep.field_version > rep.version):
                 bad.append((acked, rep.version, rep.field_version))
