@@ -20,6 +20,7 @@ REPO = Path(__file__).resolve().parents[2]
 DATA = REPO / "tests" / "data" / "movingai"
 MAPS = REPO / "maps"
 GRID_PY = REPO / "service" / "mu_service" / "planner" / "grid.py"
+MAPFILES_PY = REPO / "service" / "mu_service" / "planner" / "mapfiles.py"
 
 
 # ------------------------------------------------------------------ helpers
@@ -684,9 +685,10 @@ def test_local_minimum_cup_blocks_the_straight_line():
 
 
 # --------------------------------------------------------------- hygiene
-def test_grid_imports_only_allowed_modules():
+@pytest.mark.parametrize("module", [GRID_PY, MAPFILES_PY], ids=lambda p: p.name)
+def test_grid_imports_only_allowed_modules(module):
     allowed = {"numpy", "PIL", "yaml", "scipy", "numba"}
-    tree = ast.parse(GRID_PY.read_text())
+    tree = ast.parse(module.read_text())
     for node in ast.walk(tree):
         if isinstance(node, ast.Import):
             names = [a.name.split(".")[0] for a in node.names]
@@ -705,7 +707,7 @@ def test_grid_imports_only_allowed_modules():
 def test_table_classification_equals_the_pixel_rules(tmp_path, mode, kind):
     """The loader maps pixels through a table of every value; it equals the rules
     (_classify, _scale_costs) applied to every pixel of the image in float."""
-    from mu_service.planner import grid as G
+    from mu_service.planner import mapfiles as G
 
     rng = np.random.default_rng(7)
     if kind == "I;16":
