@@ -58,7 +58,6 @@ from mu_schemas import (
     FieldRequest,
     GridRequest,
     InfoRequest,
-    MapUpdate,
     PlanRequest,
     StatusRequest,
     ValidateRequest,
@@ -71,14 +70,15 @@ from mu_schemas import limits
 from mu_schemas.fastpath import simple_plan_request
 from mu_service import _hot
 from mu_service.planner import _kernels
-from mu_service.budget import Budget, MemoryBudgetExceeded, baseline_now, build_planner
+from mu_service.applier import apply_one, budget_details
+from mu_service.budget import Budget, baseline_now, build_planner
 from mu_service.cache import CacheTimeout, FieldCache
+from mu_service.checks import check_cells, footprint_goals, to_cell
 from mu_service.refresh import CachedField, Refresher, StalenessBounds, StaleWindow, family_of
-from mu_service.responses import Response, ServiceError
+from mu_service.responses import Response, ServiceError, error_bytes
 from mu_service.slot import MapSlot
 from mu_service.stats import Stats
 from mu_service.store import StateError, StateStore, set_aside
-from mu_service.updates import UpdateRejected, apply_update
 
 __all__ = ["Engine", "MapSlot", "Response", "ServiceError", "DEFAULT_DEADLINE_MS"]
 
@@ -91,19 +91,6 @@ _REPLY_MAP21 = b"\xde\x00\x15"
 _K_CELLS = packb("cells")
 _K_WORLD = packb("world")
 _MAX_REPLAN = 8
-
-
-def _error_bytes(code: ErrorCode, message: str, *, details: dict[str, Any] | None = None,
-                 req_id: Any = None, map_name: str | None = None, version: int | None = None) -> bytes:
-    doc = {
-        "protocol": PROTOCOL_VERSION, "code": int(code), "name": code.name, "message": message,
-        "details": details or {}, "id": req_id, "map": map_name, "version": version,
-    }
-    try:
-        return packb(doc)
-    except (OverflowError, TypeError, ValueError):  # details msgpack cannot carry: drop them
-        doc["details"] = {}
-        return packb(doc)
 
 
 def _peek_id(payload: bytes | None) -> Any:
@@ -328,12 +315,12 @@ class Engine:
         except _NotCached:
             return None
         except ServiceError as exc:
-            resp = Response(False, _error_bytes(exc.code, exc.message, details=exc.details,
+            resp = Response(False, error_bytes(exc.code, exc.message, details=exc.details,
                                                 req_id=_peek_id(payload), map_name=map_name,
                                                 version=exc.version), exc.code.name)
         except Exception as exc:  # a bug: answer UNKNOWN, keep serving
             log.error("internal error on %s %r:\n%s", kind, map_name, traceback.format_exc())
-            resp = Response(False, _error_bytes(ErrorCode.UNKNOWN, f"internal error: {type(exc).__name__}: {exc}",
+            resp = Response(False, error_bytes(ErrorCode.UNKNOWN, f"internal error: {type(exc).__name__}: {exc}",
                                                 req_id=_peek_id(payload), map_name=map_name), "UNKNOWN")
         finally:
             self._cached_only.flag = False
@@ -345,7 +332,7 @@ class Engine:
                        payload: bytes | None = None) -> Response:
         """An error reply built outside the request path (e.g. OVERLOADED); counted."""
         self.stats.record(kind, code.name)
-        return Response(False, _error_bytes(code, message, map_name=map_name, req_id=_peek_id(payload)),
+        return Response(False, error_bytes(code, message, map_name=map_name, req_id=_peek_id(payload)),
                         code.name)
 
     def submit_update(self, map_name: str | None, payload: bytes | None,
@@ -363,7 +350,7 @@ class Engine:
         except ServiceError as exc:
             self.stats.record("update", exc.code.name)
             if respond is not None:
-                respond(Response(False, _error_bytes(exc.code, exc.message, map_name=map_name,
+                respond(Response(False, error_bytes(exc.code, exc.message, map_name=map_name,
                                                      details=exc.details), exc.code.name))
             return True
         return slot.submit(payload or b"", respond)
@@ -423,69 +410,6 @@ class Engine:
         ms = self.default_deadline_ms if deadline_ms is None else deadline_ms
         return arrived + ms / 1e3
 
-    @staticmethod
-    def _to_cell(grid: Any, value: tuple[Any, Any], coords: str, what: str) -> tuple[int, int]:
-        if coords == "world":
-            try:
-                r, c = grid.world_to_cell(float(value[0]), float(value[1]))
-            except (OverflowError, ValueError):
-                code = ErrorCode.START_OUTSIDE_MAP if what == "start" else ErrorCode.GOAL_OUTSIDE_MAP
-                raise ServiceError(code, f"{what} {list(value)} m is outside the map") from None
-            if abs(r) >= 2**63 or abs(c) >= 2**63:  # far outside; also beyond msgpack's ints
-                code = ErrorCode.START_OUTSIDE_MAP if what == "start" else ErrorCode.GOAL_OUTSIDE_MAP
-                raise ServiceError(code, f"{what} {list(value)} m is outside the map")
-            return int(r), int(c)
-        return int(value[0]), int(value[1])
-
-    def _check_cells(self, slot: MapSlot, grid: Any, version: int, start: tuple[int, int] | None,
-                     goals: list[tuple[int, int]], coords: str = "cell",
-                     given: dict[tuple[str, tuple[int, int]], Any] | None = None) -> None:
-        """Bounds, then blocked cells; with ``coords="world"`` the messages say metres
-        (``given``: each cell's world point as the request gave it)."""
-        h, w = grid.shape
-        occ = grid.occupied
-        unknown = getattr(grid, "unknown", None)
-
-        def where(what: str, cell: tuple[int, int]) -> str:
-            if coords != "world":
-                return f"{what} {list(cell)}"
-            xy = (given or {}).get((what, cell))
-            point = [float(v) for v in xy] if xy is not None else list(grid.cell_to_world(*cell))
-            return f"{what} ({point[0]:g}, {point[1]:g}) m (cell {list(cell)})"
-
-        def extent() -> str:
-            if coords != "world":
-                return f"the {h}x{w} map {slot.name!r}"
-            x0, y0 = grid.cell_to_world(h - 1, 0)
-            x1, y1 = grid.cell_to_world(0, w - 1)
-            half = float(grid.resolution) / 2
-            return (f"map {slot.name!r} (x {x0 - half:g}..{x1 + half:g} m, y {y0 - half:g}..{y1 + half:g} m, "
-                    f"{h}x{w} cells)")
-
-        def blocked(what: str, cell: tuple[int, int]) -> str:
-            if unknown is not None and unknown[cell]:
-                return (f"{where(what, cell)} is an unknown cell in version {version} "
-                        f"(unknown space counts as blocked)")
-            return f"{where(what, cell)} is an occupied cell in version {version}"
-
-        if start is not None:
-            r, c = start
-            if not (0 <= r < h and 0 <= c < w):
-                raise ServiceError(ErrorCode.START_OUTSIDE_MAP,
-                                   f"{where('start', start)} is outside {extent()}",
-                                   {"start": list(start), "shape": [h, w]}, version)
-        for g in goals:
-            r, c = g
-            if not (0 <= r < h and 0 <= c < w):
-                raise ServiceError(ErrorCode.GOAL_OUTSIDE_MAP,
-                                   f"{where('goal', g)} is outside {extent()}",
-                                   {"goal": list(g), "shape": [h, w]}, version)
-        if start is not None and occ[start]:
-            raise ServiceError(ErrorCode.START_OCCUPIED, blocked("start", start), {"start": list(start)}, version)
-        for g in goals:
-            if occ[g]:
-                raise ServiceError(ErrorCode.GOAL_OCCUPIED, blocked("goal", g), {"goal": list(g)}, version)
-
     def _radius(self, req: Any) -> float:
         if getattr(req, "robot", None) is not None:
             if req.robot not in self.robots:
@@ -494,29 +418,6 @@ class Engine:
                                    {"robots": sorted(self.robots)})
             return float(self.robots[req.robot])
         return float(getattr(req, "robot_radius", None) or 0.0)
-
-    def _footprint_goals(self, slot: MapSlot, grid: Any, planner: Any, labels: Any,
-                         start: tuple[int, int] | None, goals: list[tuple[int, int]], radius: float,
-                         tol_cells: float, version: int) -> list[tuple[int, int]]:
-        """Inflation errors for start and goals, and the goal tolerance."""
-        from mu_service.planner import PlannerError
-        from mu_service.planner.footprint import check_not_inflated, components, resolve_goal
-
-        occ = grid.occupied
-        infl = planner.occupied
-        try:
-            if start is not None:
-                check_not_inflated(occ, infl, start, "start", radius)
-            if tol_cells <= 0:
-                for g in goals:
-                    check_not_inflated(occ, infl, g, "goal", radius)
-                return goals
-            if labels is None:
-                labels = components(planner.free, planner.corners)
-            anchor = start if start is not None else goals[0]
-            return sorted({resolve_goal(planner.free, labels, anchor, g, tol_cells) for g in goals})
-        except PlannerError as exc:
-            raise ServiceError(ErrorCode.from_name(exc.code), str(exc), version=version) from None
 
     def _solve(self, slot: MapSlot, req: Any, start_value: Any, arrived: float, deadline: float,
                need: int | None = None) -> "_Solved":
@@ -536,21 +437,21 @@ class Engine:
             raise ServiceError(ErrorCode.STALE_VERSION,
                                f"map {slot.name!r} is at version {version}, older than the required "
                                f"{req.min_version}", {"min_version": req.min_version}, version)
-        start = None if start_value is None else self._to_cell(grid, start_value, req.coords, "start")
+        start = None if start_value is None else to_cell(grid, start_value, req.coords, "start")
         given: dict[tuple[str, tuple[int, int]], Any] = {}
         if req.coords == "world":  # errors name the point as given, in metres
             if start is not None:
                 given[("start", start)] = start_value
             for g in req.goal_list():
-                given.setdefault(("goal", self._to_cell(grid, g, req.coords, "goal")), g)
-        goals = sorted({self._to_cell(grid, g, req.coords, "goal") for g in req.goal_list()})
+                given.setdefault(("goal", to_cell(grid, g, req.coords, "goal")), g)
+        goals = sorted({to_cell(grid, g, req.coords, "goal") for g in req.goal_list()})
         radius = self._radius(req)
         tol_cells = float(req.tolerance or 0.0) / float(grid.resolution)
         if tol_cells > 0:
             # blocked goals are resolved below; only bounds and the start are checked here
-            self._check_cells(slot, grid, version, start, [], req.coords, given)
+            check_cells(slot.name, grid, version, start, [], req.coords, given)
         else:
-            self._check_cells(slot, grid, version, start, goals, req.coords, given)
+            check_cells(slot.name, grid, version, start, goals, req.coords, given)
         fast = getattr(self._cached_only, "flag", False)
         now = time.monotonic()
         with slot.lock:
@@ -567,10 +468,10 @@ class Engine:
             try:
                 planner, labels = slot.variant(radius, planner, rv, stencil)
             except PlannerError as exc:  # MEMORY_BUDGET_EXCEEDED above all
-                raise ServiceError(ErrorCode.from_name(exc.code), str(exc), _budget_details(exc),
+                raise ServiceError(ErrorCode.from_name(exc.code), str(exc), budget_details(exc),
                                    version=rv) from None
         if radius > 0 or tol_cells > 0:
-            goals = self._footprint_goals(slot, grid, planner, labels, start, goals, radius, tol_cells, rv)
+            goals = footprint_goals(grid, planner, labels, start, goals, radius, tol_cells, rv)
         family = (slot.name, tuple(goals), radius, stencil)
         self.refresher.demand(family)
         t0 = time.perf_counter()
@@ -597,7 +498,7 @@ class Engine:
             except CacheTimeout as exc:
                 raise ServiceError(ErrorCode.TIMEOUT, str(exc), version=rv) from None
             except PlannerError as exc:  # MEMORY_BUDGET_EXCEEDED: a switch to the log factor refused
-                raise ServiceError(ErrorCode.from_name(exc.code), str(exc), _budget_details(exc),
+                raise ServiceError(ErrorCode.from_name(exc.code), str(exc), budget_details(exc),
                                    version=rv) from None
         assert cf is not None
         return _Solved(grid, version, planner, cf.field, fv, cf.free, cf.moves, hit, start,
@@ -856,107 +757,18 @@ class Engine:
         })
 
     # ------------------------------------------------------------- updates
-    def _apply_update(self, slot: MapSlot, payload: bytes) -> Response:
-        """Validate, persist, install, announce one update (applier thread only)."""
-        req_id = None
-        try:
+    def apply_update(self, slot: MapSlot, payload: bytes) -> Response:
+        """Validate, persist, install and announce one update (the slot's applier thread
+        only; :func:`mu_service.applier.apply_one`), counting its outcome."""
+        resp, event = apply_one(slot, payload, store=self.store, budget=self.budget,
+                                announce=self.on_event is not None)
+        if event is not None and self.on_event is not None:
             try:
-                # no array may be longer than the longest list an update allows: caps
-                # the Python objects a payload of many tiny arrays decodes into
-                upd = decode(MapUpdate, payload, max_bytes=limits.MAX_UPDATE_PAYLOAD_BYTES,
-                             max_array_len=limits.MAX_UPDATE_CELLS)
-            except DecodeError as exc:
-                raise ServiceError(exc.code, exc.message, exc.details) from None
-            req_id = upd.id
-            if upd.map is not None and upd.map != slot.name:
-                raise ServiceError(ErrorCode.INVALID_REQUEST,
-                                   f"payload names map {upd.map!r} but the key names {slot.name!r}")
-            grid, version = slot.snapshot()
-            if upd.base_version is not None and upd.base_version != version:
-                raise ServiceError(ErrorCode.STALE_VERSION,
-                                   f"update is based on version {upd.base_version} but map "
-                                   f"{slot.name!r} is at version {version}",
-                                   {"base_version": upd.base_version}, version)
-            try:
-                applied = apply_update(grid.occupied, upd, cost=grid.cost,
-                                       unknown_as_free=grid.unknown_as_free)
-            except UpdateRejected as exc:
-                raise ServiceError(ErrorCode.INVALID_REQUEST, exc.message, dict(exc.details), version) from None
-            same_cost = (applied.cost is None) == (grid.cost is None) and (
-                applied.cost is None or bool(np.array_equal(applied.cost, grid.cost)))
-            if applied.changed == 0 and applied.cost_changed == 0 and same_cost:
-                # a no-op: acknowledged with the current version; no new version, no event
-                self.stats.record("update", "OK")
-                return Response(True, packb({
-                    "protocol": PROTOCOL_VERSION, "map": slot.name, "id": upd.id, "version": version,
-                    "previous_version": version, "changed": 0, "n_free": int(grid.n_free),
-                    "free_space_hash": grid.free_space_hash(), "persisted": self.store is not None,
-                    "cost_changed": 0, "cost_hash": grid.cost_hash(),
-                }))
-            if version >= limits.MAX_VERSION:
-                raise ServiceError(ErrorCode.INVALID_REQUEST,
-                                   f"map {slot.name!r} is at version {version}, the last one "
-                                   f"(versions stay below 2^53); no update can apply", version=version)
-            try:  # an update that frees much space is estimated again: its factor must fit
-                self.budget.check_update(slot.name, applied.occupied, len(applied.newly_freed))
-            except MemoryBudgetExceeded as exc:
-                raise ServiceError(ErrorCode.MEMORY_BUDGET_EXCEEDED, str(exc), _budget_details(exc), version) from None
-            new_version = version + 1
-            new_grid = grid.with_grid(applied.occupied, applied.cost)
-            if self.store is not None:
-                self.store.save(slot.name, new_version, new_grid.occupied, new_grid.cost)
-            slot.install(new_grid, new_version)
-        except ServiceError as exc:
-            self.stats.record("update", exc.code.name)
-            return Response(False, _error_bytes(exc.code, exc.message, details=exc.details, req_id=req_id,
-                                                map_name=slot.name, version=exc.version), exc.code.name)
-        except Exception as exc:
-            log.error("update of %r failed:\n%s", slot.name, traceback.format_exc())
-            self.stats.record("update", "UNKNOWN")
-            return Response(False, _error_bytes(ErrorCode.UNKNOWN, f"update failed, map unchanged: "
-                                                f"{type(exc).__name__}: {exc}", req_id=req_id,
-                                                map_name=slot.name), "UNKNOWN")
-        fsh = new_grid.free_space_hash()
-        csh = new_grid.cost_hash()
-        n_free = int(new_grid.n_free)
-        self._announce(slot.name, new_version, version, applied, fsh, n_free, upd.id, csh)
-        self.stats.record("update", "OK")
-        return Response(True, packb({
-            "protocol": PROTOCOL_VERSION, "map": slot.name, "id": upd.id, "version": new_version,
-            "previous_version": version, "changed": applied.changed, "n_free": n_free,
-            "free_space_hash": fsh, "persisted": self.store is not None,
-            "cost_changed": applied.cost_changed, "cost_hash": csh,
-        }))
-
-    def _announce(self, name: str, version: int, previous: int, applied: Any, fsh: str, n_free: int,
-                  update_id: Any, cost_hash: str = "") -> None:
-        if self.on_event is None:
-            return
-        occ, freed = applied.newly_occupied, applied.newly_freed
-        costs = getattr(applied, "cost_changes", np.zeros((0, 3), dtype=np.int64))
-        cap = limits.MAX_EVENT_CELLS
-        truncated = len(occ) > cap or len(freed) > cap or len(costs) > cap
-        parts = [a for a in (occ, freed, costs[:, :2]) if len(a)]
-        both = np.concatenate(parts) if parts else None
-        bbox = None if both is None else [int(both[:, 0].min()), int(both[:, 1].min()),
-                                          int(both[:, 0].max()), int(both[:, 1].max())]
-        event = packb({
-            "protocol": PROTOCOL_VERSION, "map": name, "version": version, "previous_version": previous,
-            "occupied": occ[:cap].tolist(), "freed": freed[:cap].tolist(), "truncated": truncated,
-            "bbox": bbox, "n_free": n_free, "free_space_hash": fsh, "update_id": update_id,
-            "costs": costs[:cap].tolist(), "cost_hash": cost_hash,
-        })
-        try:
-            self.on_event(name, event)
-        except Exception:
-            log.exception("failed to publish the event of %r version %d", name, version)
-
-
-def _budget_details(exc: Exception) -> dict[str, Any]:
-    """``estimate_bytes`` and ``budget_bytes`` of a MemoryBudgetExceeded, else {}."""
-    if hasattr(exc, "estimate_bytes"):
-        return {"estimate_bytes": int(exc.estimate_bytes), "budget_bytes": int(exc.budget_bytes)}  # type: ignore[attr-defined]
-    return {}
+                self.on_event(slot.name, event)
+            except Exception:
+                log.exception("failed to publish the event of %r", slot.name)
+        self.stats.record("update", resp.outcome)
+        return resp
 
 
 def _world_points(grid: Any, cells: Sequence[tuple[int, int]] | np.ndarray) -> list[tuple[float, float]]:

@@ -4,7 +4,7 @@
 factorization (``planner`` at ``ready_version``), the robot-footprint variants, what
 the valid-now rule needs per version (install times, the version each blocked cell was
 blocked in, the obstacle distance), and two threads: the applier (updates one at a
-time, in order, through :meth:`Engine._apply_update <mu_service.engine.Engine>`) and
+time, in order, through :meth:`Engine.apply_update <mu_service.engine.Engine.apply_update>`) and
 the refactorer (the newest version, coalescing the versions installed meanwhile).
 """
 
@@ -257,7 +257,7 @@ class MapSlot:
                 except Exception:
                     log.exception("replica sync step of %r failed", self.name)
                 continue
-            resp = self.engine._apply_update(self, payload)
+            resp = self.engine.apply_update(self, payload)
             if respond is not None:
                 try:
                     respond(resp)
