@@ -298,8 +298,9 @@ def _port_hint(endpoint: str) -> str:
             f"to that endpoint, e.g. mu-plan --connect tcp/127.0.0.1:7448)")
 
 
-#: Seconds of kernel loading after which the start says it is compiling them.
-_COMPILE_NOTICE_S = 1.0
+#: Seconds of kernel loading after which the start says it is compiling them (loading
+#: them from the cache takes 0.5-2 s on a loaded 2-core machine; compiling them, 20-70 s).
+_COMPILE_NOTICE_S = 3.0
 
 
 def numba_cache_location() -> str:
@@ -323,7 +324,7 @@ def warm_kernels(say: Any) -> float:
 
     def notice() -> None:
         if not done.wait(_COMPILE_NOTICE_S):
-            say(f"mu-service: compiling the planner's kernels (numba, first start only: about 10-30 s); "
+            say(f"mu-service: compiling the planner's kernels (numba, first start only: up to about a minute); "
                 f"cached in {numba_cache_location()} for the next start")
 
     threading.Thread(target=notice, name="mu-compile-notice", daemon=True).start()
