@@ -16,6 +16,7 @@ import ctypes.util
 import glob
 import os
 import platform
+import threading
 from typing import Callable
 
 from numba.extending import get_cython_function_address
@@ -73,14 +74,51 @@ _SET_LOCAL_THREADS = _openblas_local_threads()
 
 
 def _blas_threads(n: int) -> int:
-    """Set this thread's BLAS thread count; returns the previous one (0: unknown).
+    """Set the BLAS thread count; returns the previous one (0: unknown).
 
-    Fronts are small and many; OpenBLAS's own threads only add contention, so
-    the factorization runs them single-threaded and parallelizes over subtrees.
+    Despite its name, ``openblas_set_num_threads_local`` sets one process-wide count
+    in scipy's OpenBLAS build (measured: a count set in one thread is what another
+    thread reads back).  Use :class:`_SingleThreadedBlas` rather than a bare
+    set/restore pair: two factorizing threads each restoring "their" previous count
+    left the other one's remaining fronts on OpenBLAS's own threads.
     """
     if _SET_LOCAL_THREADS is not None:
         return int(_SET_LOCAL_THREADS(n))
     return 0  # pragma: no cover
+
+
+class _SingleThreadedBlas:
+    """BLAS single-threaded while any thread of the process is inside (re-entrant,
+    counted): the count is set to 1 by the first to enter and restored by the last
+    to leave.
+
+    Fronts are small and many; OpenBLAS's own threads only add contention, so the
+    factorization runs BLAS single-threaded and parallelizes over subtrees and
+    tiles itself.  It is also what the extended-range factor's no-loss proof needs:
+    an underflow inside one of OpenBLAS's own threads raises *that* thread's
+    status flag, which the calling thread's ``fetestexcept`` never sees, and those
+    threads do not flush subnormals to zero either (the same front then rounds
+    differently from run to run).
+    """
+
+    _lock = threading.Lock()
+    _users = 0
+    _prev = 0
+
+    def __enter__(self) -> "_SingleThreadedBlas":
+        cls = type(self)
+        with cls._lock:
+            if cls._users == 0:
+                cls._prev = _blas_threads(1)
+            cls._users += 1
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        cls = type(self)
+        with cls._lock:
+            cls._users -= 1
+            if cls._users == 0 and cls._prev > 0:
+                _blas_threads(cls._prev)
 
 
 class _FlushSubnormals:

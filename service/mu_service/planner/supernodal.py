@@ -61,7 +61,8 @@ import numpy as np
 from numba import njit
 from numba.typed import List
 
-from ._blas import _DGEMM, _DPOTRF, _DSYRK, _DTRSM, _FE_CLEAR, _FE_TEST, FE_UNDERFLOW, _FlushSubnormals, _blas_threads
+from ._blas import (_DGEMM, _DPOTRF, _DSYRK, _DTRSM, _FE_CLEAR, _FE_TEST, FE_UNDERFLOW, _FlushSubnormals,
+                    _SingleThreadedBlas)
 from ._fronts import _block_list, _copy_list, _count_tiny, _flatten, _numeric, _views
 from ._solves import (_ZE, _backward_pos, _forward_pos, _log_to_pos, _output_pos, _path_cells, _plain_blocks,
                       _solve_plain)
@@ -265,21 +266,16 @@ class SupernodalFactor:
         fe = (_FE_CLEAR, _FE_TEST, FE_UNDERFLOW, np.zeros(1))
         sp = np.zeros(1, dtype=np.int64)
         pieces = [(order, 0.0)] if report is None or secs is None else _chunks(order, secs, report.total / 200)
-        prev = _blas_threads(1)
         bad = -1
-        try:
-            with _FlushSubnormals():
-                for piece, t in pieces:
-                    bad = _numeric(piece, compute, sym, op, self.Ub, self.Lb if Lb is None else Lb, stack, scratch,
-                                   where, (_DPOTRF, _DTRSM, _DSYRK, _DGEMM), fe, tl, xc, bid, self.xcount,
-                                   self._force_ext, stats, self.uflow, self._budget, self._abort, sp)
-                    if bad != -1:
-                        break
-                    if report is not None:
-                        report.add(t)
-        finally:
-            if prev > 0:
-                _blas_threads(prev)
+        with _SingleThreadedBlas(), _FlushSubnormals():
+            for piece, t in pieces:
+                bad = _numeric(piece, compute, sym, op, self.Ub, self.Lb if Lb is None else Lb, stack, scratch,
+                               where, (_DPOTRF, _DTRSM, _DSYRK, _DGEMM), fe, tl, xc, bid, self.xcount,
+                               self._force_ext, stats, self.uflow, self._budget, self._abort, sp)
+                if bad != -1:
+                    break
+                if report is not None:
+                    report.add(t)
         with self._stats_lock:
             self.ext_stats += stats
         if bad == -2:
