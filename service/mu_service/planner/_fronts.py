@@ -9,12 +9,12 @@ from numba import njit
 from numba.typed import List
 
 from ._assemble import _assemble_operator
-from ._extended import _front_ext
+from ._extended import _demote, _ext_context, _front_ext
 from ._symbolic import _max_ring
 
 
 @njit(cache=True, nogil=True)
-def _numeric(order, compute, sym, op, Ub, Lb, stack, scratch, where, blas, fe, tl, xc, bid, xcount, force_ext,
+def _numeric(order, compute, sym, op, Ub, Lb, stack, scratch, where, blas, fe, tl, xc, bid, xcount, tiled,
              stats, uflow, budget, abort, sp_io):
     """Factor the fronts ``order`` (postorder) where ``compute``; returns -1 or a failed node.
 
@@ -31,11 +31,12 @@ def _numeric(order, compute, sym, op, Ub, Lb, stack, scratch, where, blas, fe, t
     Only lower triangles are used.  Children not in ``compute`` must be kept.
 
     A front is first factorized in plain double (one ``dpotrf``/``dtrsm``/``dsyrk``)
-    when none of its children is extended; if that raised the underflow flag
-    (or its size reaches ``force_ext``) it is assembled again and factorized in
-    extended range by tiles (:func:`._extended._front_ext`); ``tl``/``xc`` (see
+    when none of its children is extended and it is not ``tiled``; if that raised
+    the underflow flag it is assembled again and factorized in extended range by
+    tiles (:func:`._extended._front_ext`); ``tl``/``xc`` (see
     :class:`._extended.ExtState`) receive its tile exponents and exceptions, the
-    exceptions going to buffer ``bid`` (count ``xcount[bid]``).  ``sp_io[0]``: the
+    exceptions going to buffer ``bid`` (count ``xcount[bid]``).  A tiled front
+    whose values all fit plain double becomes plain again (:func:`._extended._demote`).  ``sp_io[0]``: the
     stack's height on entry and exit (an order may run in several calls).
 
     Returns -2 (and sets ``abort[0]``) once this run's suspicious entries
@@ -67,32 +68,11 @@ def _numeric(order, compute, sym, op, Ub, Lb, stack, scratch, where, blas, fe, t
             return -2
         p0 = node_ptr[j]
         k = node_ptr[j + 1] - p0
-        q0 = ring_ptr[j]
-        b = ring_ptr[j + 1] - q0
+        b = ring_ptr[j + 1] - ring_ptr[j]
         m = k + b
-        for t in range(k):
-            where[perm[p0 + t]] = t
-        for t in range(b):
-            where[ring[q0 + t]] = k + t
         Ls = Lb[j]
-        if keep[j]:
-            F22 = Ub[j]
-        else:
-            F22 = scratch[:b * b]
-        # children's update matrices: kept ones in Ub, transient ones on the stack
-        # (they stay readable until this front's own update matrix is pushed)
-        go_ext = m >= force_ext
-        for ci in range(child_ptr[j + 1] - 1, child_ptr[j] - 1, -1):
-            ch = child[ci]
-            coff[ci - child_ptr[j]] = -1
-            if not has_u[ch]:
-                continue
-            if isext[ch]:
-                go_ext = True
-            if not keep[ch]:
-                bc = ring_ptr[ch + 1] - ring_ptr[ch]
-                sp -= bc * bc
-                coff[ci - child_ptr[j]] = sp
+        F22, child_ext, sp = _node_open(j, sym, Ub, stack, scratch, where, coff, isext, sp)
+        go_ext = child_ext or tiled[j] != 0
         if not go_ext:
             Ls[:] = 0.0
             for jj in range(b):
@@ -142,10 +122,7 @@ def _numeric(order, compute, sym, op, Ub, Lb, stack, scratch, where, blas, fe, t
                 go_ext = True  # something underflowed: redo this front by tiles
             else:
                 uflow[j] = False
-        isext[j] = go_ext
-        if not go_ext:  # a plain front: exponents 0 (a recomputed node may have been extended)
-            EL[EL_off[j]:EL_off[j + 1]] = 0
-            EU[EU_off[j]:EU_off[j + 1]] = 0
+        isext[j] = False
         xbuf[j] = bid
         xs[j] = xcount[bid]
         xn[j] = 0
@@ -153,59 +130,115 @@ def _numeric(order, compute, sym, op, Ub, Lb, stack, scratch, where, blas, fe, t
         if go_ext:
             nt = tile_ptr[j + 1] - tile_ptr[j]
             o = tile_ptr[j] + j
-            tb = tbs[o:o + nt + 1]
-            ntk = ntks[j]
-            E = np.empty((nt, nt), dtype=np.int64)
-            lossy = np.empty((nt, nt), dtype=np.int64)
-            xcnt = np.empty((nt, nt), dtype=np.int64)
-            rownz = np.empty((m, max(ntk, 1)), dtype=np.uint8)
-            xk, xm, xe, x1, bad = _front_ext(j, k, b, m, Ls, F22, tb, nt, ntk, E, lossy, xcnt, rownz, coff, where,
-                                             sym, op, Ub, stack, tl, xc, blas, fe, stats)
+            F = _ext_context(j, k, b, m, Ls, F22, tbs[o:o + nt + 1], nt, ntks[j], coff, where)
+            xk, xm, xe, x1, bad = _front_ext(F, (sym, op, Ub, stack, tl, xc), blas, fe, stats)
             if bad >= 0:
                 return j
             if stats[1] > budget:
                 abort[0] = 1
                 return -2
-            for K in range(ntk):
-                for I in range(nt):
-                    EL[EL_off[j] + I + nt * K] = E[I, K]
-            nr = nt - ntk
-            for J in range(nr):
-                for I in range(nr):
-                    EU[EU_off[j] + I + nr * J] = E[ntk + I, ntk + J]
-            # the node's exceptions: factor block first, then update matrix (keys sorted)
-            c = xcount[bid]
-            if c + x1 > len(KB[bid]):
-                cap = max(2 * len(KB[bid]), c + x1 + 64)
-                nk = np.empty(cap, dtype=np.int64)
-                nm = np.empty(cap)
-                ne = np.empty(cap, dtype=np.int64)
-                nk[:c] = KB[bid][:c]
-                nm[:c] = MB[bid][:c]
-                ne[:c] = EB[bid][:c]
-                KB[bid] = nk
-                MB[bid] = nm
-                EB[bid] = ne
-            kb = KB[bid]
-            mb = MB[bid]
-            eb = EB[bid]
-            nl = 0
-            for x in range(x1):
-                kb[c + x] = xk[x]
-                mb[c + x] = xm[x]
-                eb[c + x] = xe[x]
-                if (xk[x] >> 32) < ntk * nt:
-                    nl += 1
-            xn[j] = x1
-            xu[j] = nl
-            xcount[bid] = c + x1
-        if has_u[j] and not keep[j]:
-            D = stack[sp:sp + b * b]
-            for jj in range(b):
-                D[jj * b + jj:(jj + 1) * b] = F22[jj * b + jj:(jj + 1) * b]
-            sp += b * b
+            _node_close_ext(j, F, xk, xm, xe, x1, tl, xc, bid, xcount, tiled[j] != 2)
+        if not isext[j]:  # a plain front: exponents 0 (a recomputed node may have been extended)
+            EL[EL_off[j]:EL_off[j + 1]] = 0
+            EU[EU_off[j]:EU_off[j + 1]] = 0
+        sp = _node_push(j, F22, sym, stack, sp)
     sp_io[0] = sp
     return -1
+
+
+@njit(cache=True, nogil=True)
+def _node_open(j, sym, Ub, stack, scratch, where, coff, isext, sp):
+    """Start front j: the scatter map of its variables, its update-matrix block, and its
+    children's update matrices (kept ones in Ub, transient ones popped off the stack:
+    they stay readable until this front's own is pushed).  Returns (F22, whether a
+    child is extended, stack height)."""
+    node_ptr, perm, cpos, ring_ptr, ring, child_ptr, child, has_u, keep = sym
+    p0 = node_ptr[j]
+    k = node_ptr[j + 1] - p0
+    q0 = ring_ptr[j]
+    b = ring_ptr[j + 1] - q0
+    for t in range(k):
+        where[perm[p0 + t]] = t
+    for t in range(b):
+        where[ring[q0 + t]] = k + t
+    F22 = Ub[j] if keep[j] else scratch[:b * b]
+    child_ext = False
+    for ci in range(child_ptr[j + 1] - 1, child_ptr[j] - 1, -1):
+        ch = child[ci]
+        coff[ci - child_ptr[j]] = -1
+        if not has_u[ch]:
+            continue
+        if isext[ch]:
+            child_ext = True
+        if not keep[ch]:
+            bc = ring_ptr[ch + 1] - ring_ptr[ch]
+            sp -= bc * bc
+            coff[ci - child_ptr[j]] = sp
+    return F22, child_ext, sp
+
+
+@njit(cache=True, nogil=True)
+def _node_push(j, F22, sym, stack, sp):
+    """End front j: a transient update matrix goes onto the stack; returns its height."""
+    node_ptr, perm, cpos, ring_ptr, ring, child_ptr, child, has_u, keep = sym
+    b = ring_ptr[j + 1] - ring_ptr[j]
+    if has_u[j] and not keep[j]:
+        D = stack[sp:sp + b * b]
+        for jj in range(b):
+            D[jj * b + jj:(jj + 1) * b] = F22[jj * b + jj:(jj + 1) * b]
+        sp += b * b
+    return sp
+
+
+@njit(cache=True, nogil=True)
+def _node_close_ext(j, F, xk, xm, xe, x1, tl, xc, bid, xcount, demote):
+    """Store a tiled front's outcome: plain again when every value fits double (and
+    ``demote``: not for fronts forced extended, ``tiled == 2``), else
+    its tile exponents (EL, EU) and exceptions (buffer ``bid``: factor block first,
+    then update matrix, keys sorted)."""
+    tile_ptr, tbs, ntks, EL, EL_off, EU, EU_off, isext = tl
+    xbuf, xs, xn, xu, KB, MB, EB = xc
+    E = F[9]
+    nt = F[7]
+    ntk = F[8]
+    if demote and _demote(F, x1):
+        isext[j] = False
+        return
+    isext[j] = True
+    for K in range(ntk):
+        for I in range(nt):
+            EL[EL_off[j] + I + nt * K] = E[I, K]
+    nr = nt - ntk
+    for J in range(nr):
+        for I in range(nr):
+            EU[EU_off[j] + I + nr * J] = E[ntk + I, ntk + J]
+    c = xcount[bid]
+    if c + x1 > len(KB[bid]):
+        cap = max(2 * len(KB[bid]), c + x1 + 64)
+        nk = np.empty(cap, dtype=np.int64)
+        nm = np.empty(cap)
+        ne = np.empty(cap, dtype=np.int64)
+        nk[:c] = KB[bid][:c]
+        nm[:c] = MB[bid][:c]
+        ne[:c] = EB[bid][:c]
+        KB[bid] = nk
+        MB[bid] = nm
+        EB[bid] = ne
+    kb = KB[bid]
+    mb = MB[bid]
+    eb = EB[bid]
+    nl = 0
+    for x in range(x1):
+        kb[c + x] = xk[x]
+        mb[c + x] = xm[x]
+        eb[c + x] = xe[x]
+        if (xk[x] >> 32) < ntk * nt:
+            nl += 1
+    xbuf[j] = bid
+    xs[j] = c
+    xn[j] = x1
+    xu[j] = nl
+    xcount[bid] = c + x1
 
 
 @njit(cache=True, nogil=True)

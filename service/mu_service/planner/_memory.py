@@ -42,7 +42,7 @@ class Plan:
     """What the factorization will do (see the module docstring)."""
 
     keep: np.ndarray          #: kept update matrices (bool per node)
-    top: np.ndarray           #: nodes run after the threads (bool per node)
+    top: np.ndarray           #: nodes run after the threads' subtrees (bool per node; for 2 threads at least)
     orders: list[np.ndarray]  #: each thread's nodes in postorder (one list when single-threaded)
     seconds: np.ndarray       #: expected seconds per node
     stacks: list[int]         #: each order's update-matrix stack (entries)
@@ -64,13 +64,15 @@ def plan(parent: np.ndarray, child_ptr: np.ndarray, child: np.ndarray, node_ptr:
     keep = keep.copy()
     top = np.zeros(nn, dtype=bool)
     tasks = [int(j) for j in np.flatnonzero(parent < 0)]
-    if threads > 1:
-        # split the most expensive subtrees until the work balances over the threads
+    # split the most expensive subtrees until the work balances over the threads (as
+    # for two at least: the top fronts, tiled, are the same whatever the thread count)
+    split = max(threads, 2)
+    if True:
         while True:
             tasks.sort(key=lambda j: -sub_cost[j])
             big = tasks[0]
             kids = child[child_ptr[big]:child_ptr[big + 1]]
-            if len(kids) == 0 or (len(tasks) >= 4 * threads and sub_cost[big] < 0.25 * sub_cost[tasks].sum()):
+            if len(kids) == 0 or (len(tasks) >= 4 * split and sub_cost[big] < 0.25 * sub_cost[tasks].sum()):
                 break
             tasks.pop(0)
             top[big] = True
@@ -78,8 +80,9 @@ def plan(parent: np.ndarray, child_ptr: np.ndarray, child: np.ndarray, node_ptr:
             if len(tasks) > 64:
                 break
     orders: list[np.ndarray]
-    if threads <= 1 or len(tasks) < 2:
+    if len(tasks) < 2:
         top[:] = False
+    if threads <= 1 or len(tasks) < 2:
         orders = [np.arange(nn, dtype=np.int64)]
     else:
         keep[tasks] = has_u[tasks]  # the top fronts read the tasks' updates from Ub
@@ -214,7 +217,7 @@ def index_bytes(h: int, w: int, n: int, nn: int, nring: int, nchild: int, ntiles
     per_cell = 8 * n + 8 * cells + 8 * n + 8 * n + 4 * n + 2 * cells + 2048
     rings = 4 * nring + 8 * nring + 4 * nchild
     tiles = 8 * (nn + 1) + 4 * (ntiles + nn) + 4 * nn + 16 * (nn + 1) + 4 * (el + eu)
-    ext = nn + 4 * nn + 24 * nn + nn + 8 * 8
+    ext = nn + 4 * nn + 24 * nn + nn + 8 * 8 + nn  # (the last: which fronts are tiled)
     return per_node + per_cell + rings + tiles + ext
 
 

@@ -69,6 +69,8 @@ from ._solves import (_ZE, _backward_pos, _forward_pos, _log_to_pos, _output_pos
 from ._memory import FactorEstimate, index_bytes, plan, transient_bytes, _update_path_entries
 from ._memory import Progress as _Progress
 from ._memory import chunks as _chunks
+from ._parallel import Helper as _Helper
+from ._parallel import tiled_front as _tiled_front
 from ._symbolic import _affected_nodes, _compute_set, _stack_need, _symbolic, _tiles
 from .ordering import LEAF, NDTree, nd_tree
 
@@ -117,6 +119,10 @@ class SupernodalFactor:
     #: tile size of the extended-range fronts (variables), and the jump that ends a tile (cells)
     TILE = 128
     JUMP = 16
+    #: top fronts (after the threads' subtrees) of at least this many variables are tiled
+    TILED_MIN = 768
+    #: tiled fronts of at least this many variables share their tiles between two threads
+    PARALLEL_MIN = 768
 
     def __init__(self, free: np.ndarray, *, tree: NDTree | None = None, keep_cells: int = 6000,
                  threads: int = 2, progress: Progress | None = None, stencil: str = "uniform",
@@ -177,6 +183,7 @@ class SupernodalFactor:
         self.tile = int(tile or (_reuse[0].tile if _reuse is not None else self.TILE))
         self._force_ext = int(_force_ext if _force_ext is not None else
                               (_reuse[0]._force_ext if _reuse is not None else 1 << 62))
+        self.threads = int(threads)
         self.tile_ptr, self.tbs, self.ntk = _tiles(self.node_ptr, self.cells, self.ring_ptr, self.ring, w,
                                                    self.tile, self.JUMP)
         nt = np.diff(self.tile_ptr)
@@ -185,6 +192,11 @@ class SupernodalFactor:
         self.EU_off = _offsets(nr * nr)
         #: [lossy tiles, suspicious entries recomputed, exceptions, exact terms, updates below range]
         self.ext_stats = np.zeros(8, dtype=np.int64)
+        #: wall seconds of the factorization's phases ("subtrees": the threads' subtrees,
+        #: "top": the top fronts after them; a partial refactorization: "partial")
+        self.phase_seconds: dict[str, float] = {}
+        #: tiled fronts whose tiles were shared between two threads (:mod:`._parallel`)
+        self.shared_fronts = 0
         if _reuse is None:
             # the factor's blocks: views into one flat array
             self.Lb = _block_list(np.empty(int(self.L_off[-1])), self.L_off)
@@ -205,6 +217,7 @@ class SupernodalFactor:
             self.EL = _remap(old.EL, old.EL_off, self.EL_off)
             self.EU = _remap(old.EU, old.EU_off, self.EU_off)
             self.isext = old.isext.copy()
+            self.tiled = old.tiled.copy()
             self.xbuf, self.xs, self.xn, self.xu = old.xbuf.copy(), old.xs.copy(), old.xn.copy(), old.xu.copy()
             self.KB, self.MB, self.EB = _copy_list(old.KB), _copy_list(old.MB), _copy_list(old.EB)
             self.xcount = old.xcount.copy()
@@ -247,10 +260,13 @@ class SupernodalFactor:
         return first
 
     def _run(self, order: np.ndarray, compute: np.ndarray, keep: np.ndarray, Lb: object = None,
-             bid: int = 0, report: "_Progress | None" = None, secs: np.ndarray | None = None) -> int:
+             bid: int = 0, report: "_Progress | None" = None, secs: np.ndarray | None = None,
+             parallel: bool = False) -> int:
         """Factor ``order`` (postorder) in this thread; returns the bytes of its transient
         arrays (update-matrix stack, scratch front, scatter map).  With ``report``, the
-        order runs in pieces of about 1/200 of the expected time, each reported."""
+        order runs in pieces of about 1/200 of the expected time, each reported.  With
+        ``parallel`` (and two threads), large tiled fronts share their tiles with a
+        helper thread (:mod:`._parallel`)."""
         need = _stack_need(order, self.ring_ptr, self.child_ptr, self.child, self.has_u, keep, compute)
         stack = np.empty(max(int(need), 1))
         b = np.diff(self.ring_ptr)[order]
@@ -265,17 +281,55 @@ class SupernodalFactor:
         xc = (self.xbuf, self.xs, self.xn, self.xu, self.KB, self.MB, self.EB)
         fe = (_FE_CLEAR, _FE_TEST, FE_UNDERFLOW, np.zeros(1))
         sp = np.zeros(1, dtype=np.int64)
-        pieces = [(order, 0.0)] if report is None or secs is None else _chunks(order, secs, report.total / 200)
+        blas = (_DPOTRF, _DTRSM, _DSYRK, _DGEMM)
+        lb = self.Lb if Lb is None else Lb
+        m = np.diff(self.node_ptr) + np.diff(self.ring_ptr)
+        par = parallel and self.threads > 1
+        big = (self.tiled[order] != 0) & (m[order] >= self.PARALLEL_MIN) & compute[order] if par else None
+        if big is not None and big.any():
+            # one piece per large tiled front, the nodes between them in pieces of their own
+            pieces = []
+            lo = 0
+            for i in np.flatnonzero(big):
+                if i > lo:
+                    pieces.append((order[lo:i], 0.0 if secs is None else float(secs[order[lo:i]].sum())))
+                pieces.append((order[i:i + 1], -1.0 if secs is None else -float(secs[order[i]]) - 1e-300))
+                lo = i + 1
+            if lo < len(order):
+                pieces.append((order[lo:], 0.0 if secs is None else float(secs[order[lo:]].sum())))
+        elif report is None or secs is None:
+            pieces = [(order, 0.0)]
+        else:
+            pieces = _chunks(order, secs, report.total / 200)
+        helper = _Helper() if big is not None and big.any() else None
+        if helper is not None:
+            with self._stats_lock:
+                self.shared_fronts += int(big.sum())
+        coff = np.empty(1 + int(np.diff(self.child_ptr).max(initial=0)), dtype=np.int64)
         bad = -1
-        with _SingleThreadedBlas(), _FlushSubnormals():
-            for piece, t in pieces:
-                bad = _numeric(piece, compute, sym, op, self.Ub, self.Lb if Lb is None else Lb, stack, scratch,
-                               where, (_DPOTRF, _DTRSM, _DSYRK, _DGEMM), fe, tl, xc, bid, self.xcount,
-                               self._force_ext, stats, self.uflow, self._budget, self._abort, sp)
-                if bad != -1:
-                    break
-                if report is not None:
-                    report.add(t)
+        try:
+            with _SingleThreadedBlas(), _FlushSubnormals():
+                for piece, t in pieces:
+                    if t < 0:  # a large tiled front on both threads
+                        j = int(piece[0])
+                        bad, sp[0] = _tiled_front(j, lb[j], sym, op, self.Ub, stack, scratch, where, coff, tl, xc,
+                                                  bid, self.xcount, blas, fe, stats, int(sp[0]), helper,
+                                                  bool(self.tiled[j] != 2))
+                        if bad >= 0:
+                            bad = j
+                        elif stats[1] > self._budget:
+                            bad = -2
+                        t = -t
+                    else:
+                        bad = _numeric(piece, compute, sym, op, self.Ub, lb, stack, scratch, where, blas, fe, tl, xc,
+                                       bid, self.xcount, self.tiled, stats, self.uflow, self._budget, self._abort, sp)
+                    if bad != -1:
+                        break
+                    if report is not None:
+                        report.add(t)
+        finally:
+            if helper is not None:
+                helper.close()
         with self._stats_lock:
             self.ext_stats += stats
         if bad == -2:
@@ -293,13 +347,20 @@ class SupernodalFactor:
     def _factor_full(self, threads: int, progress: Progress | None) -> None:
         p = plan(self.tree.parent, self.child_ptr, self.child, self.node_ptr, self.ring_ptr, self.has_u, self.keep,
                  threads)
+        m = np.diff(self.node_ptr) + np.diff(self.ring_ptr)
+        #: fronts factorized by tiles whatever their range: 1 for the large top fronts (the
+        #: same set for any thread count, kept by updated(); two threads share them; plain
+        #: again when every value fits double), 2 for fronts forced extended (tests)
+        self.tiled = np.where(m >= self._force_ext, 2, p.top & (m >= self.TILED_MIN)).astype(np.uint8)
         self.keep = p.keep
         self._alloc_u(p.keep)
         compute = np.ones(len(self.tree.kind), dtype=bool)
         bid = self._new_buffers(len(p.orders))
         report = _Progress(progress, float(p.seconds.sum()))
+        t0 = time.perf_counter()
         if len(p.orders) == 1:
             self._transients = [self._run(p.orders[0], compute, p.keep, bid=bid, report=report, secs=p.seconds)]
+            self.phase_seconds = {"serial": time.perf_counter() - t0}
             return
         errors: list[BaseException] = []
         self._transients = [0] * len(p.orders)
@@ -323,7 +384,10 @@ class SupernodalFactor:
             # raised without a name: no cycle exception -> traceback -> this frame -> exception,
             # which would keep the failed factor's arrays until a garbage collection
             raise errors.pop()
-        self._transients[-1] = self._run(p.orders[-1], compute, p.keep, bid=bid, report=report, secs=p.seconds)
+        t1 = time.perf_counter()
+        self._transients[-1] = self._run(p.orders[-1], compute, p.keep, bid=bid, report=report, secs=p.seconds,
+                                         parallel=True)
+        self.phase_seconds = {"subtrees": t1 - t0, "top": time.perf_counter() - t1}
 
     def _factor_partial(self, old: "SupernodalFactor", affected: np.ndarray) -> np.ndarray:
         """Recompute the affected fronts; share every other block with ``old``.
@@ -362,7 +426,9 @@ class SupernodalFactor:
         else:
             work = self.Lb
         order = np.flatnonzero(compute).astype(np.int64)
-        self._transients = [self._run(order, compute, keep, work, bid=self._new_buffers(1))]
+        t0 = time.perf_counter()
+        self._transients = [self._run(order, compute, keep, work, bid=self._new_buffers(1), parallel=True)]
+        self.phase_seconds = {"partial": time.perf_counter() - t0}
         # new blocks of this factor (the rest is shared with ``old``) and the work columns
         self.update_bytes = 8 * int(offL[-1] + offU[-1] + (offR[-1] if redo_nodes.size else 0))
         return aff_nodes
@@ -391,6 +457,19 @@ class SupernodalFactor:
         return self.tiny == 0
 
     @property
+    def stats(self) -> dict[str, int | float]:
+        """What the factorization did: extended-range work (lossy tiles, suspicious
+        entries recomputed exactly, exceptions), the tiled fronts and how many of them
+        shared their tiles between two threads, and the wall seconds of the threads'
+        subtrees and of the top fronts after them (a full factorization)."""
+        out: dict[str, int | float] = {
+            "lossy_tiles": int(self.ext_stats[0]), "recomputed": int(self.ext_stats[1]),
+            "exceptions": int(self.ext_stats[2]), "tiled_fronts": int(self.tiled.sum()),
+            "shared_fronts": int(self.shared_fronts)}
+        out.update({f"{k}_s": round(v, 3) for k, v in self.phase_seconds.items()})
+        return out
+
+    @property
     def nnz(self) -> int:
         """Stored factor entries (dense fronts: explicit zeros included)."""
         return int(self.L_off[-1])
@@ -406,7 +485,7 @@ class SupernodalFactor:
                   self.has_u, self.keep, self.tiny_node, self.tree.box, self.tree.kind, self.tree.line,
                   self.tree.parent, self.moves, self.level, self.dlut, self.tile_ptr, self.tbs, self.ntk,
                   self.EL_off, self.EU_off, self.EL, self.EU, self.isext, self.xbuf, self.xs, self.xn, self.xu,
-                  self.uflow, self.ext_stats)
+                  self.uflow, self.ext_stats, self.tiled)
         return int(sum(a.nbytes for a in arrays))
 
     @property
