@@ -32,7 +32,7 @@ times ``GridMap.load`` of the building as a ROS YAML + PGM pair in a fresh proce
 with its parts (Pillow decode, classification, the GridMap copy, ``free_space_hash``).
 
     python bench/scale.py [--maps random2048 maze2048 warehouse4096 building6711]
-                          [--repeat 3] [--starts 200] [--check] [--no-load]
+                          [--repeat 3] [--starts 200] [--check] [--no-load] [--mode auto|double|log]
                           [--out bench/results/scale.md]
 
 ``--out`` replaces the text between ``<!-- scale.py: begin -->`` and
@@ -183,7 +183,7 @@ def best(fn: Callable[[], Any], repeat: int) -> tuple[float, float, Any]:
 
 
 # -------------------------------------------------------------------- worker
-def run_map(name: str, repeat: int, n_starts: int, check: bool) -> dict[str, Any]:
+def run_map(name: str, repeat: int, n_starts: int, check: bool, mode: str = "auto") -> dict[str, Any]:
     from scipy.sparse.csgraph import dijkstra
 
     from mu_service.budget import KEEP_DEFAULT, estimate_map
@@ -210,7 +210,7 @@ def run_map(name: str, repeat: int, n_starts: int, check: bool) -> dict[str, Any
     base, _ = rss()
     res["hwm_reset"] = reset_peak()
     c0, t0 = time.process_time(), time.perf_counter()
-    p = Planner(occ)
+    p = Planner(occ, mode=mode)
     res["factor_s"] = time.perf_counter() - t0
     kind = p.verify()
     res["ready_s"] = time.perf_counter() - t0
@@ -218,6 +218,7 @@ def run_map(name: str, repeat: int, n_starts: int, check: bool) -> dict[str, Any
     now, hwm = rss()
     res.update(rss_base=base, hwm_ready=hwm, rss_ready=now, kind=kind, nbytes=int(p.nbytes),
                peak_bytes=int(getattr(p, "peak_bytes", 0) or 0), tiny=int(getattr(p.factor, "tiny", 0)),
+               choice=str(getattr(p, "factor_choice", "") or ""),
                factor_info={k: v for k, v in (getattr(p.factor, "stats", None) or {}).items()
                             if isinstance(v, (int, float, str))})
     print(f"  {name}: ready in {res['ready_s']:.1f} s ({kind}), peak RSS {hwm / 2**30:.2f} GiB", file=sys.stderr,
@@ -272,7 +273,7 @@ def run_map(name: str, repeat: int, n_starts: int, check: bool) -> dict[str, Any
                    kind=q.factor_kind, recomputed=int(getattr(q.factor, "recomputed", -1)),
                    nodes=int(len(getattr(getattr(q.factor, "tree", None), "kind", []))), residual=fq.residual)
         if check:
-            fresh = Planner(new).field(goals[0])
+            fresh = Planner(new, mode=mode).field(goals[0])
             a, b = fq.log_mu, fresh.log_mu
             same = bool(np.array_equal(np.isfinite(a), np.isfinite(b)))
             m = np.isfinite(b)
@@ -351,7 +352,7 @@ def fmt_bytes(b: float) -> str:
 def table(results: list[dict[str, Any]], loadres: dict[str, Any] | None, args: argparse.Namespace) -> list[str]:
     out = []
     out.append(f"`python bench/scale.py --maps {' '.join(args.maps)} --repeat {args.repeat} --starts {args.starts}"
-               f"{' --check' if args.check else ''}`: {os.cpu_count()} cores; one fresh process per map; "
+               f"{' --check' if args.check else ''}{'' if args.mode == 'auto' else ' --mode ' + args.mode}`: {os.cpu_count()} cores; one fresh process per map; "
                f"load average (1, 5, 15 min) {args.uptime_start} at the start, "
                f"{' '.join(f'{v:.2f}' for v in os.getloadavg())} at the end, and the 1-minute one at each "
                f"map's start and end in the table.")
@@ -408,7 +409,8 @@ def table(results: list[dict[str, Any]], loadres: dict[str, Any] | None, args: a
                 f"{tuple(f['goal'])} {f['field_s']:.3f} / {f['dijkstra_s']:.3f} ({f['residual']:.1e}, "
                 f"{f['min_log']:.0f}, {f['method']})" for f in r["fields"])
                 + f"; map generated in {r['gen_s']:.0f} s, estimated in {r['estimate_s']:.1f} s"
-                + (f"; factor: {r['factor_info']}" if r.get("factor_info") else ""))
+                + (f"; factor: {r['factor_info']}" if r.get("factor_info") else "")
+                + (f"; factor choice: {r['choice']}" if r.get("choice") else ""))
     if loadres is not None:
         p = loadres["parts"]
         out.append("")
@@ -443,13 +445,15 @@ def main() -> int:
     ap.add_argument("--starts", type=int, default=200)
     ap.add_argument("--check", action="store_true", help="compare every updated field with a fresh planner's")
     ap.add_argument("--no-load", action="store_true", help="skip the loading benchmark")
+    ap.add_argument("--mode", default="auto", choices=["auto", "double", "log"],
+                    help="Planner(mode=...): auto (default) takes the scalar log factor on 1-2 cell mazes")
     ap.add_argument("--out", type=Path, default=None)
     ap.add_argument("--worker", help=argparse.SUPPRESS)
     ap.add_argument("--json", type=Path, help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.worker:
         res = run_load(args.repeat) if args.worker == "load" else run_map(args.worker, args.repeat, args.starts,
-                                                                           args.check)
+                                                                           args.check, args.mode)
         args.json.write_text(json.dumps(res))
         return 0
     args.uptime_start = " ".join(f"{v:.2f}" for v in os.getloadavg())
@@ -471,7 +475,7 @@ def _subprocess(name: str, args: argparse.Namespace) -> dict[str, Any]:
         out = Path(fh.name)
     try:
         cmd = [sys.executable, __file__, "--worker", name, "--json", str(out), "--repeat", str(args.repeat),
-               "--starts", str(args.starts)] + (["--check"] if args.check else [])
+               "--starts", str(args.starts), "--mode", args.mode] + (["--check"] if args.check else [])
         r = subprocess.run(cmd, text=True, stdout=subprocess.PIPE)
         if r.returncode != 0:
             return dict(map=name, error=f"exit status {r.returncode}")
