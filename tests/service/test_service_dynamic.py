@@ -281,6 +281,46 @@ def test_background_refresh_brings_requested_fields_to_the_newest_version(cave, 
         e.close()
 
 
+def test_refresh_order_invalid_fields_at_once_then_the_most_requested(cave, cave_planner):
+    """The refresher's choice (its thread off, so the test takes each step): a field whose
+    path crossed a newly blocked cell first, then by requests; each refresh solves the
+    field on the newest factor."""
+    e = Engine(cache_mb=16, refresh_cpu=0.0, max_stale_ms=1e9)
+    try:
+        e.add_map("cave", cave, planner=cave_planner)
+        pairs: list = []
+        for a, g in reachable_pairs(cave, cave_planner, 12, seed=71, min_steps=15):
+            if all(g != h for _b, h in pairs):
+                pairs.append((a, g))
+        (a1, g1), (a2, g2), (a3, g3) = pairs[:3]
+        paths = [ok(plan(e, a, g)).cells for a, g in pairs[:3]]
+        fam = {g: ("cave", (g,), 0.0, "uniform") for g in (g1, g2, g3)}
+        ack = update(e, set_occupied=[list(off_paths(cave, paths, random.Random(5)))])
+        wait_factor(e, ack.version)
+        for _ in range(5):  # g1 the most requested, then g2; all climb version 0's field
+            assert ok(plan(e, a1, g1)).field_version == 0
+        assert ok(plan(e, a2, g2)).field_version == 0
+        # close a cell of g3's path (off the others): its stale field is declined
+        cut = next(c for c in paths[2][1:-1] if c not in paths[0] and c not in paths[1])
+        ack = update(e, set_occupied=[list(cut)])
+        wait_factor(e, ack.version)
+        assert e.handle("plan", "cave", s.packb({"start": list(a3), "goal": list(g3)}), cached_only=True) is None
+        r = e.refresher
+        assert r.status()["urgent_pending"] == 1 and r.pending() == 3
+        order = []
+        while (job := r._next()) is not None:
+            order.append(job[1])
+            r._refresh(*job)
+        assert order == [fam[g3], fam[g1], fam[g2]]
+        assert (r.refreshed, r.urgent_refreshed, r.pending()) == (3, 1, 0)
+        new = cave.with_cells(occupied=[cut])
+        rep = ok(plan(e, a3, g3))
+        assert (rep.version, rep.field_version) == (2, 2) and rep.cache_hit
+        assert rep.cells == Planner(new).plan(a3, g3).cells and cut not in rep.cells
+    finally:
+        e.close()
+
+
 # ------------------------------------------------------------- over Zenoh
 @pytest.mark.parametrize("refresh", ["0.5", "0"])
 def test_racing_plans_and_acknowledged_updates(fresh_hub, cave, cave_planner, refresh):
