@@ -233,12 +233,19 @@ def dynamic(args: argparse.Namespace) -> int:
                 proc.terminate()
                 proc.wait(timeout=30)
     store = json.loads(DYN_JSON.read_text()) if DYN_JSON.is_file() else {}
-    store[args.label] = {
-        "command": " ".join(["python", "bench/loadtest.py", *sys.argv[1:]]),
-        "commit": subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=root or ROOT, capture_output=True,
-                                 text=True).stdout.strip(),
-        "when": time.strftime("%Y-%m-%d %H:%M"), "rows": rows,
-    }
+    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=root or ROOT, capture_output=True,
+                            text=True).stdout.strip()
+    command = " ".join(["python", "bench/loadtest.py", *sys.argv[1:]])
+    old = store.get(args.label)
+    if old is not None and old.get("commit") == commit:
+        # the same checkout measured in several shorter runs (say one per map size): a
+        # row of this run replaces the stored one of the same map and update rate only
+        new = {(r["map"], r["update_hz"]) for r in rows}
+        rows = sorted([r for r in old["rows"] if (r["map"], r["update_hz"]) not in new] + rows,
+                      key=lambda r: (int(r["map"].split("x")[0]), r["update_hz"]))
+        command = old["command"] if old["command"] == command else f"{old['command']}; {command}"
+    store[args.label] = {"command": command, "commit": commit, "when": time.strftime("%Y-%m-%d %H:%M"),
+                         "rows": rows}
     DYN_JSON.write_text(json.dumps(store, indent=1) + "\n", encoding="utf-8")
     section = [DYN_BEGIN, "## Dynamic maps: the update-rate dimension (issue 16)", "",
                f"`mu-loadtest --robots {args.dyn_robots} --rate {args.dyn_rate:g} --goals {args.dyn_goals} "
@@ -250,8 +257,8 @@ def dynamic(args: argparse.Namespace) -> int:
                "behind*: per plan, its version minus the version of the field it climbed; *field "
                "staleness*: the service's own measure of how long the climbed field had been superseded; "
                "*fields computed/s*: field solves of the service (on demand and in the background); "
-               "*invalid*: paths blocked in the version they state, or older than a version acknowledged "
-               "before the request was sent.  *load avg*: the 1-minute load average before and after the "
+               "*invalid*: paths blocked in the version they state (a cell, or a diagonal step the map's "
+               "corner rule forbids there), or older than a version acknowledged before the request was sent.  *load avg*: the 1-minute load average before and after the "
                "run (2 cores; service and load generator share them).", ""]
     for label, run in store.items():
         section += [f"### {label}", "", f"`{run['command']}` at {run['commit']} ({run['when']})", "",
