@@ -322,6 +322,8 @@ async def _worker(cfg: LoadConfig, inbox: Any, outbox: Any) -> None:
             next_at = time.monotonic() + rng.random() * period
             while True:
                 if period:
+                    if next_at >= stop_at:
+                        return  # its next request is after the end: done now, not a period later
                     now = time.monotonic()
                     if next_at > now:
                         await asyncio.sleep(next_at - now)
@@ -628,12 +630,13 @@ def _service_report(s0: dict[str, Any] | None, s1: dict[str, Any] | None, elapse
         "updates_applied": m1.get("updates_applied", 0) - m0.get("updates_applied", 0),
         "refactor": None, "staleness_ms": None, "refreshed": None,
     }
-    if "refactorizations" in m1 and m0.get("refactorizations") is not None:
+    f0, f1 = s0.get("freshness"), s1.get("freshness")
+    # (a service without ``freshness`` predates these counts: its zeros are defaults)
+    if f1 is not None and "refactorizations" in m1 and m0.get("refactorizations") is not None:
         n = m1["refactorizations"] - m0["refactorizations"]
         absorbed = m1["versions_absorbed"] - m0["versions_absorbed"]
         out["refactor"] = {"count": n, "versions": absorbed, "absorbed_mean": absorbed / n if n else 0.0,
                            "absorbed_max": m1["absorbed_max"]}
-    f0, f1 = s0.get("freshness"), s1.get("freshness")
     if f0 is not None and f1 is not None:
         # the service's window of its most recent 8192 plans (most of a run at 500/s)
         out["staleness_ms"] = dict(f1["ms_behind"])
