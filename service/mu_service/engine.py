@@ -460,18 +460,35 @@ class Engine:
             if fast:
                 raise _NotCached()
             planner, rv = slot.wait_ready(need, deadline)
+        if rv < version and any(planner.occupied[c] and not grid.occupied[c] for c in goals):
+            # a goal blocked in the newest factorized version but free in the newest one
+            # (freed since): no field of that factor reaches it; wait for the newest's
+            if fast:
+                raise _NotCached()
+            planner, rv = slot.wait_ready(version, deadline)
         labels = None
         stencil = getattr(req, "stencil", "uniform")
         if fast and (radius > 0 or stencil != "uniform"):
             raise _NotCached()  # variants may need building
-        if radius > 0 or stencil != "uniform":
-            try:
-                planner, labels = slot.variant(radius, planner, rv, stencil)
-            except PlannerError as exc:  # MEMORY_BUDGET_EXCEEDED above all
-                raise ServiceError(ErrorCode.from_name(exc.code), str(exc), budget_details(exc),
-                                   version=rv) from None
-        if radius > 0 or tol_cells > 0:
-            goals = footprint_goals(grid, planner, labels, start, goals, radius, tol_cells, rv)
+        base = planner
+        for _older in (True, False):
+            if radius > 0 or stencil != "uniform":
+                try:
+                    planner, labels = slot.variant(radius, base, rv, stencil)
+                except PlannerError as exc:  # MEMORY_BUDGET_EXCEEDED above all
+                    raise ServiceError(ErrorCode.from_name(exc.code), str(exc), budget_details(exc),
+                                       version=rv) from None
+            if radius > 0 or tol_cells > 0:
+                try:
+                    goals = footprint_goals(grid, planner, labels, start, goals, radius, tol_cells, rv)
+                except ServiceError:
+                    if rv >= version:
+                        raise
+                    # blocked by the inflation of the factorized version, which may be
+                    # older than the newest: only the newest version's may say so
+                    base, rv = slot.wait_ready(version, deadline)
+                    continue
+            break
         family = (slot.name, tuple(goals), radius, stencil)
         self.refresher.demand(family)
         t0 = time.perf_counter()

@@ -160,6 +160,50 @@ def test_a_stale_field_that_cannot_reach_the_start_is_not_the_last_word(engine, 
     assert (rep.version, rep.field_version) == (2, 2) and rep.cells == path
 
 
+@pytest.mark.parametrize("radius", [0.0, 0.15])
+def test_a_goal_freed_in_a_version_not_factorized_yet_waits_for_it(radius):
+    """A goal blocked in the newest factorized version but free in the newest version
+    (its factor held back), with no cached field to it: the older factor has no field
+    that reaches it, so the plan waits for the newest factor and answers from it, never
+    GOAL_OCCUPIED (seen in the Fleet test: a robot retried after its goal was freed got
+    GOAL_OCCUPIED from the older factor, the refresher having dropped the field it could
+    not re-solve).  With a robot radius, the same for a goal that the older version's
+    inflation blocks."""
+    from mu_service.planner import GridMap
+    from mu_service.planner.footprint import inflate, radius_to_cells
+
+    occ = np.zeros((24, 30), dtype=bool)
+    occ[:, 14] = True
+    occ[10:13, 14] = False  # two rooms and a door
+    room = GridMap(occ, resolution=0.1)
+    e = Engine(cache_mb=16, refresh_cpu=0.0)
+    try:
+        e.add_map("cave", room)
+        a, g = (12, 3), (5, 24)
+        kw = {"robot_radius": radius} if radius else {}
+        inflated = inflate(occ, radius_to_cells(radius, 0.1)) if radius else occ
+        expect = Planner(GridMap(inflated, resolution=0.1)).plan(a, g).cells
+        # the goal itself, or a cell beside it (its inflation then covers the goal)
+        block = [(5, 23)] if radius else [g]
+        ack = update(e, set_occupied=[list(c) for c in block])
+        wait_factor(e, ack.version)
+        assert s.decode(s.ErrorReply, plan(e, a, g, **kw).payload).name == "GOAL_OCCUPIED"
+        slot = e.maps["cave"]
+        with slot.refactor_lock:  # version 2 frees it again; its factor is held back
+            ack = update(e, set_free=[list(c) for c in block])
+            box: list = []
+            t = threading.Thread(target=lambda: box.append(plan(e, a, g, **kw)))
+            t.start()
+            t.join(0.5)
+            assert t.is_alive() and not box  # version 1's factor has no field to the goal
+        t.join(60)
+        rep = ok(box[0])
+        assert (rep.version, rep.field_version) == (2, 2)
+        assert rep.cells == expect
+    finally:
+        e.close()
+
+
 def test_fresh_waits_for_the_newest_field(engine, cave, cave_planner):
     (a, g), = reachable_pairs(cave, cave_planner, 1, seed=8, min_steps=20)
     path = ok(plan(engine, a, g)).cells
