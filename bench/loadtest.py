@@ -166,6 +166,8 @@ def dyn_row(rep: dict[str, Any], load: tuple[float, float]) -> dict[str, Any]:
         "map": f"{rep['map_shape'][0]}x{rep['map_shape'][1]}", "update_hz": rep["update_rate_hz"],
         "offered": rep["offered_per_s"], "plans_per_s": rep["throughput"], "served": rep["served_fraction"],
         "p50": rep["latency_ms"]["p50"], "p99": rep["latency_ms"]["p99"], "max": rep["latency_ms"]["max"],
+        "service_p50": rep["service_latency_ms"]["p50"], "service_p99": rep["service_latency_ms"]["p99"],
+        "cache_hits": rep["cache_hit_rate"],
         "behind": rep.get("field_versions_behind"), "staleness_ms": svc.get("staleness_ms"),
         "fields_per_s": svc.get("fields_per_s"), "refactor": svc.get("refactor"),
         "updates": rep["updates"]["applied"] if rep["updates"] else 0,
@@ -180,10 +182,10 @@ def _fmt(v: Any, spec: str = "g", none: str = "–") -> str:
 
 
 def dyn_table(rows: list[dict[str, Any]]) -> str:
-    head = ("| map | updates/s (applied) | plans/s of offered | p50 ms | p99 ms | max ms | "
-            "field versions behind p50 / p99 / max | field staleness ms p50 / p99 / max | fields computed/s | "
-            "refactorizations (versions absorbed: mean / max) | errors | invalid | load avg |\n"
-            "|---|---|---|---:|---:|---:|---|---|---:|---|---|---:|---|")
+    head = ("| map | updates/s (applied) | plans/s of offered | p50 ms | p99 ms | max ms | service p50 / p99 ms | "
+            "cache hits | field versions behind p50 / p99 / max | field staleness ms p50 / p99 / max | "
+            "fields computed/s | refactorizations (versions absorbed: mean / max) | errors | invalid | load avg |\n"
+            "|---|---|---|---:|---:|---:|---|---:|---|---|---:|---|---|---:|---|")
     out = [head]
     for r in rows:
         b, st, rf = r["behind"], r["staleness_ms"], r["refactor"]
@@ -192,8 +194,10 @@ def dyn_table(rows: list[dict[str, Any]]) -> str:
         refac = "–" if rf is None else f"{rf['count']} ({rf['absorbed_mean']:.1f} / {rf['absorbed_max']})"
         errs = ", ".join(f"{k} {v}" for k, v in r["errors"].items()) or "0"
         served = f"{r['plans_per_s']:,.0f} of {r['offered']:,.0f} ({r['served']:.1%})"
+        svc = "–" if r.get("service_p50") is None else f"{r['service_p50']:.2f} / {r['service_p99']:.2f}"
+        hits = "–" if r.get("cache_hits") is None else f"{r['cache_hits']:.0%}"
         out.append(f"| {r['map']} | {r['update_hz']:g} ({r['updates']}) | {served} | {r['p50']:.2f} | "
-                   f"{r['p99']:.2f} | {r['max']:.0f} | {behind} | {stale} | {_fmt(r['fields_per_s'], '.1f')} | "
+                   f"{r['p99']:.2f} | {r['max']:.0f} | {svc} | {hits} | {behind} | {stale} | {_fmt(r['fields_per_s'], '.1f')} | "
                    f"{refac} | {errs} | {r['invalid']}{'' if r['ok'] else ' (FAILED)'} | "
                    f"{r['load'][0]:.1f} → {r['load'][1]:.1f} |")
     return "\n".join(out)
@@ -253,7 +257,9 @@ def dynamic(args: argparse.Namespace) -> int:
                "`Berlin_0_512.map` (512²) and the same city at twice the resolution (1024²: each cell split "
                "into 2x2).  Obstacles (up to 3x3 cells, at most 4 at a time, added and removed) appear where "
                "robots drive: a quarter on a path a robot just received, the rest 1-3 cells beside one.  "
-               "*plans/s of offered*: successful plans per second against robots x rate; *field versions "
+               "*plans/s of offered*: successful plans per second against robots x rate; *p50, p99, max*: "
+               "the client's round trip; *service*: the service's own time, arrival to reply (the rest is "
+               "Zenoh and the load generator, which shares the 2 cores); *field versions "
                "behind*: per plan, its version minus the version of the field it climbed; *field "
                "staleness*: the service's own measure of how long the climbed field had been superseded; "
                "*fields computed/s*: field solves of the service (on demand and in the background); "
