@@ -316,7 +316,7 @@ print(json.dumps(dict(import_s=t1 - t0, first_s=t2 - t1, hash_s=t3 - t2, hwm=hwm
                                           check=True).stdout)
         res.update(first)
         from mu_service.planner import GridMap
-        from mu_service.planner import grid as G
+        from mu_service.planner import mapfiles as G
         from PIL import Image
 
         png = Path(tmp) / "building.pgm"
@@ -411,7 +411,10 @@ def table(results: list[dict[str, Any]], loadres: dict[str, Any] | None, args: a
                 + f"; map generated in {r['gen_s']:.0f} s, estimated in {r['estimate_s']:.1f} s"
                 + (f"; factor: {r['factor_info']}" if r.get("factor_info") else "")
                 + (f"; factor choice: {r['choice']}" if r.get("choice") else ""))
-    if loadres is not None:
+    if loadres is not None and "error" in loadres:
+        out.append("")
+        out.append(f"**Loading** the 6711x2394 building as a ROS YAML + PGM: failed ({loadres['error']}).")
+    elif loadres is not None:
         p = loadres["parts"]
         out.append("")
         out.append("**Loading** the 6711x2394 building as a ROS YAML + 8-bit PGM (trinary, unknown outside the "
