@@ -540,7 +540,7 @@ def main(argv: list[str] | None = None) -> int:
               f"connecting to {connect}; {args.workers} workers, cache {mib(engine.cache.capacity_bytes)}"
               + ("" if args.memory_mb is None else f", memory budget {mib(engine.budget.limit)} "
                  f"({mib(engine.budget.committed())} committed)"))
-    out.print(f"mu-service: ready; serving {', '.join(names)} on mu/maps/{{map}}/(plan|info|field|update), "
+    out.print(f"mu-service: ready; serving {', '.join(names)} on mu/maps/{{map}}/(plan|validate|info|field|grid|update), "
               f"status on mu/status"
               + ("" if args.no_replicas else f"; as replica {server.instance} on mu/replicas/{server.instance}/..."
                  + (f" (replica key {replica_key.fingerprint()})" if replica_key is not None
