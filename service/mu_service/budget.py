@@ -19,8 +19,9 @@ service fills the budget in this order:
    each admitted on its own estimate; the least recently used variants are dropped
    to make room, and a variant that still does not fit is refused
    (``MEMORY_BUDGET_EXCEEDED``);
-4. **the field cache** (when ``--cache-mb`` is not given): 256 MiB, or what is left
-   if less, but never below its floor.
+4. **the field cache** (when ``--cache-mb`` is not given): room for
+   :data:`CACHE_DEFAULT_FIELDS` fields of the largest map, at least 256 MiB and at
+   most 1 GiB, or what is left if less, but never below its floor.
 
 Without a budget (``memory_mb=None``) nothing is refused and the choices are the
 defaults (``keep_cells`` 6000, the requested cache), but the estimates and the
@@ -60,8 +61,14 @@ REESTIMATE_FREED = 1_000
 #: (``TreeOutgrown``: a leaf beyond 128 free cells), so that the new version is
 #: factorized afresh beside the old one: it is estimated and admitted as such
 OUTGROW_FREED = 100
-#: the field cache's default capacity when --cache-mb is not given
+#: the field cache's default capacity when --cache-mb is not given: room for
+#: CACHE_DEFAULT_FIELDS fields of the largest map (a fleet's goal stations, each in the
+#: newest version and the one before: the valid-now rule climbs older fields), at least
+#: DEFAULT_CACHE_BYTES and at most DEFAULT_CACHE_MAX_BYTES.  A flat 256 MiB holds 28
+#: fields of a 1024² map: 32 goals thrashed it (bench/results/loadtest.md, issue 16)
 DEFAULT_CACHE_BYTES = 256 << 20
+DEFAULT_CACHE_MAX_BYTES = 1 << 30
+CACHE_DEFAULT_FIELDS = 64
 #: a default cache keeps room for this many fields of the largest map, whatever else
 #: the budget holds (footprint variants may squeeze it down to that)
 CACHE_FLOOR_FIELDS = 4
@@ -230,7 +237,8 @@ class Budget:
     """The accounting behind ``--memory-mb``; see the module docstring.
 
     ``limit_bytes`` None: unlimited (everything is accounted, nothing refused).
-    ``cache_bytes`` None: the default cache (256 MiB), shrunk to fit; a number: an
+    ``cache_bytes`` None: the default cache (64 fields of the largest map, 256 MiB to
+    1 GiB), shrunk to fit; a number: an
     explicit cache, required.  ``baseline_bytes``: the process's own memory (see
     :func:`baseline_now`).  Thread-safe.
     """
@@ -282,7 +290,14 @@ class Budget:
         if self.limit is None or self.cache_explicit:
             return 0
         largest = max((a.est.field_bytes for a in maps.values()), default=0)
-        return min(self.cache_request, CACHE_FLOOR_FIELDS * largest)
+        return min(self._request(maps), CACHE_FLOOR_FIELDS * largest)
+
+    def _request(self, maps: dict[str, _MapAccount]) -> int:
+        """The cache asked for: ``--cache-mb``, else the default for these maps."""
+        if self.cache_explicit:
+            return self.cache_request
+        largest = max((a.est.field_bytes for a in maps.values()), default=0)
+        return max(DEFAULT_CACHE_BYTES, min(DEFAULT_CACHE_MAX_BYTES, CACHE_DEFAULT_FIELDS * largest))
 
     def _required(self, maps: dict[str, _MapAccount]) -> int:
         """What must fit: :meth:`_need` and the default cache's floor."""
@@ -290,8 +305,8 @@ class Budget:
 
     def _cache(self, maps: dict[str, _MapAccount]) -> int:
         if self.limit is None or self.cache_explicit:
-            return self.cache_request
-        return max(self._floor(maps), min(self.cache_request, self.limit - self._need(maps)))
+            return self._request(maps)
+        return max(self._floor(maps), min(self._request(maps), self.limit - self._need(maps)))
 
     @property
     def cache_bytes(self) -> int:

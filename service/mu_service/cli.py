@@ -93,7 +93,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                         "version 0, instead of refusing to start")
     p.add_argument("--workers", type=int, default=max(1, os.cpu_count() or 1), help="planning worker threads")
     p.add_argument("--cache-mb", type=float, default=None,
-                   help="field cache capacity (MiB; default 256, shrunk to fit --memory-mb)")
+                   help="field cache capacity (MiB; default: 64 fields of the largest map, 256 MiB to 1 GiB, "
+                        "shrunk to fit --memory-mb)")
     p.add_argument("--memory-mb", type=float, default=None, metavar="MB",
                    help="memory budget of the whole process (MiB): maps, factors, kept update matrices, "
                         "the field cache and robot footprint variants are chosen to fit it, and a map that "

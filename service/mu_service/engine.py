@@ -239,9 +239,9 @@ class Engine:
                 self.budget.forget(name)
                 raise
             self.budget.factorized(name, planner)
-            self.cache.resize(self.budget.cache_bytes)
         else:
             self.budget.adopt(name, planner)
+        self.cache.resize(self.budget.cache_bytes)  # the default cache grows with the largest map
         slot = MapSlot(self, name, grid, version, planner, self.update_capacity)
         self.maps[name] = slot
         slot.start()

@@ -139,6 +139,31 @@ def test_kept_update_matrices_follow_the_budget(berlin, est, limit_keep):
         engine.close()
 
 
+def test_the_default_cache_holds_a_fleets_goal_fields_of_the_largest_map():
+    """Without --cache-mb the cache has room for 64 fields of the largest map (32 goal
+    stations in two versions), 256 MiB to 1 GiB: a flat 256 MiB held 28 fields of a
+    1024² map, and 32 goals thrashed it (issue 16's load test)."""
+    from mu_service.budget import Budget
+
+    def default_cache(*shapes):
+        b = Budget(None, baseline_bytes=0)
+        b.admit_grids([(f"m{i}", np.zeros(sh, dtype=bool)) for i, sh in enumerate(shapes)])
+        return b.cache_bytes
+
+    assert default_cache() == default_cache((56, 64)) == 256 * MiB
+    assert default_cache((56, 64), (1024, 1024)) == 64 * 9 * 1024 * 1024  # 576 MiB
+    assert default_cache((4096, 4096)) == 1024 * MiB  # capped
+    assert Budget(None, baseline_bytes=0, cache_bytes=8 * MiB).cache_bytes == 8 * MiB  # --cache-mb wins
+    engine = Engine(baseline_bytes=0)
+    try:  # the engine's cache follows the maps it serves
+        assert status(engine).cache.capacity_bytes == 256 * MiB
+        engine.add_map("open", GridMap(np.zeros((700, 700), dtype=bool)))
+        st = status(engine)
+        assert st.cache.capacity_bytes == st.memory.cache_bytes == 64 * 9 * 700 * 700
+    finally:
+        engine.close()
+
+
 def test_field_cache_lives_inside_the_budget(berlin, est):
     room = 6 * est.field_bytes  # above the floor of a default cache (4 fields)
     engine = engine_for(need(est, 1000) + room)
