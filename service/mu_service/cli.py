@@ -300,7 +300,7 @@ def _port_hint(endpoint: str) -> str:
 
 
 #: Seconds of kernel loading after which the start says it is compiling them (loading
-#: them from the cache takes 0.5-2 s on a loaded 2-core machine; compiling them, 20-70 s).
+#: them from the cache takes 0.5-2 s on a loaded 2-core machine; compiling them, ~70 s).
 _COMPILE_NOTICE_S = 3.0
 
 
@@ -325,7 +325,7 @@ def warm_kernels(say: Any) -> float:
 
     def notice() -> None:
         if not done.wait(_COMPILE_NOTICE_S):
-            say(f"mu-service: compiling the planner's kernels (numba, first start only: up to about a minute); "
+            say(f"mu-service: compiling the planner's kernels (numba, first start only: about a minute or more); "
                 f"cached in {numba_cache_location()} for the next start")
 
     threading.Thread(target=notice, name="mu-compile-notice", daemon=True).start()
