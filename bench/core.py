@@ -118,6 +118,9 @@ def main() -> int:
     ap.add_argument("--out", type=Path, default=None, help="also write the table here (markdown)")
     args = ap.parse_args()
     names = args.only or (MAZES + GAME + RANDOM + STREET)
+    if not any((args.maps / n).exists() for n in names):
+        ap.error(f"none of the {len(names)} maps is in {args.maps} (the Moving AI maps of "
+                 f"../shared/benchmarks/movingai beside the checkout): pass --maps DIR")
     rng = np.random.default_rng(2026)
     Planner(np.zeros((4, 4), bool)).field((1, 1))  # JIT warm-up outside the timings
     head = ("| map | size | free | factor | fact s | B/cell | exact field ms | double ms | dijkstra ms "
