@@ -233,6 +233,11 @@ class _MapAccount:
         return max(self.est.resident(self.keep), self.actual)
 
 
+def _largest_field(maps: dict[str, _MapAccount]) -> int:
+    """Bytes of one cached field of the largest of ``maps`` (0 without maps)."""
+    return max((a.est.field_bytes for a in maps.values()), default=0)
+
+
 class Budget:
     """The accounting behind ``--memory-mb``; see the module docstring.
 
@@ -289,15 +294,13 @@ class Budget:
         largest map (footprint variants may squeeze the cache down to it)."""
         if self.limit is None or self.cache_explicit:
             return 0
-        largest = max((a.est.field_bytes for a in maps.values()), default=0)
-        return min(self._request(maps), CACHE_FLOOR_FIELDS * largest)
+        return min(self._request(maps), CACHE_FLOOR_FIELDS * _largest_field(maps))
 
     def _request(self, maps: dict[str, _MapAccount]) -> int:
         """The cache asked for: ``--cache-mb``, else the default for these maps."""
         if self.cache_explicit:
             return self.cache_request
-        largest = max((a.est.field_bytes for a in maps.values()), default=0)
-        return max(DEFAULT_CACHE_BYTES, min(DEFAULT_CACHE_MAX_BYTES, CACHE_DEFAULT_FIELDS * largest))
+        return max(DEFAULT_CACHE_BYTES, min(DEFAULT_CACHE_MAX_BYTES, CACHE_DEFAULT_FIELDS * _largest_field(maps)))
 
     def _required(self, maps: dict[str, _MapAccount]) -> int:
         """What must fit: :meth:`_need` and the default cache's floor."""
