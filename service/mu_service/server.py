@@ -92,12 +92,17 @@ CATCH_ALL_RING = 4096
 def build_config(config_file: str | None = None, listen: list[str] | None = None,
                  connect: list[str] | None = None, *, multicast: bool | None = None) -> zenoh.Config:
     """A Zenoh config: ``config_file`` if given, else an embedded peer on DEFAULT_ENDPOINT
-    with multicast scouting off.  ``listen`` / ``connect`` endpoints override the file's."""
+    with multicast scouting and shared memory off.  ``listen`` / ``connect`` endpoints
+    override the file's."""
     if config_file:
         conf = zenoh.Config.from_file(config_file)
     else:
         conf = zenoh.Config()
         conf.insert_json5("mode", json.dumps("peer"))
+        # No shared memory: Zenoh 1.x would otherwise create a 16 MiB pool in
+        # /dev/shm the first time a reply over 3 KiB goes to a peer on this host, and
+        # map segments that local peers (untrusted, like every peer) hand it.
+        conf.insert_json5("transport/shared_memory/enabled", "false")
         if multicast is None:
             multicast = False
         if not listen:
