@@ -138,6 +138,7 @@ class Planner:
         keep_cells: int | None = None,
         log_guard: Callable[["Planner", np.ndarray], None] | None = None,
         _factor: Any = None,
+        _moves: np.ndarray | None = None,
     ) -> None:
         if corners not in CORNER_RULES:
             raise InvalidRequest(f"unknown corner rule {corners!r}; expected one of {list(CORNER_RULES)}")
@@ -169,7 +170,7 @@ class Planner:
         #: the corner rule: "allow", "no-squeeze" or "forbid" (see operator.move_mask)
         self.corners = corners
         #: the automaton's events: bit d of moves[r, c] is the move NEIGHBOURS[d]
-        self.moves = move_mask(self.free, corners)
+        self.moves = move_mask(self.free, corners) if _moves is None else _moves
         #: decay rate of the field per cell of cost 252 (see mu_service.planner.costs)
         self.cost_weight = check_cost_weight(cost_weight)
         #: the diagonal of each free cell is dlut[level[r, c]] = 1 / (1 - k): 1 at cost 0
@@ -236,7 +237,16 @@ class Planner:
         flat = np.flatnonzero(self.free.ravel())
         self._free_cols = (flat % w).astype(np.int32)
         self._free_rows = np.searchsorted(flat, np.arange(self.shape[0] + 1) * w).astype(np.int64)
-        self._scratch = threading.local()
+        #: scratch of the solves, one [padded u, mantissas, exponents] per concurrent solve
+        #: (taken and given back under the lock; :meth:`updated` may hand one to the new
+        #: planner): warm memory instead of fresh pages for every planner's first field
+        self._upads: list[list[Any]] = []
+        self._upads_lock = threading.Lock()
+
+    def _free_index(self, r: int, c: int) -> int:
+        """Unknown index of the free cell (r, c) (row-major), without :attr:`index`."""
+        lo, hi = int(self._free_rows[r]), int(self._free_rows[r + 1])
+        return lo + int(np.searchsorted(self._free_cols[lo:hi], c))
 
     @property
     def index(self) -> np.ndarray:
@@ -305,32 +315,52 @@ class Planner:
                 raise InvalidRequest(f"changed omits {len(missing)} differing cells, e.g. {missing[0]}")
         t0 = time.perf_counter()
         factor: Any = None
+        moves = move_mask(free, self.corners)
         if not diff.size:
             factor = self.factor  # immutable: shared
         elif not np.any(free):
             factor = None
         elif isinstance(self.factor, SupernodalFactor):
             try:
-                factor = self.factor.updated(free, diff[:, 0], diff[:, 1], moves=move_mask(free, self.corners),
-                                             level=level, dlut=self.dlut)
+                factor = self.factor.updated(free, diff[:, 0], diff[:, 1], moves=moves, level=level, dlut=self.dlut)
             except TreeOutgrown:
                 factor = None
         elif self.factor.kind == "log":
             perm = nested_dissection(free)
             if self.log_guard is not None:  # a new log factor beside this one (same size to ~the change)
                 self.log_guard(self, perm)
-            A = self._operator(free, move_mask(free, self.corners), level)
+            A = self._operator(free, moves, level)
             factor = Factorization(A, perm, mode="log")
         if factor is None:
             p = Planner(grid_or_occupied, mode=self.mode, **kw)
         else:
-            p = Planner(grid_or_occupied, mode=self.mode, _factor=factor, **kw)
+            p = Planner(grid_or_occupied, mode=self.mode, _factor=factor, _moves=moves, **kw)
             p.factor_seconds = time.perf_counter() - t0
+            self._hand_scratch(p, diff)
         old = self._distance
         if old is not None:  # the obstacle distance, recomputed around the change only
             moved = np.argwhere(occ != self.occupied)
             p._distance = obstacle_distance_updated(old, occ, moved[:, 0], moved[:, 1]) if moved.size else old
         return p
+
+    def _hand_scratch(self, new: "Planner", changed: np.ndarray) -> None:
+        """Give one of this planner's idle solve scratches (padded u, extended vectors) to ``new`` (same shape; its
+        first field then writes warm memory instead of faulting in a fresh buffer).
+
+        Only a buffer no solve is using is taken (in use, it is not in the pool), and
+        it leaves this planner's pool: a buffer is never shared.  The cells that
+        ``new`` blocks (among ``changed``) are zeroed: the solves leave blocked cells
+        at 0 and never write them.
+        """
+        with self._upads_lock:
+            scratch = self._upads.pop() if self._upads else None
+        if scratch is None:
+            return
+        r, c = changed[:, 0], changed[:, 1]
+        gone = new.occupied[r, c]
+        scratch[0][r[gone] + 1, c[gone] + 1] = 0.0
+        with new._upads_lock:
+            new._upads.append(scratch)
 
     # ------------------------------------------------------------------ info
     @property
@@ -488,22 +518,36 @@ class Planner:
                     if (dr or dc) and not (0 <= rr < h and 0 <= cc < w and gmask[rr, cc]):
                         edge = True
             if edge:
-                src.append(int(self.index[r, c]))
+                src.append(self._free_index(r, c))
         if not src:  # cannot happen on a finite grid, kept for safety
-            src = [int(self.index[r, c]) for r, c in goals]
+            src = [self._free_index(r, c) for r, c in goals]
         log_mu = np.full(self.shape, -np.inf)
-        # u on the padded grid, reused per thread: the solve writes every free
-        # cell, the blocked cells and the padding stay 0
-        upad = getattr(self._scratch, "upad", None)
-        if upad is None:
-            upad = self._scratch.upad = np.zeros((h + 2, w + 2))
-        how, xm, xe = factor.solve_into(src, self._pos, log_mu.reshape(-1), self._pos_pad, upad.reshape(-1))
-        # goal cells are exactly u = 1 (goal-region interiors included)
-        for r, c in goals:
-            log_mu[r, c] = 0.0
-            upad[r + 1, c + 1] = 1.0
-        residual = float(K.residual_padded(log_mu, upad, self.moves, self.level, self.dlut, gmask, self._pos_pad,
-                                            xm, xe, self._free_rows, self._free_cols, *self.weights))
+        # u on the padded grid, reused: the solve writes every free cell, the
+        # blocked cells and the padding stay 0; one buffer per concurrent solve
+        with self._upads_lock:
+            scratch = self._upads.pop() if self._upads else None
+        if scratch is None:
+            scratch = [np.zeros((h + 2, w + 2)), None, None]
+        upad = scratch[0]
+        kw: dict[str, Any] = {}
+        if isinstance(factor, SupernodalFactor):
+            if scratch[1] is None or len(scratch[1]) < factor.n:  # room for a few more cells after updates
+                cap = factor.n + max(1024, factor.n >> 8)
+                scratch[1:] = [np.empty(cap), np.empty(cap, dtype=np.int64)]
+            kw["out"] = (scratch[1], scratch[2])
+        try:
+            how, xm, xe = factor.solve_into(src, self._pos, log_mu.reshape(-1), self._pos_pad, upad.reshape(-1),
+                                            **kw)
+            # goal cells are exactly u = 1 (goal-region interiors included)
+            for r, c in goals:
+                log_mu[r, c] = 0.0
+                upad[r + 1, c + 1] = 1.0
+            residual = float(K.residual_padded(log_mu, upad, self.moves, self.level, self.dlut, gmask,
+                                                self._pos_pad, xm, xe, self._free_rows, self._free_cols,
+                                                *self.weights))
+        finally:
+            with self._upads_lock:
+                self._upads.append(scratch)
         log_mu.setflags(write=False)
         gmask.setflags(write=False)
         return Field(

@@ -71,7 +71,8 @@ from ._memory import Progress as _Progress
 from ._memory import chunks as _chunks
 from ._parallel import Helper as _Helper
 from ._parallel import tiled_front as _tiled_front
-from ._symbolic import _affected_nodes, _compute_set, _stack_need, _symbolic, _tiles
+from ._symbolic import (_affected_nodes, _compute_set, _stack_need, _symbolic, _symbolic_update, _tiles,
+                        _tiles_update)
 from .ordering import LEAF, NDTree, nd_tree
 
 TINY = 1e-280
@@ -148,8 +149,14 @@ class SupernodalFactor:
             tree = nd_tree(self.free, self.LEAF, keep_empty=True)
         self.tree = tree
         self.keep_cells = int(keep_cells)
+        if _reuse is None:
+            sym = _symbolic(self.free, self.moves, tree.box, tree.kind, tree.line, tree.parent)
+        else:  # only the affected nodes' pivots and rings can differ
+            o = _reuse[0]
+            sym = _symbolic_update(self.free, self.moves, tree.box, tree.kind, tree.line, tree.parent, _reuse[1],
+                                   o.node_ptr, o.cells, o.ring_ptr, o.ring, o.child_ptr, o.child)
         (self.node_ptr, self.cells, self.ring_ptr, self.ring, self.child_ptr, self.child, self.sub,
-         self.L_off, self.cpos) = _symbolic(self.free, self.moves, tree.box, tree.kind, tree.line, tree.parent)
+         self.L_off, self.cpos) = sym
         nn = len(tree.kind)
         self.n = n = int(self.node_ptr[-1])
         if _reuse is not None:
@@ -166,10 +173,8 @@ class SupernodalFactor:
         self.iperm[self.perm] = np.arange(n)
         self.node_of = np.repeat(np.arange(nn, dtype=np.int32), np.diff(self.node_ptr))
         # elimination position of every ring cell (the solves' vectors are position-indexed)
-        where = np.empty(self.free.size, dtype=np.int64)
-        where[self.cells] = np.arange(n)
-        self.rpos = where[self.ring]
-        del where, cidx  # before the factorization's peak
+        self.rpos = self.cpos[self.ring]
+        del cidx  # before the factorization's peak
         self.tiny_node = np.zeros(nn, dtype=np.int64)
         #: fronts whose plain double factorization raised the underflow flag
         self.uflow = np.zeros(nn, dtype=np.bool_)
@@ -184,8 +189,13 @@ class SupernodalFactor:
         self._force_ext = int(_force_ext if _force_ext is not None else
                               (_reuse[0]._force_ext if _reuse is not None else 1 << 62))
         self.threads = int(threads)
-        self.tile_ptr, self.tbs, self.ntk = _tiles(self.node_ptr, self.cells, self.ring_ptr, self.ring, w,
-                                                   self.tile, self.JUMP)
+        if _reuse is None:
+            self.tile_ptr, self.tbs, self.ntk = _tiles(self.node_ptr, self.cells, self.ring_ptr, self.ring, w,
+                                                       self.tile, self.JUMP)
+        else:
+            self.tile_ptr, self.tbs, self.ntk = _tiles_update(self.node_ptr, self.cells, self.ring_ptr, self.ring, w,
+                                                              self.tile, self.JUMP, _reuse[1], _reuse[0].tile_ptr,
+                                                              _reuse[0].tbs, _reuse[0].ntk)
         nt = np.diff(self.tile_ptr)
         nr = nt - self.ntk
         self.EL_off = _offsets(nt * self.ntk)
@@ -586,8 +596,14 @@ class SupernodalFactor:
         return path, npath
 
     def solve_into(self, sources: Sequence[int], pos: np.ndarray, logmu_flat: np.ndarray,
-                   posu: np.ndarray, u_flat: np.ndarray) -> tuple[str, np.ndarray, np.ndarray]:
-        """As :meth:`~.factor.Factorization.solve_into` (sources are free-cell indices)."""
+                   posu: np.ndarray, u_flat: np.ndarray,
+                   out: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[str, np.ndarray, np.ndarray]:
+        """As :meth:`~.factor.Factorization.solve_into` (sources are free-cell indices).
+
+        ``out``: float64 and int64 buffers of at least :attr:`n` entries for the
+        returned mantissas and exponents (overwritten; one solve at a time each),
+        instead of new arrays.
+        """
         src = np.unique(np.asarray(sources, dtype=np.int64))
         if src.size == 0:
             raise ValueError("at least one source is required")
@@ -596,8 +612,13 @@ class SupernodalFactor:
         ps = self.iperm[src]
         _, yP, yR, mR, eR, mP, eP, cells_buf, log_buf = self._work()
         # position-indexed vectors: mantissa and binary exponent
-        Xm = np.zeros(self.n)
-        Xe = np.full(self.n, _ZE, dtype=np.int64)
+        if out is not None and len(out[0]) >= self.n and len(out[1]) >= self.n:
+            Xm, Xe = out[0][:self.n], out[1][:self.n]
+            Xm[:] = 0.0
+            Xe[:] = _ZE
+        else:
+            Xm = np.zeros(self.n)
+            Xe = np.full(self.n, _ZE, dtype=np.int64)
         if len(ps) == 1:
             self._forward(int(ps[0]), Xm, Xe)
         else:
