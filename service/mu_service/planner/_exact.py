@@ -210,7 +210,7 @@ def _assembled(j, i, c, k, sym, op, where, Ub, stack, coff, tl, xc):
         t = _find_ring(ring, cq, bc, where, i)
         if t < 0:
             continue
-        tt = _find_ring(ring, cq, bc, where, c)
+        tt = _find_ring(ring, cq, bc, where, np.int64(c))  # i's type: one compilation
         if tt < 0:
             continue
         o = coff[ci - child_ptr[j]]
@@ -229,7 +229,7 @@ def _lval(Ls, m, r, c, I, K, E, nt, tb, xk, xm, xe, x1):
         return abs(v), E[I, K]
     if x1 == 0:
         return 0.0, _ZA
-    x = _xfind(xk, 0, x1, _xkey(I, K, nt, r - tb[I], c - tb[K]))
+    x = _xfind(xk, np.int64(0), x1, _xkey(I, K, nt, r - tb[I], c - tb[K]))  # not a literal: one compilation
     if x < 0:
         return 0.0, _ZA
     return xm[x], xe[x]
@@ -311,8 +311,8 @@ def _resolve(j, I, J, k, m, b, Ls, F22, tb, nt, ntk, E, lossy, xcnt, rownz, coff
                 if rownz[r, Kp] == 0 or rownz[c, Kp] == 0:
                     continue
                 stats[3] += tb[Kp + 1] - tb[Kp]
-                am, ae = _pair_sum(am, ae, Ls, m, r, I, c, J, Kp, tb[Kp], tb[Kp + 1], E, nt, tb, xcnt, xk, xm, xe,
-                                   x1, fe)
+                am, ae = _pair_sum(am, ae, Ls, m, r, I, c, J, Kp, tb[Kp], np.int64(tb[Kp + 1]), E, nt, tb, xcnt, xk,
+                                   xm, xe, x1, fe)
             if J < ntk and clim > tb[J]:
                 stats[3] += clim - tb[J]
                 am, ae = _pair_sum(am, ae, Ls, m, r, I, c, J, J, tb[J], clim, E, nt, tb, xcnt, xk, xm, xe, x1, fe)

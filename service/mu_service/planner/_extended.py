@@ -120,7 +120,9 @@ def _ext_context(j, k, b, m, Ls, F22, tb, nt, ntk, coff, where):
             E[I, J] = ZERO
             lossy[I, J] = NOLOSS
             xcnt[I, J] = 0
-    return (j, k, b, m, Ls, F22, tb, nt, ntk, E, lossy, xcnt, rownz, cx, tof, coff, where)
+    # nt and ntk as int64 whatever the caller's integers: kernels taking them (and
+    # the tile indices ranging over them) are compiled once, not per integer type
+    return (j, k, b, m, Ls, F22, tb, np.int64(nt), np.int64(ntk), E, lossy, xcnt, rownz, cx, tof, coff, where)
 
 
 @njit(cache=True, nogil=True)
@@ -392,7 +394,7 @@ def _ext_diag(K, F, V, X, blas, fe, stats):
     nk = tb[K + 1] - c0
     feclear(under)
     if E[K, K] != 0 and E[K, K] != ZERO:
-        _scale_tile(Ls, c0 + c0 * m, m, nk, nk, True, E[K, K])
+        _scale_tile(Ls, c0 + c0 * m, m, nk, nk, np.bool_(True), E[K, K])  # not a literal: one compilation
     E[K, K] = 0
     iv[0] = m
     iv[1] = nk
@@ -436,7 +438,7 @@ def _ext_trsm(K, part, nparts, F, blas, fe):
         iv[2] = ni
         trsm(cp + 1, cp, cp + 2, cp + 3, iv[2:].ctypes.data, iv[1:].ctypes.data, dv.ctypes.data,
              Ls[c0 + c0 * m:].ctypes.data, iv.ctypes.data, Ls[off:].ctypes.data, iv.ctypes.data)
-        s, lost = _renorm(Ls, off, m, ni, nk, False)
+        s, lost = _renorm(Ls, off, m, ni, nk, np.bool_(False))  # not a literal: one compilation
         E[I, K] = ZERO if s == ZERO else E[I, K] + s
         if fetest(under) != 0 or xcnt[K, K] > 0:
             lossy[I, K] = max(lossy[I, K], Eb, E[I, K])
@@ -604,7 +606,8 @@ def _front_ext(F, V, blas, fe, stats):
     ``stats``: [lossy tiles, suspicious entries recomputed, exceptions, exact terms,
     updates skipped, zero recomputations, non-zero recomputations, resolved tiles]."""
     _ext_assemble(F, V)
-    X = (np.empty(16, dtype=np.int64), np.empty(16), np.empty(16, dtype=np.int64), 0)
+    # the count as int64, not the literal 0: the kernels taking X compile once
+    X = (np.empty(16, dtype=np.int64), np.empty(16), np.empty(16, dtype=np.int64), np.int64(0))
     ntk = F[8]
     for K in range(ntk):
         X, bad = _ext_diag(K, F, V, X, blas, fe, stats)
