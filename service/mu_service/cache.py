@@ -19,7 +19,7 @@ import threading
 import time
 from collections import OrderedDict
 from dataclasses import dataclass
-from typing import Any, Callable, Hashable
+from typing import Any, Callable, Hashable, Iterator
 
 __all__ = ["FieldCache", "CacheTimeout", "CacheStats"]
 
@@ -43,6 +43,13 @@ class CacheStats:
     def hit_rate(self) -> float:
         total = self.hits + self.misses + self.coalesced
         return self.hits / total if total else 0.0
+
+
+class _Abandoned(Exception):
+    """A batched computation gave up a key: its waiters compute it themselves."""
+
+
+_ABANDONED = _Abandoned()
 
 
 class _Flight:
@@ -115,25 +122,29 @@ class FieldCache:
         caller's in-flight computation; raises :class:`CacheTimeout` past it.
         Exceptions of ``compute`` propagate to every waiter and nothing is cached.
         """
-        with self._lock:
-            item = self._items.get(key)
-            if item is not None:
-                self._items.move_to_end(key)
-                self.hits += 1
-                return item[0], True
-            flight = self._flights.get(key)
-            owner = flight is None
+        while True:
+            with self._lock:
+                item = self._items.get(key)
+                if item is not None:
+                    self._items.move_to_end(key)
+                    self.hits += 1
+                    return item[0], True
+                flight = self._flights.get(key)
+                owner = flight is None
+                if owner:
+                    flight = _Flight()
+                    self._flights[key] = flight
+                    self.misses += 1
+                else:
+                    self.coalesced += 1
+            assert flight is not None
             if owner:
-                flight = _Flight()
-                self._flights[key] = flight
-                self.misses += 1
-            else:
-                self.coalesced += 1
-        assert flight is not None
-        if not owner:
+                break
             timeout = None if deadline is None else max(0.0, deadline - time.monotonic())
             if not flight.done.wait(timeout):
                 raise CacheTimeout("timed out waiting for an identical in-flight computation")
+            if flight.error is _ABANDONED:
+                continue  # a batch gave it up (compute_many): compute it here
             if flight.error is not None:
                 raise flight.error
             return flight.value, False
@@ -152,6 +163,50 @@ class FieldCache:
             self._insert(key, value)
         flight.done.set()
         return value, False
+
+    def compute_many(self, keys: list[Hashable],
+                     compute: Callable[[list[Hashable]], Iterator[tuple[Hashable, Any]]]) -> int:
+        """Compute several missing keys in one go (the background refresh's batches).
+
+        The keys neither cached nor in flight are taken as in flight at once (so a
+        :meth:`get_or_compute` of one of them waits for it instead of computing it
+        again) and passed to ``compute``, which yields ``(key, value)`` pairs; each
+        value is inserted, and its waiters woken, as soon as it is yielded.  The
+        waiters of a key it does not yield (every remaining one when it raises)
+        compute it themselves, as if nothing had been in flight.  Returns how many
+        values were inserted; exceptions of ``compute`` propagate to the caller only.
+        """
+        owned: dict[Hashable, _Flight] = {}
+        with self._lock:
+            for key in keys:
+                if key in self._items or key in self._flights or key in owned:
+                    continue
+                flight = _Flight()
+                self._flights[key] = flight
+                owned[key] = flight
+                self.misses += 1
+        if not owned:
+            return 0
+        done = 0
+        try:
+            for key, value in compute(list(owned)):
+                flight = owned.pop(key, None)  # type: ignore[assignment]
+                if flight is None:
+                    continue
+                flight.value = value
+                with self._lock:
+                    self.computed += 1
+                    self._flights.pop(key, None)
+                    self._insert(key, value)
+                flight.done.set()
+                done += 1
+        finally:
+            for key, flight in owned.items():
+                flight.error = _ABANDONED
+                with self._lock:
+                    self._flights.pop(key, None)
+                flight.done.set()
+        return done
 
     def _insert(self, key: Hashable, value: Any) -> None:
         size = self._sizeof(value)

@@ -30,7 +30,7 @@ import logging
 import threading
 import time
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any, Hashable
+from typing import TYPE_CHECKING, Any, Hashable, Iterator
 
 import numpy as np
 
@@ -44,6 +44,9 @@ log = logging.getLogger("mu_service")
 
 #: install times kept per map (versions further behind count as beyond any bound)
 INSTALL_HISTORY = 1024
+#: the most fields one refresh batch solves, and the most memory its work arrays take
+MAX_BATCH = 16
+BATCH_BYTES = 256 << 20
 
 
 def family_of(key: Hashable) -> tuple[Hashable, int]:
@@ -164,6 +167,8 @@ class Refresher:
         self.refreshed = 0
         self.cpu_seconds = 0.0
         self.urgent_refreshed = 0
+        #: batches solved (several fields in one pass over the factor)
+        self.batches = 0
         self._working = False
         self._thread: threading.Thread | None = None
 
@@ -246,12 +251,16 @@ class Refresher:
             demand[fam] = demand.get(fam, 0.0) + n
         self._demand = demand
 
-    def _next(self) -> tuple["MapSlot", Hashable, Hashable] | None:
-        """(slot, family, key of its cached entry) of the most pressing refresh, or None."""
+    def _next(self) -> list[tuple["MapSlot", Hashable, Hashable]]:
+        """(slot, family, key of its cached entry) of the most pressing refreshes: the
+        most pressing one, and with it (when its field can be solved in a batch: one
+        goal cell, no footprint, the uniform stencil) the next most pressing ones of
+        the same map that can, up to :func:`batch_size`; urgent ones are batched with
+        urgent ones only (they come out first).  Empty when there is nothing to do."""
         now = time.monotonic()
         self._decay(now)
         bounds = self.engine.bounds
-        best: tuple[tuple[int, int, float], Any] | None = None
+        ranked: list[tuple[tuple[int, int, float], Any]] = []
         for fam, key, v in self.engine.cache.families():
             slot = self.engine.maps.get(fam[0])  # type: ignore[index]
             if slot is None:
@@ -271,34 +280,36 @@ class Refresher:
             # requested first, and none starves)
             due = used >= 0.5
             score = (int(urgent), int(due), -float(v) if due else demand * (1.0 + min(ms, 1e12)))
-            if best is None or score > best[0]:
-                best = (score, (slot, fam, key))
-        return None if best is None else best[1]
+            ranked.append((score, (slot, fam, key)))
+        if not ranked:
+            return []
+        ranked.sort(key=lambda t: t[0], reverse=True)
+        top_score, top = ranked[0]
+        if not _batchable(top[1]):
+            return [top]
+        n = batch_size(int(getattr(top[0].planner, "n_free", 0)))
+        return [job for score, job in ranked if job[0] is top[0] and _batchable(job[1])
+                and score[0] == top_score[0]][:n]
 
     def _run(self) -> None:
-        engine = self.engine
         while True:
             with self._cond:
                 if self._stop:
                     return
-            job = None
+            jobs = []
             try:
-                job = self._next()
+                jobs = self._next()
             except Exception:
                 log.exception("field refresh: choosing the next field failed")
-            if job is None:
+            if not jobs:
                 with self._cond:
                     if not self._stop:
                         self._cond.wait(0.25)
                 continue
-            slot, fam, old_key = job
             t0 = time.thread_time()
             self._working = True
             try:
-                self._refresh(slot, fam, old_key)
-            except Exception as exc:  # e.g. the goal became occupied: drop the field
-                log.debug("field refresh of %r failed (%s); dropping it", fam, exc)
-                engine.cache.purge(lambda k: k == old_key)
+                self.refresh(jobs)
             finally:
                 with self._cond:
                     self._working = False
@@ -309,6 +320,22 @@ class Refresher:
                 with self._cond:
                     if not self._stop:
                         self._cond.wait(used * (1.0 / self.cpu_share - 1.0))
+
+    def refresh(self, jobs: list[tuple["MapSlot", Hashable, Hashable]]) -> None:
+        """Re-solve the fields of ``jobs`` (one of :meth:`_next`'s answers): several in
+        one batch, else one; a field that cannot be refreshed is dropped."""
+        if len(jobs) > 1:
+            try:
+                self._refresh_many(jobs[0][0], [(fam, key) for _slot, fam, key in jobs])
+                return
+            except Exception:
+                log.exception("batched field refresh failed; refreshing the first one alone")
+        slot, fam, old_key = jobs[0]
+        try:
+            self._refresh(slot, fam, old_key)
+        except Exception as exc:  # e.g. the goal became occupied: drop the field
+            log.debug("field refresh of %r failed (%s); dropping it", fam, exc)
+            self.engine.cache.purge(lambda k: k == old_key)
 
     def _refresh(self, slot: "MapSlot", fam: Hashable, old_key: Hashable) -> None:
         with slot.lock:
@@ -323,3 +350,49 @@ class Refresher:
             self._urgent.discard(fam)
         self.refreshed += 1
         self.urgent_refreshed += int(urgent)
+
+    def _refresh_many(self, slot: "MapSlot", jobs: list[tuple[Hashable, Hashable]]) -> None:
+        """Re-solve several single-goal fields of ``slot`` in one batch on its newest
+        factor (:meth:`~mu_service.planner.core.Planner.iter_fields`); each is cached
+        (and a plan waiting for it woken) as soon as it is ready.  A field whose goal
+        the newest factorized version blocks is dropped."""
+        with slot.lock:
+            planner, rv = slot.planner, slot.ready_version
+        keys: dict[Hashable, tuple[Hashable, tuple[int, int]]] = {}
+        for fam, old_key in jobs:
+            _name, goals, _radius, _stencil = fam  # type: ignore[misc]
+            goal = goals[0]
+            if planner.occupied[goal]:
+                self.engine.cache.purge(lambda k, old=old_key: k == old)
+                with self._cond:
+                    self._urgent.discard(fam)
+                continue
+            keys[(slot.name, rv, goals, 0.0, "uniform")] = (fam, goal)
+
+        def compute(todo: list[Hashable]) -> Iterator[tuple[Hashable, CachedField]]:
+            fields = planner.iter_fields([keys[k][1] for k in todo])
+            for key, field in zip(todo, fields):
+                yield key, CachedField(field, planner.free, planner.moves)
+                fam = keys[key][0]
+                with self._cond:
+                    urgent = fam in self._urgent
+                    self._urgent.discard(fam)
+                self.refreshed += 1
+                self.urgent_refreshed += int(urgent)
+
+        self.engine.cache.compute_many(list(keys), compute)
+        self.batches += 1
+
+
+def _batchable(fam: Hashable) -> bool:
+    """A family whose fields :meth:`Refresher._refresh_many` solves: one goal cell, no
+    footprint, the uniform stencil."""
+    _name, goals, radius, stencil = fam  # type: ignore[misc]
+    return len(goals) == 1 and radius == 0 and stencil == "uniform"
+
+
+def batch_size(n_free: int) -> int:
+    """Fields re-solved in one batch on a map of ``n_free`` free cells: 16, fewer on
+    large maps (the batch's work arrays take 32 bytes per free cell and field; at most
+    :data:`BATCH_BYTES`)."""
+    return max(1, min(MAX_BATCH, BATCH_BYTES // max(32 * n_free, 1)))

@@ -352,10 +352,12 @@ def test_refresh_order_invalid_fields_at_once_then_the_most_requested(cave, cave
         r = e.refresher
         assert r.status()["urgent_pending"] == 1 and r.pending() == 3
         order = []
-        while (job := r._next()) is not None:
-            order.append(job[1])
-            r._refresh(*job)
-        assert order == [fam[g3], fam[g1], fam[g2]]
+        while jobs := r._next():
+            order.append([job[1] for job in jobs])
+            r.refresh(jobs)
+        # the invalid one alone (urgent ones are batched with urgent ones only), then
+        # the other two in one batch, the most requested first
+        assert order == [[fam[g3]], [fam[g1], fam[g2]]]
         assert (r.refreshed, r.urgent_refreshed, r.pending()) == (3, 1, 0)
         new = cave.with_cells(occupied=[cut])
         rep = ok(plan(e, a3, g3))

@@ -30,7 +30,7 @@ from __future__ import annotations
 import numbers
 import threading
 import time
-from typing import Any, Callable, Iterable, Sequence
+from typing import Any, Callable, Iterable, Iterator, Sequence
 
 import numpy as np
 
@@ -502,6 +502,49 @@ class Planner:
                 self.factor = factor
                 self.factor_seconds += factor.seconds
 
+    def fields(self, goals: Sequence[Cell]) -> list[Field]:
+        """``[self.field(g) for g in goals]`` for single goal cells, solved together
+        where the factor allows it (:mod:`._multisolve`: one backward pass over a
+        supernodal factor for all of them); each field is accepted on its own
+        residual certificate as in :meth:`field` (one that fails it is solved again
+        by :meth:`field`, which may switch to the log-domain factor)."""
+        return list(self.iter_fields(goals))
+
+    def iter_fields(self, goals: Sequence[Cell]) -> Iterator[Field]:
+        """:meth:`fields` one by one, each as soon as it is ready (all goals are
+        checked first)."""
+        cells = [self._check(g, GoalOutsideMap, GoalOccupied, "goal") for g in goals]
+        factor = self.factor
+        if len(cells) < 2 or not isinstance(factor, SupernodalFactor):
+            for g in cells:
+                yield self.field(g)
+            return
+        from ._multisolve import solve_many_into
+
+        t0 = time.perf_counter()
+        h, w = self.shape
+        # u on the padded grid, from _field's pool (each solve writes every free cell)
+        with self._upads_lock:
+            scratch = self._upads.pop() if self._upads else None
+        if scratch is None:
+            scratch = [np.zeros((h + 2, w + 2)), None, None]
+        upad = scratch[0]
+        try:
+            for g, solved in zip(cells, solve_many_into(factor, [self._free_index(*g) for g in cells], self._pos,
+                                                        self._pos_pad, upad.reshape(-1))):
+                log_mu = np.full(self.shape, -np.inf)
+                xm, xe = solved(log_mu.reshape(-1))  # writes log mu and u
+                gmask = np.zeros(self.shape, dtype=bool)
+                gmask[g] = True
+                f = self._certify([g], gmask, log_mu, upad, xm, xe, "extended", factor, t0)
+                if factor.kind == "double" and not (f.residual <= 1e-9
+                                                    or f.residual <= residual_tolerance(f.log_mu)):
+                    f = self.field(g)
+                yield f
+        finally:
+            with self._upads_lock:
+                self._upads.append(scratch)
+
     def _field(self, goals: list[Cell], factor: Factorization, t0: float) -> Field:
         h, w = self.shape
         gmask = np.zeros(self.shape, dtype=bool)
@@ -548,6 +591,27 @@ class Planner:
         finally:
             with self._upads_lock:
                 self._upads.append(scratch)
+        log_mu.setflags(write=False)
+        gmask.setflags(write=False)
+        return Field(
+            log_mu=log_mu,
+            goals=tuple(goals),
+            residual=residual,
+            seconds=time.perf_counter() - t0,
+            method=f"{factor.kind}-factor/{how}-substitution",
+            goal_mask=gmask,
+        )
+
+    def _certify(self, goals: list[Cell], gmask: np.ndarray, log_mu: np.ndarray, upad: np.ndarray,
+                 xm: np.ndarray, xe: np.ndarray, how: str, factor: Any, t0: float) -> Field:
+        """The Field of a solve of :meth:`iter_fields` (log μ and u written), with its
+        residual certificate (as :meth:`_field`)."""
+        # goal cells are exactly u = 1 (goal-region interiors included)
+        for r, c in goals:
+            log_mu[r, c] = 0.0
+            upad[r + 1, c + 1] = 1.0
+        residual = float(K.residual_padded(log_mu, upad, self.moves, self.level, self.dlut, gmask, self._pos_pad,
+                                            xm, xe, self._free_rows, self._free_cols, *self.weights))
         log_mu.setflags(write=False)
         gmask.setflags(write=False)
         return Field(

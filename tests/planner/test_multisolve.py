@@ -1,0 +1,90 @@
+"""Several goals' fields in one pass over the supernodal factor (Planner.fields,
+planner._multisolve): each equals the single solve's field to rounding, certifies on
+its own, and the plain fronts take the BLAS and the loop branch alike."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from mu_service.planner import Planner
+from mu_service.planner import _multisolve
+from mu_service.planner.generate import maze, random_obstacles
+from mu_service.planner.supernodal import SupernodalFactor
+
+
+def assert_same_field(a, b, rtol=1e-11):
+    fa, fb = np.isfinite(a.log_mu), np.isfinite(b.log_mu)
+    assert np.array_equal(fa, fb)
+    scale = max(1.0, float(np.abs(b.log_mu[fb]).max()))
+    np.testing.assert_allclose(a.log_mu[fa], b.log_mu[fa], rtol=0, atol=rtol * scale)
+    assert a.goals == b.goals and np.array_equal(a.goal_mask, b.goal_mask)
+
+
+def two_rooms(n: int = 90) -> np.ndarray:
+    """Random obstacles and a wall that cuts off a room: goals on both sides, so every
+    field is exactly zero (log mu = -inf) on the other side."""
+    occ = random_obstacles(n, n, 0.25, seed=11)
+    occ[:, n // 3] = True
+    return occ
+
+
+def goals_of(occ: np.ndarray, k: int, seed: int) -> list[tuple[int, int]]:
+    free = np.argwhere(~occ)
+    rng = np.random.default_rng(seed)
+    return [tuple(map(int, free[i])) for i in rng.choice(len(free), k, replace=False)]
+
+
+@pytest.mark.parametrize("blas_min", [1, 10**9])
+def test_fields_equal_single_solves_and_certify(monkeypatch, blas_min):
+    monkeypatch.setattr(_multisolve, "BLAS_MIN", blas_min)  # every plain front by BLAS, or none
+    occ = two_rooms()
+    p = Planner(occ)
+    assert isinstance(p.factor, SupernodalFactor)
+    goals = goals_of(occ, 9, seed=3)
+    cols = occ.shape[1] // 3
+    assert any(c < cols for _r, c in goals) and any(c > cols for _r, c in goals)
+    batch = p.fields(goals)
+    assert len(batch) == len(goals)
+    for g, f in zip(goals, batch):
+        single = p.field(g)
+        assert f.residual < 1e-9
+        assert_same_field(f, single)
+        assert f.log_mu[g] == 0.0
+        # the paths they give are the same, step by step
+        start = goals_of(occ, 1, seed=g[0] * 1000 + g[1])[0]
+        if np.isfinite(single.log_mu[start]):
+            assert p.plan(start, g, field=f).cells == p.plan(start, g, field=single).cells
+    # the batch's work arrays are reused: a second, smaller batch is still right
+    for g, f in zip(goals[:3], p.fields(goals[:3])):
+        assert_same_field(f, p.field(g))
+
+
+def test_fields_on_extended_fronts_equal_the_log_domain_reference():
+    occ = maze(60, 1, seed=3)  # 1-cell corridors: fronts in extended range, outputs far below double range
+    p = Planner(occ, mode="double")
+    assert p.factor.isext.any()
+    ref = Planner(occ, mode="log")
+    free = [tuple(map(int, x)) for x in np.argwhere(~occ)]
+    goals = [free[0], free[len(free) // 2], free[-1], free[len(free) // 5]]
+    batch = p.fields(goals)
+    assert p.factor.redone > 0  # fronts solved term by term or redone exactly, column by column
+    for g, f in zip(goals, batch):
+        assert f.residual < 1e-9
+        assert f.log_mu[np.isfinite(f.log_mu)].min() < -700  # far beyond double range
+        assert_same_field(f, ref.field(g))
+        assert_same_field(f, p.field(g))
+
+
+def test_fields_check_every_goal_first():
+    occ = two_rooms(40)
+    p = Planner(occ)
+    blocked = tuple(map(int, np.argwhere(occ)[0]))
+    from mu_service.planner.errors import GoalOccupied
+
+    with pytest.raises(GoalOccupied):
+        p.fields(goals_of(occ, 2, seed=1) + [blocked])
+    # a log-domain factor (no batch) gives the single solves
+    q = Planner(occ, mode="log")
+    for g, f in zip(goals_of(occ, 3, seed=2), q.fields(goals_of(occ, 3, seed=2))):
+        assert_same_field(f, q.field(g), rtol=0)
