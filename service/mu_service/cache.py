@@ -53,12 +53,14 @@ _ABANDONED = _Abandoned()
 
 
 class _Flight:
-    __slots__ = ("done", "value", "error")
+    __slots__ = ("done", "value", "error", "batch")
 
-    def __init__(self) -> None:
+    def __init__(self, batch: bool = False) -> None:
         self.done = threading.Event()
         self.value: Any = None
         self.error: BaseException | None = None
+        #: taken by compute_many (its value comes when the whole batch's pass is done)
+        self.batch = batch
 
 
 def _nbytes(value: Any) -> int:
@@ -115,12 +117,15 @@ class FieldCache:
             return [(fam, k, v) for fam, (k, v) in self._newest.items()]
 
     def get_or_compute(self, key: Hashable, compute: Callable[[], Any],
-                       deadline: float | None = None) -> tuple[Any, bool]:
+                       deadline: float | None = None, *, join_batch: bool = True) -> tuple[Any, bool]:
         """``(value, hit)``; ``hit`` is True when no computation was needed by this call.
 
         ``deadline`` (``time.monotonic()`` seconds) bounds the wait for another
         caller's in-flight computation; raises :class:`CacheTimeout` past it.
         Exceptions of ``compute`` propagate to every waiter and nothing is cached.
+        With ``join_batch`` False, a key in flight in a :meth:`compute_many` batch
+        is computed here instead of waited for (one field alone is ready sooner
+        than the batch's pass over all of them).
         """
         while True:
             with self._lock:
@@ -131,15 +136,24 @@ class FieldCache:
                     return item[0], True
                 flight = self._flights.get(key)
                 owner = flight is None
+                alone = not owner and flight.batch and not join_batch  # type: ignore[union-attr]
                 if owner:
                     flight = _Flight()
                     self._flights[key] = flight
+                    self.misses += 1
+                elif alone:
                     self.misses += 1
                 else:
                     self.coalesced += 1
             assert flight is not None
             if owner:
                 break
+            if alone:
+                value = compute()
+                with self._lock:
+                    self.computed += 1
+                    self._insert(key, value)
+                return value, False
             timeout = None if deadline is None else max(0.0, deadline - time.monotonic())
             if not flight.done.wait(timeout):
                 raise CacheTimeout("timed out waiting for an identical in-flight computation")
@@ -181,7 +195,7 @@ class FieldCache:
             for key in keys:
                 if key in self._items or key in self._flights or key in owned:
                     continue
-                flight = _Flight()
+                flight = _Flight(batch=True)
                 self._flights[key] = flight
                 owned[key] = flight
                 self.misses += 1

@@ -41,7 +41,6 @@ Around the engine: :mod:`mu_service.slot` (one map's versions, factor and thread
 
 from __future__ import annotations
 
-import io
 import logging
 import math
 import threading
@@ -75,7 +74,7 @@ from mu_service.budget import Budget, baseline_now, build_planner
 from mu_service.cache import CacheTimeout, FieldCache
 from mu_service.checks import check_cells, footprint_goals, to_cell
 from mu_service.refresh import CachedField, Refresher, StalenessBounds, StaleWindow, family_of
-from mu_service.responses import Response, ServiceError, error_bytes
+from mu_service.responses import Response, ServiceError, error_bytes, field_png
 from mu_service.slot import MapSlot
 from mu_service.stats import Stats
 from mu_service.store import StateError, StateStore, set_aside
@@ -511,7 +510,8 @@ class Engine:
                     planner, labels = slot.variant(radius, planner, rv, stencil)
             key, fv = (slot.name, rv, tuple(goals), radius, stencil), rv
             try:
-                cf, hit = self.cache.get_or_compute(key, lambda: CachedField.solve(planner, goals), deadline)
+                cf, hit = self.cache.get_or_compute(key, lambda: CachedField.solve(planner, goals), deadline,
+                                                    join_batch=False)
             except CacheTimeout as exc:
                 raise ServiceError(ErrorCode.TIMEOUT, str(exc), version=rv) from None
             except PlannerError as exc:  # MEMORY_BUDGET_EXCEEDED: a switch to the log factor refused
@@ -706,7 +706,7 @@ class Engine:
         if req.format == "f32":
             data = sub.astype("<f4").tobytes()
         else:
-            data = _field_png(sub)
+            data = field_png(sub)
         return packb({
             "protocol": PROTOCOL_VERSION, "map": slot.name, "id": req.id, "version": rv,
             "goals": list(field.goals), "shape": list(sub.shape), "downsample": k, "format": req.format,
@@ -799,16 +799,3 @@ def _world_points(grid: Any, cells: Sequence[tuple[int, int]] | np.ndarray) -> l
     ys = oy + (grid.occupied.shape[0] - 1 - arr[:, 0] + 0.5) * res
     return list(zip(xs.tolist(), ys.tolist()))
 
-
-def _field_png(sub: np.ndarray) -> bytes:
-    from PIL import Image
-
-    finite = np.isfinite(sub)
-    img = np.zeros(sub.shape, dtype=np.uint8)
-    if finite.any():
-        lo, hi = float(sub[finite].min()), float(sub[finite].max())
-        span = hi - lo if hi > lo and math.isfinite(hi - lo) else 1.0
-        img[finite] = (1 + np.round(254 * (sub[finite] - lo) / span)).astype(np.uint8)
-    buf = io.BytesIO()
-    Image.fromarray(img, mode="L").save(buf, format="PNG")
-    return buf.getvalue()

@@ -287,6 +287,55 @@ def test_field_cache_waiter_times_out():
     t.join()
 
 
+class _Sized:
+    def __init__(self, n):
+        self.nbytes = n
+
+    def __eq__(self, other):
+        return isinstance(other, _Sized) and other.nbytes == self.nbytes
+
+
+def test_field_cache_batch_wakes_each_waiter_when_its_key_is_ready():
+    """compute_many takes its keys in flight: a waiter of a key gets the batch's value as
+    soon as it is yielded (before the batch ends); a key the batch gives up is computed
+    by its waiter; join_batch=False computes it at once instead of waiting."""
+    V = _Sized
+    c = FieldCache(1000)
+    c.get_or_compute("cached", lambda: V(10))
+    first_out, release = threading.Event(), threading.Event()
+    got: dict = {}
+
+    def compute(keys):
+        assert keys == ["a", "b", "c"]  # "cached" is cached: not the batch's
+        yield "a", V(11)
+        first_out.set()
+        assert release.wait(10)
+        yield "b", V(12)
+        # "c" is given up
+
+    def run(name, fn):
+        threads.append(threading.Thread(target=lambda: got.setdefault(name, fn())))
+        threads[-1].start()
+
+    threads: list = []
+    run("n", lambda: c.compute_many(["a", "cached", "b", "c"], compute))
+    assert first_out.wait(10)
+    # "a" is ready while the batch still runs
+    assert c.get_or_compute("a", lambda: V(99)) == (V(11), True)
+    run("b", lambda: c.get_or_compute("b", lambda: V(98)))  # waits for the batch's value
+    run("c", lambda: c.get_or_compute("c", lambda: V(13)))  # waits, then computes it itself
+    while c.stats().coalesced < 2:  # both wait on the batch's flights
+        threading.Event().wait(0.001)
+    # a caller that does not join batches computes "b" itself at once
+    assert c.get_or_compute("b", lambda: V(97), join_batch=False) == (V(97), False)
+    release.set()
+    for t in threads:
+        t.join(10)
+    assert got["n"] == 2
+    assert got["b"] == (V(12), False)
+    assert got["c"] == (V(13), False) and c.get("c") == V(13)
+
+
 def test_dispatcher_overload_is_reported_not_dropped(engine):
     d = Dispatcher(engine, workers=1, capacity=1)
     gate, taken = threading.Event(), threading.Event()
