@@ -1,6 +1,7 @@
 """Several goals' fields in one pass over the supernodal factor (Planner.fields,
 planner._multisolve): each equals the single solve's field to rounding, certifies on
-its own, and the plain fronts take the BLAS and the loop branch alike."""
+its own, on plain and extended fronts, with exact zeros (another component) and
+exact redos."""
 
 from __future__ import annotations
 
@@ -8,7 +9,6 @@ import numpy as np
 import pytest
 
 from mu_service.planner import Planner
-from mu_service.planner import _multisolve
 from mu_service.planner.generate import maze, random_obstacles
 from mu_service.planner.supernodal import SupernodalFactor
 
@@ -35,9 +35,7 @@ def goals_of(occ: np.ndarray, k: int, seed: int) -> list[tuple[int, int]]:
     return [tuple(map(int, free[i])) for i in rng.choice(len(free), k, replace=False)]
 
 
-@pytest.mark.parametrize("blas_min", [1, 10**9])
-def test_fields_equal_single_solves_and_certify(monkeypatch, blas_min):
-    monkeypatch.setattr(_multisolve, "BLAS_MIN", blas_min)  # every plain front by BLAS, or none
+def test_fields_equal_single_solves_and_certify():
     occ = two_rooms()
     p = Planner(occ)
     assert isinstance(p.factor, SupernodalFactor)

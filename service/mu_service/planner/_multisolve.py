@@ -6,7 +6,10 @@ forward pass from the goal's node to the root, then a full backward pass
 right-hand side, so it is bound by memory bandwidth (about 25 ms for the 77 MB factor
 of a 512² map).  :func:`solve_many_into` runs the backward pass for ``R`` goals at
 once: each front's block is read once and applied to ``R`` columns (the inner loop
-runs over the right-hand sides, contiguous in memory).
+runs over the right-hand sides, contiguous in memory).  Most of the factor's entries
+are in small fronts (a 512² map: 58% in fronts of fewer than 1024 entries), so the
+fronts are solved by loops rather than BLAS (dgemm/dtrsm per front were no faster
+there, measured).
 
 The numerics are those of the single solve, column by column: each right-hand side
 has its own front scale (its largest input exponent), its own acceptance test
@@ -27,13 +30,9 @@ from typing import Any, Callable, Iterator, Sequence
 import numpy as np
 from numba import njit
 
-from ._blas import _DGEMM, _DTRSM, _SingleThreadedBlas
 from ._solves import _P2N, _SAFE, _ZE, _add_aligned, _backward_node_ext, _output_pos, _put
 
 __all__ = ["solve_many_into"]
-
-#: fronts with at least this many factor entries (k x m) go through BLAS (dgemm, dtrsm)
-BLAS_MIN = 1024
 
 
 @njit(cache=True, nogil=True)
@@ -68,7 +67,7 @@ def _redo_exact(Lx, k, m, mP, eP, mR, eR):
 
 
 @njit(cache=True, nogil=True)
-def _backward_multi(node_ptr, ring_ptr, rpos, Lb, XM, XE, tl, xc, mx, blas, blas_min):
+def _backward_multi(node_ptr, ring_ptr, rpos, Lb, XM, XE, tl, xc, mx):
     """In place ``L^T X = Z`` for the R columns of (XM, XE) (position-major: XM[p, r]).
     Returns the number of (front, column) pairs redone exactly or term by term."""
     n, R = XM.shape
@@ -81,13 +80,6 @@ def _backward_multi(node_ptr, ring_ptr, rpos, Lb, XM, XE, tl, xc, mx, blas, blas
     E = np.empty(R, dtype=np.int64)
     ok = np.empty(R, dtype=np.bool_)
     s = np.empty(R)
-    zp = np.empty(mx * R)
-    zr = np.empty(mx * R)
-    trsm, gemm = blas
-    chars = np.array([ord('L'), ord('R'), ord('T'), ord('N')], dtype=np.uint8)
-    cp = chars.ctypes.data
-    iv = np.zeros(4, dtype=np.int32)
-    dv = np.array([1.0, -1.0])
     m1P = np.empty(mx)
     e1P = np.empty(mx, dtype=np.int64)
     m1R = np.empty(mx)
@@ -144,84 +136,40 @@ def _backward_multi(node_ptr, ring_ptr, rpos, Lb, XM, XE, tl, xc, mx, blas, blas
                     XM[p0 + t, r] = m1P[t]
                     XE[p0 + t, r] = e1P[t]
             continue
-        if k * m >= blas_min:
-            # Z_P -= L_RP^T Y_R (dgemm), then L_PP^T Y_P = Z_P (dtrsm): column-major
-            # (k x R) and (b x R) blocks, each column at its own scale
+        for t in range(b):
             for r in range(R):
-                Er = E[r]
-                for t in range(b):
-                    d = Er - eR[t, r]
-                    zr[t + r * b] = mR[t, r] * _P2N[d] if d <= 1100 else 0.0
-                for t in range(k):
-                    d = Er - eP[t, r]
-                    zp[t + r * k] = mP[t, r] * _P2N[d] if d <= 1100 else 0.0
-            iv[0] = m
-            iv[1] = k
-            iv[2] = b
-            iv[3] = R
-            if b > 0:
-                gemm(cp + 2, cp + 3, iv[1:].ctypes.data, iv[3:].ctypes.data, iv[2:].ctypes.data, dv[1:].ctypes.data,
-                     Lx[k:].ctypes.data, iv.ctypes.data, zr.ctypes.data, iv[2:].ctypes.data, dv.ctypes.data,
-                     zp.ctypes.data, iv[1:].ctypes.data)
-            trsm(cp, cp, cp + 2, cp + 3, iv[1:].ctypes.data, iv[3:].ctypes.data, dv.ctypes.data,
-                 Lx.ctypes.data, iv.ctypes.data, zp.ctypes.data, iv[1:].ctypes.data)
-            chars[0] = ord('L')  # keeps ``chars`` alive past the calls above
+                d = E[r] - eR[t, r]
+                yR[t, r] = mR[t, r] * _P2N[d] if d <= 1100 else 0.0
+        for t in range(k):
             for r in range(R):
-                ok[r] = E[r] != _ZE
-                for t in range(k):
-                    yP[t, r] = zp[t + r * k]
-                if not ok[r]:
-                    continue
-                # the single solve's acceptance test, column by column from the last
-                for c in range(k - 1, -1, -1):
-                    v = yP[c, r]
-                    if v >= _SAFE:
-                        continue
+                d = E[r] - eP[t, r]
+                yP[t, r] = mP[t, r] * _P2N[d] if d <= 1100 else 0.0
+        for r in range(R):
+            ok[r] = E[r] != _ZE
+        for c in range(k - 1, -1, -1):
+            base = c * m
+            for r in range(R):
+                s[r] = 0.0
+            for i in range(c + 1, k):
+                lv = Lx[base + i]
+                for r in range(R):
+                    s[r] += lv * yP[i, r]
+            for t in range(b):
+                lv = Lx[base + k + t]
+                for r in range(R):
+                    s[r] += lv * yR[t, r]
+            dg = Lx[base + c]
+            for r in range(R):
+                v = (yP[c, r] - s[r]) / dg
+                yP[c, r] = v
+                if ok[r] and not v >= _SAFE:
                     if v != 0.0 or mP[c, r] != 0.0:
                         ok[r] = False
-                        break
-                    base = c * m
+                        continue
                     for i in range(c + 1, m):  # an exact zero only if every term has a zero factor
                         if Lx[base + i] != 0.0 and (yP[i, r] if i < k else mR[i - k, r]) != 0.0:
                             ok[r] = False
                             break
-                    if not ok[r]:
-                        break
-        else:
-            for t in range(b):
-                for r in range(R):
-                    d = E[r] - eR[t, r]
-                    yR[t, r] = mR[t, r] * _P2N[d] if d <= 1100 else 0.0
-            for t in range(k):
-                for r in range(R):
-                    d = E[r] - eP[t, r]
-                    yP[t, r] = mP[t, r] * _P2N[d] if d <= 1100 else 0.0
-            for r in range(R):
-                ok[r] = E[r] != _ZE
-            for c in range(k - 1, -1, -1):
-                base = c * m
-                for r in range(R):
-                    s[r] = 0.0
-                for i in range(c + 1, k):
-                    lv = Lx[base + i]
-                    for r in range(R):
-                        s[r] += lv * yP[i, r]
-                for t in range(b):
-                    lv = Lx[base + k + t]
-                    for r in range(R):
-                        s[r] += lv * yR[t, r]
-                dg = Lx[base + c]
-                for r in range(R):
-                    v = (yP[c, r] - s[r]) / dg
-                    yP[c, r] = v
-                    if ok[r] and not v >= _SAFE:
-                        if v != 0.0 or mP[c, r] != 0.0:
-                            ok[r] = False
-                            continue
-                        for i in range(c + 1, m):  # an exact zero only if every term has a zero factor
-                            if Lx[base + i] != 0.0 and (yP[i, r] if i < k else mR[i - k, r]) != 0.0:
-                                ok[r] = False
-                                break
         for r in range(R):
             if E[r] == _ZE:
                 continue
@@ -307,9 +255,8 @@ def solve_many_into(factor: Any, sources: Sequence[int], pos: np.ndarray, posu: 
         path, npath = factor._forward(int(ps[r]), xm, xe)
         _move_path(path, npath, factor.node_ptr, xm, xe, XM, XE, r)
     mx = int(max(np.diff(factor.node_ptr).max(initial=1), np.diff(factor.ring_ptr).max(initial=1)))
-    with _SingleThreadedBlas():
-        factor.redone = _backward_multi(factor.node_ptr, factor.ring_ptr, factor.rpos, factor.Lb, XM, XE,
-                                        factor._tl(), factor._xc(), mx, (_DTRSM, _DGEMM), BLAS_MIN)
+    factor.redone = _backward_multi(factor.node_ptr, factor.ring_ptr, factor.rpos, factor.Lb, XM, XE,
+                                    factor._tl(), factor._xc(), mx)
     _transpose(XM, XE, XMt, XEt)
     for r in range(R):
         def write(logmu: np.ndarray, r: int = r) -> tuple[np.ndarray, np.ndarray]:
