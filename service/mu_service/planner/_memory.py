@@ -11,6 +11,7 @@ progress reports proportional to the expected time (an ETA that means something)
 
 from __future__ import annotations
 
+import mmap
 import threading
 from dataclasses import dataclass
 from typing import Callable
@@ -22,6 +23,31 @@ from ._symbolic import _stack_need
 
 #: bytes of the scratch arrays every solve thread keeps (see SupernodalFactor._work)
 _SOLVE_VECTORS = 7
+
+
+#: arrays from this size on get a mapping of their own in :func:`empty_small_pages`
+_OWN_MAPPING = 4 << 20
+
+
+def empty_small_pages(n: int, dtype: type = np.float64) -> np.ndarray:
+    """``np.empty(n, dtype)``, for memory a map update touches for the first time,
+    in an anonymous private mapping of its own without transparent huge pages.
+
+    numpy asks for huge pages (``madvise``) on large arrays.  On this VM the guest
+    returns free 2 MiB blocks to the host (virtio-balloon free page reporting), so
+    a huge-page fault usually lands on memory the host must fault in again: 0.1 to
+    0.9 s per 280 MiB, erratically, against a steady 0.1 to 0.2 s with 4 kiB pages
+    from the guest's free lists (bench/results/scale.md).  The blocks of an update
+    are a small part of the factor, so the solves' TLB hardly notices.  The mapping
+    is freed with the array (its buffer).  Small arrays, and platforms without
+    anonymous mappings, get ``np.empty``.
+    """
+    nbytes = int(n) * np.dtype(dtype).itemsize
+    if nbytes < _OWN_MAPPING or not hasattr(mmap, "MAP_ANONYMOUS"):
+        return np.empty(int(n), dtype=dtype)
+    buf = mmap.mmap(-1, nbytes, flags=mmap.MAP_PRIVATE | mmap.MAP_ANONYMOUS,
+                    prot=mmap.PROT_READ | mmap.PROT_WRITE)
+    return np.frombuffer(buf, dtype=dtype, count=int(n))
 
 
 def node_seconds(k: np.ndarray, b: np.ndarray) -> np.ndarray:

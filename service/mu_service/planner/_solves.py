@@ -458,6 +458,32 @@ def _output_pos(Xm, Xe, mg, eg, pos, logmu_flat, posu, u_flat):
 
 
 @njit(cache=True, nogil=True)
+def _grid_positions(free, pos):
+    """Where the solves write and the certificate reads, in one pass: each unknown's
+    flat index in the one-cell padded grid (``pos``: its flat grid index), and the
+    free cells row by row (their columns and the rows' pointers into them)."""
+    h, w = free.shape
+    pos_pad = np.empty(len(pos), dtype=np.int64)
+    for k in range(len(pos)):
+        pos_pad[k] = pos[k] + (pos[k] // w) * 2 + w + 3
+    rows = np.zeros(h + 1, dtype=np.int64)
+    for r in range(h):
+        t = 0
+        for c in range(w):
+            if free[r, c]:
+                t += 1
+        rows[r + 1] = rows[r] + t
+    cols = np.empty(rows[h], dtype=np.int32)
+    t = 0
+    for r in range(h):
+        for c in range(w):
+            if free[r, c]:
+                cols[t] = c
+                t += 1
+    return pos_pad, rows, cols
+
+
+@njit(cache=True, nogil=True)
 def _solve_plain(node_ptr, ring_ptr, rpos, Lb, x, yR):
     """Plain double ``L L^T x = b`` in place (position-indexed), for comparison:
     the same front loops as the exact solves, without exponents or checks."""

@@ -232,6 +232,22 @@ def _symbolic_update(free, moves, box, kind, line, parent, affected, old_node_pt
 
 
 @njit(cache=True, nogil=True)
+def _free_order(free_flat, cpos, n):
+    """``perm`` (the free-cell index, row-major, of each elimination position) and its
+    inverse ``iperm``; every free cell is an unknown (``cpos`` >= 0)."""
+    perm = np.empty(n, dtype=np.int64)
+    iperm = np.empty(n, dtype=np.int64)
+    rank = 0
+    for cell in range(len(free_flat)):
+        if free_flat[cell]:
+            p = cpos[cell]
+            perm[p] = rank
+            iperm[rank] = p
+            rank += 1
+    return perm, iperm
+
+
+@njit(cache=True, nogil=True)
 def _stack_need(order, ring_ptr, child_ptr, child, has_u, keep, compute):
     """Largest transient update-matrix stack for processing ``order``."""
     sp = 0

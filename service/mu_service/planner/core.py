@@ -45,6 +45,7 @@ from .errors import (
 )
 from .factor import Factorization
 from .field import Field
+from ._solves import _grid_positions
 from .supernodal import ExtendedBudgetExceeded, SupernodalFactor, TreeOutgrown
 from .metrics import obstacle_distance, obstacle_distance_updated
 from .costs import DEFAULT_COST_WEIGHT, as_cost_array, blocked_by_cost, check_cost_weight, cost_levels, diagonal_table
@@ -231,12 +232,8 @@ class Planner:
         # flat grid position of each permuted unknown (plain and one-cell padded grid)
         cells = getattr(self.factor, "cells", None)
         self._pos = cells if cells is not None else np.flatnonzero(self.free.ravel())[perm]
-        w = self.shape[1]
-        self._pos_pad = self._pos + (self._pos // w) * 2 + w + 3
-        # the free cells row by row (the certificate's scan): columns and row pointers
-        flat = np.flatnonzero(self.free.ravel())
-        self._free_cols = (flat % w).astype(np.int32)
-        self._free_rows = np.searchsorted(flat, np.arange(self.shape[0] + 1) * w).astype(np.int64)
+        # ... and the free cells row by row (the certificate's scan): columns and row pointers
+        self._pos_pad, self._free_rows, self._free_cols = _grid_positions(self.free, self._pos)
         #: scratch of the solves, one [padded u, mantissas, exponents] per concurrent solve
         #: (taken and given back under the lock; :meth:`updated` may hand one to the new
         #: planner): warm memory instead of fresh pages for every planner's first field

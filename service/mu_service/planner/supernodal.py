@@ -66,13 +66,13 @@ from ._blas import (_DGEMM, _DPOTRF, _DSYRK, _DTRSM, _FE_CLEAR, _FE_TEST, FE_UND
 from ._fronts import _block_list, _copy_list, _count_tiny, _flatten, _numeric, _views
 from ._solves import (_ZE, _backward_pos, _forward_pos, _log_to_pos, _output_pos, _path_cells, _plain_blocks,
                       _solve_plain)
-from ._memory import FactorEstimate, index_bytes, plan, transient_bytes, _update_path_entries
+from ._memory import FactorEstimate, empty_small_pages, index_bytes, plan, transient_bytes, _update_path_entries
 from ._memory import Progress as _Progress
 from ._memory import chunks as _chunks
 from ._parallel import Helper as _Helper
 from ._parallel import tiled_front as _tiled_front
-from ._symbolic import (_affected_nodes, _compute_set, _stack_need, _symbolic, _symbolic_update, _tiles,
-                        _tiles_update)
+from ._symbolic import (_affected_nodes, _compute_set, _free_order, _stack_need, _symbolic, _symbolic_update,
+                        _tiles, _tiles_update)
 from .ordering import LEAF, NDTree, nd_tree
 
 TINY = 1e-280
@@ -167,14 +167,10 @@ class SupernodalFactor:
         self.has_u = (b > 0) & (self.sub > 0)
         self.keep = self.has_u & (self.sub >= self.keep_cells)
         # free-cell (row-major) index of every cell, and the elimination order in it
-        cidx = np.cumsum(self.free.ravel(), dtype=np.int64) - 1
-        self.perm = cidx[self.cells]
-        self.iperm = np.empty(n, dtype=np.int64)
-        self.iperm[self.perm] = np.arange(n)
+        self.perm, self.iperm = _free_order(self.free.ravel(), self.cpos, n)
         self.node_of = np.repeat(np.arange(nn, dtype=np.int32), np.diff(self.node_ptr))
         # elimination position of every ring cell (the solves' vectors are position-indexed)
         self.rpos = self.cpos[self.ring]
-        del cidx  # before the factorization's peak
         self.tiny_node = np.zeros(nn, dtype=np.int64)
         #: fronts whose plain double factorization raised the underflow flag
         self.uflow = np.zeros(nn, dtype=np.bool_)
@@ -278,11 +274,13 @@ class SupernodalFactor:
         ``parallel`` (and two threads), large tiled fronts share their tiles with a
         helper thread (:mod:`._parallel`)."""
         need = _stack_need(order, self.ring_ptr, self.child_ptr, self.child, self.has_u, keep, compute)
-        stack = np.empty(max(int(need), 1))
+        # a partial refactorization's transients: first-touch memory (see empty_small_pages)
+        empty = empty_small_pages if Lb is not None else np.empty
+        stack = empty(max(int(need), 1))
         b = np.diff(self.ring_ptr)[order]
         nk = b[~keep[order]] if len(order) else b
-        scratch = np.empty(max(int((nk ** 2).max(initial=1)), 1))
-        where = np.empty(self.free.size, dtype=np.int64)
+        scratch = empty(max(int((nk ** 2).max(initial=1)), 1))
+        where = empty(self.free.size, dtype=np.int64)
         stats = np.zeros(8, dtype=np.int64)
         sym = (self.node_ptr, self.cells, self.cpos, self.ring_ptr, self.ring, self.child_ptr, self.child,
                self.has_u, keep)
@@ -425,14 +423,14 @@ class SupernodalFactor:
 
         offL = offsets(np.where(affected, Lsz, 0))
         self.Lb = _copy_list(old.Lb)
-        _views(np.empty(int(offL[-1])), offL, aff_nodes, self.Lb)
+        _views(empty_small_pages(int(offL[-1])), offL, aff_nodes, self.Lb)
         offU = offsets(np.where(affected & keep, b2, 0))
         self.Ub = _copy_list(old.Ub)
-        _views(np.empty(int(offU[-1])), offU, aff_nodes, self.Ub)
+        _views(empty_small_pages(int(offU[-1])), offU, aff_nodes, self.Ub)
         if redo_nodes.size:
             work = _copy_list(self.Lb)
             offR = offsets(np.where(compute & ~affected, Lsz, 0))
-            _views(np.empty(int(offR[-1])), offR, redo_nodes, work)
+            _views(empty_small_pages(int(offR[-1])), offR, redo_nodes, work)
         else:
             work = self.Lb
         order = np.flatnonzero(compute).astype(np.int64)
