@@ -108,3 +108,22 @@ def test_fields_of_a_planner_with_shared_fronts_certify(monkeypatch, share_small
         np.testing.assert_allclose(f.log_mu[fin], g.log_mu[fin], rtol=0, atol=1e-11 * np.abs(g.log_mu[fin]).max())
     assert p.verify() == "double"
 
+
+
+@pytest.mark.parametrize("occ", [maze(100, 1, seed=3), random_obstacles(180, 150, 0.25, seed=4)],
+                         ids=["maze", "random"])
+def test_the_two_thread_back_substitution_is_bitwise_the_one_thread_one(occ: np.ndarray,
+                                                                         monkeypatch: pytest.MonkeyPatch) -> None:
+    """Large maps split the back substitution below the top fronts between two threads
+    (SupernodalFactor.PARALLEL_SOLVE); forced here on small maps: the same fields, bit
+    for bit, single goals and goal sets, extended fronts included (the maze)."""
+    p = Planner(occ, mode="double")
+    free = np.argwhere(~occ)
+    goals = [tuple(free[0]), tuple(free[len(free) // 2]), [tuple(free[3]), tuple(free[-4])]]
+    serial = [p.field(g) for g in goals]
+    monkeypatch.setattr(SupernodalFactor, "PARALLEL_SOLVE", 0)
+    for g, ref in zip(goals, serial):
+        f = p.field(g)
+        assert np.array_equal(f.log_mu, ref.log_mu) and f.residual == ref.residual
+    top, mid = p.factor._split
+    assert 0 < mid < top < len(p.factor.node_ptr) - 1  # both halves and the top are non-empty

@@ -306,8 +306,11 @@ def _forward_pos(gp, j0, node_ptr, ring_ptr, rpos, parent, Lb, Xm, Xe, path, yP,
 
 
 @njit(cache=True, nogil=True)
-def _backward_pos(node_ptr, ring_ptr, rpos, Lb, Xm, Xe, yP, yR, mR, eR, mP, eP, tl, xc):
-    """In-place ``L^T x = z`` (x, z >= 0, position-indexed mantissa/exponent).
+def _backward_pos(node_ptr, ring_ptr, rpos, Lb, Xm, Xe, yP, yR, mR, eR, mP, eP, tl, xc, lo, hi):
+    """In-place ``L^T x = z`` (x, z >= 0, position-indexed mantissa/exponent) on the
+    fronts ``lo <= j < hi``, last first: whole subtrees (a postorder range) whose
+    ancestors are done; two such disjoint ranges may run at once (they write
+    their own pivots and read only their ancestors').
 
     Each front runs in double scaled by its largest input exponent; it is
     accepted when every output is at least ``_SAFE`` of that scale (anything
@@ -315,9 +318,8 @@ def _backward_pos(node_ptr, ring_ptr, rpos, Lb, Xm, Xe, yP, yR, mR, eR, mP, eP, 
     term has a zero factor), and redone term by term with per-entry exponents
     otherwise.  Returns the number of fronts redone.
     """
-    nn = len(node_ptr) - 1
     redone = 0
-    for j in range(nn - 1, -1, -1):
+    for j in range(hi - 1, lo - 1, -1):
         p0 = node_ptr[j]
         k = node_ptr[j + 1] - p0
         if k == 0:
@@ -407,6 +409,35 @@ def _backward_pos(node_ptr, ring_ptr, rpos, Lb, Xm, Xe, yP, yR, mR, eR, mP, eP, 
             Xm[p0 + t] = mP[t]
             Xe[p0 + t] = eP[t]
     return redone
+
+
+@njit(cache=True, nogil=True)
+def _solve_split(parent, child_ptr, child, L_off):
+    """Where the back substitution splits between two threads: below the first node
+    (from the root down) with two or more children, its children's subtrees in two
+    postorder ranges of about equal factor size.  Returns (top, mid): the fronts
+    ``[top, nn)`` first, then ``[0, mid)`` and ``[mid, top)`` at once; (nn, 0) when
+    the tree does not branch."""
+    nn = len(parent)
+    first = np.arange(nn)
+    for j in range(nn):
+        pj = parent[j]
+        if pj >= 0 and first[j] < first[pj]:
+            first[pj] = first[j]
+    j = nn - 1
+    while child_ptr[j + 1] - child_ptr[j] == 1:
+        j = child[child_ptr[j]]
+    if child_ptr[j + 1] - child_ptr[j] == 0 or first[j] != 0:
+        return nn, 0
+    best = L_off[j]
+    mid = 0
+    for ci in range(child_ptr[j], child_ptr[j + 1] - 1):  # split after child ci
+        e = child[ci] + 1
+        worst = max(L_off[e] - L_off[0], L_off[j] - L_off[e])
+        if worst < best:
+            best = worst
+            mid = e
+    return j, mid
 
 
 @njit(cache=True, nogil=True)

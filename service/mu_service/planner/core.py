@@ -45,6 +45,7 @@ from .errors import (
 )
 from .factor import Factorization
 from .field import Field
+from ._memory import empty_small_pages
 from ._solves import _grid_positions
 from .supernodal import ExtendedBudgetExceeded, SupernodalFactor, TreeOutgrown
 from .metrics import obstacle_distance, obstacle_distance_updated
@@ -561,7 +562,9 @@ class Planner:
                 src.append(self._free_index(r, c))
         if not src:  # cannot happen on a finite grid, kept for safety
             src = [self._free_index(r, c) for r, c in goals]
-        log_mu = np.full(self.shape, -np.inf)
+        # a new grid per field, first-touch memory more often than not (see empty_small_pages)
+        log_mu = empty_small_pages(h * w).reshape(self.shape)
+        log_mu.fill(-np.inf)
         # u on the padded grid, reused: the solve writes every free cell, the
         # blocked cells and the padding stay 0; one buffer per concurrent solve
         with self._upads_lock:

@@ -54,6 +54,7 @@ from __future__ import annotations
 
 import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 from typing import Callable, Sequence
 
 import numpy as np
@@ -65,7 +66,7 @@ from ._blas import (_DGEMM, _DPOTRF, _DSYRK, _DTRSM, _FE_CLEAR, _FE_TEST, FE_UND
                     _SingleThreadedBlas)
 from ._fronts import _block_list, _copy_list, _count_tiny, _flatten, _numeric, _views
 from ._solves import (_ZE, _backward_pos, _forward_pos, _log_to_pos, _output_pos, _path_cells, _plain_blocks,
-                      _solve_plain)
+                      _solve_plain, _solve_split)
 from ._memory import FactorEstimate, empty_small_pages, index_bytes, plan, transient_bytes, _update_path_entries
 from ._memory import Progress as _Progress
 from ._memory import chunks as _chunks
@@ -124,6 +125,8 @@ class SupernodalFactor:
     TILED_MIN = 768
     #: tiled fronts of at least this many variables share their tiles between two threads
     PARALLEL_MIN = 768
+    #: factors of at least this many unknowns split their back substitution between two threads
+    PARALLEL_SOLVE = 1_500_000
 
     def __init__(self, free: np.ndarray, *, tree: NDTree | None = None, keep_cells: int = 6000,
                  threads: int = 2, progress: Progress | None = None, stencil: str = "uniform",
@@ -245,6 +248,7 @@ class SupernodalFactor:
                               + transient + _CTOR_TEMP * self.free.size)
         self.seconds = time.perf_counter() - t0
         self._local = threading.local()
+        self._split: tuple[int, int] | None = None  # see _backward
         if progress is not None:
             progress(1.0)
 
@@ -634,8 +638,7 @@ class SupernodalFactor:
                 if logc[a] != -np.inf:
                     z[idx] = np.logaddexp(z[idx], vals + logc[a])
             _log_to_pos(z, Xm, Xe)
-        self.redone = _backward_pos(self.node_ptr, self.ring_ptr, self.rpos, self.Lb, Xm, Xe,
-                                    yP, yR, mR, eR, mP, eP, self._tl(), self._xc())
+        self.redone = self._backward(Xm, Xe)
         if len(ps) == 1:
             g = int(ps[0])
             mg, eg = float(Xm[g]), int(Xe[g])
@@ -646,6 +649,32 @@ class SupernodalFactor:
             logmu_flat[pos[ps]] = 0.0
             u_flat[posu[ps]] = 1.0
         return "extended", Xm, Xe
+
+    def _backward(self, Xm: np.ndarray, Xe: np.ndarray) -> int:
+        """The back substitution; on large maps the two halves of the tree below the top
+        fronts run at once, the second on a pool thread with its own scratch."""
+        nn = len(self.node_ptr) - 1
+        args = (self.node_ptr, self.ring_ptr, self.rpos, self.Lb, Xm, Xe)
+
+        def run(lo: int, hi: int) -> int:
+            yP, yR, mR, eR, mP, eP = self._work()[1:7]
+            return int(_backward_pos(*args, yP, yR, mR, eR, mP, eP, self._tl(), self._xc(), lo, hi))
+
+        if self.n < self.PARALLEL_SOLVE or self.threads < 2:
+            return run(0, nn)
+        if self._split is None:
+            self._split = tuple(int(v) for v in _solve_split(self.tree.parent, self.child_ptr, self.child,
+                                                             self.L_off))
+        top, mid = self._split
+        redone = run(top, nn)
+        if mid <= 0:
+            return redone + run(0, top)
+        fut = _solve_pool().submit(run, mid, top)
+        try:
+            redone += run(0, mid)
+        finally:
+            redone += fut.result()
+        return redone
 
     def solve_log_sources(self, sources: Sequence[int]) -> np.ndarray:
         """``log u`` over the unknowns (original order) for a set of sources."""
@@ -663,6 +692,20 @@ class SupernodalFactor:
         out = np.empty(self.n)
         out[self.perm] = x
         return out
+
+
+_POOL: ThreadPoolExecutor | None = None
+_POOL_LOCK = threading.Lock()
+
+
+def _solve_pool() -> ThreadPoolExecutor:
+    """The pool threads that take the second half of large back substitutions (one per
+    concurrent solve of the process at most: a solve waits for its half)."""
+    global _POOL
+    with _POOL_LOCK:
+        if _POOL is None:
+            _POOL = ThreadPoolExecutor(max_workers=4, thread_name_prefix="mu-solve")
+        return _POOL
 
 
 @njit(cache=True, nogil=True)
