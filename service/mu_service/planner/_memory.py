@@ -25,8 +25,10 @@ from ._symbolic import _stack_need
 _SOLVE_VECTORS = 7
 
 
-#: arrays from this size on get a mapping of their own in :func:`empty_small_pages`
-_OWN_MAPPING = 4 << 20
+#: arrays from this size on get a mapping of their own in :func:`empty_small_pages`: the
+#: size from which glibc's malloc maps every request afresh anyway (its largest dynamic
+#: mmap threshold); smaller arrays may come warm from the heap
+_OWN_MAPPING = 32 << 20
 
 
 def empty_small_pages(n: int, dtype: type = np.float64) -> np.ndarray:
@@ -39,8 +41,9 @@ def empty_small_pages(n: int, dtype: type = np.float64) -> np.ndarray:
     0.9 s per 280 MiB, erratically, against a steady 0.1 to 0.2 s with 4 kiB pages
     from the guest's free lists (bench/results/scale.md).  The blocks of an update
     are a small part of the factor, so the solves' TLB hardly notices.  The mapping
-    is freed with the array (its buffer).  Small arrays, and platforms without
-    anonymous mappings, get ``np.empty``.
+    is freed with the array (its buffer).  Arrays below 32 MiB (which malloc may
+    serve from memory the process just freed) and platforms without anonymous
+    mappings get ``np.empty``.
     """
     nbytes = int(n) * np.dtype(dtype).itemsize
     if nbytes < _OWN_MAPPING or not hasattr(mmap, "MAP_ANONYMOUS"):
