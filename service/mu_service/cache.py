@@ -170,13 +170,17 @@ class FieldCache:
                 self._flights.pop(key, None)
             flight.done.set()
             raise
+        self._land(key, flight, value)
+        return value, False
+
+    def _land(self, key: Hashable, flight: "_Flight", value: Any) -> None:
+        """Insert the value a flight computed and wake its waiters."""
         flight.value = value
         with self._lock:
             self.computed += 1
             self._flights.pop(key, None)
             self._insert(key, value)
         flight.done.set()
-        return value, False
 
     def compute_many(self, keys: list[Hashable],
                      compute: Callable[[list[Hashable]], Iterator[tuple[Hashable, Any]]]) -> int:
@@ -207,12 +211,7 @@ class FieldCache:
                 flight = owned.pop(key, None)  # type: ignore[assignment]
                 if flight is None:
                     continue
-                flight.value = value
-                with self._lock:
-                    self.computed += 1
-                    self._flights.pop(key, None)
-                    self._insert(key, value)
-                flight.done.set()
+                self._land(key, flight, value)
                 done += 1
         finally:
             for key, flight in owned.items():

@@ -581,31 +581,15 @@ class Planner:
         try:
             how, xm, xe = factor.solve_into(src, self._pos, log_mu.reshape(-1), self._pos_pad, upad.reshape(-1),
                                             **kw)
-            # goal cells are exactly u = 1 (goal-region interiors included)
-            for r, c in goals:
-                log_mu[r, c] = 0.0
-                upad[r + 1, c + 1] = 1.0
-            residual = float(K.residual_padded(log_mu, upad, self.moves, self.level, self.dlut, gmask,
-                                                self._pos_pad, xm, xe, self._free_rows, self._free_cols,
-                                                *self.weights))
+            return self._certify(goals, gmask, log_mu, upad, xm, xe, how, factor, t0)
         finally:
             with self._upads_lock:
                 self._upads.append(scratch)
-        log_mu.setflags(write=False)
-        gmask.setflags(write=False)
-        return Field(
-            log_mu=log_mu,
-            goals=tuple(goals),
-            residual=residual,
-            seconds=time.perf_counter() - t0,
-            method=f"{factor.kind}-factor/{how}-substitution",
-            goal_mask=gmask,
-        )
 
     def _certify(self, goals: list[Cell], gmask: np.ndarray, log_mu: np.ndarray, upad: np.ndarray,
                  xm: np.ndarray, xe: np.ndarray, how: str, factor: Any, t0: float) -> Field:
-        """The Field of a solve of :meth:`iter_fields` (log μ and u written), with its
-        residual certificate (as :meth:`_field`)."""
+        """The Field of a solve (log μ and u written, by :meth:`_field` or
+        :meth:`iter_fields`), with its residual certificate."""
         # goal cells are exactly u = 1 (goal-region interiors included)
         for r, c in goals:
             log_mu[r, c] = 0.0
