@@ -61,13 +61,24 @@ def test_update_peak_bounds_an_update():
     assert 0 < q.factor.peak_bytes <= est.update_peak
 
 
-def test_progress_is_monotone_and_ends_at_one():
+def test_progress_is_monotone_and_ends_at_one(monkeypatch):
+    from mu_service.planner.supernodal import SupernodalFactor
+
     occ = random_obstacles(300, 300, 0.2, seed=6)
     calls: list[float] = []
+    # pieces of any size, as in a factorization long enough for ~200 reports
+    monkeypatch.setattr(SupernodalFactor, "PIECE_MIN_S", 0.0)
     Planner(occ, progress=calls.append)
     assert 20 <= len(calls) <= 210
     assert all(a <= b for a, b in zip(calls, calls[1:]))
     assert calls[-1] == 1.0 and 0.0 < calls[0] < 0.2
+    # by default this short factorization runs in few pieces (each call of the numeric
+    # kernel types its arguments first), still monotone and ending at 1
+    monkeypatch.undo()
+    few: list[float] = []
+    Planner(occ, progress=few.append)
+    assert 1 <= len(few) < len(calls) // 2, (len(few), len(calls))
+    assert all(a <= b for a, b in zip(few, few[1:])) and few[-1] == 1.0
 
 
 def test_log_guard_runs_before_the_log_domain_factor_and_may_refuse():

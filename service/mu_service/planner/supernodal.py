@@ -125,6 +125,8 @@ class SupernodalFactor:
     TILED_MIN = 768
     #: tiled fronts of at least this many variables share their tiles between two threads
     PARALLEL_MIN = 768
+    #: a reported factorization runs its fronts in pieces of at least this many expected seconds
+    PIECE_MIN_S = 0.02
     #: factors of at least this many unknowns split their back substitution between two threads
     PARALLEL_SOLVE = 1_500_000
 
@@ -309,10 +311,13 @@ class SupernodalFactor:
                 lo = i + 1
             if lo < len(order):
                 pieces.append((order[lo:], 0.0 if secs is None else float(secs[order[lo:]].sum())))
-        elif report is None or secs is None:
-            pieces = [(order, 0.0)]
+        elif report is None or secs is None or report.fn is None:
+            pieces = [(order, 0.0)]  # nobody to report to: one call (each call re-types its arguments)
         else:
-            pieces = _chunks(order, secs, report.total / 200)
+            # about 200 reports, in pieces of at least PIECE_MIN_S expected seconds: a
+            # call types its ~40 arguments first (~0.2 ms), which 200 pieces of a small
+            # map's factorization turned into most of its time
+            pieces = _chunks(order, secs, max(report.total / 200, self.PIECE_MIN_S))
         helper = _Helper() if big is not None and big.any() else None
         if helper is not None:
             with self._stats_lock:
