@@ -275,8 +275,9 @@ class SupernodalFactor:
              bid: int = 0, report: "_Progress | None" = None, secs: np.ndarray | None = None,
              parallel: bool = False) -> int:
         """Factor ``order`` (postorder) in this thread; returns the bytes of its transient
-        arrays (update-matrix stack, scratch front, scatter map).  With ``report``, the
-        order runs in pieces of about 1/200 of the expected time, each reported.  With
+        arrays (update-matrix stack, scratch front, scatter map).  With a ``report`` that
+        reports somewhere, the order runs in pieces of about 1/200 of the expected time
+        (at least :attr:`PIECE_MIN_S`), each reported; else in one call.  With
         ``parallel`` (and two threads), large tiled fronts share their tiles with a
         helper thread (:mod:`._parallel`)."""
         need = _stack_need(order, self.ring_ptr, self.child_ptr, self.child, self.has_u, keep, compute)
