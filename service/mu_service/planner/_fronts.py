@@ -33,7 +33,9 @@ def _numeric(order, compute, sym, op, Ub, Lb, stack, scratch, where, blas, fe, t
     A front is first factorized in plain double (one ``dpotrf``/``dtrsm``/``dsyrk``)
     when none of its children is extended and it is not ``tiled``; if that raised
     the underflow flag it is assembled again and factorized in extended range by
-    tiles (:func:`._extended._front_ext`); ``tl``/``xc`` (see
+    tiles (:func:`._extended._front_ext`, by :func:`_ext_step`, which the caller runs
+    when this returns ``-3 - pos`` for the front ``order[pos]``, then the rest of the
+    order); ``tl``/``xc`` (see
     :class:`._extended.ExtState`) receive its tile exponents and exceptions, the
     exceptions going to buffer ``bid`` (count ``xcount[bid]``).  A tiled front
     whose values all fit plain double becomes plain again (:func:`._extended._demote`).  ``sp_io[0]``: the
@@ -61,16 +63,19 @@ def _numeric(order, compute, sym, op, Ub, Lb, stack, scratch, where, blas, fe, t
     E0 = np.zeros((1, 1), dtype=np.int64)  # a plain front: one tile, exponent 0
     tof0 = np.zeros(1 + _max_front(node_ptr, ring_ptr), dtype=np.int64)
     sp = sp_io[0]
-    for j in order:
+    for pos in range(len(order)):
+        j = order[pos]
         if not compute[j]:
             continue
         if abort[0]:
+            sp_io[0] = sp
             return -2
         p0 = node_ptr[j]
         k = node_ptr[j + 1] - p0
         b = ring_ptr[j + 1] - ring_ptr[j]
         m = k + b
         Ls = Lb[j]
+        sp_open = sp
         F22, child_ext, sp = _node_open(j, sym, Ub, stack, scratch, where, coff, isext, sp)
         go_ext = child_ext or tiled[j] != 0
         if not go_ext:
@@ -128,21 +133,47 @@ def _numeric(order, compute, sym, op, Ub, Lb, stack, scratch, where, blas, fe, t
         xn[j] = 0
         xu[j] = 0
         if go_ext:
-            nt = tile_ptr[j + 1] - tile_ptr[j]
-            o = tile_ptr[j] + j
-            F = _ext_context(j, k, b, m, Ls, F22, tbs[o:o + nt + 1], nt, ntks[j], coff, where)
-            xk, xm, xe, x1, bad = _front_ext(F, (sym, op, Ub, stack, tl, xc), blas, fe, stats)
-            if bad >= 0:
-                return j
-            if stats[1] > budget:
-                abort[0] = 1
-                return -2
-            _node_close_ext(j, F, xk, xm, xe, x1, tl, xc, bid, xcount, tiled[j] != 2)
-        if not isext[j]:  # a plain front: exponents 0 (a recomputed node may have been extended)
-            EL[EL_off[j]:EL_off[j + 1]] = 0
-            EU[EU_off[j]:EU_off[j + 1]] = 0
+            # the caller runs this front in extended range (:func:`_ext_step`) and then
+            # the rest of the order: the extended kernels are not in this kernel's call
+            # graph, so numba compiles them only for a map that needs them
+            sp_io[0] = sp_open
+            return -3 - pos
+        EL[EL_off[j]:EL_off[j + 1]] = 0  # a plain front: exponents 0 (a recomputed node may have been extended)
+        EU[EU_off[j]:EU_off[j + 1]] = 0
         sp = _node_push(j, F22, sym, stack, sp)
     sp_io[0] = sp
+    return -1
+
+
+@njit(cache=True, nogil=True)
+def _ext_step(j, sym, op, Ub, Lb, stack, scratch, where, blas, fe, tl, xc, bid, xcount, tiled, stats, budget, abort,
+              sp_io):
+    """Front ``j`` in extended range by tiles, where :func:`_numeric` returned
+    ``-3 - pos`` (``sp_io[0]``: the stack's height before it opened the front; opening
+    it again finds the same children's update matrices).  Returns -1, ``j`` (not
+    positive definite) or -2 (the suspicious-entry budget is exceeded)."""
+    node_ptr, perm, cpos, ring_ptr, ring, child_ptr, child, has_u, keep = sym
+    tile_ptr, tbs, ntks, EL, EL_off, EU, EU_off, isext = tl
+    k = node_ptr[j + 1] - node_ptr[j]
+    b = ring_ptr[j + 1] - ring_ptr[j]
+    m = k + b
+    Ls = Lb[j]
+    coff = np.empty(1 + child_ptr[j + 1] - child_ptr[j], dtype=np.int64)
+    F22, _, sp = _node_open(j, sym, Ub, stack, scratch, where, coff, isext, sp_io[0])
+    nt = tile_ptr[j + 1] - tile_ptr[j]
+    o = tile_ptr[j] + j
+    F = _ext_context(j, k, b, m, Ls, F22, tbs[o:o + nt + 1], nt, ntks[j], coff, where)
+    xk, xm, xe, x1, bad = _front_ext(F, (sym, op, Ub, stack, tl, xc), blas, fe, stats)
+    if bad >= 0:
+        return j
+    if stats[1] > budget:
+        abort[0] = 1
+        return -2
+    _node_close_ext(j, F, xk, xm, xe, x1, tl, xc, bid, xcount, tiled[j] != 2)
+    if not isext[j]:  # plain again (demoted): exponents 0
+        EL[EL_off[j]:EL_off[j + 1]] = 0
+        EU[EU_off[j]:EU_off[j + 1]] = 0
+    sp_io[0] = _node_push(j, F22, sym, stack, sp)
     return -1
 
 

@@ -64,7 +64,7 @@ from numba.typed import List
 
 from ._blas import (_DGEMM, _DPOTRF, _DSYRK, _DTRSM, _FE_CLEAR, _FE_TEST, FE_UNDERFLOW, _FlushSubnormals,
                     _SingleThreadedBlas)
-from ._fronts import _block_list, _copy_list, _count_tiny, _flatten, _numeric, _views
+from ._fronts import _block_list, _copy_list, _count_tiny, _ext_step, _flatten, _numeric, _views
 from ._solves import (_ZE, _backward_pos, _forward_pos, _log_to_pos, _output_pos, _path_cells, _plain_blocks,
                       _solve_plain, _solve_split)
 from ._memory import FactorEstimate, empty_small_pages, index_bytes, plan, transient_bytes, _update_path_entries
@@ -339,8 +339,19 @@ class SupernodalFactor:
                             bad = -2
                         t = -t
                     else:
-                        bad = _numeric(piece, compute, sym, op, self.Ub, lb, stack, scratch, where, blas, fe, tl, xc,
-                                       bid, self.xcount, self.tiled, stats, self.uflow, self._budget, self._abort, sp)
+                        while True:
+                            bad = _numeric(piece, compute, sym, op, self.Ub, lb, stack, scratch, where, blas, fe, tl,
+                                           xc, bid, self.xcount, self.tiled, stats, self.uflow, self._budget,
+                                           self._abort, sp)
+                            if bad > -3:
+                                break
+                            # front piece[pos] needs the extended range: that front, then the rest
+                            pos = -3 - bad
+                            bad = _ext_step(int(piece[pos]), sym, op, self.Ub, lb, stack, scratch, where, blas, fe,
+                                            tl, xc, bid, self.xcount, self.tiled, stats, self._budget, self._abort, sp)
+                            piece = piece[pos + 1:]
+                            if bad != -1 or not len(piece):
+                                break
                     if bad != -1:
                         break
                     if report is not None:
