@@ -300,7 +300,7 @@ def _port_hint(endpoint: str) -> str:
 
 
 #: Seconds of kernel loading after which the start says it is compiling them (loading
-#: them from the cache takes 0.5-2 s on a loaded 2-core machine; compiling them, ~50 s).
+#: them from the cache takes 0.5-2 s on a loaded 2-core machine; compiling them, ~40 s).
 _COMPILE_NOTICE_S = 3.0
 
 
