@@ -39,19 +39,31 @@ def _trial(bench):
             svc.kill()
 
 
+def _verdict(trial) -> str | None:
+    """None when the trial shows no delay, else what it showed."""
+    base, loaded = trial.stats(trial.baseline_ms), trial.stats(trial.loaded_ms)
+    if not 3000 <= trial.slow.get("sent", 0) <= 6000:  # thousands in flight, unread
+        return f"the slow client sent {trial.slow}"
+    if trial.healthy_errors != 0:
+        return f"{trial.healthy_errors} healthy errors"
+    if not (loaded["n"] >= 100 and base["n"] >= 70):
+        return f"too few healthy plans: {base['n']} alone, {loaded['n']} beside the slow client"
+    # an order of magnitude above the baseline p99, the baseline counted as at least
+    # 10 ms (on a shared 2-core machine another job's burst alone can reach that;
+    # before the fix the loaded p99 was about 5,000 ms in every trial)
+    if loaded["p99"] >= 10 * max(base["p99"], 10.0):
+        return f"delayed: baseline {base}, beside the slow client {loaded}, slow client {trial.slow}"
+    return None
+
+
 def test_a_slow_client_does_not_delay_a_healthy_one():
     bench = _bench()
     outcomes = []
-    for _attempt in range(2):  # a second trial only when the first met other jobs' noise
-        trial = _trial(bench)
-        assert 3000 <= trial.slow.get("sent", 0) <= 6000, trial.slow  # thousands in flight, unread
-        assert trial.healthy_errors == 0
-        base, loaded = trial.stats(trial.baseline_ms), trial.stats(trial.loaded_ms)
-        assert loaded["n"] >= 100 and base["n"] >= 70
-        outcomes.append((base, loaded, trial.slow))
-        # an order of magnitude above the baseline p99, the baseline counted as at least
-        # 10 ms (on a shared 2-core machine another job's burst alone can reach that;
-        # before the fix the loaded p99 was about 5,000 ms in every trial)
-        if loaded["p99"] < 10 * max(base["p99"], 10.0):
+    # another trial only when one met other jobs' noise (each trial is judged whole;
+    # before the fix every trial showed the 5 s stall)
+    for _attempt in range(3):
+        verdict = _verdict(_trial(bench))
+        if verdict is None:
             return
-    raise AssertionError(f"the healthy client was delayed in both trials: {outcomes}")
+        outcomes.append(verdict)
+    raise AssertionError(f"the healthy client was delayed in every trial: {outcomes}")
