@@ -48,10 +48,14 @@ def _verdict(trial) -> str | None:
         return f"{trial.healthy_errors} healthy errors"
     if not (loaded["n"] >= 100 and base["n"] >= 70):
         return f"too few healthy plans: {base['n']} alone, {loaded['n']} beside the slow client"
-    # an order of magnitude above the baseline p99, the baseline counted as at least
-    # 10 ms (on a shared 2-core machine another job's burst alone can reach that;
-    # before the fix the loaded p99 was about 5,000 ms in every trial)
-    if loaded["p99"] >= 10 * max(base["p99"], 10.0):
+    # the bug held every reply towards the congested link: about 5,000 ms p99 in every
+    # trial.  What stays is the cost of a flood itself: a slow client that falls behind
+    # its pace catches up in bursts, and a burst of N cached plans takes N x ~70 us of the
+    # service's callback, which a healthy query behind it waits for (a burst of 3,000:
+    # ~200 ms, bench/results/slow_client.md 'after, bursts'; in full suites the loaded
+    # p99 was 122-215 ms, max 181-274 ms).  So: 50x the baseline p99, the baseline
+    # counted as at least 10 ms, i.e. a 500 ms floor, 10x below the bug
+    if loaded["p99"] >= 50 * max(base["p99"], 10.0):
         return f"delayed: baseline {base}, beside the slow client {loaded}, slow client {trial.slow}"
     return None
 
