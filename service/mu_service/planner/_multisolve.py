@@ -67,6 +67,26 @@ def _redo_exact(Lx, k, m, mP, eP, mR, eR):
 
 
 @njit(cache=True, nogil=True)
+def _take_column(mP, eP, mR, eR, r, k, b, m1P, e1P, m1R, e1R):
+    """Right-hand side ``r`` of a front (its ``k`` pivots, ``b`` ring entries) into the
+    single-column buffers the term-by-term kernels take."""
+    for t in range(k):
+        m1P[t] = mP[t, r]
+        e1P[t] = eP[t, r]
+    for t in range(b):
+        m1R[t] = mR[t, r]
+        e1R[t] = eR[t, r]
+
+
+@njit(cache=True, nogil=True)
+def _give_column(m1P, e1P, XM, XE, p0, k, r):
+    """The front's ``k`` solved pivots of right-hand side ``r`` back into the outputs."""
+    for t in range(k):
+        XM[p0 + t, r] = m1P[t]
+        XE[p0 + t, r] = e1P[t]
+
+
+@njit(cache=True, nogil=True)
 def _backward_multi(node_ptr, ring_ptr, rpos, Lb, XM, XE, tl, xc, mx):
     """In place ``L^T X = Z`` for the R columns of (XM, XE) (position-major: XM[p, r]).
     Returns the number of (front, column) pairs redone exactly or term by term."""
@@ -125,16 +145,9 @@ def _backward_multi(node_ptr, ring_ptr, rpos, Lb, XM, XE, tl, xc, mx):
                 if E[r] == _ZE:
                     continue
                 redone += 1
-                for t in range(k):
-                    m1P[t] = mP[t, r]
-                    e1P[t] = eP[t, r]
-                for t in range(b):
-                    m1R[t] = mR[t, r]
-                    e1R[t] = eR[t, r]
+                _take_column(mP, eP, mR, eR, r, k, b, m1P, e1P, m1R, e1R)
                 _backward_node_ext(j, node_ptr, ring_ptr, Lb, m1P, e1P, m1R, e1R, tl, xc)
-                for t in range(k):
-                    XM[p0 + t, r] = m1P[t]
-                    XE[p0 + t, r] = e1P[t]
+                _give_column(m1P, e1P, XM, XE, p0, k, r)
             continue
         for t in range(b):
             for r in range(R):
@@ -179,16 +192,9 @@ def _backward_multi(node_ptr, ring_ptr, rpos, Lb, XM, XE, tl, xc, mx):
                 continue
             # exact redo with per-entry exponents, this column only
             redone += 1
-            for t in range(k):
-                m1P[t] = mP[t, r]
-                e1P[t] = eP[t, r]
-            for t in range(b):
-                m1R[t] = mR[t, r]
-                e1R[t] = eR[t, r]
+            _take_column(mP, eP, mR, eR, r, k, b, m1P, e1P, m1R, e1R)
             _redo_exact(Lx, k, m, m1P, e1P, m1R, e1R)
-            for t in range(k):
-                XM[p0 + t, r] = m1P[t]
-                XE[p0 + t, r] = e1P[t]
+            _give_column(m1P, e1P, XM, XE, p0, k, r)
     return redone
 
 
