@@ -5,6 +5,7 @@
                [--cache-mb MB] [--memory-mb MB] [--queue-size N] [--log-level LEVEL]
                [--corners RULE] [--cost-weight W] [--map-option NAME:KEY=VALUE ...]
                [--max-stale-versions N] [--max-stale-ms MS] [--refresh-cpu SHARE]
+               [--log-slow-ms MS]
 
 A map given as ``PATH`` is named after the file stem (``maps/cave.png`` -> ``cave``).
 An image with a ROS map YAML of the same stem beside it (``maps/cave.yaml`` whose
@@ -114,6 +115,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--refresh-cpu", type=float, default=0.75, metavar="SHARE",
                    help="share of one core the background refresh of cached fields may use "
                         "(default 0.75; 0: fields are only re-solved when a plan needs them)")
+    p.add_argument("--log-slow-ms", type=float, default=0.0, metavar="MS",
+                   help="log every plan that takes at least MS ms from arrival to reply, with where the "
+                        "time went: queued, waiting for a factorization, solving fields, retries "
+                        "(default 0: off)")
     p.add_argument("--no-replicas", action="store_true",
                    help="serve only the shared keys: no per-replica keys, no leader election or "
                         "replica sync (an instance that must never take part in a replica set)")
@@ -149,6 +154,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         p.error(f"--max-stale-ms must be a finite number >= 0, got {args.max_stale_ms}")
     if not 0.0 <= args.refresh_cpu <= 1.0:
         p.error(f"--refresh-cpu must be within [0, 1], got {args.refresh_cpu}")
+    if not (args.log_slow_ms >= 0 and args.log_slow_ms < float("inf")):
+        p.error(f"--log-slow-ms must be a finite number >= 0, got {args.log_slow_ms}")
     return args
 
 
@@ -471,7 +478,7 @@ def main(argv: list[str] | None = None) -> int:
                         robots=robots, memory_mb=args.memory_mb, workers=args.workers, corners=args.corners,
                         cost_weight=args.cost_weight, set_aside_bad_state=args.set_aside_bad_state,
                         max_stale_versions=args.max_stale_versions, max_stale_ms=args.max_stale_ms,
-                        refresh_cpu=args.refresh_cpu)
+                        refresh_cpu=args.refresh_cpu, slow_plan_ms=args.log_slow_ms)
     except MemoryBudgetExceeded as exc:
         console.print(f"mu-service: error: {exc}")
         return 2

@@ -36,7 +36,8 @@ Consistency rule (documented in docs/protocol.md), "valid now":
 
 Around the engine: :mod:`mu_service.slot` (one map's versions, factor and threads),
 :mod:`mu_service.refresh` (staleness bounds and background refresh),
-:mod:`mu_service.cache` (the field cache), :mod:`mu_service.responses`.
+:mod:`mu_service.cache` (the field cache), :mod:`mu_service.fastplan` (cached plans
+answered on the callback thread), :mod:`mu_service.responses`.
 """
 
 from __future__ import annotations
@@ -63,16 +64,14 @@ from mu_schemas import (
     decode,
     is_valid_map_name,
     packb,
-    unpackb,
 )
 from mu_schemas import limits
-from mu_schemas.fastpath import simple_plan_request
-from mu_service import _hot
-from mu_service.planner import _kernels
+from mu_service import _hot, plantrace
 from mu_service.applier import apply_one, budget_details
 from mu_service.budget import Budget, baseline_now, build_planner
 from mu_service.cache import CacheTimeout, FieldCache
 from mu_service.checks import check_cells, footprint_goals, to_cell
+from mu_service.fastplan import plan_fast
 from mu_service.refresh import CachedField, Refresher, StalenessBounds, StaleWindow, family_of
 from mu_service.responses import Response, ServiceError, error_bytes, field_png
 from mu_service.slot import MapSlot
@@ -84,11 +83,6 @@ __all__ = ["Engine", "MapSlot", "Response", "ServiceError", "DEFAULT_DEADLINE_MS
 log = logging.getLogger("mu_service")
 
 DEFAULT_DEADLINE_MS = 5000.0
-_SQRT2 = float(np.sqrt(2.0))
-#: msgpack map16 header of a PlanReply's 21 entries, and two of its keys (see _plan_fast)
-_REPLY_MAP21 = b"\xde\x00\x15"
-_K_CELLS = packb("cells")
-_K_WORLD = packb("world")
 _MAX_REPLAN = 8
 
 
@@ -139,7 +133,7 @@ class Engine:
                  memory_mb: float | None = None, workers: int = 1, baseline_bytes: int | None = None,
                  corners: str | None = None, cost_weight: float | None = None,
                  set_aside_bad_state: bool = False, max_stale_versions: int = 64, max_stale_ms: float = 5000.0,
-                 refresh_cpu: float = 0.75) -> None:
+                 refresh_cpu: float = 0.75, slow_plan_ms: float = 0.0) -> None:
         #: an unusable state file is renamed aside (never deleted) instead of stopping add_map
         self.set_aside_bad_state = set_aside_bad_state
         from mu_service.planner.core import DEFAULT_CORNERS
@@ -179,6 +173,9 @@ class Engine:
         self.on_event: Callable[[str, bytes], None] | None = None
         #: Returns (depth, capacity, workers, busy) of the request queue.
         self.queue_info: Callable[[], tuple[int, int, int, int]] = lambda: (0, 0, 0, 0)
+        #: plans at least this slow (ms, arrival to reply) are logged with their parts
+        #: (:mod:`mu_service.plantrace`); 0: none
+        self.slow_plan_ms = float(slow_plan_ms)
         #: Answer simple cached plans by :meth:`_plan_fast` (equal replies, less work).
         self.fast_path = True
         _hot.warm()
@@ -509,6 +506,7 @@ class Engine:
                 if radius > 0 or stencil != "uniform":
                     planner, labels = slot.variant(radius, planner, rv, stencil)
             key, fv = (slot.name, rv, tuple(goals), radius, stencil), rv
+            t_field = time.perf_counter()
             try:
                 cf, hit = self.cache.get_or_compute(key, lambda: CachedField.solve(planner, goals), deadline,
                                                     join_batch=False)
@@ -517,14 +515,34 @@ class Engine:
             except PlannerError as exc:  # MEMORY_BUDGET_EXCEEDED: a switch to the log factor refused
                 raise ServiceError(ErrorCode.from_name(exc.code), str(exc), budget_details(exc),
                                    version=rv) from None
+            if (trace := plantrace.active()) is not None:
+                trace.field((time.perf_counter() - t_field) * 1e3, solved=not hit)
         assert cf is not None
         return _Solved(grid, version, planner, cf.field, fv, cf.free, cf.moves, hit, start,
                        (time.perf_counter() - t0) * 1e3, family)
 
     def _plan(self, slot: MapSlot, req: PlanRequest, arrived: float) -> bytes:
+        trace = plantrace.begin()
+        try:
+            return self._plan_traced(slot, req, arrived, trace)
+        except ServiceError as exc:
+            trace.outcome = exc.code.name
+            raise
+        except _NotCached:
+            trace.outcome = ""  # a worker answers it (and logs it if slow)
+            raise
+        finally:
+            plantrace.end()
+            if self.slow_plan_ms > 0 and trace.outcome:
+                total_ms = (time.monotonic() - arrived) * 1e3
+                if total_ms >= self.slow_plan_ms:
+                    log.warning("slow plan on %r: %s", slot.name, trace.describe(total_ms))
+
+    def _plan_traced(self, slot: MapSlot, req: PlanRequest, arrived: float, trace: plantrace.PlanTrace) -> bytes:
         from mu_service.planner.path import ascend_array, make_plan
 
         started = time.monotonic()
+        trace.queued_ms = (started - arrived) * 1e3
         deadline = self._deadline(arrived, req.deadline_ms)
         if getattr(self._cached_only, "flag", False) and slot.metric_distance() is None:
             raise _NotCached()  # the first obstacle distance: a worker computes it
@@ -537,6 +555,7 @@ class Engine:
             if not math.isfinite(field.log_mu[start]):
                 if sv.field_version < sv.version:
                     need = sv.version  # only the newest version's field may say NO_VALID_PATH
+                    trace.retries.append(f"the field of version {sv.field_version} does not reach the start")
                     continue
                 goal = str(field.goals[0]) if len(field.goals) == 1 else f"set of {len(field.goals)} cells"
                 raise ServiceError(ErrorCode.NO_VALID_PATH, f"start {start} is not connected to the goal {goal}",
@@ -553,10 +572,12 @@ class Engine:
                 # costs rose on the path since its field: climb a field that knows them
                 self.refresher.invalid(sv.family)
                 need = costlier
+                trace.retries.append(f"costs rose on the path in version {costlier}")
                 continue
             if slot.path_clear(cells, grid):
                 now = time.monotonic()
                 if not self.bounds.ok(slot, sv.field_version, version, now):
+                    trace.retries.append(f"the field of version {sv.field_version} went beyond the bounds")
                     continue
                 distance = slot.metric_distance()
                 if distance is None:
@@ -564,11 +585,14 @@ class Engine:
                 plan = make_plan(cells, field, distance)
                 solve_ms = sv.solve_ms + (time.perf_counter() - t1) * 1e3
                 self.staleness.record(*self.bounds.behind(slot, sv.field_version, version, now))
+                trace.version, trace.field_version = version, sv.field_version
                 break
             # the field's path crosses a cell blocked since: climb a field of the
             # version that blocked it, or newer
             self.refresher.invalid(sv.family)
             need = max(sv.field_version + 1, slot.blocked_since(cells, grid))
+            trace.retries.append(f"the path of the field of version {sv.field_version} is blocked in "
+                                 f"version {need}")
         else:
             raise ServiceError(ErrorCode.TIMEOUT, "the map changed under every attempt to plan",
                                version=sv.version)
@@ -595,100 +619,9 @@ class Engine:
         })
 
     def _plan_fast(self, map_name: str | None, payload: bytes | None, arrived: float) -> Response | None:
-        """The reply of a simple plan request whose goal field is cached, or None.
-
-        The shortcut of ``handle(kind="plan", cached_only=True)`` for requests of the
-        form :func:`mu_schemas.fastpath.simple_plan_request` accepts, whose goal has a
-        cached field within the staleness bounds, whose newest version's obstacle
-        distance is known, and whose path is free in the newest version.  Everything
-        else (every error included) returns None and takes the model path, which
-        answers it as before.  When it answers, the reply is the one :meth:`_plan`
-        builds (same fields, values and order; tests/service/test_fastpath.py), and the
-        same counters are updated.
-        """
-        started = time.monotonic()
-        slot = self.maps.get(map_name) if map_name is not None else None
-        if slot is None or not payload or len(payload) > limits.MAX_PAYLOAD_BYTES:
-            return None
-        try:
-            obj = unpackb(payload)
-        except DecodeError:
-            return None
-        req = simple_plan_request(obj)
-        if req is None or (req.map is not None and req.map != slot.name):
-            return None
-        ms = self.default_deadline_ms if req.deadline_ms is None else req.deadline_ms
-        if started > arrived + ms / 1e3:
-            return None  # TIMEOUT: the model path says so
-        with slot.lock:
-            grid, version = slot.grid, slot.version
-        if req.min_version is not None and version < req.min_version:
-            return None
-        occ = grid.occupied
-        h, w = occ.shape
-        (sr, sc), (gr, gc) = req.start, req.goal
-        if not (0 <= sr < h and 0 <= sc < w and 0 <= gr < h and 0 <= gc < w) or occ[sr, sc] or occ[gr, gc]:
-            return None
-        ox, oy, yaw = grid.origin
-        if yaw != 0.0:
-            return None
-        now = time.monotonic()
-        distance = slot.metric_distance()
-        if distance is None:
-            return None  # a worker computes the first one
-        t0 = time.perf_counter()
-        family = (slot.name, ((gr, gc),), 0.0, "uniform")
-        self.refresher.demand(family)
-        got = self.cache.newest(family)
-        if got is None:
-            return None
-        key, cf = got
-        fv = key[1]  # type: ignore[index]
-        if not self.bounds.ok(slot, fv, version, now):
-            return None
-        field = cf.field
-        if not math.isfinite(field.log_mu[sr, sc]):
-            return None
-        n = int(field.log_mu.size) + 1
-        cells = np.empty((n, 2), dtype=np.int64)
-        m = _kernels.ascend(field.log_mu, cf.moves, field.goal_mask, sr, sc, n, cells)
-        if m < 1:
-            return None  # stalled: the model path reports it
-        world = np.empty((m, 2))
-        n_steps, n_diag, d_min, d_sum, connected, clear = _hot.path_reply_arrays(
-            cells, m, distance, occ, ox, oy, grid.resolution, h, world)
-        if not (connected and clear and _hot.diagonals_clear(cells, m, occ, slot.corner_rule)):
-            return None  # blocked in the newest version: the model path climbs a newer field
-        if slot.cost_raised_since is not None and slot.costlier_since(cells, m) > fv:
-            return None  # costs rose on the path since its field: the model path climbs a newer one
-        if self.cache.get(key, count=True) is None:  # the hit, counted once (as the model path does)
-            return None  # evicted meanwhile: the model path decides
-        yaw = np.empty(m)
-        _hot.pose_yaws(world, m, math.nan if req.goal_yaw is None else req.goal_yaw, yaw)
-        buf = np.empty(_hot.path_buffer_size(m), dtype=np.uint8)
-        end_cells, end_world = _hot.pack_path(cells, m, world.view(np.int64), buf)
-        solve_ms = (time.perf_counter() - t0) * 1e3
-        self.staleness.record(*self.bounds.behind(slot, fv, version, now))
-        view = memoryview(buf)
-        # the bytes of packb() of _plan's reply dict, built in three parts: maps are
-        # packed entry by entry, so the entries of a smaller dict (its 1-byte fixmap
-        # header dropped) are the same bytes; cells and world come from pack_path
-        head = packb({"protocol": PROTOCOL_VERSION, "map": slot.name, "id": req.id, "version": version,
-                      "field_version": fv})
-        tail = packb({
-            "start": (sr, sc), "goal": (int(cells[m - 1, 0]), int(cells[m - 1, 1])),
-            "n_steps": int(n_steps), "length": float((n_steps - n_diag) + _SQRT2 * n_diag),
-            "d_min": float(d_min), "d_avg": float(d_sum / m), "resolution": float(grid.resolution),
-            "cache_hit": True,
-            "timings": {"queued_ms": (started - arrived) * 1e3, "solve_ms": solve_ms,
-                        "total_ms": (time.monotonic() - arrived) * 1e3},
-            "robot_radius": 0.0, "smooth_world": None, "stencil": "uniform",
-            "yaw": yaw.tolist(), "smooth_yaw": None,
-        })
-        data = b"".join((_REPLY_MAP21, head[1:], _K_CELLS, view[:end_cells], _K_WORLD,
-                         view[end_cells:end_world], tail[1:]))
-        self.stats.record("plan", "OK", (time.monotonic() - arrived) * 1e3)
-        return Response(True, data, "OK")
+        """The reply of a simple plan request whose goal field is cached, or None
+        (:func:`mu_service.fastplan.plan_fast`)."""
+        return plan_fast(self, map_name, payload, arrived)
 
     def _field(self, slot: MapSlot, req: FieldRequest, arrived: float) -> bytes:
         started = time.monotonic()

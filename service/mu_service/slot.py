@@ -20,6 +20,7 @@ from typing import TYPE_CHECKING, Any, Callable, Sequence
 import numpy as np
 
 from mu_schemas import ErrorCode, limits, unpackb
+from mu_service import plantrace
 from mu_service.budget import build_planner
 from mu_service.refresh import INSTALL_HISTORY
 from mu_service.responses import Response, ServiceError
@@ -108,19 +109,32 @@ class MapSlot:
             return self.grid, self.version
 
     def wait_ready(self, version: int, deadline: float) -> tuple[Any, int]:
-        """The planner of a version >= ``version``, waiting for it until ``deadline``."""
+        """The planner of a version >= ``version``, waiting for it until ``deadline``
+        (a wait is recorded in the plan's trace, :mod:`mu_service.plantrace`)."""
         with self.cond:
-            while self.ready_version < version:
-                if self._stop:
-                    raise ServiceError(ErrorCode.UNKNOWN, "service is shutting down")
-                remaining = deadline - time.monotonic()
-                if remaining <= 0:
-                    raise ServiceError(
-                        ErrorCode.TIMEOUT,
-                        f"map {self.name!r} version {version} is still being factorized "
-                        f"(ready: {self.ready_version})", version=version)
-                self.cond.wait(remaining)
-            return self.planner, self.ready_version
+            if self.ready_version >= version:
+                return self.planner, self.ready_version
+            t0 = time.perf_counter()
+            trace = plantrace.active()
+            try:
+                return self._wait_ready(version, deadline)
+            finally:
+                if trace is not None:
+                    trace.waited((time.perf_counter() - t0) * 1e3)
+
+    def _wait_ready(self, version: int, deadline: float) -> tuple[Any, int]:
+        """:meth:`wait_ready`'s loop (``cond`` held)."""
+        while self.ready_version < version:
+            if self._stop:
+                raise ServiceError(ErrorCode.UNKNOWN, "service is shutting down")
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                raise ServiceError(
+                    ErrorCode.TIMEOUT,
+                    f"map {self.name!r} version {version} is still being factorized "
+                    f"(ready: {self.ready_version})", version=version)
+            self.cond.wait(remaining)
+        return self.planner, self.ready_version
 
     def variant(self, radius_m: float, base: Any, version: int,
                 stencil: str = "uniform") -> tuple[Any, np.ndarray]:

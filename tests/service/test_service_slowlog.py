@@ -1,0 +1,94 @@
+"""The slow-plan log (``mu-service --log-slow-ms``): where a slow plan's time went.
+
+Thresholds of a microsecond make every plan "slow", so the records are deterministic;
+the refactorer is held back with ``MapSlot.refactor_lock`` where a wait is needed."""
+
+from __future__ import annotations
+
+import logging
+import subprocess
+import sys
+
+import pytest
+
+import mu_schemas as s
+from mu_service.engine import Engine
+
+from svc_helpers import CAVE, reachable_pairs
+
+
+def plan(engine, start, goal, cached_only=False, **kw):
+    return engine.handle("plan", "cave", s.packb({"start": list(start), "goal": list(goal), **kw}),
+                         cached_only=cached_only)
+
+
+def slow_records(caplog):
+    return [r.getMessage() for r in caplog.records if r.getMessage().startswith("slow plan on 'cave'")]
+
+
+@pytest.fixture
+def engine(cave, cave_planner):
+    e = Engine(cache_mb=16, refresh_cpu=0.0, slow_plan_ms=1e-3)
+    e.add_map("cave", cave, planner=cave_planner)
+    yield e
+    e.close()
+
+
+def test_a_plan_that_solves_its_field_is_logged_with_the_solve(engine, cave, cave_planner, caplog):
+    (a, g), = reachable_pairs(cave, cave_planner, 1, seed=5, min_steps=20)
+    with caplog.at_level(logging.WARNING, logger="mu_service"):
+        assert plan(engine, a, g).ok
+    (rec,) = slow_records(caplog)
+    assert "(1 solved, 0 awaited)" in rec and "version 0, field version 0" in rec and rec.endswith("OK")
+    assert "retried:" not in rec and "for factorizations" not in rec
+    caplog.clear()
+    with caplog.at_level(logging.WARNING, logger="mu_service"):
+        assert plan(engine, a, g, cached_only=True).ok  # the callback thread's shortcut
+    (rec,) = slow_records(caplog)
+    assert "cached (fast path)" in rec and "solved" not in rec
+
+
+def test_a_cut_path_is_logged_with_its_retry_and_an_unready_factor_with_its_wait(engine, cave, cave_planner,
+                                                                                  caplog):
+    (a, g), = reachable_pairs(cave, cave_planner, 1, seed=9, min_steps=25)
+    first = s.decode(s.PlanReply, plan(engine, a, g).payload)
+    cut = first.cells[len(first.cells) // 2]
+    slot = engine.maps["cave"]
+    with slot.refactor_lock:  # version 1 stays unfactorized: the cut plan waits, then times out
+        ack = engine.handle("update", "cave", s.packb({"set_occupied": [list(cut)]}))
+        assert ack.ok
+        caplog.clear()
+        with caplog.at_level(logging.WARNING, logger="mu_service"):
+            resp = plan(engine, a, g, deadline_ms=100)
+        assert resp.outcome == "TIMEOUT"
+    (rec,) = slow_records(caplog)
+    assert "retried: the path of the field of version 0 is blocked in version 1" in rec, rec
+    assert "for factorizations (1)" in rec and rec.endswith("TIMEOUT")
+    slot.wait_ready(1, __import__("time").monotonic() + 60)
+    caplog.clear()
+    with caplog.at_level(logging.WARNING, logger="mu_service"):
+        rep = plan(engine, a, g)
+    assert rep.ok and cut not in s.decode(s.PlanReply, rep.payload).cells
+    (rec,) = slow_records(caplog)
+    assert "retried: the path of the field of version 0 is blocked in version 1" in rec
+    assert "(1 solved, 0 awaited)" in rec and "version 1, field version 1" in rec and rec.endswith("OK")
+
+
+@pytest.mark.parametrize("threshold", [0.0, 1e9])
+def test_off_or_above_the_threshold_nothing_is_logged(cave, cave_planner, caplog, threshold):
+    e = Engine(cache_mb=16, refresh_cpu=0.0, slow_plan_ms=threshold)
+    e.add_map("cave", cave, planner=cave_planner)
+    try:
+        (a, g), = reachable_pairs(cave, cave_planner, 1, seed=5, min_steps=20)
+        with caplog.at_level(logging.WARNING, logger="mu_service"):
+            assert plan(e, a, g).ok and plan(e, a, g, cached_only=True).ok
+        assert slow_records(caplog) == []
+    finally:
+        e.close()
+
+
+@pytest.mark.parametrize("value", ["-1", "nan", "inf"])
+def test_a_bad_threshold_is_refused_by_name(value):
+    out = subprocess.run([sys.executable, "-m", "mu_service", "--map", str(CAVE), "--log-slow-ms", value],
+                         capture_output=True, text=True, timeout=120)
+    assert out.returncode == 2 and "--log-slow-ms must be a finite number >= 0" in out.stderr, out.stderr
