@@ -117,8 +117,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                         "(default 0.75; 0: fields are only re-solved when a plan needs them)")
     p.add_argument("--log-slow-ms", type=float, default=0.0, metavar="MS",
                    help="log every plan that takes at least MS ms from arrival to reply, with where the "
-                        "time went: queued, waiting for a factorization, solving fields, retries "
-                        "(default 0: off)")
+                        "time went: queued, waiting for a factorization, solving fields, retries; at most 20 "
+                        "lines a second (default 0: off)")
     p.add_argument("--no-replicas", action="store_true",
                    help="serve only the shared keys: no per-replica keys, no leader election or "
                         "replica sync (an instance that must never take part in a replica set)")

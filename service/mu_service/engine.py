@@ -176,6 +176,7 @@ class Engine:
         #: plans at least this slow (ms, arrival to reply) are logged with their parts
         #: (:mod:`mu_service.plantrace`); 0: none
         self.slow_plan_ms = float(slow_plan_ms)
+        self.slow_log = plantrace.SlowLog()
         #: Answer simple cached plans by :meth:`_plan_fast` (equal replies, less work).
         self.fast_path = True
         _hot.warm()
@@ -536,7 +537,7 @@ class Engine:
             if self.slow_plan_ms > 0 and trace.outcome:
                 total_ms = (time.monotonic() - arrived) * 1e3
                 if total_ms >= self.slow_plan_ms:
-                    log.warning("slow plan on %r: %s", slot.name, trace.describe(total_ms))
+                    self.slow_log.emit(slot.name, trace.describe(total_ms))
 
     def _plan_traced(self, slot: MapSlot, req: PlanRequest, arrived: float, trace: plantrace.PlanTrace) -> bytes:
         from mu_service.planner.path import ascend_array, make_plan

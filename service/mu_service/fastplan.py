@@ -11,7 +11,6 @@ else returns None, and the model path answers it.
 
 from __future__ import annotations
 
-import logging
 import math
 import time
 from typing import TYPE_CHECKING
@@ -28,8 +27,6 @@ if TYPE_CHECKING:
     from mu_service.engine import Engine
 
 __all__ = ["plan_fast"]
-
-log = logging.getLogger("mu_service")
 
 _SQRT2 = float(np.sqrt(2.0))
 #: msgpack map16 header of a PlanReply's 21 entries, and two of its keys
@@ -134,6 +131,6 @@ def plan_fast(engine: "Engine", map_name: str | None, payload: bytes | None, arr
     total_ms = (time.monotonic() - arrived) * 1e3
     engine.stats.record("plan", "OK", total_ms)
     if 0 < engine.slow_plan_ms <= total_ms:
-        log.warning("slow plan on %r: %.1f ms, queued %.1f ms, cached (fast path), version %d, field version %d, "
-                    "OK", slot.name, total_ms, (started - arrived) * 1e3, version, fv)
+        engine.slow_log.emit(slot.name, f"{total_ms:.1f} ms, queued {(started - arrived) * 1e3:.1f} ms, cached "
+                             f"(fast path), version {version}, field version {fv}, OK")
     return Response(True, data, "OK")

@@ -10,15 +10,19 @@ their queue time only (they solve nothing).
 
 The trace of the plan a thread is working on is thread-local (:func:`active`), so
 that :meth:`mu_service.slot.MapSlot.wait_ready` records its waits without a change of
-signature.
+signature.  The log itself is rate-limited (:class:`SlowLog`: at most ``per_s`` lines a
+second, then one line saying how many were left out), so that a flood of slow plans
+cannot flood the service's log.
 """
 
 from __future__ import annotations
 
 import logging
 import threading
+import time
+from typing import Callable
 
-__all__ = ["PlanTrace", "active", "begin", "end"]
+__all__ = ["PlanTrace", "SlowLog", "active", "begin", "end"]
 
 log = logging.getLogger("mu_service")
 
@@ -69,6 +73,39 @@ class PlanTrace:
             parts.append(f"version {self.version}, field version {self.field_version}")
         parts.append(self.outcome)
         return ", ".join(parts)
+
+
+class SlowLog:
+    """The slow-plan log lines, at most ``per_s`` a second (WARNING, logger ``mu_service``)."""
+
+    def __init__(self, per_s: int = 20, clock: Callable[[], float] = time.monotonic) -> None:
+        self.per_s = int(per_s)
+        self._clock = clock
+        self._lock = threading.Lock()
+        self._window = -float("inf")
+        self._n = 0
+        #: lines left out since the last one logged, and in all
+        self._left_out = 0
+        self.left_out = 0
+
+    def emit(self, map_name: str, text: str) -> bool:
+        """Log ``slow plan on <map>: <text>`` unless this second's lines are used up."""
+        now = self._clock()
+        with self._lock:
+            if now - self._window >= 1.0:
+                self._window, self._n = now, 0
+            if self._n >= self.per_s:
+                self._left_out += 1
+                self.left_out += 1
+                return False
+            self._n += 1
+            left, self._left_out = self._left_out, 0
+        if left:
+            log.warning("slow plan on %r: %s (and %d slow plans not logged before it: at most %d lines a "
+                        "second)", map_name, text, left, self.per_s)
+        else:
+            log.warning("slow plan on %r: %s", map_name, text)
+        return True
 
 
 def begin() -> PlanTrace:

@@ -92,3 +92,38 @@ def test_a_bad_threshold_is_refused_by_name(value):
     out = subprocess.run([sys.executable, "-m", "mu_service", "--map", str(CAVE), "--log-slow-ms", value],
                          capture_output=True, text=True, timeout=120)
     assert out.returncode == 2 and "--log-slow-ms must be a finite number >= 0" in out.stderr, out.stderr
+
+
+def test_the_log_is_rate_limited_and_says_how_many_it_left_out(caplog):
+    """A flood of slow plans cannot flood the log: at most per_s lines a second, then
+    the next line logged says how many were left out (a clock the test advances)."""
+    from mu_service.plantrace import SlowLog
+
+    now = [100.0]
+    sl = SlowLog(per_s=3, clock=lambda: now[0])
+    with caplog.at_level(logging.WARNING, logger="mu_service"):
+        logged = [sl.emit("cave", f"plan {i}") for i in range(10)]
+        assert logged == [True] * 3 + [False] * 7
+        now[0] += 0.999  # the same second
+        assert not sl.emit("cave", "plan 10")
+        now[0] += 0.002  # the next
+        assert sl.emit("cave", "plan 11") and sl.emit("cave", "plan 12")
+    lines = slow_records(caplog)
+    assert lines[:3] == ["slow plan on 'cave': plan 0", "slow plan on 'cave': plan 1", "slow plan on 'cave': plan 2"]
+    assert lines[3] == ("slow plan on 'cave': plan 11 (and 8 slow plans not logged before it: at most 3 lines "
+                        "a second)")
+    assert lines[4] == "slow plan on 'cave': plan 12" and len(lines) == 5 and sl.left_out == 8
+
+
+def test_a_flood_of_slow_plans_logs_at_most_the_limit(engine, cave, cave_planner, caplog):
+    from mu_service.plantrace import SlowLog
+
+    (a, g), = reachable_pairs(cave, cave_planner, 1, seed=5, min_steps=20)
+    assert plan(engine, a, g).ok  # its field cached: the rest take the fast path
+    engine.slow_log = SlowLog(per_s=5, clock=lambda: 0.0)  # one second that never ends
+    caplog.clear()
+    with caplog.at_level(logging.WARNING, logger="mu_service"):
+        for _ in range(40):
+            assert plan(engine, a, g, cached_only=True).ok
+            assert plan(engine, a, g).ok
+    assert len(slow_records(caplog)) == 5 and engine.slow_log.left_out == 75
