@@ -369,6 +369,61 @@ def warm_kernels(say: Any) -> float:
     return time.perf_counter() - t0
 
 
+_WARM_GRID = """
+    ......
+    .##...
+    ......
+    ...#..
+    ......
+"""
+
+
+def warm_update_kernels() -> float:
+    """Load (on a first start: compile) the kernels of map updates and of the background
+    refresh: a partial refactorization, a batched solve, and an engine update on a tiny
+    map with plans on it (a path the update cuts and one it leaves alone).  Without
+    this, the first update after a first start waited for their compilation (8.9 s to a
+    fresh plan; ``bench/results/first_start.md``), longer than a plan's default deadline.
+    Returns the seconds taken.  :func:`warm_update_kernels_in_background` runs it after
+    the service is ready, so that it does not delay the start."""
+    from mu_schemas import packb
+    from mu_service.engine import Engine
+    from mu_service.planner import GridMap, Planner
+
+    t0 = time.perf_counter()
+    grid = GridMap.from_ascii(_WARM_GRID)
+    planner = Planner(grid)
+    planner.updated(grid.with_cells(occupied=[(0, 5)])).fields([(4, 5), (0, 0)])
+    engine = Engine(cache_mb=1)
+    try:
+        engine.add_map("warm-up", grid, planner=planner)
+        engine.handle("plan", "warm-up", packb({"start": [0, 0], "goal": [4, 5]}))
+        ack = engine.handle("update", "warm-up", packb({"set_occupied": [[0, 2]]}))
+        if ack is not None and ack.ok:
+            engine.maps["warm-up"].wait_ready(1, time.monotonic() + 600)
+            for cached_only in (False, True):
+                for start in ([0, 0], [4, 0]):
+                    engine.handle("plan", "warm-up", packb({"start": start, "goal": [4, 5]}),
+                                  cached_only=cached_only)
+    finally:
+        engine.close()
+    return time.perf_counter() - t0
+
+
+def warm_update_kernels_in_background() -> threading.Thread:
+    """:func:`warm_update_kernels` on a daemon thread (logged at INFO when done; a first
+    map update meanwhile waits for the compiler as before, no longer)."""
+    def run() -> None:
+        try:
+            log.info("update and refresh kernels ready in %.1f s", warm_update_kernels())
+        except Exception:  # a warm-up failure must not stop the service
+            log.exception("warming the update kernels failed")
+
+    t = threading.Thread(target=run, name="mu-warm-updates", daemon=True)
+    t.start()
+    return t
+
+
 def _factorize(engine: Any, name: str, grid: Any, console: Any, corners: str = "no-squeeze",
                cost_weight: float = 3.0) -> Any:
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
@@ -554,6 +609,9 @@ def main(argv: list[str] | None = None) -> int:
                  + (f" (replica key {replica_key.fingerprint()})" if replica_key is not None
                     else " (single instance: no --replica-key)")))
     sys.stdout.flush()
+    # the kernels of map updates and the refresh, off the start's path (a first start
+    # compiles them: ~16 s while the service already serves plans)
+    warm_update_kernels_in_background()
     try:
         while not stop.wait(0.5):
             pass

@@ -32,7 +32,9 @@ def obstacle_distance(occupied: np.ndarray) -> np.ndarray:
     occ = np.asarray(occupied, dtype=bool)
     padded = np.pad(~occ, 1, mode="constant", constant_values=False)
     dist = ndimage.distance_transform_edt(padded)
-    return np.asarray(dist[1:-1, 1:-1], dtype=np.float64)
+    # C-contiguous, as obstacle_distance_updated's results are: the metrics kernel then
+    # has one signature (a strided view compiled a second one at the first map update)
+    return np.ascontiguousarray(dist[1:-1, 1:-1], dtype=np.float64)
 
 
 def obstacle_distance_updated(distance: np.ndarray, occupied: np.ndarray, rows: np.ndarray,
