@@ -324,6 +324,16 @@ def numba_cache_location() -> str:
     return str(Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "numba")
 
 
+#: the tiny map both warm-ups plan and update on
+_WARM_GRID = """
+    ......
+    .##...
+    ......
+    ...#..
+    ......
+"""
+
+
 def warm_kernels(say: Any) -> float:
     """Load the planner's numba kernels (compiling them on a first start) by planning on
     a tiny map, so that neither the first map nor the first plan waits for the compiler.
@@ -341,13 +351,7 @@ def warm_kernels(say: Any) -> float:
         from mu_service import _hot
         from mu_service.planner import GridMap, Planner
 
-        grid = GridMap.from_ascii("""
-            ......
-            .##...
-            ......
-            ...#..
-            ......
-        """)
+        grid = GridMap.from_ascii(_WARM_GRID)
         planner = Planner(grid)
         planner.plan((0, 0), (4, 5), field=planner.field((4, 5)))
         planner.verify()
@@ -367,15 +371,6 @@ def warm_kernels(say: Any) -> float:
     finally:
         done.set()
     return time.perf_counter() - t0
-
-
-_WARM_GRID = """
-    ......
-    .##...
-    ......
-    ...#..
-    ......
-"""
 
 
 def warm_update_kernels() -> float:
@@ -610,7 +605,7 @@ def main(argv: list[str] | None = None) -> int:
                     else " (single instance: no --replica-key)")))
     sys.stdout.flush()
     # the kernels of map updates and the refresh, off the start's path (a first start
-    # compiles them: ~16 s while the service already serves plans)
+    # compiles them: 10-13 s measured, while the service already serves plans)
     warm_update_kernels_in_background()
     try:
         while not stop.wait(0.5):
