@@ -390,6 +390,8 @@ def warm_update_kernels() -> float:
     planner = Planner(grid)
     planner.updated(grid.with_cells(occupied=[(0, 5)])).fields([(4, 5), (0, 0)])
     engine = Engine(cache_mb=1)
+    quiet = _QuietWarmUp()  # the warm-up map's own log lines are not the service's news
+    log.addFilter(quiet)
     try:
         engine.add_map("warm-up", grid, planner=planner)
         engine.handle("plan", "warm-up", packb({"start": [0, 0], "goal": [4, 5]}))
@@ -402,7 +404,17 @@ def warm_update_kernels() -> float:
                                   cached_only=cached_only)
     finally:
         engine.close()
+        log.removeFilter(quiet)
     return time.perf_counter() - t0
+
+
+class _QuietWarmUp(logging.Filter):
+    """Drops the log records about the warm-up's own map (``map 'warm-up' version 1
+    factorized ...``), whichever thread logs them."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        args = record.args
+        return not (isinstance(args, tuple) and args[:1] == ("warm-up",))
 
 
 def warm_update_kernels_in_background() -> threading.Thread:

@@ -89,6 +89,7 @@ def test_the_service_warms_the_update_kernels_once_ready():
                 raise AssertionError(f"no warm-up line within 300 s: {seen}") from None
         ready = [i for i, ln in enumerate(seen) if ln.startswith("mu-service: ready")]
         assert ready and ready[0] < len(seen) - 1, seen  # after the ready line: it does not delay the start
+        assert not any("'warm-up'" in ln for ln in seen), seen  # its tiny map's own lines stay out of the log
     finally:
         proc.terminate()
         proc.wait(timeout=30)
