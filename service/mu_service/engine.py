@@ -532,6 +532,9 @@ class Engine:
         except _NotCached:
             trace.outcome = ""  # a worker answers it (and logs it if slow)
             raise
+        except Exception:  # a bug: handle() answers UNKNOWN
+            trace.outcome = "UNKNOWN"
+            raise
         finally:
             plantrace.end()
             if self.slow_plan_ms > 0 and trace.outcome:

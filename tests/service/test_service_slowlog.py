@@ -127,3 +127,17 @@ def test_a_flood_of_slow_plans_logs_at_most_the_limit(engine, cave, cave_planner
             assert plan(engine, a, g, cached_only=True).ok
             assert plan(engine, a, g).ok
     assert len(slow_records(caplog)) == 5 and engine.slow_log.left_out == 75
+
+
+def test_a_plan_that_fails_unexpectedly_is_logged_as_unknown(engine, cave, cave_planner, caplog, monkeypatch):
+    (a, g), = reachable_pairs(cave, cave_planner, 1, seed=5, min_steps=20)
+
+    def broken(*args, **kwargs):
+        raise RuntimeError("a bug")
+
+    monkeypatch.setattr(engine, "_solve", broken)  # as tests/service/test_service_rules.py does
+    with caplog.at_level(logging.WARNING, logger="mu_service"):
+        resp = plan(engine, a, g)
+    assert resp.outcome == "UNKNOWN"
+    (rec,) = slow_records(caplog)
+    assert rec.endswith("UNKNOWN"), rec
