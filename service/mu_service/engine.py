@@ -173,10 +173,9 @@ class Engine:
         self.on_event: Callable[[str, bytes], None] | None = None
         #: Returns (depth, capacity, workers, busy) of the request queue.
         self.queue_info: Callable[[], tuple[int, int, int, int]] = lambda: (0, 0, 0, 0)
-        #: plans at least this slow (ms, arrival to reply) are logged with their parts
-        #: (:mod:`mu_service.plantrace`); 0: none
-        self.slow_plan_ms = float(slow_plan_ms)
-        self.slow_log = plantrace.SlowLog()
+        #: plans at least ``slow_plan_ms`` slow (arrival to reply) are logged with their
+        #: parts (:mod:`mu_service.plantrace`); 0: none
+        self.slow_log = plantrace.SlowLog(slow_plan_ms)
         #: Answer simple cached plans by :meth:`_plan_fast` (equal replies, less work).
         self.fast_path = True
         _hot.warm()
@@ -537,10 +536,9 @@ class Engine:
             raise
         finally:
             plantrace.end()
-            if self.slow_plan_ms > 0 and trace.outcome:
-                total_ms = (time.monotonic() - arrived) * 1e3
-                if total_ms >= self.slow_plan_ms:
-                    self.slow_log.emit(slot.name, trace.describe(total_ms))
+            total_ms = (time.monotonic() - arrived) * 1e3
+            if trace.outcome and self.slow_log.slow(total_ms):
+                self.slow_log.emit(slot.name, trace.describe(total_ms))
 
     def _plan_traced(self, slot: MapSlot, req: PlanRequest, arrived: float, trace: plantrace.PlanTrace) -> bytes:
         from mu_service.planner.path import ascend_array, make_plan

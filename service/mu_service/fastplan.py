@@ -130,7 +130,7 @@ def plan_fast(engine: "Engine", map_name: str | None, payload: bytes | None, arr
                      view[end_cells:end_world], tail[1:]))
     total_ms = (time.monotonic() - arrived) * 1e3
     engine.stats.record("plan", "OK", total_ms)
-    if 0 < engine.slow_plan_ms <= total_ms:
+    if engine.slow_log.slow(total_ms):
         engine.slow_log.emit(slot.name, f"{total_ms:.1f} ms, queued {(started - arrived) * 1e3:.1f} ms, cached "
                              f"(fast path), version {version}, field version {fv}, OK")
     return Response(True, data, "OK")

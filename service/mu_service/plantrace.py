@@ -78,7 +78,10 @@ class PlanTrace:
 class SlowLog:
     """The slow-plan log lines, at most ``per_s`` a second (WARNING, logger ``mu_service``)."""
 
-    def __init__(self, per_s: int = 20, clock: Callable[[], float] = time.monotonic) -> None:
+    def __init__(self, threshold_ms: float = 0.0, per_s: int = 20,
+                 clock: Callable[[], float] = time.monotonic) -> None:
+        #: plans at least this slow (ms, arrival to reply) are logged; 0: none
+        self.threshold_ms = float(threshold_ms)
         self.per_s = int(per_s)
         self._clock = clock
         self._lock = threading.Lock()
@@ -87,6 +90,10 @@ class SlowLog:
         #: lines left out since the last one logged, and in all
         self._left_out = 0
         self.left_out = 0
+
+    def slow(self, total_ms: float) -> bool:
+        """Whether a plan of ``total_ms`` is to be logged."""
+        return 0 < self.threshold_ms <= total_ms
 
     def emit(self, map_name: str, text: str) -> bool:
         """Log ``slow plan on <map>: <text>`` unless this second's lines are used up."""

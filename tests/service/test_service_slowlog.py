@@ -120,7 +120,7 @@ def test_a_flood_of_slow_plans_logs_at_most_the_limit(engine, cave, cave_planner
 
     (a, g), = reachable_pairs(cave, cave_planner, 1, seed=5, min_steps=20)
     assert plan(engine, a, g).ok  # its field cached: the rest take the fast path
-    engine.slow_log = SlowLog(per_s=5, clock=lambda: 0.0)  # one second that never ends
+    engine.slow_log = SlowLog(1e-3, per_s=5, clock=lambda: 0.0)  # one second that never ends
     caplog.clear()
     with caplog.at_level(logging.WARNING, logger="mu_service"):
         for _ in range(40):
