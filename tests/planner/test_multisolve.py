@@ -86,3 +86,38 @@ def test_fields_check_every_goal_first():
     q = Planner(occ, mode="log")
     for g, f in zip(goals_of(occ, 3, seed=2), q.fields(goals_of(occ, 3, seed=2))):
         assert_same_field(f, q.field(g), rtol=0)
+
+
+def test_batches_of_other_sizes_and_after_updates_reuse_the_work_arrays_and_stay_exact():
+    """The batch's work arrays are reused by batches of another size and by the same map
+    after an update (a few unknowns fewer or more): new ones cost first-touch page
+    faults (bench/refresh_batches.py).  The fields stay equal to their single solves."""
+    from mu_service.planner import _multisolve
+
+    occ = two_rooms()
+    p = Planner(occ)
+    goals = goals_of(occ, 12, seed=5)
+    seen = []
+
+    def check(planner, batch):
+        for g, f in zip(batch, planner.fields(batch)):
+            assert f.residual < 1e-9
+            assert_same_field(f, planner.field(g))
+        seen.append(tuple(id(a) for a in _multisolve._local.work[2:]))
+
+    check(p, goals[:5])
+    check(p, goals[5:8])  # a smaller batch
+    check(p, goals[:5])
+    changed = occ.copy()
+    for r, c in [c for c in goals_of(occ, 40, seed=6) if c not in goals][:6]:
+        changed[r, c] = True  # six unknowns fewer
+    q = p.updated(changed)
+    assert q.factor.n == p.factor.n - 6
+    check(q, goals[:4])
+    freed = changed.copy()
+    wall = np.argwhere(occ[:, occ.shape[1] // 3])
+    freed[int(wall[len(wall) // 2][0]), occ.shape[1] // 3] = False  # a door: one more than p
+    r = q.updated(freed)
+    assert r.factor.n == p.factor.n - 5
+    check(r, goals[4:8])
+    assert len(seen) == 5 and len(set(seen)) == 1, "a batch reallocated the work arrays"

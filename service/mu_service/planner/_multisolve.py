@@ -203,17 +203,28 @@ _local = threading.local()
 
 def _scratch(n: int, R: int) -> tuple[np.ndarray, ...]:
     """Per-thread work arrays (reused: their pages are touched once, not per batch):
-    (XM, XE) position-major (n, R), zero; their transposes (R, n); one (xm, xe) zero."""
+    (XM, XE) position-major (n, R), zero; their transposes (R, n); one (xm, xe) zero.
+
+    They are C-contiguous views of flat buffers with room for a few more unknowns and
+    for the largest batch seen, so that batches of another size, and the same map after
+    an update (a few unknowns more or fewer), reuse them: new buffers of this size cost
+    first-touch page faults (a 1024² batch of 8: 99 ms a field when the sizes alternate,
+    73 ms when they do not).  A map of less than half the room gets new, smaller ones."""
     w = getattr(_local, "work", None)
-    if w is None or w[0].shape != (n, R):
+    if w is None or n > w[0] or R > w[1] or n < w[0] // 2:
+        n_cap = n + max(1024, n >> 8)
+        r_cap = max(R, w[1] if w is not None else 0)
         _local.work = None  # the old ones go first
-        w = (np.zeros((n, R)), np.full((n, R), _ZE, dtype=np.int64), np.empty((R, n)),
-             np.empty((R, n), dtype=np.int64), np.zeros(n), np.full(n, _ZE, dtype=np.int64))
+        size = n_cap * r_cap
+        w = (n_cap, r_cap, np.empty(size), np.empty(size, dtype=np.int64), np.empty(size),
+             np.empty(size, dtype=np.int64), np.zeros(n_cap), np.full(n_cap, _ZE, dtype=np.int64))
         _local.work = w
-    else:
-        w[0].fill(0.0)
-        w[1].fill(_ZE)
-    return w
+    _n_cap, _r_cap, bm, be, bmt, bet, xm, xe = w
+    XM, XE = bm[:n * R].reshape(n, R), be[:n * R].reshape(n, R)
+    XM.fill(0.0)
+    XE.fill(_ZE)
+    # xm, xe: zero everywhere between batches (the forward passes' entries are moved out)
+    return XM, XE, bmt[:n * R].reshape(R, n), bet[:n * R].reshape(R, n), xm[:n], xe[:n]
 
 
 @njit(cache=True, nogil=True)
