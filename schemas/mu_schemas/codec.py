@@ -80,7 +80,15 @@ def unpackb(data: bytes, *, max_bytes: int = MAX_PAYLOAD_BYTES, max_array_len: i
     except DecodeError:
         raise
     except Exception as exc:  # msgpack raises many types: ExtraData, ValueError, ...
-        raise DecodeError(f"malformed msgpack: {type(exc).__name__}: {exc}") from None
+        reason = str(exc) or _REASONS.get(type(exc).__name__, "not a valid msgpack object")
+        raise DecodeError(f"malformed msgpack: {type(exc).__name__}: {reason}") from None
+
+
+#: What msgpack's exceptions that carry no message mean.
+_REASONS = {
+    "FormatError": "a byte that starts no msgpack type (0xc1 is never used)",
+    "StackError": "nested deeper than the decoder's limit",
+}
 
 
 def _format_validation(exc: ValidationError) -> tuple[str, dict[str, Any]]:

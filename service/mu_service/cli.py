@@ -342,7 +342,7 @@ def warm_kernels(say: Any) -> float:
 
     def notice() -> None:
         if not done.wait(_COMPILE_NOTICE_S):
-            say(f"mu-service: compiling the planner's kernels (numba, first start only: about a minute or more); "
+            say(f"mu-service: compiling the planner's kernels (numba, first start only: about 40 s on 2 cores); "
                 f"cached in {numba_cache_location()} for the next start")
 
     threading.Thread(target=notice, name="mu-compile-notice", daemon=True).start()

@@ -31,7 +31,12 @@ class Job:
 
 
 class Dispatcher:
-    def __init__(self, engine: Engine, workers: int = 2, capacity: int = 1024) -> None:
+    """``workers`` threads answering the jobs of a queue of ``capacity``.  With ``report``
+    (the request queue), the engine's status reports this queue; a lane of its own (the
+    status queries') passes False."""
+
+    def __init__(self, engine: Engine, workers: int = 2, capacity: int = 1024, *, name: str = "mu-worker",
+                 report: bool = True) -> None:
         if workers < 1 or capacity < 1:
             raise ValueError("need at least one worker and a queue capacity >= 1")
         self.engine = engine
@@ -40,9 +45,10 @@ class Dispatcher:
         self._q: queue.Queue[Job | None] = queue.Queue(maxsize=capacity)
         self._busy = 0
         self._busy_lock = threading.Lock()
-        self._threads = [threading.Thread(target=self._work, name=f"mu-worker-{i}", daemon=True)
+        self._threads = [threading.Thread(target=self._work, name=f"{name}-{i}", daemon=True)
                          for i in range(workers)]
-        engine.queue_info = self.info
+        if report:
+            engine.queue_info = self.info
         for t in self._threads:
             t.start()
 

@@ -119,6 +119,9 @@ def build_config(config_file: str | None = None, listen: list[str] | None = None
 
 #: The id of the QoS rule :func:`never_block_on_replies` adds to the service's config.
 NO_BLOCK_RULE = "mu-replies-never-block"
+#: Status queries queued at most (their own lane, one thread): beyond, OVERLOADED.
+STATUS_QUEUE = 64
+
 #: Batches (64 KiB each) of every link's transmission queue for data (Zenoh's maximum).
 TX_QUEUE_BATCHES = 16
 
@@ -170,6 +173,7 @@ class Server:
         self.encoding = zenoh.Encoding(MSGPACK_ENCODING)
         self.session: zenoh.Session | None = None
         self.dispatcher: Dispatcher | None = None
+        self.status_lane: Dispatcher | None = None
         self._entities: list[Any] = []
         self._publishers: dict[str, Any] = {}
         self._token: Any = None
@@ -200,6 +204,9 @@ class Server:
         self.instance = str(self.session.zid())
         self.engine.instance = self.instance
         self.dispatcher = Dispatcher(self.engine, self.workers, self.queue_size)
+        # status queries on a lane of their own: a health check answers while plans
+        # fill the request queue (and a flood of status queries fills only this one)
+        self.status_lane = Dispatcher(self.engine, 1, STATUS_QUEUE, name="mu-status", report=False)
         s = self.session
         for name in self.engine.maps:
             self._publishers[name] = s.declare_publisher(events_key(name), encoding=self.encoding)
@@ -257,8 +264,9 @@ class Server:
                     obj.undeclare()
             except Exception:
                 pass
-        if self.dispatcher is not None:
-            self.dispatcher.close()
+        for lane in (self.dispatcher, self.status_lane):
+            if lane is not None:
+                lane.close()
         self.engine.close()
         for pub in self._publishers.values():
             try:
@@ -405,7 +413,10 @@ class Server:
         except Exception as exc:
             self._send(query, None, self.engine.error_response(kind, ErrorCode.UNKNOWN, f"bad query: {exc}"))
             return
-        self._send(query, None, self.engine.handle(kind, key if name is None else name, payload))
+        if name is None:  # a glob key: the engine names its map segment when that is the glob
+            parsed = parse_map_key(key)
+            name = parsed[0] if parsed is not None and not is_valid_map_name(parsed[0]) else key
+        self._send(query, None, self.engine.handle(kind, name, payload))
 
     # -------------------------------------------------------------- queries
     def _map_handler(self, name: str, kind: str) -> Callable[[zenoh.Query], None]:
@@ -492,9 +503,12 @@ class Server:
                 self._send(query, reply_key, resp)
                 return
         job = Job(kind, name, payload, lambda resp: self._send(query, reply_key, resp), arrived)
-        if not self.dispatcher.submit(job):
+        lane, size = (self.status_lane, STATUS_QUEUE) if kind == "status" else (self.dispatcher, self.queue_size)
+        assert lane is not None
+        if not lane.submit(job):
+            what = "status queue" if kind == "status" else "request queue"
             self._send(query, reply_key, self.engine.error_response(
-                kind, ErrorCode.OVERLOADED, f"the request queue is full ({self.queue_size} queued); retry later",
+                kind, ErrorCode.OVERLOADED, f"the {what} is full ({size} queued); retry later",
                 name, payload))
 
     def _drainer(self, kind: str) -> Callable[[], int]:

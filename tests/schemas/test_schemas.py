@@ -133,6 +133,15 @@ def test_malformed_msgpack_is_invalid_request(raw):
     _decode_err(s.PlanRequest, raw)
 
 
+@pytest.mark.parametrize("raw, reason", [(b"\xc1\xff\x00", "0xc1 is never used"),
+                                        (b"\x91" * 50_000, "nested deeper than the decoder's limit"),
+                                        (b"\x92\x01", "incomplete input")])
+def test_malformed_msgpack_says_what_is_wrong(raw, reason):
+    # msgpack raises FormatError and StackError without a message: the reply still gives one
+    msg = _decode_err(s.PlanRequest, raw)
+    assert msg.startswith("malformed msgpack: ") and reason in msg and not msg.endswith(": ")
+
+
 def test_oversized_payload_rejected_before_decoding():
     big = s.packb({"start": [1, 2], "goal": [3, 4], "id": "x" * (s.limits.MAX_PAYLOAD_BYTES)})
     assert "exceeds the limit" in _decode_err(s.PlanRequest, big)

@@ -73,5 +73,7 @@ def test_alone_an_instance_answers_glob_info_once_per_map(fresh_hub):
         assert sorted(s.unpackb(r.ok.payload.to_bytes())["name"] for r in replies) == ["cave", "other"]
         err = [r for r in fresh_hub.session.get("mu/maps/*/plan", payload=PLAN, timeout=5.0)]
         assert len(err) == 1 and s.unpackb(err[0].err.payload.to_bytes())["name"] == "INVALID_REQUEST"
+        # the message names the map segment that is the glob, not the whole key
+        assert "map name '*' in the key" in s.unpackb(err[0].err.payload.to_bytes())["message"]
     finally:
         svc.stop()
