@@ -503,10 +503,10 @@ class Server:
                 self._send(query, reply_key, resp)
                 return
         job = Job(kind, name, payload, lambda resp: self._send(query, reply_key, resp), arrived)
-        lane, size = (self.status_lane, STATUS_QUEUE) if kind == "status" else (self.dispatcher, self.queue_size)
+        lane, size, what = ((self.status_lane, STATUS_QUEUE, "status queue") if kind == "status"
+                            else (self.dispatcher, self.queue_size, "request queue"))
         assert lane is not None
         if not lane.submit(job):
-            what = "status queue" if kind == "status" else "request queue"
             self._send(query, reply_key, self.engine.error_response(
                 kind, ErrorCode.OVERLOADED, f"the {what} is full ({size} queued); retry later",
                 name, payload))

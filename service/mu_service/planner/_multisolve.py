@@ -208,8 +208,9 @@ def _scratch(n: int, R: int) -> tuple[np.ndarray, ...]:
     They are C-contiguous views of flat buffers with room for a few more unknowns and
     for the largest batch seen, so that batches of another size, and the same map after
     an update (a few unknowns more or fewer), reuse them: new buffers of this size cost
-    first-touch page faults (a 1024² batch of 8: 99 ms a field when the sizes alternate,
-    73 ms when they do not).  A map of less than half the room gets new, smaller ones."""
+    first-touch page faults (1024² batches of 8 after each update: 87-93 ms a field with
+    new buffers, 72-78 ms reused; bench/refresh_batches.py).  A map of less than half the
+    room gets new, smaller ones."""
     w = getattr(_local, "work", None)
     if w is None or n > w[0] or R > w[1] or n < w[0] // 2:
         n_cap = n + max(1024, n >> 8)
