@@ -435,6 +435,8 @@ def _factorize(engine: Any, name: str, grid: Any, console: Any, corners: str = "
                cost_weight: float = 3.0) -> Any:
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
+    if not console.is_terminal:  # a log, not a terminal: no bar (rich leaves a blank line), one call
+        return engine.add_map(name, grid, corners=corners, cost_weight=cost_weight)
     label = f"{name} ({grid.height}x{grid.width})"
     with Progress(TextColumn("{task.fields[what]} [bold]{task.description}"), BarColumn(),
                   TextColumn("{task.percentage:>3.0f}%"), TimeElapsedColumn(), TextColumn("eta"),

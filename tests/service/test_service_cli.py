@@ -1,5 +1,5 @@
 """mu-service's start-up messages: a taken port before any map loads (with a hint),
-and the notice while numba compiles the kernels."""
+the notice while numba compiles the kernels, and no progress bar into a log."""
 
 from __future__ import annotations
 
@@ -42,3 +42,19 @@ def test_the_first_start_says_it_compiles(monkeypatch):
         time.sleep(0.01)
     assert seconds >= 0 and said and "compiling the planner's kernels" in said[0], said
     assert cli.numba_cache_location() in said[0]
+
+
+def test_a_start_into_a_log_prints_no_bar_and_no_blank_line(fresh_hub):
+    # not a terminal (a log file, systemd, docker): no progress bar, whose end left a blank line
+    svc = fresh_hub.service([str(ROOT / "maps" / "cave.png")])
+    try:
+        deadline = time.monotonic() + 30
+        while "mu-service: ready;" not in svc.output() and time.monotonic() < deadline:
+            time.sleep(0.05)
+        lines = svc.output().splitlines()
+        assert any(ln.startswith("mu-service: map cave from ") for ln in lines), lines
+        ready = next(i for i, ln in enumerate(lines) if ln.startswith("mu-service: ready;"))
+        assert "" not in lines[:ready + 1], lines
+        assert not any("factorizing" in ln for ln in lines), lines
+    finally:
+        svc.stop()
