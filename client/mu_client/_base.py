@@ -149,6 +149,7 @@ class Plan:
 
     @classmethod
     def from_reply(cls, reply: PlanReply, latency_ms: float = 0.0) -> "Plan":
+        reply = reply.unpacked()  # a packed reply's path fields as arrays
         return cls(
             map=reply.map, version=reply.version,
             cells=tuple(reply.cells),  # validated: (int, int) tuples
@@ -428,6 +429,10 @@ class BaseClient:
         self.timeout = float(timeout)
         #: When True, a call made while no service is up waits for one (within its timeout).
         self.wait = bool(wait)
+        #: When True (the default), plans ask for the packed path (``PlanRequest.packed``):
+        #: the same :class:`Plan`, decoded about ten times faster for a long path.  Set it
+        #: to False for a service that predates ``packed`` (it answers INVALID_REQUEST).
+        self.packed_paths = True
         self._state = ClientState.OPEN
         self._state_lock = threading.Lock()
 
@@ -475,7 +480,7 @@ class BaseClient:
                     raise _invalid(exc, "plan request") from None
                 payload = pack_plan_request(simple.start, simple.goal, id=simple.id,
                                             deadline_ms=simple.deadline_ms, min_version=simple.min_version,
-                                            goal_yaw=simple.goal_yaw)
+                                            goal_yaw=simple.goal_yaw, packed=self.packed_paths)
                 return Call("plan", key, payload, zt, t, True, _decode_plan)
         try:
             key = plan_key(map)
@@ -485,7 +490,7 @@ class BaseClient:
                 goals=None if goals is None else [_xy(g, coords) for g in goals],
                 coords=coords, id=id, min_version=min_version, deadline_ms=deadline_ms,
                 robot_radius=robot_radius, robot=robot, tolerance=tolerance, smooth=smooth,
-                stencil=stencil, goal_yaw=goal_yaw, fresh=fresh,  # type: ignore[arg-type]
+                stencil=stencil, goal_yaw=goal_yaw, fresh=fresh, packed=self.packed_paths,  # type: ignore[arg-type]
             )
         except (ValidationError, ValueError, TypeError, IndexError) as exc:
             raise _invalid(exc, "plan request") from None

@@ -25,7 +25,7 @@ from typing import Any, NamedTuple
 import msgpack  # type: ignore[import-untyped]
 
 from .limits import MAX_DEADLINE_MS, MAX_ID_LENGTH
-from .messages import PROTOCOL_VERSION
+from .messages import PACKED_CELL, PACKED_POINT, PACKED_YAW, PROTOCOL_VERSION
 
 __all__ = ["SimplePlan", "simple_plan_request", "pack_plan_request", "plan_reply_fields"]
 
@@ -34,7 +34,7 @@ _BIG = 2**63
 #: keys a simple PlanRequest may carry (each optional key only with its default value)
 _PLAN_KEYS = frozenset({
     "protocol", "map", "start", "goal", "goals", "coords", "robot_radius", "robot", "tolerance",
-    "stencil", "id", "deadline_ms", "min_version", "smooth", "goal_yaw", "fresh",
+    "stencil", "id", "deadline_ms", "min_version", "smooth", "goal_yaw", "fresh", "packed",
 })
 
 
@@ -48,6 +48,7 @@ class SimplePlan(NamedTuple):
     deadline_ms: float | None
     min_version: int | None
     goal_yaw: float | None = None
+    packed: bool = False
 
 
 def _cell(v: Any) -> tuple[int, int] | None:
@@ -92,6 +93,9 @@ def simple_plan_request(obj: Any) -> SimplePlan | None:
         return None
     if get("smooth", False) is not False or get("fresh", False) is not False:
         return None
+    packed = get("packed", False)
+    if type(packed) is not bool:
+        return None
     name = get("map")
     if name is not None and type(name) is not str:
         return None
@@ -125,26 +129,29 @@ def simple_plan_request(obj: Any) -> SimplePlan | None:
             gy = float(gy)
         elif t is not float or not math.isfinite(gy):
             return None
-    return SimplePlan(name, start, goal, rid, dl, mv, gy)
+    return SimplePlan(name, start, goal, rid, dl, mv, gy, packed)
 
 
 def pack_plan_request(start: tuple[int, int], goal: tuple[int, int], *, id: int | str | None = None,
                       deadline_ms: float | None = None, min_version: int | None = None,
-                      goal_yaw: float | None = None) -> bytes:
+                      goal_yaw: float | None = None, packed: bool = False) -> bytes:
     """``encode(PlanRequest(start=start, goal=goal, id=id, deadline_ms=deadline_ms,
-    min_version=min_version, goal_yaw=goal_yaw))`` for int cells, built without the
-    model (same bytes).
+    min_version=min_version, goal_yaw=goal_yaw, packed=packed))`` for int cells, built
+    without the model (same bytes).
 
     The caller guarantees the arguments are valid for the model (see
-    :func:`simple_plan_request`); the field order is the model's (``fresh``, False,
-    is left out, as the model's serializer leaves it out).
+    :func:`simple_plan_request`); the field order is the model's (``fresh`` and
+    ``packed``, when False, are left out, as the model's serializer leaves them out).
     """
-    out = msgpack.packb({
+    obj: dict[str, Any] = {
         "protocol": PROTOCOL_VERSION, "goal": goal, "goals": None, "coords": "cell",
         "robot_radius": None, "robot": None, "tolerance": None, "stencil": "uniform", "map": None,
         "start": start, "id": id, "deadline_ms": deadline_ms, "min_version": min_version,
         "smooth": False, "goal_yaw": goal_yaw,
-    }, use_bin_type=True)
+    }
+    if packed:
+        obj["packed"] = True
+    out = msgpack.packb(obj, use_bin_type=True)
     assert isinstance(out, bytes)
     return out
 
@@ -167,7 +174,8 @@ def plan_reply_fields(obj: Any) -> dict[str, Any] | None:
 
     The plain form has exactly the service's keys with ``smooth_world`` and
     ``smooth_yaw`` None, finite yaws and ``field_version`` an int; every
-    field has the type the model requires (cells and world points as lists of pairs).
+    field has the type the model requires (cells and world points as lists of pairs,
+    or, packed, ``cells``, ``world`` and ``yaw`` binaries of matching sizes).
     Returned values are converted as the model converts them: cells to int tuples,
     world points to float tuples, numbers to float where the model has float fields.
     """
@@ -188,13 +196,26 @@ def plan_reply_fields(obj: Any) -> dict[str, Any] | None:
         return None
     if type(field_version) is not int:
         return None  # None (an older service) and anything unusual: the model decides
-    if type(stencil) is not str or smooth_world is not None or smooth_yaw is not None or type(yaw) is not list:
+    if type(stencil) is not str or smooth_world is not None or smooth_yaw is not None:
         return None
-    tyaw = []
-    for v in yaw:
-        if not _num(v) or not math.isfinite(v):
+    packed = type(cells) is bytes
+    if packed:  # the request's packed: binaries of little-endian numbers, checked by their sizes
+        if type(world) is not bytes or type(yaw) is not bytes:
             return None
-        tyaw.append(float(v))
+        n, rest = divmod(len(cells), PACKED_CELL.size)
+        if rest or len(world) != n * PACKED_POINT.size or len(yaw) != n * PACKED_YAW.size:
+            return None
+        tyaw = [v for (v,) in PACKED_YAW.iter_unpack(yaw)]
+        if not all(map(math.isfinite, tyaw)):
+            return None
+    else:
+        if type(yaw) is not list:
+            return None
+        tyaw = []
+        for v in yaw:
+            if not _num(v) or not math.isfinite(v):
+                return None
+            tyaw.append(float(v))
     if not (_num(length) and _num(d_min) and _num(d_avg) and _num(resolution) and _num(robot_radius)):
         return None
     if not all(map(math.isfinite, (length, d_min, d_avg, resolution, robot_radius))):
@@ -204,7 +225,14 @@ def plan_reply_fields(obj: Any) -> dict[str, Any] | None:
     if not all(_num(v) for v in timings.values()):
         return None
     s, g = _cell(start), _cell(goal)
-    if s is None or g is None or type(cells) is not list or type(world) is not list:
+    if s is None or g is None:
+        return None
+    if packed:
+        tcells: list[tuple[int, int]] = list(PACKED_CELL.iter_unpack(cells))
+        tworld: list[tuple[float, float]] = list(PACKED_POINT.iter_unpack(world))
+        return _reply_fields(protocol, name, rid, version, field_version, tcells, tworld, s, g, n_steps, length,
+                             d_min, d_avg, resolution, cache_hit, timings, robot_radius, stencil, tyaw)
+    if type(cells) is not list or type(world) is not list:
         return None
     tcells = []
     for c in cells:
@@ -220,6 +248,15 @@ def plan_reply_fields(obj: Any) -> dict[str, Any] | None:
         if not (_num(x) and _num(y)):
             return None
         tworld.append((float(x), float(y)))
+    return _reply_fields(protocol, name, rid, version, field_version, tcells, tworld, s, g, n_steps, length,
+                         d_min, d_avg, resolution, cache_hit, timings, robot_radius, stencil, tyaw)
+
+
+def _reply_fields(protocol: int, name: str, rid: Any, version: int, field_version: int,
+                  tcells: list[tuple[int, int]], tworld: list[tuple[float, float]], s: tuple[int, int],
+                  g: tuple[int, int], n_steps: int, length: Any, d_min: Any, d_avg: Any, resolution: Any,
+                  cache_hit: bool, timings: dict[str, Any], robot_radius: Any, stencil: str,
+                  tyaw: list[float]) -> dict[str, Any]:
     return {
         "protocol": protocol, "map": name, "id": rid, "version": version, "field_version": field_version,
         "cells": tcells, "world": tworld,

@@ -16,6 +16,7 @@ Conventions:
 from __future__ import annotations
 
 import math
+import struct
 from typing import Annotated, Any, Literal, Union
 
 from pydantic import (
@@ -60,6 +61,9 @@ __all__ = [
     "PlanRequest",
     "Timings",
     "PlanReply",
+    "PACKED_CELL",
+    "PACKED_POINT",
+    "PACKED_YAW",
     "InfoRequest",
     "MapInfo",
     "FieldRequest",
@@ -198,6 +202,11 @@ class PlanRequest(_GoalsMixin):
     #: free in the newest version (``field_version`` in the reply says which field).
     #: Sent only when true, so that requests stay valid for services that predate it.
     fresh: StrictBool = False
+    #: The path in packed form: ``cells``, ``world``, ``yaw`` (and ``smooth_world``,
+    #: ``smooth_yaw``) of the reply as msgpack binaries of little-endian numbers (see
+    #: :class:`PlanReply`) instead of arrays of arrays: about ten times cheaper to
+    #: decode for a long path.  Sent only when true, as ``fresh``.
+    packed: StrictBool = False
 
     @model_validator(mode="after")
     def _check_start(self) -> "PlanRequest":
@@ -205,10 +214,11 @@ class PlanRequest(_GoalsMixin):
         return self
 
     @model_serializer(mode="wrap")
-    def _drop_default_fresh(self, handler: SerializerFunctionWrapHandler) -> dict[str, Any]:
+    def _drop_default_flags(self, handler: SerializerFunctionWrapHandler) -> dict[str, Any]:
         out: dict[str, Any] = handler(self)
-        if out.get("fresh") is False:
-            del out["fresh"]
+        for flag in ("fresh", "packed"):
+            if out.get(flag) is False:
+                del out[flag]
         return out
 
 
@@ -224,8 +234,32 @@ class Timings(BaseModel):
     total_ms: float
 
 
+#: Formats of the packed path (``PlanRequest.packed``): a cell is two little-endian
+#: int32 (row, col), a world point two little-endian float64 (x, y), a yaw one float64.
+PACKED_CELL = struct.Struct("<2i")
+PACKED_POINT = struct.Struct("<2d")
+PACKED_YAW = struct.Struct("<d")
+
+
+def _packed_count(name: str, value: Any, fmt: struct.Struct) -> int | None:
+    """The number of items of a packed field (None when it is not packed)."""
+    if not isinstance(value, bytes):
+        return None
+    if len(value) % fmt.size:
+        raise ValueError(f"{name}: a packed field of {len(value)} bytes is not a whole number of "
+                         f"{fmt.size}-byte items")
+    return len(value) // fmt.size
+
+
 class PlanReply(Message):
-    """The answer to a PlanRequest."""
+    """The answer to a PlanRequest.
+
+    With the request's ``packed``, the path fields are binaries instead of arrays:
+    ``cells`` n x (row, col) little-endian int32, ``world`` n x (x, y) and
+    ``smooth_world`` m x (x, y) little-endian float64, ``yaw`` n and ``smooth_yaw``
+    m little-endian float64 (:data:`PACKED_CELL`, :data:`PACKED_POINT`,
+    :data:`PACKED_YAW`); :meth:`unpacked` gives the same reply with arrays.
+    """
 
     map: str
     id: RequestId | None = None
@@ -236,10 +270,10 @@ class PlanReply(Message):
     #: The map version whose field the path climbed (<= ``version``; equal with
     #: ``fresh``).  None from services that predate it.
     field_version: int | None = None
-    #: The path, start first, goal last.
-    cells: list[Cell]
+    #: The path, start first, goal last (packed: a binary, see the class docstring).
+    cells: Union[list[Cell], StrictBytes]
     #: World points (metres) of the cell centres of ``cells``.
-    world: list[Point]
+    world: Union[list[Point], StrictBytes]
     start: Cell
     #: The goal reached (one of the requested goals).
     goal: Cell
@@ -253,15 +287,67 @@ class PlanReply(Message):
     #: The robot radius (metres) the obstacles were inflated by.
     robot_radius: float = 0.0
     #: With ``smooth``: world points (metres) of the smooth path, start to goal.
-    smooth_world: list[Point] | None = None
+    smooth_world: Union[list[Point], StrictBytes, None] = None
     #: The stencil the field was computed with.
     stencil: str = "uniform"
     #: The heading (radians, world frame, counter-clockwise from +x) of each pose of
     #: ``world``: towards the next pose; the last one the goal's yaw, if the request
     #: gave one, else the approach direction (0 for a one-pose path).
-    yaw: list[float] = []
+    yaw: Union[list[float], StrictBytes] = []
     #: With ``smooth``: the heading of each point of ``smooth_world``, by the same rule.
-    smooth_yaw: list[float] | None = None
+    smooth_yaw: Union[list[float], StrictBytes, None] = None
+
+    @model_validator(mode="after")
+    def _check_packed(self) -> "PlanReply":
+        n = _packed_count("cells", self.cells, PACKED_CELL)
+        if n is None:
+            for name in ("world", "yaw", "smooth_world", "smooth_yaw"):
+                if isinstance(getattr(self, name), bytes):
+                    raise ValueError(f"{name} is packed but cells is not: a reply is packed in all "
+                                     f"its path fields or in none")
+            return self
+        counts = {"world": _packed_count("world", self.world, PACKED_POINT),
+                  "yaw": _packed_count("yaw", self.yaw, PACKED_YAW) if self.yaw != [] else n}
+        for name, count in counts.items():
+            if count is None:
+                raise ValueError(f"cells is packed but {name} is not")
+            if count != n:
+                raise ValueError(f"packed {name} has {count} items for {n} cells")
+        m = k = None
+        for name, fmt in (("smooth_world", PACKED_POINT), ("smooth_yaw", PACKED_YAW)):
+            value = getattr(self, name)
+            if value is not None and not isinstance(value, bytes):
+                raise ValueError(f"cells is packed but {name} is not")
+            if name == "smooth_world":
+                m = _packed_count(name, value, fmt)
+            else:
+                k = _packed_count(name, value, fmt)
+        if m is not None and k is not None and m != k:
+            raise ValueError(f"packed smooth_yaw has {k} items for {m} smooth points")
+        return self
+
+    @property
+    def is_packed(self) -> bool:
+        """True when the path fields are binaries (the request's ``packed``)."""
+        return isinstance(self.cells, bytes)
+
+    def unpacked(self) -> "PlanReply":
+        """This reply with every packed path field as arrays (itself when not packed)."""
+        if not isinstance(self.cells, bytes):
+            return self
+
+        def points(b: Any) -> Any:
+            return None if b is None else [tuple(p) for p in PACKED_POINT.iter_unpack(b)]
+
+        def yaws(b: Any) -> Any:
+            return [v for (v,) in PACKED_YAW.iter_unpack(b)] if isinstance(b, bytes) else b
+
+        return self.model_copy(update={
+            "cells": [tuple(c) for c in PACKED_CELL.iter_unpack(self.cells)],
+            "world": points(self.world), "yaw": yaws(self.yaw),
+            "smooth_world": points(self.smooth_world),
+            "smooth_yaw": yaws(self.smooth_yaw),
+        })
 
 
 class ValidateRequest(Message):

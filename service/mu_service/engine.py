@@ -609,10 +609,18 @@ class Engine:
             pts = smooth_path(field, sv.free, plan.cells, moves=sv.moves)
             smooth_world = [list(grid.cell_to_world(y, x)) for y, x in pts]
             smooth_yaw = _hot.yaws_of(smooth_world, req.goal_yaw)
+        cells_out: Any = plan.cells
+        if req.packed:  # binaries of little-endian numbers (PlanRequest.packed)
+            cells_out = np.asarray(plan.cells, dtype="<i4").reshape(-1, 2).tobytes()
+            world = np.asarray(world, dtype="<f8").reshape(-1, 2).tobytes()
+            yaw = np.asarray(yaw, dtype="<f8").tobytes()
+            if smooth_world is not None:
+                smooth_world = np.asarray(smooth_world, dtype="<f8").reshape(-1, 2).tobytes()
+                smooth_yaw = np.asarray(smooth_yaw, dtype="<f8").tobytes()
         return packb({
             "protocol": PROTOCOL_VERSION, "map": slot.name, "id": req.id, "version": version,
             "field_version": sv.field_version,
-            "cells": plan.cells, "world": world, "start": plan.start, "goal": plan.goal,
+            "cells": cells_out, "world": world, "start": plan.start, "goal": plan.goal,
             "n_steps": int(plan.n_steps), "length": float(plan.length), "d_min": float(plan.d_min),
             "d_avg": float(plan.d_avg), "resolution": float(grid.resolution), "cache_hit": bool(sv.hit and _attempt == 0),
             "timings": {"queued_ms": queued_ms, "solve_ms": solve_ms, "total_ms": total_ms},

@@ -36,7 +36,7 @@ def reference_call(client, map, start, goal, id, min_version, timeout, goal_yaw=
         key = plan_key(map)
         req = PlanRequest(start=B._xy(start, "cell"), goal=B._xy(goal, "cell"), goals=None, coords="cell",
                           id=id, min_version=min_version, deadline_ms=min(t * 1e3, limits.MAX_DEADLINE_MS),
-                          goal_yaw=goal_yaw)
+                          goal_yaw=goal_yaw, packed=client.packed_paths)
     except (Exception,) as exc:  # the same classes _plan_call catches
         if isinstance(exc, (ValueError, TypeError, IndexError)):
             raise B._invalid(exc, "plan request") from None
@@ -56,6 +56,7 @@ def outcome(fn):
        st.one_of(st.none(), st.floats(), st.integers(-3, 3), st.sampled_from([2**64, "1", True])))
 def test_plan_call_equals_the_model_path(map, start, goal, rid, minv, timeout, yaw):
     client = B.BaseClient()
+    client.packed_paths = bool(minv) if isinstance(minv, int) else True  # both forms (the default: packed)
     got = outcome(lambda: (lambda c: (c.key, c.payload, c.zenoh_timeout, c.budget, c.decoder))(
         client._plan_call(map, start, goal, id=rid, min_version=minv, timeout=timeout, goal_yaw=yaw)))
     want = outcome(lambda: reference_call(client, map, start, goal, rid, minv, timeout, yaw))
@@ -145,6 +146,52 @@ def test_plain_reply_plan_is_equal_and_typed():
     assert a.cells == ((1, 1), (1, 2), (2, 3)) and type(a.cells[0][0]) is int
     assert a.world == ((0.1, 0.2), (0.1, 0.3), (0.2, 0.4)) and type(a.length) is float
     assert a.timings.total_ms == 0.4
+
+
+def packed_dict(**over):
+    """reply_dict() in the packed form (PlanRequest.packed)."""
+    from mu_schemas import PACKED_CELL, PACKED_POINT, PACKED_YAW
+
+    plain = reply_dict()
+    obj = reply_dict(cells=b"".join(PACKED_CELL.pack(*c) for c in plain["cells"]),
+                     world=b"".join(PACKED_POINT.pack(*p) for p in plain["world"]),
+                     yaw=b"".join(PACKED_YAW.pack(v) for v in plain["yaw"]))
+    obj.update(over)
+    return obj
+
+
+def test_packed_reply_gives_the_array_replys_plan():
+    for data in (packb(packed_dict()), packb(packed_dict(field_version=2))):
+        a, b = B._decode_plan(data, 2.0), reference_plan(data, 2.0)
+        assert a == b == reference_plan(packb(s_unpacked(data)), 2.0)
+        assert a.cells == ((1, 1), (1, 2), (2, 3)) and type(a.cells[0][0]) is int
+        assert a.world == ((0.1, 0.2), (0.1, 0.3), (0.2, 0.4)) and type(a.world[0][0]) is float
+        assert a.yaw == tuple(reply_dict()["yaw"])
+
+
+def s_unpacked(data):
+    """The array form of a packed reply's payload."""
+    from mu_schemas import unpackb
+
+    obj = unpackb(data)
+    plain = reply_dict()
+    obj.update(cells=plain["cells"], world=plain["world"], yaw=plain["yaw"])
+    return obj
+
+
+PACKED_MUT = {
+    "cells": st.one_of(st.binary(max_size=30), scalar), "world": st.one_of(st.binary(max_size=60), scalar),
+    "yaw": st.one_of(st.binary(max_size=30), st.lists(st.floats(), max_size=3), scalar),
+    "smooth_world": st.one_of(st.none(), st.binary(max_size=20)), "smooth_yaw": st.one_of(st.none(), st.binary(max_size=10)),
+}
+
+
+@settings(max_examples=1000, deadline=None)
+@given(st.dictionaries(st.sampled_from(sorted(PACKED_MUT)), st.just(None), max_size=3), st.data())
+def test_decode_packed_plan_equals_the_model_path(keys, data):
+    obj = packed_dict(**{k: data.draw(PACKED_MUT[k]) for k in keys})
+    payload = packb(obj)
+    assert decode_outcome(B._decode_plan, payload) == decode_outcome(reference_plan, payload)
 
 
 # ------------------------------------------------------------ load test check

@@ -50,6 +50,7 @@ FIELDS = {
     "goal_yaw": st.one_of(st.none(), st.floats(allow_nan=True, allow_infinity=True), ints,
                           st.sampled_from([0, -0.0, 3.14159, BIG, BIG + 1, True])),
     "fresh": st.one_of(st.booleans(), st.sampled_from([0, 1, "false"]), scalars),
+    "packed": st.one_of(st.booleans(), st.sampled_from([0, 1, "true"]), scalars),
     "extra": scalars,
 }
 
@@ -96,8 +97,9 @@ def check_request(obj):
     if fast is None:
         return ref
     assert ref is not None, f"fast path accepted a payload the model rejects: {obj!r}"
-    got = (fast.map, fast.start, fast.goal, fast.id, fast.deadline_ms, fast.min_version, fast.goal_yaw)
-    want = (ref.map, tuple(ref.start), tuple(ref.goal), ref.id, ref.deadline_ms, ref.min_version, ref.goal_yaw)
+    got = (fast.map, fast.start, fast.goal, fast.id, fast.deadline_ms, fast.min_version, fast.goal_yaw, fast.packed)
+    want = (ref.map, tuple(ref.start), tuple(ref.goal), ref.id, ref.deadline_ms, ref.min_version, ref.goal_yaw,
+            ref.packed)
     assert same(got, want), (got, want)
     assert (ref.goals, ref.coords, ref.robot, ref.robot_radius, ref.tolerance, ref.stencil, ref.smooth,
             ref.protocol) == (None, "cell", None, None, None, "uniform", False, 1)
@@ -124,7 +126,8 @@ simple = st.fixed_dictionaries(
               "goals": st.none(), "coords": st.just("cell"), "robot": st.none(), "robot_radius": st.none(),
               "tolerance": st.none(), "stencil": st.just("uniform"), "smooth": st.just(False),
               "goal_yaw": st.one_of(st.none(), st.floats(allow_nan=False, allow_infinity=False),
-                                    st.integers(-BIG, BIG))})
+                                    st.integers(-BIG, BIG)),
+              "packed": st.booleans()})
 
 
 @settings(max_examples=1000, deadline=None)
@@ -139,12 +142,12 @@ def test_simple_requests_take_the_fast_path(obj):
        st.one_of(st.none(), st.integers(-(2**63), 2**63), st.text(max_size=128)),
        st.one_of(st.none(), st.floats(min_value=1e-300, max_value=60_000.0)),
        st.one_of(st.none(), st.integers(0, 2**63)),
-       st.one_of(st.none(), st.floats(allow_nan=False, allow_infinity=False)))
-def test_pack_plan_request_is_the_model_encoding(start, goal, rid, deadline, minv, yaw):
+       st.one_of(st.none(), st.floats(allow_nan=False, allow_infinity=False)), st.booleans())
+def test_pack_plan_request_is_the_model_encoding(start, goal, rid, deadline, minv, yaw, packed):
     ref = s.encode(s.PlanRequest(start=tuple(start), goal=tuple(goal), id=rid, deadline_ms=deadline,
-                                 min_version=minv, goal_yaw=yaw))
+                                 min_version=minv, goal_yaw=yaw, packed=packed))
     assert pack_plan_request(tuple(start), tuple(goal), id=rid, deadline_ms=deadline, min_version=minv,
-                             goal_yaw=yaw) == ref
+                             goal_yaw=yaw, packed=packed) == ref
 
 
 # ------------------------------------------------------------------ replies
@@ -172,7 +175,7 @@ def check_reply(obj):
     if fast is None:
         return ref
     assert ref is not None, f"fast reply path accepted what the model rejects: {obj!r}"
-    want = ref.model_dump()
+    want = ref.unpacked().model_dump()  # a packed reply: the fields as the model unpacks them
     assert set(fast) == set(want)
     for k in want:
         assert same(fast[k], want[k]) if not isinstance(want[k], dict) else (
@@ -245,3 +248,70 @@ def test_fresh_is_sent_only_when_true():
 def test_non_finite_reply_floats_take_the_model_path(value):
     assert plan_reply_fields(reply_obj(length=value)) is None
     assert s.PlanReply.model_validate(reply_obj(length=value)) is not None
+
+
+# ------------------------------------------------------------------ packed paths
+def packed_obj(**over):
+    """reply_obj() in the packed form (PlanRequest.packed)."""
+    plain = reply_obj()
+    obj = reply_obj(cells=b"".join(s.PACKED_CELL.pack(*c) for c in plain["cells"]),
+                    world=b"".join(s.PACKED_POINT.pack(*p) for p in plain["world"]),
+                    yaw=b"".join(s.PACKED_YAW.pack(v) for v in plain["yaw"]))
+    obj.update(over)
+    return obj
+
+
+def test_packed_reply_takes_the_fast_path_with_the_plain_replys_values():
+    fast, plain = plan_reply_fields(packed_obj()), plan_reply_fields(reply_obj())
+    assert fast is not None and plain is not None
+    for k in plain:
+        assert same(fast[k], plain[k]) if not isinstance(plain[k], dict) else fast[k] == plain[k], k
+    ref = s.PlanReply.model_validate(packed_obj())
+    assert ref.is_packed and not s.PlanReply.model_validate(reply_obj()).is_packed
+    assert ref.unpacked().model_dump() == s.PlanReply.model_validate(reply_obj()).model_dump()
+    check_reply(packed_obj())
+    check_reply(s.unpackb(s.packb(packed_obj())))  # bytes stay bytes on the wire
+
+
+@pytest.mark.parametrize("over, why", [
+    ({"cells": b"\x00" * 23}, "not a whole number"),             # 2 cells and 7 bytes
+    ({"world": b"\x00" * 32}, "world has 2 items for 3 cells"),
+    ({"yaw": b"\x00" * 16}, "yaw has 2 items for 3 cells"),
+    ({"world": [[0.0, 1.0], [1.0, 2.0], [2.0, 3.0]]}, "cells is packed but world is not"),
+    ({"yaw": [0.0, 1.0, 2.0]}, "cells is packed but yaw is not"),
+    ({"smooth_world": [[0.0, 1.0]], "smooth_yaw": b"\x00" * 8}, "smooth_world"),
+    ({"smooth_world": b"\x00" * 32, "smooth_yaw": b"\x00" * 8}, "smooth_yaw has 1 items for 2"),
+])
+def test_malformed_packed_replies_are_refused_by_name(over, why):
+    assert plan_reply_fields(packed_obj(**over)) is None
+    with pytest.raises(ValidationError, match=why):
+        s.PlanReply.model_validate(packed_obj(**over))
+
+
+def test_a_packed_field_in_an_array_reply_is_refused():
+    with pytest.raises(ValidationError, match="world is packed but cells is not"):
+        s.PlanReply.model_validate(reply_obj(world=b"\x00" * 48))
+    assert plan_reply_fields(reply_obj(world=b"\x00" * 48)) is None
+
+
+PACKED_MUTATIONS = {
+    "cells": st.one_of(st.binary(max_size=40), st.lists(cells, max_size=3), scalars),
+    "world": st.one_of(st.binary(max_size=64), scalars),
+    "yaw": st.one_of(st.binary(max_size=40), st.lists(st.floats(), max_size=3), scalars),
+    "smooth_world": st.one_of(st.none(), st.binary(max_size=40)),
+    "smooth_yaw": st.one_of(st.none(), st.binary(max_size=24)),
+}
+
+
+@settings(max_examples=1500, deadline=None)
+@given(st.dictionaries(st.sampled_from(sorted(PACKED_MUTATIONS)), st.just(None), max_size=3), st.data())
+def test_packed_plan_reply_fields_never_accepts_what_the_model_would_not(keys, data):
+    obj = packed_obj(**{k: data.draw(PACKED_MUTATIONS[k]) for k in keys})
+    check_reply(obj)
+
+
+def test_packed_is_sent_only_when_true():
+    assert "packed" not in s.unpackb(s.encode(s.PlanRequest(start=(1, 2), goal=(3, 4))))
+    assert s.unpackb(s.encode(s.PlanRequest(start=(1, 2), goal=(3, 4), packed=True)))["packed"] is True
+    assert simple_plan_request({"start": [1, 2], "goal": [3, 4], "packed": True}).packed is True
+    assert simple_plan_request({"start": [1, 2], "goal": [3, 4], "packed": 1}) is None

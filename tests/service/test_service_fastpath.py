@@ -103,6 +103,8 @@ def test_every_start_to_cached_goals_matches_the_model_path(engine, cave, goals)
     for g in goals:
         for st_ in cells[::3]:
             extra = {"goal_yaw": 0.5} if st_[0] % 2 else {}  # a goal yaw stays on the fast path
+            if st_[1] % 3 == 0:
+                extra["packed"] = True  # so does the packed path (PlanRequest.packed)
             fast, slow, took = both(engine, s.packb({"start": list(st_), "goal": list(g), "id": 7,
                                                      "deadline_ms": 4000, **extra}))
             assert_same(fast, slow)
@@ -123,6 +125,30 @@ def test_plans_equal_the_core(engine, cave_planner, goals):
             assert (rep.n_steps, rep.length, rep.d_min, rep.d_avg) == (ref.n_steps, ref.length, ref.d_min, ref.d_avg)
 
 
+def test_packed_plans_carry_the_array_replys_path(engine, cave, goals):
+    """A packed reply (PlanRequest.packed) is the array reply with its path fields as
+    little-endian binaries, on the fast path and on the model path (smooth too)."""
+    for st_ in [tuple(int(v) for v in c) for c in free_cells(cave)[::29]]:
+        for extra in ({}, {"smooth": True}, {"goal_yaw": 1.0}):
+            req = {"start": list(st_), "goal": list(goals[0]), **extra}
+            arrays = engine.handle("plan", "cave", s.packb(req))
+            packed = engine.handle("plan", "cave", s.packb({**req, "packed": True}))
+            assert arrays.ok and packed.ok
+            a, p = s.unpackb(arrays.payload), s.unpackb(packed.payload)
+            assert type(p["cells"]) is bytes and type(p["world"]) is bytes and type(p["yaw"]) is bytes
+            assert (type(p["smooth_world"]) is bytes) == bool(extra.get("smooth"))
+            assert np.array_equal(np.frombuffer(p["cells"], "<i4").reshape(-1, 2), np.asarray(a["cells"]))
+            assert np.array_equal(np.frombuffer(p["world"], "<f8").reshape(-1, 2), np.asarray(a["world"]))
+            assert np.array_equal(np.frombuffer(p["yaw"], "<f8"), np.asarray(a["yaw"]))
+            if extra.get("smooth"):
+                assert np.array_equal(np.frombuffer(p["smooth_world"], "<f8").reshape(-1, 2),
+                                      np.asarray(a["smooth_world"]))
+                assert np.array_equal(np.frombuffer(p["smooth_yaw"], "<f8"), np.asarray(a["smooth_yaw"]))
+            ra, rp = s.decode(s.PlanReply, arrays.payload), s.decode(s.PlanReply, packed.payload)
+            assert rp.is_packed and rp.unpacked().model_dump(exclude={"timings", "cache_hit"}) == \
+                ra.model_dump(exclude={"timings", "cache_hit"})
+
+
 coords = st.one_of(st.lists(st.integers(-3, 70), min_size=2, max_size=2),
                    st.lists(st.one_of(st.integers(), st.floats(), st.booleans(), st.text(max_size=2)), max_size=3),
                    st.none(), st.integers(), st.text(max_size=3))
@@ -140,7 +166,8 @@ def payloads(draw, goals):
              "stencil": st.sampled_from(["uniform", "isotropic", None]), "smooth": st.one_of(st.booleans(), scalar),
              "goals": st.one_of(st.none(), st.just([list(g)])), "robot_radius": st.one_of(st.none(), st.floats(0, 1)),
              "tolerance": st.one_of(st.none(), st.just(0.0)), "robot": st.none(), "bogus": scalar,
-             "goal_yaw": st.one_of(st.none(), st.floats(-4, 4), st.integers(-3, 3), scalar)}
+             "goal_yaw": st.one_of(st.none(), st.floats(-4, 4), st.integers(-3, 3), scalar),
+             "packed": st.one_of(st.booleans(), scalar)}
     for k in draw(st.sets(st.sampled_from(sorted(extra)), max_size=4)):
         obj[k] = draw(extra[k])
     for k in draw(st.sets(st.sampled_from(sorted(obj)), max_size=1)):
