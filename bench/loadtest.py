@@ -159,8 +159,27 @@ def dynamic_maps(big: Path, tmp: Path, sizes: list[int]) -> list[tuple[str, Path
     return out
 
 
-def dyn_row(rep: dict[str, Any], load: tuple[float, float]) -> dict[str, Any]:
-    """The figures of one dynamic run, as stored in DYN_JSON."""
+def _proc_cpu_s(pid: int) -> float | None:
+    """CPU seconds (user + system) of process ``pid`` so far, from /proc (None elsewhere)."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    except (OSError, ValueError, IndexError):
+        return None
+
+
+def _children_cpu_s() -> float:
+    """CPU seconds of this process's waited-for descendants (the load generator's runs)."""
+    import resource
+
+    ru = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return ru.ru_utime + ru.ru_stime
+
+
+def dyn_row(rep: dict[str, Any], load: tuple[float, float],
+            cores: tuple[float | None, float | None] = (None, None)) -> dict[str, Any]:
+    """The figures of one dynamic run, as stored in DYN_JSON; ``cores``: the CPU the
+    service and the load generator used, in cores over the load generator's run."""
     svc = rep.get("service") or {}
     return {
         "map": f"{rep['map_shape'][0]}x{rep['map_shape'][1]}", "update_hz": rep["update_rate_hz"],
@@ -173,7 +192,7 @@ def dyn_row(rep: dict[str, Any], load: tuple[float, float]) -> dict[str, Any]:
         "updates": rep["updates"]["applied"] if rep["updates"] else 0,
         "placed": rep["updates"]["placed"] if rep["updates"] else None,
         "errors": rep["errors"], "invalid": rep["invalid_plans"], "ok": rep["exit_status"] == 0,
-        "load": list(load),
+        "load": list(load), "cores": list(cores),
     }
 
 
@@ -184,8 +203,9 @@ def _fmt(v: Any, spec: str = "g", none: str = "–") -> str:
 def dyn_table(rows: list[dict[str, Any]]) -> str:
     head = ("| map | updates/s (applied) | plans/s of offered | p50 ms | p99 ms | max ms | service p50 / p99 ms | "
             "cache hits | field versions behind p50 / p99 / max | field staleness ms p50 / p99 / max | "
-            "fields computed/s | refactorizations (versions absorbed: mean / max) | errors | invalid | load avg |\n"
-            "|---|---|---|---:|---:|---:|---|---:|---|---|---:|---|---|---:|---|")
+            "fields computed/s | refactorizations (versions absorbed: mean / max) | errors | invalid | load avg | "
+            "cores: service / load |\n"
+            "|---|---|---|---:|---:|---:|---|---:|---|---|---:|---|---|---:|---|---|")
     out = [head]
     for r in rows:
         b, st, rf = r["behind"], r["staleness_ms"], r["refactor"]
@@ -199,8 +219,14 @@ def dyn_table(rows: list[dict[str, Any]]) -> str:
         out.append(f"| {r['map']} | {r['update_hz']:g} ({r['updates']}) | {served} | {r['p50']:.2f} | "
                    f"{r['p99']:.2f} | {r['max']:.0f} | {svc} | {hits} | {behind} | {stale} | {_fmt(r['fields_per_s'], '.1f')} | "
                    f"{refac} | {errs} | {r['invalid']}{'' if r['ok'] else ' (FAILED)'} | "
-                   f"{r['load'][0]:.1f} → {r['load'][1]:.1f} |")
+                   f"{r['load'][0]:.1f} → {r['load'][1]:.1f} | {_cores(r.get('cores'))} |")
     return "\n".join(out)
+
+
+def _cores(c: list[float | None] | None) -> str:
+    if not c or c[0] is None or c[1] is None:
+        return "–"
+    return f"{c[0]:.2f} / {c[1]:.2f}"
 
 
 def dynamic(args: argparse.Namespace) -> int:
@@ -230,9 +256,13 @@ def dynamic(args: argparse.Namespace) -> int:
             try:
                 load0 = os.getloadavg()[0]
                 print(f"== {name} at {upd:g} updates/s on {ep} (load average {load0:.2f})", flush=True)
+                svc0, gen0, t0 = _proc_cpu_s(proc.pid), _children_cpu_s(), time.monotonic()
                 rep = run_one(ep, name, args.dyn_robots, args.duration, upd, tmp / f"{name}-{upd:g}.json",
                               rate=args.dyn_rate, goals=args.dyn_goals, grid_file=path)
-                rows.append(dyn_row(rep, (load0, os.getloadavg()[0])))
+                wall, svc1 = time.monotonic() - t0, _proc_cpu_s(proc.pid)
+                cores = (None if svc0 is None or svc1 is None else (svc1 - svc0) / wall,
+                         (_children_cpu_s() - gen0) / wall)
+                rows.append(dyn_row(rep, (load0, os.getloadavg()[0]), cores))
             finally:
                 proc.terminate()
                 proc.wait(timeout=30)
@@ -265,7 +295,9 @@ def dynamic(args: argparse.Namespace) -> int:
                "*fields computed/s*: field solves of the service (on demand and in the background); "
                "*invalid*: paths blocked in the version they state (a cell, or a diagonal step the map's "
                "corner rule forbids there), or older than a version acknowledged before the request was sent.  *load avg*: the 1-minute load average before and after the "
-               "run (2 cores; service and load generator share them).", ""]
+               "run (2 cores; service and load generator share them).  *cores*: the CPU time the service "
+               "and the load generator (all its processes, its start included) used during the row, divided "
+               "by the row's wall time (recorded since the packed paths, 9ed9e6d).", ""]
     for label, run in store.items():
         section += [f"### {label}", "", f"`{run['command']}` at {run['commit']} ({run['when']})", "",
                     dyn_table(run["rows"]), ""]
