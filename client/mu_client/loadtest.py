@@ -306,6 +306,9 @@ async def _worker(cfg: LoadConfig, inbox: Any, outbox: Any) -> None:
                 return
 
     threading.Thread(target=reader, name="mu-loadtest-inbox", daemon=True).start()
+    # the start cells as tuples before "ready": at 1024² (786k free cells) this takes
+    # ~0.5 s, which the robots lost at the start of every run when it came after it
+    pool: list[tuple[int, int]] = list(map(tuple, cfg.pool.tolist()))
     client = AsyncPlannerClient(cfg.connect, config=cfg.zenoh_config, timeout=cfg.timeout)
     try:
         await client.wait_for_service(30.0, map=cfg.map)
@@ -313,7 +316,6 @@ async def _worker(cfg: LoadConfig, inbox: Any, outbox: Any) -> None:
         t0 = await start_fut
         await asyncio.sleep(max(0.0, t0 - time.time()))
         stop_at = time.monotonic() + cfg.duration
-        pool: list[tuple[int, int]] = [(int(r), int(c)) for r, c in cfg.pool]
 
         async def robot(rid: int) -> None:
             rng = random.Random(cfg.seed * 1_000_003 + rid)
