@@ -5,7 +5,7 @@
                [--cache-mb MB] [--memory-mb MB] [--queue-size N] [--log-level LEVEL]
                [--corners RULE] [--cost-weight W] [--map-option NAME:KEY=VALUE ...]
                [--max-stale-versions N] [--max-stale-ms MS] [--refresh-cpu SHARE]
-               [--log-slow-ms MS]
+               [--background-nice N] [--log-slow-ms MS]
 
 A map given as ``PATH`` is named after the file stem (``maps/cave.png`` -> ``cave``).
 An image with a ROS map YAML of the same stem beside it (``maps/cave.yaml`` whose
@@ -115,6 +115,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--refresh-cpu", type=float, default=0.75, metavar="SHARE",
                    help="share of one core the background refresh of cached fields may use "
                         "(default 0.75; 0: fields are only re-solved when a plan needs them)")
+    p.add_argument("--background-nice", type=int, default=10, metavar="N",
+                   help="OS priority (nice value, 0-19; at least the process's own) of the background work: the refresh of cached "
+                        "fields and the refactorizations after map updates, so that under CPU contention "
+                        "plans go first (default 10; 0: the same priority as plans; Linux only)")
     p.add_argument("--log-slow-ms", type=float, default=0.0, metavar="MS",
                    help="log every plan that takes at least MS ms from arrival to reply, with where the "
                         "time went: queued, waiting for a factorization, solving fields, retries; at most 20 "
@@ -152,6 +156,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         p.error(f"--max-stale-versions must be within 0..{INSTALL_HISTORY}, got {args.max_stale_versions}")
     if not (args.max_stale_ms >= 0 and args.max_stale_ms < float("inf")):
         p.error(f"--max-stale-ms must be a finite number >= 0, got {args.max_stale_ms}")
+    if not 0 <= args.background_nice <= 19:
+        p.error(f"--background-nice must be within 0..19, got {args.background_nice}")
     if not 0.0 <= args.refresh_cpu <= 1.0:
         p.error(f"--refresh-cpu must be within [0, 1], got {args.refresh_cpu}")
     if not (args.log_slow_ms >= 0 and args.log_slow_ms < float("inf")):
@@ -542,7 +548,8 @@ def main(argv: list[str] | None = None) -> int:
                         robots=robots, memory_mb=args.memory_mb, workers=args.workers, corners=args.corners,
                         cost_weight=args.cost_weight, set_aside_bad_state=args.set_aside_bad_state,
                         max_stale_versions=args.max_stale_versions, max_stale_ms=args.max_stale_ms,
-                        refresh_cpu=args.refresh_cpu, slow_plan_ms=args.log_slow_ms)
+                        refresh_cpu=args.refresh_cpu, slow_plan_ms=args.log_slow_ms,
+                        background_nice=args.background_nice)
     except MemoryBudgetExceeded as exc:
         console.print(f"mu-service: error: {exc}")
         return 2

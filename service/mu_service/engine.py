@@ -44,6 +44,7 @@ from __future__ import annotations
 
 import logging
 import math
+import os
 import threading
 import time
 import traceback
@@ -133,7 +134,7 @@ class Engine:
                  memory_mb: float | None = None, workers: int = 1, baseline_bytes: int | None = None,
                  corners: str | None = None, cost_weight: float | None = None,
                  set_aside_bad_state: bool = False, max_stale_versions: int = 64, max_stale_ms: float = 5000.0,
-                 refresh_cpu: float = 0.75, slow_plan_ms: float = 0.0) -> None:
+                 refresh_cpu: float = 0.75, slow_plan_ms: float = 0.0, background_nice: int = 0) -> None:
         #: an unusable state file is renamed aside (never deleted) instead of stopping add_map
         self.set_aside_bad_state = set_aside_bad_state
         from mu_service.planner.core import DEFAULT_CORNERS
@@ -162,6 +163,9 @@ class Engine:
         self.staleness = StaleWindow()
         #: background re-solving of cached fields (refresh_cpu: share of one core; 0: off)
         self.refresher = Refresher(self, cpu_share=float(refresh_cpu))
+        #: the OS priority (nice increment) of the background threads: the refresh and
+        #: each map's refactorer (and the helper threads they start); 0: as the rest
+        self.background_nice = int(background_nice)
         self.stats = Stats()
         self.store = StateStore(state_dir) if state_dir else None
         self.default_deadline_ms = float(default_deadline_ms)
@@ -627,6 +631,20 @@ class Engine:
             "robot_radius": self._radius(req), "smooth_world": smooth_world, "stencil": req.stencil,
             "yaw": yaw, "smooth_yaw": smooth_yaw,
         })
+
+    def lower_priority(self) -> None:
+        """Give the calling thread the background priority (``background_nice``):
+        under CPU contention, plans and Zenoh's threads go first.  Linux threads have
+        their own nice value, inherited by the threads they start (the refactorization's
+        helper); elsewhere, or when the OS refuses, nothing changes."""
+        if self.background_nice <= 0 or not hasattr(os, "setpriority"):
+            return
+        try:
+            tid = threading.get_native_id()
+            os.setpriority(os.PRIO_PROCESS, tid, max(os.getpriority(os.PRIO_PROCESS, tid),
+                                                      min(19, self.background_nice)))
+        except OSError as exc:
+            log.warning("could not lower the priority of %s: %s", threading.current_thread().name, exc)
 
     def _plan_fast(self, map_name: str | None, payload: bytes | None, arrived: float) -> Response | None:
         """The reply of a simple plan request whose goal field is cached, or None

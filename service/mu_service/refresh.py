@@ -169,6 +169,8 @@ class Refresher:
         self.urgent_refreshed = 0
         #: batches solved (several fields in one pass over the factor)
         self.batches = 0
+        #: the refresh thread's OS thread id, once it runs (its priority: Engine.lower_priority)
+        self.native_id: int | None = None
         self._working = False
         self._thread: threading.Thread | None = None
 
@@ -292,6 +294,8 @@ class Refresher:
                 and score[0] == top_score[0]][:n]
 
     def _run(self) -> None:
+        self.engine.lower_priority()
+        self.native_id = threading.get_native_id()
         while True:
             with self._cond:
                 if self._stop:

@@ -50,6 +50,8 @@ class MapSlot:
         self.planner = planner
         self.ready_version = version
         self.failed_version = -1
+        #: the refactorer's OS thread id, once it runs (its priority: Engine.lower_priority)
+        self.refactorer_id: int | None = None
         self.updates_applied = 0
         #: version -> when it was installed (monotonic s), the last INSTALL_HISTORY
         #: versions: how long a field of an older version has been superseded
@@ -316,6 +318,8 @@ class MapSlot:
     def _refactorer(self) -> None:
         from mu_service.planner import Planner
 
+        self.engine.lower_priority()
+        self.refactorer_id = threading.get_native_id()
         while True:
             with self.cond:
                 while not self._stop and (self.ready_version >= self.version
