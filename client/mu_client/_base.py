@@ -430,7 +430,7 @@ class BaseClient:
         #: When True, a call made while no service is up waits for one (within its timeout).
         self.wait = bool(wait)
         #: When True (the default), plans ask for the packed path (``PlanRequest.packed``):
-        #: the same :class:`Plan`, decoded about ten times faster for a long path.  Set it
+        #: the same :class:`Plan`, decoded about five times faster for a long path.  Set it
         #: to False for a service that predates ``packed`` (it answers INVALID_REQUEST).
         self.packed_paths = True
         self._state = ClientState.OPEN

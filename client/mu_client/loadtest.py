@@ -307,7 +307,7 @@ async def _worker(cfg: LoadConfig, inbox: Any, outbox: Any) -> None:
 
     threading.Thread(target=reader, name="mu-loadtest-inbox", daemon=True).start()
     # the start cells as tuples before "ready": at 1024² (786k free cells) this takes
-    # ~0.5 s, which the robots lost at the start of every run when it came after it
+    # ~0.7 s, which the robots lost at the start of every run when it came after it
     pool: list[tuple[int, int]] = list(map(tuple, cfg.pool.tolist()))
     client = AsyncPlannerClient(cfg.connect, config=cfg.zenoh_config, timeout=cfg.timeout)
     try:

@@ -230,33 +230,23 @@ def plan_reply_fields(obj: Any) -> dict[str, Any] | None:
     if packed:
         tcells: list[tuple[int, int]] = list(PACKED_CELL.iter_unpack(cells))
         tworld: list[tuple[float, float]] = list(PACKED_POINT.iter_unpack(world))
-        return _reply_fields(protocol, name, rid, version, field_version, tcells, tworld, s, g, n_steps, length,
-                             d_min, d_avg, resolution, cache_hit, timings, robot_radius, stencil, tyaw)
-    if type(cells) is not list or type(world) is not list:
-        return None
-    tcells = []
-    for c in cells:
-        t = _cell(c)
-        if t is None:
+    else:
+        if type(cells) is not list or type(world) is not list:
             return None
-        tcells.append(t)
-    tworld = []
-    for p in world:
-        if type(p) is not list or len(p) != 2:
-            return None
-        x, y = p
-        if not (_num(x) and _num(y)):
-            return None
-        tworld.append((float(x), float(y)))
-    return _reply_fields(protocol, name, rid, version, field_version, tcells, tworld, s, g, n_steps, length,
-                         d_min, d_avg, resolution, cache_hit, timings, robot_radius, stencil, tyaw)
-
-
-def _reply_fields(protocol: int, name: str, rid: Any, version: int, field_version: int,
-                  tcells: list[tuple[int, int]], tworld: list[tuple[float, float]], s: tuple[int, int],
-                  g: tuple[int, int], n_steps: int, length: Any, d_min: Any, d_avg: Any, resolution: Any,
-                  cache_hit: bool, timings: dict[str, Any], robot_radius: Any, stencil: str,
-                  tyaw: list[float]) -> dict[str, Any]:
+        tcells = []
+        for c in cells:
+            t = _cell(c)
+            if t is None:
+                return None
+            tcells.append(t)
+        tworld = []
+        for p in world:
+            if type(p) is not list or len(p) != 2:
+                return None
+            x, y = p
+            if not (_num(x) and _num(y)):
+                return None
+            tworld.append((float(x), float(y)))
     return {
         "protocol": protocol, "map": name, "id": rid, "version": version, "field_version": field_version,
         "cells": tcells, "world": tworld,

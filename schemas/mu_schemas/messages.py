@@ -204,7 +204,7 @@ class PlanRequest(_GoalsMixin):
     fresh: StrictBool = False
     #: The path in packed form: ``cells``, ``world``, ``yaw`` (and ``smooth_world``,
     #: ``smooth_yaw``) of the reply as msgpack binaries of little-endian numbers (see
-    #: :class:`PlanReply`) instead of arrays of arrays: about ten times cheaper to
+    #: :class:`PlanReply`) instead of arrays of arrays: about five times cheaper to
     #: decode for a long path.  Sent only when true, as ``fresh``.
     packed: StrictBool = False
 
@@ -313,15 +313,11 @@ class PlanReply(Message):
                 raise ValueError(f"cells is packed but {name} is not")
             if count != n:
                 raise ValueError(f"packed {name} has {count} items for {n} cells")
-        m = k = None
-        for name, fmt in (("smooth_world", PACKED_POINT), ("smooth_yaw", PACKED_YAW)):
-            value = getattr(self, name)
-            if value is not None and not isinstance(value, bytes):
+        for name in ("smooth_world", "smooth_yaw"):
+            if getattr(self, name) is not None and not isinstance(getattr(self, name), bytes):
                 raise ValueError(f"cells is packed but {name} is not")
-            if name == "smooth_world":
-                m = _packed_count(name, value, fmt)
-            else:
-                k = _packed_count(name, value, fmt)
+        m = _packed_count("smooth_world", self.smooth_world, PACKED_POINT)
+        k = _packed_count("smooth_yaw", self.smooth_yaw, PACKED_YAW)
         if m is not None and k is not None and m != k:
             raise ValueError(f"packed smooth_yaw has {k} items for {m} smooth points")
         return self

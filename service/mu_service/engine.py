@@ -163,8 +163,9 @@ class Engine:
         self.staleness = StaleWindow()
         #: background re-solving of cached fields (refresh_cpu: share of one core; 0: off)
         self.refresher = Refresher(self, cpu_share=float(refresh_cpu))
-        #: the OS priority (nice increment) of the background threads: the refresh and
-        #: each map's refactorer (and the helper threads they start); 0: as the rest
+        #: the OS priority (nice value, at least the process's own) of the background
+        #: threads: the refresh and each map's refactorer (and the helper threads they
+        #: start); 0: as the rest
         self.background_nice = int(background_nice)
         self.stats = Stats()
         self.store = StateStore(state_dir) if state_dir else None

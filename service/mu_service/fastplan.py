@@ -24,9 +24,7 @@ from mu_service.planner import _kernels
 from mu_service.responses import Response
 
 if TYPE_CHECKING:
-    from mu_schemas.fastpath import SimplePlan
     from mu_service.engine import Engine
-    from mu_service.slot import MapSlot
 
 __all__ = ["plan_fast"]
 
@@ -109,20 +107,15 @@ def plan_fast(engine: "Engine", map_name: str | None, payload: bytes | None, arr
     yaw = np.empty(m)
     _hot.pose_yaws(world, m, math.nan if req.goal_yaw is None else req.goal_yaw, yaw)
     if req.packed:  # binaries of little-endian numbers (PlanRequest.packed)
-        data = _packed_reply(engine, slot, req, version, fv, cells, m, world, yaw, n_steps, n_diag, d_min,
-                             d_sum, grid.resolution, t0, started, arrived, now)
-        return _answered(engine, slot, data, arrived, started, version, fv)
-    buf = np.empty(_hot.path_buffer_size(m), dtype=np.uint8)
-    end_cells, end_world = _hot.pack_path(cells, m, world.view(np.int64), buf)
+        cb, wb, yv = cells[:m].astype("<i4").tobytes(), world.astype("<f8").tobytes(), yaw.astype("<f8").tobytes()
+    else:
+        buf = np.empty(_hot.path_buffer_size(m), dtype=np.uint8)
+        end_cells, end_world = _hot.pack_path(cells, m, world.view(np.int64), buf)
+        yv = yaw.tolist()
     solve_ms = (time.perf_counter() - t0) * 1e3
     engine.staleness.record(*engine.bounds.behind(slot, fv, version, now))
-    view = memoryview(buf)
-    # the bytes of packb() of _plan's reply dict, built in three parts: maps are
-    # packed entry by entry, so the entries of a smaller dict (its 1-byte fixmap
-    # header dropped) are the same bytes; cells and world come from pack_path
-    head = packb({"protocol": PROTOCOL_VERSION, "map": slot.name, "id": req.id, "version": version,
-                  "field_version": fv})
-    tail = packb({
+    head = {"protocol": PROTOCOL_VERSION, "map": slot.name, "id": req.id, "version": version, "field_version": fv}
+    tail = {
         "start": (sr, sc), "goal": (int(cells[m - 1, 0]), int(cells[m - 1, 1])),
         "n_steps": int(n_steps), "length": float((n_steps - n_diag) + _SQRT2 * n_diag),
         "d_min": float(d_min), "d_avg": float(d_sum / m), "resolution": float(grid.resolution),
@@ -130,42 +123,20 @@ def plan_fast(engine: "Engine", map_name: str | None, payload: bytes | None, arr
         "timings": {"queued_ms": (started - arrived) * 1e3, "solve_ms": solve_ms,
                     "total_ms": (time.monotonic() - arrived) * 1e3},
         "robot_radius": 0.0, "smooth_world": None, "stencil": "uniform",
-        "yaw": yaw.tolist(), "smooth_yaw": None,
-    })
-    data = b"".join((_REPLY_MAP21, head[1:], _K_CELLS, view[:end_cells], _K_WORLD,
-                     view[end_cells:end_world], tail[1:]))
-    return _answered(engine, slot, data, arrived, started, version, fv)
-
-
-def _answered(engine: "Engine", slot: "MapSlot", data: bytes, arrived: float, started: float, version: int,
-              fv: int) -> Response:
-    """The reply, counted (and logged when slow) as the model path does."""
+        "yaw": yv, "smooth_yaw": None,
+    }
+    if req.packed:
+        data = packb({**head, "cells": cb, "world": wb, **tail})
+    else:
+        # the bytes of packb() of _plan's reply dict, built in three parts: maps are
+        # packed entry by entry, so the entries of a smaller dict (its 1-byte fixmap
+        # header dropped) are the same bytes; cells and world come from pack_path
+        view = memoryview(buf)
+        data = b"".join((_REPLY_MAP21, packb(head)[1:], _K_CELLS, view[:end_cells], _K_WORLD,
+                         view[end_cells:end_world], packb(tail)[1:]))
     total_ms = (time.monotonic() - arrived) * 1e3
     engine.stats.record("plan", "OK", total_ms)
     if engine.slow_log.slow(total_ms):
         engine.slow_log.emit(slot.name, f"{total_ms:.1f} ms, queued {(started - arrived) * 1e3:.1f} ms, cached "
                              f"(fast path), version {version}, field version {fv}, OK")
     return Response(True, data, "OK")
-
-
-def _packed_reply(engine: "Engine", slot: "MapSlot", req: SimplePlan, version: int, fv: int, cells: np.ndarray,
-                  m: int, world: np.ndarray, yaw: np.ndarray, n_steps: int, n_diag: int, d_min: float,
-                  d_sum: float, resolution: float, t0: float, started: float, arrived: float, now: float) -> bytes:
-    """The packed reply's bytes: those of the model path's ``packb`` of its reply dict."""
-    cb = cells[:m].astype("<i4").tobytes()
-    wb = world.astype("<f8").tobytes()
-    yb = yaw.astype("<f8").tobytes()
-    solve_ms = (time.perf_counter() - t0) * 1e3
-    engine.staleness.record(*engine.bounds.behind(slot, fv, version, now))
-    return packb({
-        "protocol": PROTOCOL_VERSION, "map": slot.name, "id": req.id, "version": version, "field_version": fv,
-        "cells": cb, "world": wb,
-        "start": (int(cells[0, 0]), int(cells[0, 1])), "goal": (int(cells[m - 1, 0]), int(cells[m - 1, 1])),
-        "n_steps": int(n_steps), "length": float((n_steps - n_diag) + _SQRT2 * n_diag),
-        "d_min": float(d_min), "d_avg": float(d_sum / m), "resolution": float(resolution),
-        "cache_hit": True,
-        "timings": {"queued_ms": (started - arrived) * 1e3, "solve_ms": solve_ms,
-                    "total_ms": (time.monotonic() - arrived) * 1e3},
-        "robot_radius": 0.0, "smooth_world": None, "stencil": "uniform",
-        "yaw": yb, "smooth_yaw": None,
-    })
