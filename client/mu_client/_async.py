@@ -349,6 +349,15 @@ class AsyncPlannerClient(BaseClient):
             self._presence.remove_waker(wake)
 
     async def _execute(self, call: Call[T]) -> T:
+        try:
+            return await self._execute_once(call)
+        except MuError as exc:
+            retry = self._unpacked_retry(call, exc)
+            if retry is None:
+                raise
+            return await self._execute_once(retry)  # a service that predates packed paths
+
+    async def _execute_once(self, call: Call[T]) -> T:
         self._check_open()
         if self.replica_set is not None and call.kind in BALANCED_KINDS:
             result = await self._execute_balanced(self.replica_set, call)

@@ -15,6 +15,7 @@ that does not serve the map may answer UNKNOWN_MAP beside the plan of the one th
 from __future__ import annotations
 
 import enum
+import logging
 import math
 import operator
 import threading
@@ -98,6 +99,8 @@ Coords = Literal["cell", "world"]
 XY = Union[Sequence[float], Sequence[int]]
 T = TypeVar("T")
 
+
+log = logging.getLogger("mu_client")
 
 class ClientState(enum.Enum):
     """Lifecycle of a client: usable while OPEN; every call after close raises ClientClosed."""
@@ -346,6 +349,9 @@ class Call(Generic[T]):
     decoder: Callable[[bytes, float], T]
     encoding: str = MSGPACK_ENCODING
     extra: dict[str, Any] = field(default_factory=dict)
+    #: For a packed plan: builds the same request without ``packed`` (for a service
+    #: that predates it, see :meth:`BaseClient._unpacked_retry`).
+    unpacked: Callable[[], "Call[T]"] | None = None
 
     def finish(self, ok: bool, payload: bytes, latency_ms: float) -> T:
         """Decode the first reply; raises the typed error of an error reply."""
@@ -430,8 +436,9 @@ class BaseClient:
         #: When True, a call made while no service is up waits for one (within its timeout).
         self.wait = bool(wait)
         #: When True (the default), plans ask for the packed path (``PlanRequest.packed``):
-        #: the same :class:`Plan`, decoded about five times faster for a long path.  Set it
-        #: to False for a service that predates ``packed`` (it answers INVALID_REQUEST).
+        #: the same :class:`Plan`, decoded about five times faster for a long path.  A
+        #: service that predates ``packed`` refuses it: the plan is sent again without it,
+        #: and this turns False (see :meth:`_unpacked_retry`).
         self.packed_paths = True
         self._state = ClientState.OPEN
         self._state_lock = threading.Lock()
@@ -460,11 +467,41 @@ class BaseClient:
         return t, t + max(_MARGIN_MIN, _MARGIN_FRAC * t)
 
     # ------------------------------------------------------------ builders
+    def _unpacked_retry(self, call: Call[T], exc: BaseException) -> Call[T] | None:
+        """The same plan without ``packed`` when ``exc`` is a service's refusal of it (a
+        service that predates the field answers INVALID_REQUEST naming it); the client
+        then stops asking for packed paths.  None for every other error."""
+        if call.unpacked is None or not isinstance(exc, InvalidRequest) or "packed" not in str(exc) \
+                or "client-side" in str(exc):
+            return None
+        if self.packed_paths:
+            self.packed_paths = False
+            log.warning("the service at %s refuses packed paths (it predates them): asking for arrays from now on",
+                        call.key)
+        return call.unpacked()
+
     def _plan_call(self, map: str, start: XY, goal: XY | None = None, *, goals: Sequence[XY] | None = None,
                    coords: Coords = "cell", timeout: float | None = None, min_version: int | None = None,
                    id: RequestId | None = None, robot_radius: float | None = None, robot: str | None = None,
                    tolerance: float | None = None, smooth: bool = False, stencil: str = "uniform",
-                   goal_yaw: float | None = None, fresh: bool = False) -> Call[Plan]:
+                   goal_yaw: float | None = None, fresh: bool = False, packed: bool | None = None) -> Call[Plan]:
+        packed = self.packed_paths if packed is None else packed
+        call = self._plan_call_as(map, start, goal, goals=goals, coords=coords, timeout=timeout,
+                                  min_version=min_version, id=id, robot_radius=robot_radius, robot=robot,
+                                  tolerance=tolerance, smooth=smooth, stencil=stencil, goal_yaw=goal_yaw,
+                                  fresh=fresh, packed=packed)
+        if packed:
+            call.unpacked = lambda: self._plan_call_as(
+                map, start, goal, goals=goals, coords=coords, timeout=timeout, min_version=min_version, id=id,
+                robot_radius=robot_radius, robot=robot, tolerance=tolerance, smooth=smooth, stencil=stencil,
+                goal_yaw=goal_yaw, fresh=fresh, packed=False)
+        return call
+
+    def _plan_call_as(self, map: str, start: XY, goal: XY | None = None, *, goals: Sequence[XY] | None = None,
+                      coords: Coords = "cell", timeout: float | None = None, min_version: int | None = None,
+                      id: RequestId | None = None, robot_radius: float | None = None, robot: str | None = None,
+                      tolerance: float | None = None, smooth: bool = False, stencil: str = "uniform",
+                      goal_yaw: float | None = None, fresh: bool = False, packed: bool = True) -> Call[Plan]:
         self._check_open()
         t, zt = self._timeouts(timeout)
         deadline_ms = min(t * 1e3, limits.MAX_DEADLINE_MS)
@@ -480,7 +517,7 @@ class BaseClient:
                     raise _invalid(exc, "plan request") from None
                 payload = pack_plan_request(simple.start, simple.goal, id=simple.id,
                                             deadline_ms=simple.deadline_ms, min_version=simple.min_version,
-                                            goal_yaw=simple.goal_yaw, packed=self.packed_paths)
+                                            goal_yaw=simple.goal_yaw, packed=packed)
                 return Call("plan", key, payload, zt, t, True, _decode_plan)
         try:
             key = plan_key(map)
@@ -490,7 +527,7 @@ class BaseClient:
                 goals=None if goals is None else [_xy(g, coords) for g in goals],
                 coords=coords, id=id, min_version=min_version, deadline_ms=deadline_ms,
                 robot_radius=robot_radius, robot=robot, tolerance=tolerance, smooth=smooth,
-                stencil=stencil, goal_yaw=goal_yaw, fresh=fresh, packed=self.packed_paths,  # type: ignore[arg-type]
+                stencil=stencil, goal_yaw=goal_yaw, fresh=fresh, packed=packed,  # type: ignore[arg-type]
             )
         except (ValidationError, ValueError, TypeError, IndexError) as exc:
             raise _invalid(exc, "plan request") from None

@@ -176,6 +176,15 @@ class PlannerClient(BaseClient):
         return first, ((t1 if first is not None else time.perf_counter()) - t0)
 
     def _execute(self, call: Call[T]) -> T:
+        try:
+            return self._execute_once(call)
+        except MuError as exc:
+            retry = self._unpacked_retry(call, exc)
+            if retry is None:
+                raise
+            return self._execute_once(retry)  # a service that predates packed paths
+
+    def _execute_once(self, call: Call[T]) -> T:
         self._check_open()
         if self.replica_set is not None and call.kind in BALANCED_KINDS:
             result = self._execute_balanced(self.replica_set, call)
@@ -332,6 +341,10 @@ class PlannerClient(BaseClient):
                     try:
                         out.append(call.finish(p.result[0], p.result[1], (p.t1 - p.t0) * 1e3))
                     except MuError as exc:
+                        retry = self._unpacked_retry(call, exc)
+                        if retry is not None:  # a service that predates packed paths
+                            out.append(self._execute(retry))
+                            continue
                         if rs is None or zid is None or not retryable(exc):
                             raise
                         rs.done(zid, failed=True)
