@@ -19,7 +19,7 @@ import logging
 import math
 import operator
 import threading
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from functools import cached_property
 from typing import Any, Callable, Generic, Iterable, Literal, Mapping, Sequence, TypeVar, Union
 
@@ -53,6 +53,7 @@ from mu_schemas import (
     grid_key,
     info_key,
     limits,
+    packb,
     plan_key,
     unpackb,
     update_key,
@@ -101,6 +102,7 @@ T = TypeVar("T")
 
 
 log = logging.getLogger("mu_client")
+
 
 class ClientState(enum.Enum):
     """Lifecycle of a client: usable while OPEN; every call after close raises ClientClosed."""
@@ -349,9 +351,6 @@ class Call(Generic[T]):
     decoder: Callable[[bytes, float], T]
     encoding: str = MSGPACK_ENCODING
     extra: dict[str, Any] = field(default_factory=dict)
-    #: For a packed plan: builds the same request without ``packed`` (for a service
-    #: that predates it, see :meth:`BaseClient._unpacked_retry`).
-    unpacked: Callable[[], "Call[T]"] | None = None
 
     def finish(self, ok: bool, payload: bytes, latency_ms: float) -> T:
         """Decode the first reply; raises the typed error of an error reply."""
@@ -470,38 +469,32 @@ class BaseClient:
     def _unpacked_retry(self, call: Call[T], exc: BaseException) -> Call[T] | None:
         """The same plan without ``packed`` when ``exc`` is a service's refusal of it (a
         service that predates the field answers INVALID_REQUEST naming it); the client
-        then stops asking for packed paths.  None for every other error."""
-        if call.unpacked is None or not isinstance(exc, InvalidRequest) or "packed" not in str(exc) \
+        then stops asking for packed paths.  None for every other error.
+
+        The request's bytes are those of its model with ``packed`` last (the encoding
+        of :func:`mu_schemas.encode` and :func:`mu_schemas.fastpath.pack_plan_request`),
+        so dropping that entry gives the bytes of the same request without it."""
+        if call.kind != "plan" or not isinstance(exc, InvalidRequest) or "packed" not in str(exc) \
                 or "client-side" in str(exc):
+            return None
+        try:
+            obj = unpackb(call.payload)
+        except DecodeError:
+            return None
+        if type(obj) is not dict or obj.pop("packed", None) is not True:
             return None
         if self.packed_paths:
             self.packed_paths = False
             log.warning("the service at %s refuses packed paths (it predates them): asking for arrays from now on",
                         call.key)
-        return call.unpacked()
+        return replace(call, payload=packb(obj))
 
     def _plan_call(self, map: str, start: XY, goal: XY | None = None, *, goals: Sequence[XY] | None = None,
                    coords: Coords = "cell", timeout: float | None = None, min_version: int | None = None,
                    id: RequestId | None = None, robot_radius: float | None = None, robot: str | None = None,
                    tolerance: float | None = None, smooth: bool = False, stencil: str = "uniform",
-                   goal_yaw: float | None = None, fresh: bool = False, packed: bool | None = None) -> Call[Plan]:
-        packed = self.packed_paths if packed is None else packed
-        call = self._plan_call_as(map, start, goal, goals=goals, coords=coords, timeout=timeout,
-                                  min_version=min_version, id=id, robot_radius=robot_radius, robot=robot,
-                                  tolerance=tolerance, smooth=smooth, stencil=stencil, goal_yaw=goal_yaw,
-                                  fresh=fresh, packed=packed)
-        if packed:
-            call.unpacked = lambda: self._plan_call_as(
-                map, start, goal, goals=goals, coords=coords, timeout=timeout, min_version=min_version, id=id,
-                robot_radius=robot_radius, robot=robot, tolerance=tolerance, smooth=smooth, stencil=stencil,
-                goal_yaw=goal_yaw, fresh=fresh, packed=False)
-        return call
-
-    def _plan_call_as(self, map: str, start: XY, goal: XY | None = None, *, goals: Sequence[XY] | None = None,
-                      coords: Coords = "cell", timeout: float | None = None, min_version: int | None = None,
-                      id: RequestId | None = None, robot_radius: float | None = None, robot: str | None = None,
-                      tolerance: float | None = None, smooth: bool = False, stencil: str = "uniform",
-                      goal_yaw: float | None = None, fresh: bool = False, packed: bool = True) -> Call[Plan]:
+                   goal_yaw: float | None = None, fresh: bool = False) -> Call[Plan]:
+        packed = self.packed_paths
         self._check_open()
         t, zt = self._timeouts(timeout)
         deadline_ms = min(t * 1e3, limits.MAX_DEADLINE_MS)

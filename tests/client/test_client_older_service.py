@@ -118,3 +118,20 @@ def test_other_invalid_requests_are_not_retried(older):
         with pytest.raises(InvalidRequest, match="start: bad"):
             c.plan("old", (1, 2), (3, 4))
         assert c.packed_paths
+
+
+@pytest.mark.parametrize("kw", [{}, {"smooth": True, "robot_radius": 0.1}, {"goal_yaw": 0.5, "min_version": 3, "id": "x"},
+                                {"goals": [(3, 4), (5, 6)], "goal": None}])
+def test_the_retried_request_is_the_array_request_byte_for_byte(kw):
+    """The retry drops ``packed`` from the request's bytes: exactly what the client sends
+    with ``packed_paths`` False (the simple form and the model's)."""
+    from mu_client._base import BaseClient
+
+    c = BaseClient()
+    goal = kw.pop("goal", (3, 4))
+    call = c._plan_call("old", (1, 2), goal, **kw)
+    assert s.unpackb(call.payload)["packed"] is True
+    retry = c._unpacked_retry(call, InvalidRequest(REFUSAL))
+    assert retry is not None and not c.packed_paths
+    assert retry.payload == c._plan_call("old", (1, 2), goal, **kw).payload and retry.key == call.key
+    assert c._unpacked_retry(retry, InvalidRequest(REFUSAL)) is None  # nothing left to drop
