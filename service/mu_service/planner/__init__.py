@@ -8,6 +8,7 @@ from __future__ import annotations
 
 from typing import Any
 
+from ._lazy import LazyField
 from .core import Planner
 from .errors import (
     GoalOccupied,
@@ -37,6 +38,7 @@ __all__ = [
     "GridMap",
     "Planner",
     "Field",
+    "LazyField",
     "Plan",
     "PathMetrics",
     "obstacle_distance",

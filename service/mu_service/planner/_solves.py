@@ -469,17 +469,25 @@ def _log_to_pos(logv, Xm, Xe):
             Xe[i] = int(e) + e2
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _logmu_of(m, xe, eg, lmg):
+    """log μ of an unknown with mantissa m and exponent xe, the goal's being
+    ``exp(lmg) * 2**eg`` (the one expression of every solve and of ._lazy)."""
+    if m == 0.0:
+        return -np.inf
+    return math.log(m) - lmg + (xe - eg) * _LN2
+
+
 @njit(cache=True, nogil=True)
 def _output_pos(Xm, Xe, mg, eg, pos, logmu_flat, posu, u_flat):
     lmg = math.log(mg)
     for k in range(len(Xm)):
         m = Xm[k]
+        logmu_flat[pos[k]] = _logmu_of(m, Xe[k], eg, lmg)
         if m == 0.0:
-            logmu_flat[pos[k]] = -np.inf
             u_flat[posu[k]] = 0.0
             continue
         e = Xe[k] - eg
-        logmu_flat[pos[k]] = math.log(m) - lmg + e * _LN2
         if e >= 0:
             u_flat[posu[k]] = math.ldexp(m / mg, e)
         elif e > -1100:

@@ -30,7 +30,7 @@ from __future__ import annotations
 import numbers
 import threading
 import time
-from typing import Any, Callable, Iterable, Iterator, Sequence
+from typing import TYPE_CHECKING, Any, Callable, Iterable, Iterator, Sequence
 
 import numpy as np
 
@@ -53,6 +53,9 @@ from .costs import DEFAULT_COST_WEIGHT, as_cost_array, blocked_by_cost, check_co
 from .operator import CORNER_RULES, STENCILS, build_operator, free_index, move_mask
 from .ordering import nested_dissection
 from .path import Plan, ascend_array, make_plan
+
+if TYPE_CHECKING:
+    from ._lazy import LazyField
 
 Cell = tuple[int, int]
 
@@ -499,6 +502,20 @@ class Planner:
                 factor = Factorization(A, failed.perm, mode="log")
                 self.factor = factor
                 self.factor_seconds += factor.seconds
+
+    def lazy_field(self, goal: Cell) -> "LazyField | None":
+        """The field of one goal cell, solved only where an ascent goes
+        (:class:`._lazy.LazyField`: ``ascend`` gives the path :meth:`field` gives,
+        after ~10 % of its work), or None when this factor cannot prove it exact
+        (then use :meth:`field`, whose certificate decides)."""
+        g = self._check(goal, GoalOutsideMap, GoalOccupied, "goal")
+        factor = self.factor
+        if not isinstance(factor, SupernodalFactor) or not factor.exact:
+            return None
+        from ._lazy import LazyField
+
+        return LazyField(factor, g, int(factor.iperm[self._free_index(*g)]), self._pos,
+                         (self._free_rows, self._free_cols, factor.iperm), self.shape)
 
     def fields(self, goals: Sequence[Cell]) -> list[Field]:
         """``[self.field(g) for g in goals]`` for single goal cells, solved together
