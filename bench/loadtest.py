@@ -188,7 +188,7 @@ def dyn_row(rep: dict[str, Any], load: tuple[float, float],
         "service_p50": rep["service_latency_ms"]["p50"], "service_p99": rep["service_latency_ms"]["p99"],
         "cache_hits": rep["cache_hit_rate"],
         "behind": rep.get("field_versions_behind"), "staleness_ms": svc.get("staleness_ms"),
-        "fields_per_s": svc.get("fields_per_s"), "refactor": svc.get("refactor"),
+        "fields_per_s": svc.get("fields_per_s"), "lazy_plans": svc.get("lazy_plans"), "refactor": svc.get("refactor"),
         "updates": rep["updates"]["applied"] if rep["updates"] else 0,
         "placed": rep["updates"]["placed"] if rep["updates"] else None,
         "errors": rep["errors"], "invalid": rep["invalid_plans"], "ok": rep["exit_status"] == 0,
@@ -217,10 +217,17 @@ def dyn_table(rows: list[dict[str, Any]]) -> str:
         svc = "–" if r.get("service_p50") is None else f"{r['service_p50']:.2f} / {r['service_p99']:.2f}"
         hits = "–" if r.get("cache_hits") is None else f"{r['cache_hits']:.0%}"
         out.append(f"| {r['map']} | {r['update_hz']:g} ({r['updates']}) | {served} | {r['p50']:.2f} | "
-                   f"{r['p99']:.2f} | {r['max']:.0f} | {svc} | {hits} | {behind} | {stale} | {_fmt(r['fields_per_s'], '.1f')} | "
+                   f"{r['p99']:.2f} | {r['max']:.0f} | {svc} | {hits} | {behind} | {stale} | {_fmt(r['fields_per_s'], '.1f')}"
+                   f"{_lazy(r.get('lazy_plans'))} | "
                    f"{refac} | {errs} | {r['invalid']}{'' if r['ok'] else ' (FAILED)'} | "
                    f"{r['load'][0]:.1f} → {r['load'][1]:.1f} | {_cores(r.get('cores'))} |")
     return "\n".join(out)
+
+
+def _lazy(n: int | None) -> str:
+    """Plans that climbed a field solved only along their path, beside the fields
+    computed (services before 2026-12-17 have none)."""
+    return f" (+{n:,} lazy plans)" if n else ""
 
 
 def _cores(c: list[float | None] | None) -> str:
@@ -292,7 +299,8 @@ def dynamic(args: argparse.Namespace) -> int:
                "Zenoh and the load generator, which shares the 2 cores); *field versions "
                "behind*: per plan, its version minus the version of the field it climbed; *field "
                "staleness*: the service's own measure of how long the climbed field had been superseded; "
-               "*fields computed/s*: field solves of the service (on demand and in the background); "
+               "*fields computed/s*: whole field solves of the service (on demand and in the background), "
+               "and the plans that climbed a newer field solved only along their path instead (*lazy plans*); "
                "*invalid*: paths blocked in the version they state (a cell, or a diagonal step the map's "
                "corner rule forbids there), or older than a version acknowledged before the request was sent.  *load avg*: the 1-minute load average before and after the "
                "run (2 cores; service and load generator share them).  *cores*: the CPU time the service "

@@ -644,6 +644,7 @@ def _service_report(s0: dict[str, Any] | None, s1: dict[str, Any] | None, elapse
         out["staleness_ms"] = dict(f1["ms_behind"])
         out["refreshed"] = f1["refreshed"] - f0["refreshed"]
         out["stale_plans"] = f1["stale_plans"] - f0["stale_plans"]
+        out["lazy_plans"] = f1.get("lazy_plans", 0) - f0.get("lazy_plans", 0)
     return out
 
 

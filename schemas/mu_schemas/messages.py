@@ -778,6 +778,10 @@ class FreshnessStatus(BaseModel):
     #: recent 8192 plans: versions, and milliseconds since they were superseded.
     versions_behind: StalenessStatus
     ms_behind: StalenessStatus
+    #: Plans that climbed a field solved for them only along their path (the newest
+    #: factor's field of a goal whose cached field was too old or cut by an update);
+    #: 0 from services that predate it.
+    lazy_plans: int = 0
 
 
 class Status(Message):

@@ -21,7 +21,7 @@ from collections import OrderedDict
 from dataclasses import dataclass
 from typing import Any, Callable, Hashable, Iterator
 
-__all__ = ["FieldCache", "CacheTimeout", "CacheStats"]
+__all__ = ["FieldCache", "CacheTimeout", "CacheStats", "LazyFields"]
 
 
 class CacheTimeout(TimeoutError):
@@ -286,6 +286,51 @@ class FieldCache:
                 hits=self.hits, misses=self.misses, coalesced=self.coalesced,
                 computed=self.computed, evictions=self.evictions,
             )
+
+    def __len__(self) -> int:
+        with self._lock:
+            return len(self._items)
+
+
+class LazyFields:
+    """The partly solved fields (:class:`~mu_service.planner.LazyField`) that plans are
+    climbing, shared by key: a second plan on the same key solves only the fronts the
+    first did not (the top fronts, the dearest, are everyone's), so the plans of a goal
+    whose whole field is not cached yet cost together at most about one whole solve.
+
+    At most ``capacity`` of them, least recently used out first: each holds a
+    mantissa and an exponent per free cell and a log μ grid (24 bytes per cell), and
+    is of use only until the whole field of its key is cached.
+    """
+
+    def __init__(self, capacity: int = 8) -> None:
+        self.capacity = int(capacity)
+        self._lock = threading.Lock()
+        self._items: OrderedDict[Hashable, Any] = OrderedDict()
+        #: plans that got one, and how many of those shared one made before
+        self.plans = self.shared = 0
+
+    def get(self, key: Hashable, make: Callable[[], Any]) -> Any | None:
+        """The key's lazy field, made by ``make`` (outside the lock) when there is none;
+        None when ``make`` gives None."""
+        with self._lock:
+            value = self._items.get(key)
+            if value is not None:
+                self._items.move_to_end(key)
+                self.plans += 1
+                self.shared += 1
+                return value
+        value = make()
+        if value is None:
+            return None
+        with self._lock:
+            kept = self._items.setdefault(key, value)  # another plan's, if it was first
+            self._items.move_to_end(key)
+            while len(self._items) > self.capacity:
+                self._items.popitem(last=False)
+            self.plans += 1
+            self.shared += int(kept is not value)
+            return kept
 
     def __len__(self) -> int:
         with self._lock:

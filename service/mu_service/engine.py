@@ -70,7 +70,7 @@ from mu_schemas import limits
 from mu_service import _hot, plantrace
 from mu_service.applier import apply_one, budget_details
 from mu_service.budget import Budget, baseline_now, build_planner
-from mu_service.cache import CacheTimeout, FieldCache
+from mu_service.cache import CacheTimeout, FieldCache, LazyFields
 from mu_service.checks import check_cells, footprint_goals, to_cell
 from mu_service.fastplan import plan_fast
 from mu_service.refresh import CachedField, Refresher, StalenessBounds, StaleWindow, family_of
@@ -161,6 +161,8 @@ class Engine:
         self.bounds = StalenessBounds(int(max_stale_versions), float(max_stale_ms))
         #: how far behind the fields of recent plans were
         self.staleness = StaleWindow()
+        #: the lazily solved fields plans climb (see _solve)
+        self.lazy_fields = LazyFields()
         #: background re-solving of cached fields (refresh_cpu: share of one core; 0: off)
         self.refresher = Refresher(self, cpu_share=float(refresh_cpu))
         #: the OS priority (nice value, at least the process's own) of the background
@@ -421,11 +423,13 @@ class Engine:
         return float(getattr(req, "robot_radius", None) or 0.0)
 
     def _solve(self, slot: MapSlot, req: Any, start_value: Any, arrived: float, deadline: float,
-               need: int | None = None) -> "_Solved":
+               need: int | None = None, lazy: bool = False) -> "_Solved":
         """Shared by plan and field: the field to climb (see the module docstring).
 
         ``need``: the oldest acceptable field version (``fresh``, or the newest version
-        after a path crossed a cell blocked in it); its factor is waited for."""
+        after a path crossed a cell blocked in it); its factor is waited for.
+        ``lazy``: a plan that only climbs the field may get a
+        :class:`~mu_service.planner.LazyField` instead of a whole one (see below)."""
         from mu_service.planner import PlannerError
 
         if req.map is not None and req.map != slot.name:
@@ -512,6 +516,21 @@ class Engine:
                     planner, labels = slot.variant(radius, planner, rv, stencil)
             key, fv = (slot.name, rv, tuple(goals), radius, stencil), rv
             t_field = time.perf_counter()
+            if lazy and got is not None and len(goals) == 1 and self.refresher.running:
+                # the family's cached field is too old or its path was cut: the plan
+                # climbs this factor's exact field solved only where its path goes (a
+                # tenth of the work, the same path), and the refresher re-solves the
+                # whole field at once (urgent), for the cache and its certificate
+                try:
+                    lf = self.lazy_fields.get(key, lambda: planner.lazy_field(goals[0]))
+                except PlannerError as exc:
+                    raise ServiceError(ErrorCode.from_name(exc.code), str(exc), version=rv) from None
+                if lf is not None:
+                    self.refresher.invalid(family)
+                    if (trace := plantrace.active()) is not None:
+                        trace.field((time.perf_counter() - t_field) * 1e3, solved=True)
+                    return _Solved(grid, version, planner, lf, fv, planner.free, planner.moves, False, start,
+                                   (time.perf_counter() - t0) * 1e3, family)
             try:
                 cf, hit = self.cache.get_or_compute(key, lambda: CachedField.solve(planner, goals), deadline,
                                                     join_batch=False)
@@ -546,6 +565,7 @@ class Engine:
                 self.slow_log.emit(slot.name, trace.describe(total_ms))
 
     def _plan_traced(self, slot: MapSlot, req: PlanRequest, arrived: float, trace: plantrace.PlanTrace) -> bytes:
+        from mu_service.planner import LazyField
         from mu_service.planner.path import ascend_array, make_plan
 
         started = time.monotonic()
@@ -555,10 +575,13 @@ class Engine:
             raise _NotCached()  # the first obstacle distance: a worker computes it
         need = slot.snapshot()[1] if req.fresh else None
         for _attempt in range(_MAX_REPLAN):
-            sv = self._solve(slot, req, req.start, arrived, deadline, need)
+            sv = self._solve(slot, req, req.start, arrived, deadline, need, lazy=not req.smooth)
             field, start = sv.field, sv.start
             assert start is not None
             t1 = time.perf_counter()
+            lazy = isinstance(field, LazyField)
+            if lazy:
+                field.reach(start)
             if not math.isfinite(field.log_mu[start]):
                 if sv.field_version < sv.version:
                     need = sv.version  # only the newest version's field may say NO_VALID_PATH
@@ -567,7 +590,7 @@ class Engine:
                 goal = str(field.goals[0]) if len(field.goals) == 1 else f"set of {len(field.goals)} cells"
                 raise ServiceError(ErrorCode.NO_VALID_PATH, f"start {start} is not connected to the goal {goal}",
                                    version=sv.version)
-            cells = ascend_array(field, sv.moves, start)
+            cells = field.ascend(sv.moves, start) if lazy else ascend_array(field, sv.moves, start)
             if cells is None:  # excluded by the maximum principle
                 raise ServiceError(ErrorCode.NO_VALID_PATH, f"greedy ascent from {start} stalled "
                                    f"(field residual {field.residual:.3g})", version=sv.version)
@@ -732,7 +755,7 @@ class Engine:
             "requests": self.stats.counts(), "latency_ms": self.stats.latency(),
             "memory": self.budget.report(),
             "freshness": {"max_stale_versions": self.bounds.max_versions, "max_stale_ms": self.bounds.max_ms,
-                          **self.refresher.status(), **self.staleness.summary()},
+                          **self.refresher.status(), **self.staleness.summary(), "lazy_plans": self.lazy_fields.plans},
         })
 
     # ------------------------------------------------------------- updates

@@ -187,6 +187,11 @@ class Refresher:
         if self._thread is not None:
             self._thread.join(timeout=5)
 
+    @property
+    def running(self) -> bool:
+        """The refresh thread runs (``cpu_share`` > 0 and started)."""
+        return self._thread is not None
+
     def demand(self, family: Hashable) -> None:
         """A plan asked for ``family`` (called on every plan, on the hot path)."""
         hits = self._hits

@@ -106,6 +106,55 @@ def squeezes(occ, cells):
             if a[0] != b[0] and a[1] != b[1] and occ[b[0], a[1]] and occ[a[0], b[1]]]
 
 
+def test_a_cut_path_climbs_the_new_field_lazily_and_the_refresher_caches_it(cave, cave_planner):
+    """With background refresh on, a plan whose stale path an update cut climbs the new
+    version's field solved only along its path (Planner.lazy_field): the same path as
+    the whole field, no field computed for the cache by the plan; the refresher then
+    re-solves the whole field at once (urgent) and the next plan hits it.  The test
+    holds the refresher's condition (re-entrant: the plan's own calls pass) so that it
+    cannot refresh before the plan."""
+    e = Engine(cache_mb=16, refresh_cpu=1.0)
+    try:
+        e.add_map("cave", cave, planner=cave_planner)
+        (a, g), = reachable_pairs(cave, cave_planner, 1, seed=21, min_steps=25)
+        first = ok(plan(e, a, g))
+        cut = first.cells[len(first.cells) // 2]
+        new = cave.with_cells(occupied=[cut])
+        assert e.refresher.wait_idle()
+        with e.refresher._cond:
+            ack = update(e, set_occupied=[list(cut)], base_version=0)
+            wait_factor(e, ack.version)
+            before = e.cache.stats().computed
+            rep = ok(plan(e, a, g))
+            assert (rep.version, rep.field_version) == (1, 1) and cut not in rep.cells
+            assert rep.cells == Planner(new).plan(a, g).cells and not rep.cache_hit
+            assert e.cache.stats().computed == before  # nothing solved for the cache yet
+            fr = status(e).freshness
+            assert fr.lazy_plans == 1 and fr.urgent_pending == 1
+            # another start on the same cut path shares that lazy field (its fronts solved
+            # so far): the right path, still nothing computed for the cache
+            b = first.cells[2]
+            rep2 = ok(plan(e, b, g))
+            assert rep2.field_version == 1 and rep2.cells == Planner(new).plan(b, g).cells
+            assert status(e).freshness.lazy_plans == 2 and e.lazy_fields.shared == 1
+            assert e.cache.stats().computed == before
+        assert e.refresher.wait_idle()
+        assert e.refresher.urgent_refreshed == 1 and e.cache.stats().computed == before + 1
+        again = ok(plan(e, a, g))
+        assert (again.field_version, again.cells) == (1, rep.cells) and again.cache_hit
+        # a smoothed plan needs the whole field: a cut one solves and caches it as before
+        cut2 = rep.cells[len(rep.cells) // 3]
+        with e.refresher._cond:
+            ack = update(e, set_occupied=[list(cut2)], base_version=1)
+            wait_factor(e, ack.version)
+            smooth = ok(plan(e, a, g, smooth=True))
+            assert smooth.field_version == 2 and cut2 not in smooth.cells
+            assert smooth.cells == Planner(new.with_cells(occupied=[cut2])).plan(a, g).cells
+            assert e.cache.stats().computed == before + 2 and status(e).freshness.lazy_plans == 2
+    finally:
+        e.close()
+
+
 def test_a_stale_path_squeezing_between_new_obstacles_is_not_handed_out(engine, cave, cave_planner):
     """The corner rule of the newest version holds too: blocking the two corner cells
     of a diagonal step (not the path's own cells) makes the stale path invalid."""
