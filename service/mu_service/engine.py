@@ -516,11 +516,13 @@ class Engine:
                     planner, labels = slot.variant(radius, planner, rv, stencil)
             key, fv = (slot.name, rv, tuple(goals), radius, stencil), rv
             t_field = time.perf_counter()
-            if lazy and got is not None and len(goals) == 1 and self.refresher.running:
-                # the family's cached field is too old or its path was cut: the plan
-                # climbs this factor's exact field solved only where its path goes (a
-                # tenth of the work, the same path), and the refresher re-solves the
-                # whole field at once (urgent), for the cache and its certificate
+            if lazy and need is not None and got is not None and len(goals) == 1 and self.refresher.running:
+                # the family's cached field is older than this plan may climb (its path
+                # was cut, or fresh): the plan climbs this factor's exact field solved
+                # only where its path goes (a tenth of the work, the same path), and the
+                # refresher re-solves the whole field first (urgent, in the background),
+                # for the cache and its certificate.  (Not for a field merely beyond the bounds:
+                # every plan of the goal needs the whole field then, one solve for all.)
                 try:
                     lf = self.lazy_fields.get(key, lambda: planner.lazy_field(goals[0]))
                 except PlannerError as exc:

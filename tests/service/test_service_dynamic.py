@@ -155,6 +155,29 @@ def test_a_cut_path_climbs_the_new_field_lazily_and_the_refresher_caches_it(cave
         e.close()
 
 
+def test_a_field_merely_beyond_the_bounds_is_solved_whole(cave, cave_planner):
+    """Lazy fields are for plans whose path was cut: when the cached field is only too
+    old (here: any version behind), every plan of the goal needs the newer field, and
+    one whole solve serves them all."""
+    e = Engine(cache_mb=16, refresh_cpu=1.0, max_stale_versions=0)
+    try:
+        e.add_map("cave", cave, planner=cave_planner)
+        (a, g), = reachable_pairs(cave, cave_planner, 1, seed=23, min_steps=25)
+        first = ok(plan(e, a, g))
+        far = off_paths(cave, [first.cells], random.Random(3))
+        assert e.refresher.wait_idle()
+        with e.refresher._cond:  # the refresher cannot solve it first
+            ack = update(e, set_occupied=[list(far)], base_version=0)
+            wait_factor(e, ack.version)
+            before = e.cache.stats().computed
+            rep = ok(plan(e, a, g))
+            assert (rep.version, rep.field_version) == (1, 1)
+            assert rep.cells == Planner(cave.with_cells(occupied=[far])).plan(a, g).cells
+            assert e.cache.stats().computed == before + 1 and status(e).freshness.lazy_plans == 0
+    finally:
+        e.close()
+
+
 def test_a_stale_path_squeezing_between_new_obstacles_is_not_handed_out(engine, cave, cave_planner):
     """The corner rule of the newest version holds too: blocking the two corner cells
     of a diagonal step (not the path's own cells) makes the stale path invalid."""
