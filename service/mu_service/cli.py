@@ -381,8 +381,8 @@ def warm_kernels(say: Any) -> float:
 
 def warm_update_kernels() -> float:
     """Load (on a first start: compile) the kernels of map updates and of the background
-    refresh: a partial refactorization, a batched solve, and an engine update on a tiny
-    map with plans on it (a path the update cuts and one it leaves alone).  Without
+    refresh: a partial refactorization, a batched solve, a lazy field, and an engine update
+    on a tiny map with plans on it (a path the update cuts and one it leaves alone).  Without
     this, the first update after a first start waited for their compilation (8.9 s to a
     fresh plan; ``bench/results/first_start.md``), longer than a plan's default deadline.
     Returns the seconds taken.  :func:`warm_update_kernels_in_background` runs it after
@@ -394,7 +394,11 @@ def warm_update_kernels() -> float:
     t0 = time.perf_counter()
     grid = GridMap.from_ascii(_WARM_GRID)
     planner = Planner(grid)
-    planner.updated(grid.with_cells(occupied=[(0, 5)])).fields([(4, 5), (0, 0)])
+    updated = planner.updated(grid.with_cells(occupied=[(0, 5)]))
+    updated.fields([(4, 5), (0, 0)])
+    lazy = updated.lazy_field((4, 5))  # what a plan whose path an update cut climbs
+    if lazy is not None:
+        lazy.ascend(updated.moves, (0, 0))
     engine = Engine(cache_mb=1)
     quiet = _QuietWarmUp()  # the warm-up map's own log lines are not the service's news
     log.addFilter(quiet)

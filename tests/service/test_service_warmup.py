@@ -6,7 +6,8 @@ once it is ready) those of map updates and the background refresh.  A first star
 left the latter out: the first map update after it then waited 8.9 s for the compiler,
 longer than a plan's default deadline.  The check runs in a fresh interpreter (kernels
 are loaded per process) and compares every numba dispatcher's signatures before and
-after a real update, its refactorization, a batched refresh and a plan on cave."""
+after a real update, its refactorization, a plan whose path it cut (a lazy field), a
+batched refresh and a plan on cave."""
 
 from __future__ import annotations
 
@@ -44,12 +45,19 @@ def signatures():
 grid = GridMap.load(sys.argv[1])
 engine = Engine(cache_mb=8, refresh_cpu=1.0)
 engine.add_map("cave", grid, planner=Planner(grid))
+paths = []
 for goal in ([10, 53], [3, 49], [42, 36]):  # fields for the refresh to re-solve as one batch
-    assert engine.handle("plan", "cave", s.packb({"start": [45, 10], "goal": goal})).ok
+    rep = engine.handle("plan", "cave", s.packb({"start": [45, 10], "goal": goal}))
+    assert rep.ok
+    paths.append(s.unpackb(rep.payload)["cells"])
+cut = paths[0][len(paths[0]) // 2]
 before = signatures()
-ack = engine.handle("update", "cave", s.packb({"set_occupied": [[40, 15], [28, 21]]}))
-assert ack.ok and s.unpackb(ack.payload)["version"] == 1, s.unpackb(ack.payload)
-engine.maps["cave"].wait_ready(1, time.monotonic() + 120)
+with engine.refresher._cond:  # the refresh waits: the cut plan below climbs a lazy field
+    ack = engine.handle("update", "cave", s.packb({"set_occupied": [cut, [28, 21]]}))
+    assert ack.ok and s.unpackb(ack.payload)["version"] == 1, s.unpackb(ack.payload)
+    engine.maps["cave"].wait_ready(1, time.monotonic() + 120)
+    assert engine.handle("plan", "cave", s.packb({"start": [45, 10], "goal": [10, 53]})).ok
+    assert engine.lazy_fields.plans == 1
 assert engine.refresher.wait_idle(120)
 batches = engine.refresher.batches
 assert engine.handle("plan", "cave", s.packb({"start": [14, 12], "goal": [10, 53]})).ok
