@@ -300,11 +300,15 @@ class LazyFields:
 
     At most ``capacity`` of them, least recently used out first: each holds a
     mantissa and an exponent per free cell and a log μ grid (24 bytes per cell), and
-    is of use only until the whole field of its key is cached.
+    is of use only until the whole field of its key is cached.  With ``family`` (key
+    -> (family, version), as :class:`FieldCache`'s), a new version's lazy field
+    replaces its family's older ones, which no plan climbs any more.
     """
 
-    def __init__(self, capacity: int = 8) -> None:
+    def __init__(self, capacity: int = 8,
+                 family: Callable[[Hashable], tuple[Hashable, int]] | None = None) -> None:
         self.capacity = int(capacity)
+        self._family = family
         self._lock = threading.Lock()
         self._items: OrderedDict[Hashable, Any] = OrderedDict()
         #: plans that got one, and how many of those shared one made before
@@ -326,6 +330,11 @@ class LazyFields:
         with self._lock:
             kept = self._items.setdefault(key, value)  # another plan's, if it was first
             self._items.move_to_end(key)
+            if self._family is not None and kept is value:
+                fam, version = self._family(key)
+                for old in [k for k in self._items if k != key and self._family(k)[0] == fam
+                            and self._family(k)[1] < version]:
+                    del self._items[old]
             while len(self._items) > self.capacity:
                 self._items.popitem(last=False)
             self.plans += 1

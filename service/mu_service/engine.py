@@ -162,7 +162,7 @@ class Engine:
         #: how far behind the fields of recent plans were
         self.staleness = StaleWindow()
         #: the lazily solved fields plans climb (see _solve)
-        self.lazy_fields = LazyFields()
+        self.lazy_fields = LazyFields(family=family_of)
         #: background re-solving of cached fields (refresh_cpu: share of one core; 0: off)
         self.refresher = Refresher(self, cpu_share=float(refresh_cpu))
         #: the OS priority (nice value, at least the process's own) of the background

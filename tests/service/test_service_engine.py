@@ -405,3 +405,34 @@ def test_a_map_whose_double_factor_fails_is_settled_at_load_time():
         assert rep.cells[0] == free[0] and rep.cells[-1] == free[-1]
     finally:
         e.close()
+
+
+def test_lazy_fields_are_shared_bounded_and_replaced_by_newer_versions():
+    from mu_service.cache import LazyFields
+    from mu_service.refresh import family_of
+
+    made = []
+
+    def make(tag):
+        def f():
+            made.append(tag)
+            return object() if tag != "none" else None
+        return f
+
+    lz = LazyFields(capacity=3, family=family_of)
+    key = lambda v, g: ("m", v, (g,), 0.0, "uniform")  # noqa: E731
+    a = lz.get(key(1, (0, 0)), make("a"))
+    b = lz.get(key(1, (0, 0)), make("b"))  # the same key: shared, not made again
+    assert a is b and made == ["a"]
+    assert lz.get(key(1, (5, 5)), make("none")) is None and len(lz) == 1
+    # a newer version of the family replaces the older one; other goals stay
+    lz.get(key(1, (1, 1)), make("c"))
+    newer = lz.get(key(2, (0, 0)), make("d"))
+    assert newer is not a and len(lz) == 2
+    again = lz.get(key(1, (0, 0)), make("e"))  # the old version's is gone: made again
+    assert again is not a and made[-1] == "e"
+    # at most `capacity`, least recently used out first
+    lz.get(key(3, (7, 7)), make("f"))
+    lz.get(key(3, (8, 8)), make("g"))
+    assert len(lz) == 3 and lz.get(key(1, (1, 1)), make("h")) is not None and made[-1] == "h"
+    assert (lz.plans, lz.shared) == (8, 1)
