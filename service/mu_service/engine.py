@@ -521,8 +521,8 @@ class Engine:
                 # was cut, or fresh): the plan climbs this factor's exact field solved
                 # only where its path goes (a tenth of the work, the same path), and the
                 # refresher re-solves the whole field first (urgent, in the background),
-                # for the cache and its certificate.  (Not for a field merely beyond the bounds:
-                # every plan of the goal needs the whole field then, one solve for all.)
+                # for the cache and its certificate.  (Not for a field merely beyond the
+                # bounds: every plan of the goal needs the whole field then, one for all.)
                 try:
                     lf = self.lazy_fields.get(key, lambda: planner.lazy_field(goals[0]))
                 except PlannerError as exc:
@@ -530,7 +530,7 @@ class Engine:
                 if lf is not None:
                     self.refresher.invalid(family)
                     if (trace := plantrace.active()) is not None:
-                        trace.field((time.perf_counter() - t_field) * 1e3, solved=True)
+                        trace.field((time.perf_counter() - t_field) * 1e3, solved=True, lazy=True)
                     return _Solved(grid, version, planner, lf, fv, planner.free, planner.moves, False, start,
                                    (time.perf_counter() - t0) * 1e3, family)
             try:

@@ -33,7 +33,7 @@ class PlanTrace:
     """The parts of one plan's time (milliseconds) and its retries."""
 
     __slots__ = ("factor_wait_ms", "factor_waits", "field_ms", "fields_solved", "fields_joined",
-                 "retries", "queued_ms", "outcome", "version", "field_version")
+                 "fields_lazy", "retries", "queued_ms", "outcome", "version", "field_version")
 
     def __init__(self) -> None:
         self.factor_wait_ms = 0.0
@@ -41,6 +41,8 @@ class PlanTrace:
         self.field_ms = 0.0
         self.fields_solved = 0
         self.fields_joined = 0
+        #: of the solved ones, those solved lazily (along the path only)
+        self.fields_lazy = 0
         self.retries: list[str] = []
         self.queued_ms = 0.0
         self.outcome = "OK"
@@ -52,11 +54,14 @@ class PlanTrace:
         self.factor_wait_ms += ms
         self.factor_waits += 1
 
-    def field(self, ms: float, solved: bool) -> None:
-        """A field not found in the cache: solved here, or another request's awaited."""
+    def field(self, ms: float, solved: bool, lazy: bool = False) -> None:
+        """A field not found in the cache: solved here (``lazy``: along the path only,
+        the time then its start; the ascent solves the rest), or another request's
+        awaited."""
         self.field_ms += ms
         if solved:
             self.fields_solved += 1
+            self.fields_lazy += int(lazy)
         else:
             self.fields_joined += 1
 
@@ -65,7 +70,8 @@ class PlanTrace:
         if self.factor_waits:
             parts.append(f"waited {self.factor_wait_ms:.1f} ms for factorizations ({self.factor_waits})")
         if self.fields_solved or self.fields_joined:
-            parts.append(f"fields {self.field_ms:.1f} ms ({self.fields_solved} solved, "
+            lazy = f", {self.fields_lazy} of them lazily" if self.fields_lazy else ""
+            parts.append(f"fields {self.field_ms:.1f} ms ({self.fields_solved} solved{lazy}, "
                          f"{self.fields_joined} awaited)")
         if self.retries:
             parts.append("retried: " + "; ".join(self.retries))

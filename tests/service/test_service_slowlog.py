@@ -74,6 +74,26 @@ def test_a_cut_path_is_logged_with_its_retry_and_an_unready_factor_with_its_wait
     assert "(1 solved, 0 awaited)" in rec and "version 1, field version 1" in rec and rec.endswith("OK")
 
 
+def test_a_cut_plan_on_a_lazy_field_says_so(cave, cave_planner, caplog):
+    e = Engine(cache_mb=16, refresh_cpu=1.0, slow_plan_ms=1e-3)
+    try:
+        e.add_map("cave", cave, planner=cave_planner)
+        (a, g), = reachable_pairs(cave, cave_planner, 1, seed=9, min_steps=25)
+        first = s.decode(s.PlanReply, plan(e, a, g).payload)
+        assert e.refresher.wait_idle()
+        with e.refresher._cond:  # the refresh cannot solve the new field first
+            assert e.handle("update", "cave", s.packb({"set_occupied": [list(first.cells[len(first.cells) // 2])]})).ok
+            e.maps["cave"].wait_ready(1, __import__("time").monotonic() + 60)
+            caplog.clear()
+            with caplog.at_level(logging.WARNING, logger="mu_service"):
+                assert plan(e, a, g).ok
+        (rec,) = slow_records(caplog)
+        assert "retried: the path of the field of version 0 is blocked in version 1" in rec
+        assert "(1 solved, 1 of them lazily, 0 awaited)" in rec and "version 1, field version 1" in rec
+    finally:
+        e.close()
+
+
 @pytest.mark.parametrize("threshold", [0.0, 1e9])
 def test_off_or_above_the_threshold_nothing_is_logged(cave, cave_planner, caplog, threshold):
     e = Engine(cache_mb=16, refresh_cpu=0.0, slow_plan_ms=threshold)
