@@ -332,8 +332,8 @@ class LazyFields:
             self._items.move_to_end(key)
             if self._family is not None and kept is value:
                 fam, version = self._family(key)
-                for old in [k for k in self._items if k != key and self._family(k)[0] == fam
-                            and self._family(k)[1] < version]:
+                for old in [k for k, (f, v) in ((k, self._family(k)) for k in self._items)
+                            if f == fam and v < version]:
                     del self._items[old]
             while len(self._items) > self.capacity:
                 self._items.popitem(last=False)

@@ -397,7 +397,8 @@ def warm_update_kernels() -> float:
     updated = planner.updated(grid.with_cells(occupied=[(0, 5)]))
     updated.fields([(4, 5), (0, 0)])
     lazy = updated.lazy_field((4, 5))  # what a plan whose path an update cut climbs
-    if lazy is not None:
+    if lazy is not None:  # as the engine: the start's value first, then the ascent
+        lazy.reach((0, 0))
         lazy.ascend(updated.moves, (0, 0))
     engine = Engine(cache_mb=1)
     quiet = _QuietWarmUp()  # the warm-up map's own log lines are not the service's news

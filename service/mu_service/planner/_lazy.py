@@ -95,11 +95,15 @@ def _reach(cells, solved, parent, chain, node_of, node_ptr, ring_ptr, rpos, Lb, 
 @njit(cache=True, nogil=True)
 def _lazy_ascend(logu, moves, goalmask, r, c, maxsteps, out, solved, parent, chain, node_of, node_ptr,
                  ring_ptr, rpos, Lb, Xm, Xe, work, tl, xc, pos, cellpos, lmg, eg, nsolved):
-    """:func:`._kernels.ascend` on a lazily solved field: before each step, the
-    fronts of the neighbours its moves allow are solved (``nsolved[0]`` counts
-    them).  Same return convention."""
+    """:func:`._kernels.ascend` on a lazily solved field: the start's front first,
+    and before each step the fronts of the neighbours its moves allow
+    (``nsolved[0]`` counts them).  Same return convention."""
     rows, cols, iperm = cellpos
     logu_flat = logu.reshape(-1)
+    q = _position(r, c, rows, cols, iperm)
+    if q >= 0:
+        nsolved[0] += _ensure(node_of[q], solved, parent, chain, node_ptr, ring_ptr, rpos, Lb, Xm, Xe, work, tl,
+                              xc, pos, logu_flat, lmg, eg, True)
     m = 0
     out[m, 0] = r
     out[m, 1] = c
@@ -133,8 +137,6 @@ class LazyField:
     elsewhere; on those cells it equals ``Planner.field(goal).log_mu`` bit for bit.
     Built by :meth:`~.core.Planner.lazy_field`.  Thread-safe (one ascent at a time).
     """
-
-    method = "double-factor/lazy-substitution"
 
     def __init__(self, factor: Any, goal: tuple[int, int], goal_position: int, pos: np.ndarray,
                  cellpos: tuple[np.ndarray, np.ndarray, np.ndarray], shape: tuple[int, int]) -> None:
@@ -182,15 +184,12 @@ class LazyField:
                                              f.node_ptr, f.ring_ptr, f.rpos, f.Lb, self._Xm, self._Xe, self._work(),
                                              f._tl(), f._xc(), self._pos, self._cellpos, self.log_mu.reshape(-1),
                                              self._lmg, self._eg))
-            for g in self.goals:
-                self.log_mu[g] = 0.0
 
     def ascend(self, moves: np.ndarray, start: tuple[int, int]) -> np.ndarray | None:
         """:func:`.path.ascend_array` on this field: the same cells, solving the fronts
         the walk needs as it goes."""
         if moves.dtype != np.uint8:
             raise TypeError(f"moves must be a uint8 move mask (operator.move_mask), got dtype {moves.dtype}")
-        self.reach(start)
         f = self._f
         maxsteps = int(np.count_nonzero(moves)) + 2
         out = np.empty((maxsteps, 2), dtype=np.int64)
