@@ -418,7 +418,8 @@ class PlannerClient(BaseClient):
                    base_version: int | None = None, id: RequestId | None = None,
                    set_cost: Iterable[Sequence[int]] = (), cost: Any = None,
                    timeout: float | None = None) -> UpdateAck:
-        """Apply an update and wait for its acknowledgement (the new ``version``).
+        """Apply an update and wait for its acknowledgement (the new ``version``; by
+        default sent once the version is factorized, so plans climb it at once).
 
         ``rects`` are :class:`mu_schemas.Rect`, ``(r0, c0, r1, c1[, occupied])`` or
         ``{"r0": .., "c0": .., "r1": .., "c1": .., "cost": C}`` (a cost rectangle);

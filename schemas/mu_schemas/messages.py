@@ -687,6 +687,12 @@ class MapStatus(BaseModel):
     refactorizations: int = 0
     versions_absorbed: int = 0
     absorbed_max: int = 0
+    #: The newest persisted version: ahead of ``version`` while its acknowledgement
+    #: waits for its factorization (None from services that predate it).
+    staged_version: int | None = None
+    #: Versions installed before their factorization was ready (``--ack-wait-ms``
+    #: passed, or is 0): plans that needed one waited for its factor.
+    installed_unfactorized: int = 0
 
 
 class CacheStatus(BaseModel):
@@ -761,6 +767,9 @@ class FreshnessStatus(BaseModel):
     #: superseded at most this long ago, may be climbed (else a newer one is solved).
     max_stale_versions: int
     max_stale_ms: float
+    #: How long an update's acknowledgement waits for its version's factorization
+    #: (``--ack-wait-ms``; 0: none; None from services that predate it).
+    ack_wait_ms: float | None = None
     #: Background refresh: the share of one core it may use (0: off), fields it
     #: solved (of which after a path crossed a newly blocked cell), their CPU time,
     #: cached fields older than their map's newest factorized version, and those

@@ -1,6 +1,7 @@
-"""Map updates, one at a time: decode, check, apply, persist, install (issue #11's
+"""Map updates, one at a time: decode, check, apply, persist, stage (issue #11's
 order: the state file is synced before the version is installed or acknowledged), and
-the ``MapEvent`` a new version announces.  Runs on each map's applier thread
+the ``MapEvent`` a new version announces (the slot installs, announces and
+acknowledges it, :meth:`mu_service.slot.MapSlot._acknowledge`).  Runs on each map's applier thread
 (:class:`~mu_service.slot.MapSlot`); the engine records the outcome and publishes the
 event."""
 
@@ -28,7 +29,7 @@ log = logging.getLogger("mu_service")
 
 def apply_one(slot: MapSlot, payload: bytes, *, store: StateStore | None, budget: Budget,
               announce: bool) -> tuple[Response, bytes | None]:
-    """Validate, persist and install one update on ``slot`` (its applier thread only).
+    """Validate, persist and stage one update on ``slot`` (its applier thread only).
 
     Returns the acknowledgement (or the typed error; the map unchanged) and, with
     ``announce``, the ``MapEvent`` of a new version (None for a no-op or an error).
@@ -46,7 +47,7 @@ def apply_one(slot: MapSlot, payload: bytes, *, store: StateStore | None, budget
         if upd.map is not None and upd.map != slot.name:
             raise ServiceError(ErrorCode.INVALID_REQUEST,
                                f"payload names map {upd.map!r} but the key names {slot.name!r}")
-        grid, version = slot.snapshot()
+        grid, version = slot.staged_snapshot()
         if upd.base_version is not None and upd.base_version != version:
             raise ServiceError(ErrorCode.STALE_VERSION,
                                f"update is based on version {upd.base_version} but map "
@@ -79,7 +80,7 @@ def apply_one(slot: MapSlot, payload: bytes, *, store: StateStore | None, budget
         new_grid = grid.with_grid(applied.occupied, applied.cost)
         if store is not None:
             store.save(slot.name, new_version, new_grid.occupied, new_grid.cost)
-        slot.install(new_grid, new_version)
+        slot.stage(new_grid, new_version)
     except ServiceError as exc:
         return Response(False, error_bytes(exc.code, exc.message, details=exc.details, req_id=req_id,
                                            map_name=slot.name, version=exc.version), exc.code.name), None

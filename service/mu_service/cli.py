@@ -5,7 +5,7 @@
                [--cache-mb MB] [--memory-mb MB] [--queue-size N] [--log-level LEVEL]
                [--corners RULE] [--cost-weight W] [--map-option NAME:KEY=VALUE ...]
                [--max-stale-versions N] [--max-stale-ms MS] [--refresh-cpu SHARE]
-               [--background-nice N] [--log-slow-ms MS]
+               [--background-nice N] [--log-slow-ms MS] [--ack-wait-ms MS]
 
 A map given as ``PATH`` is named after the file stem (``maps/cave.png`` -> ``cave``).
 An image with a ROS map YAML of the same stem beside it (``maps/cave.yaml`` whose
@@ -119,6 +119,12 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                    help="OS priority (nice value, 0-19; at least the process's own) of the background work: the refresh of cached "
                         "fields and the refactorizations after map updates, so that under CPU contention "
                         "plans go first (default 10; 0: the same priority as plans; Linux only)")
+    p.add_argument("--ack-wait-ms", type=float, default=1000.0, metavar="MS",  # engine.DEFAULT_ACK_WAIT_MS
+                   help="how long a map update's acknowledgement may wait for its version's factorization "
+                        "(default 1000): an acknowledged version is then one plans climb at once, and no "
+                        "plan waits for a factorization; updates queued meanwhile are coalesced and "
+                        "acknowledged together. Past MS the version is installed anyway (plans that need "
+                        "it wait for its factor). 0: installed and acknowledged once persisted")
     p.add_argument("--log-slow-ms", type=float, default=0.0, metavar="MS",
                    help="log every plan that takes at least MS ms from arrival to reply, with where the "
                         "time went: queued, waiting for a factorization, solving fields, retries; at most 20 "
@@ -160,6 +166,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         p.error(f"--background-nice must be within 0..19, got {args.background_nice}")
     if not 0.0 <= args.refresh_cpu <= 1.0:
         p.error(f"--refresh-cpu must be within [0, 1], got {args.refresh_cpu}")
+    if not (args.ack_wait_ms >= 0 and args.ack_wait_ms < float("inf")):
+        p.error(f"--ack-wait-ms must be a finite number >= 0, got {args.ack_wait_ms}")
     if not (args.log_slow_ms >= 0 and args.log_slow_ms < float("inf")):
         p.error(f"--log-slow-ms must be a finite number >= 0, got {args.log_slow_ms}")
     return args
@@ -554,7 +562,7 @@ def main(argv: list[str] | None = None) -> int:
                         cost_weight=args.cost_weight, set_aside_bad_state=args.set_aside_bad_state,
                         max_stale_versions=args.max_stale_versions, max_stale_ms=args.max_stale_ms,
                         refresh_cpu=args.refresh_cpu, slow_plan_ms=args.log_slow_ms,
-                        background_nice=args.background_nice)
+                        background_nice=args.background_nice, ack_wait_ms=args.ack_wait_ms)
     except MemoryBudgetExceeded as exc:
         console.print(f"mu-service: error: {exc}")
         return 2

@@ -9,11 +9,15 @@ Consistency rule (documented in docs/protocol.md), "valid now":
 
 * Updates of a map are applied one at a time, in arrival order, by one applier thread
   per map; each is validated completely before anything changes, then persisted (with
-  ``--state-dir``), then installed as the map's newest version, then acknowledged and
-  announced on the events key.
-* A background thread refactors the newest installed version, coalescing the versions
-  installed meanwhile into one factorization (``refactorizations`` and
-  ``versions_absorbed`` in status).
+  ``--state-dir``) as the map's newest *staged* version.
+* A background thread refactors the newest staged version, coalescing the versions
+  staged meanwhile into one factorization (``refactorizations`` and
+  ``versions_absorbed`` in status).  A version is *installed* (the newest version plans
+  see) together with its factor, or once ``ack_wait_ms`` has passed without it (then
+  plans that need it wait for it; ``installed_unfactorized`` in status); only then
+  are its update and the updates staged with it acknowledged and announced on the
+  events key, in order.  So with the default wait, an acknowledged version is one
+  whose factor is ready, and no plan waits for a factorization.
 * Start and goals are checked on the newest grid.  A plan then climbs the newest cached
   field of its goal(s) that is within the staleness bounds
   (:class:`mu_service.refresh.StalenessBounds`), else a field solved on the newest
@@ -79,11 +83,13 @@ from mu_service.slot import MapSlot
 from mu_service.stats import Stats
 from mu_service.store import StateError, StateStore, set_aside
 
-__all__ = ["Engine", "MapSlot", "Response", "ServiceError", "DEFAULT_DEADLINE_MS"]
+__all__ = ["Engine", "MapSlot", "Response", "ServiceError", "DEFAULT_DEADLINE_MS", "DEFAULT_ACK_WAIT_MS"]
 
 log = logging.getLogger("mu_service")
 
 DEFAULT_DEADLINE_MS = 5000.0
+#: how long an update's acknowledgement waits for its version's factorization by default
+DEFAULT_ACK_WAIT_MS = 1000.0
 _MAX_REPLAN = 8
 
 
@@ -134,7 +140,8 @@ class Engine:
                  memory_mb: float | None = None, workers: int = 1, baseline_bytes: int | None = None,
                  corners: str | None = None, cost_weight: float | None = None,
                  set_aside_bad_state: bool = False, max_stale_versions: int = 64, max_stale_ms: float = 5000.0,
-                 refresh_cpu: float = 0.75, slow_plan_ms: float = 0.0, background_nice: int = 0) -> None:
+                 refresh_cpu: float = 0.75, slow_plan_ms: float = 0.0, background_nice: int = 0,
+                 ack_wait_ms: float = DEFAULT_ACK_WAIT_MS) -> None:
         #: an unusable state file is renamed aside (never deleted) instead of stopping add_map
         self.set_aside_bad_state = set_aside_bad_state
         from mu_service.planner.core import DEFAULT_CORNERS
@@ -161,6 +168,11 @@ class Engine:
         self.bounds = StalenessBounds(int(max_stale_versions), float(max_stale_ms))
         #: how far behind the fields of recent plans were
         self.staleness = StaleWindow()
+        #: how long an update's acknowledgement (and its version's install) may wait for
+        #: the version's factorization (0: installed and acknowledged once persisted)
+        if not (ack_wait_ms >= 0 and math.isfinite(ack_wait_ms)):
+            raise ValueError(f"ack_wait_ms must be a finite number >= 0, got {ack_wait_ms!r}")
+        self.ack_wait_ms = float(ack_wait_ms)
         #: the lazily solved fields plans climb (see _solve)
         self.lazy_fields = LazyFields(family=family_of)
         #: background re-solving of cached fields (refresh_cpu: share of one core; 0: off)
@@ -739,6 +751,7 @@ class Engine:
                                                           slot.planner, slot.updates_applied)
                 refactorizations, absorbed, absorbed_max = (slot.refactorizations, slot.versions_absorbed,
                                                             slot.absorbed_max)
+                staged, unfactorized = slot.staged_version, slot.installed_unfactorized
             h, w = grid.shape
             maps.append({"name": slot.name, "version": version, "ready_version": ready,
                          "height": int(h), "width": int(w), "n_free": int(grid.n_free),
@@ -746,7 +759,8 @@ class Engine:
                          "factor_bytes": int(getattr(planner, "nbytes", 0)),
                          "updates_applied": applied, "memory": self.budget.map_report(slot.name),
                          "refactorizations": refactorizations, "versions_absorbed": absorbed,
-                         "absorbed_max": absorbed_max})
+                         "absorbed_max": absorbed_max, "staged_version": staged,
+                         "installed_unfactorized": unfactorized})
         return packb({
             "protocol": PROTOCOL_VERSION, "instance": self.instance,
             "uptime_s": time.monotonic() - self.started, "maps": maps,
@@ -757,22 +771,27 @@ class Engine:
             "requests": self.stats.counts(), "latency_ms": self.stats.latency(),
             "memory": self.budget.report(),
             "freshness": {"max_stale_versions": self.bounds.max_versions, "max_stale_ms": self.bounds.max_ms,
+                          "ack_wait_ms": self.ack_wait_ms,
                           **self.refresher.status(), **self.staleness.summary(), "lazy_plans": self.lazy_fields.plans},
         })
 
     # ------------------------------------------------------------- updates
-    def apply_update(self, slot: MapSlot, payload: bytes) -> Response:
-        """Validate, persist, install and announce one update (the slot's applier thread
-        only; :func:`mu_service.applier.apply_one`), counting its outcome."""
+    def stage_update(self, slot: MapSlot, payload: bytes) -> tuple[Response, bytes | None]:
+        """Validate, persist and stage one update (the slot's applier thread only;
+        :func:`mu_service.applier.apply_one`), counting its outcome: its acknowledgement
+        and its event (None: none), sent by :meth:`announce` once it is installed."""
         resp, event = apply_one(slot, payload, store=self.store, budget=self.budget,
                                 announce=self.on_event is not None)
+        self.stats.record("update", resp.outcome)
+        return resp, event
+
+    def announce(self, slot: MapSlot, resp: Response, event: bytes | None) -> None:
+        """Publish an installed version's event (the applier, before its acknowledgement)."""
         if event is not None and self.on_event is not None:
             try:
                 self.on_event(slot.name, event)
             except Exception:
                 log.exception("failed to publish the event of %r", slot.name)
-        self.stats.record("update", resp.outcome)
-        return resp
 
 
 def _world_points(grid: Any, cells: Sequence[tuple[int, int]] | np.ndarray) -> list[tuple[float, float]]:

@@ -553,8 +553,8 @@ class ReplicaManager:
             if version <= slot.ready_version:
                 slot.ready_version = version - 1
             slot.failed_version = -1
-            slot.grid = grid
-            slot.version = version
+            slot.grid = slot.staged_grid = grid
+            slot.version = slot.staged_version = version
             slot.updates_applied += 1
             slot.cond.notify_all()
         self.engine.cache.purge(lambda k: isinstance(k, tuple) and k[0] == slot.name)

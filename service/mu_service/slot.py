@@ -1,11 +1,14 @@
 """One served map: its versions, its factor, its updates and its threads.
 
-:class:`MapSlot` holds a map's newest installed grid and version, the newest ready
-factorization (``planner`` at ``ready_version``), the robot-footprint variants, what
-the valid-now rule needs per version (install times, the version each blocked cell was
-blocked in, the obstacle distance), and two threads: the applier (updates one at a
-time, in order, through :meth:`Engine.apply_update <mu_service.engine.Engine.apply_update>`) and
-the refactorer (the newest version, coalescing the versions installed meanwhile).
+:class:`MapSlot` holds a map's newest installed grid and version (the one plans see),
+the newest persisted one (``staged_version``: installed once it is factorized, or once
+the engine's ``ack_wait_ms`` has passed), the newest ready factorization (``planner`` at
+``ready_version``), the robot-footprint variants, what the valid-now rule needs per
+version (install times, the version each blocked cell was blocked in, the obstacle
+distance), and two threads: the applier (updates one at a time, in order, through
+:meth:`Engine.stage_update <mu_service.engine.Engine.stage_update>`; the updates queued
+meanwhile are acknowledged together once their newest version is installed) and the
+refactorer (the newest persisted version, coalescing the versions persisted meanwhile).
 """
 
 from __future__ import annotations
@@ -47,6 +50,19 @@ class MapSlot:
         self.cond = threading.Condition(self.lock)
         self.grid = grid
         self.version = version
+        #: the newest persisted version and its grid (ahead of ``version`` while its
+        #: acknowledgement waits for its factorization)
+        self.staged_grid = grid
+        self.staged_version = version
+        #: the applier's batch being staged: (grid, version) of its newest update (None
+        #: between batches); the refactorer sees it once the batch is staged
+        self._batch: tuple[Any, int] | None = None
+        #: versions installed before their factorization was ready (their
+        #: acknowledgement's wait, ``ack_wait_ms``, ran out; or it is 0)
+        self.installed_unfactorized = 0
+        #: serializes install() (the refactorer installs a version with its factor; the
+        #: applier one whose factorization is late; a replica step one it adopts)
+        self._install_lock = threading.Lock()
         self.planner = planner
         self.ready_version = version
         self.failed_version = -1
@@ -107,8 +123,17 @@ class MapSlot:
                 t.join(timeout=5)
 
     def snapshot(self) -> tuple[Any, int]:
+        """(grid, version) of the newest installed version: the one plans see."""
         with self.lock:
             return self.grid, self.version
+
+    def staged_snapshot(self) -> tuple[Any, int]:
+        """(grid, version) of the newest persisted version: the one updates apply to
+        (the applier's, while it stages a batch)."""
+        if self._batch is not None:
+            return self._batch
+        with self.lock:
+            return self.staged_grid, self.staged_version
 
     def wait_ready(self, version: int, deadline: float) -> tuple[Any, int]:
         """The planner of a version >= ``version``, waiting for it until ``deadline``
@@ -262,18 +287,53 @@ class MapSlot:
             return False
 
     def _applier(self) -> None:
+        """Stages the queued updates in order, then installs their newest version once
+        it is factorized (at most ``ack_wait_ms`` later) and only then acknowledges and
+        announces them: an acknowledged version is one plans can climb at once."""
         while True:
             item = self.updates.get()
+            pending: list[tuple[Response, bytes | None, Callable[[Response], None] | None]] = []
+            while item is not None:
+                payload, respond = item
+                if callable(payload):  # a replica sync step, after the updates before it
+                    self._acknowledge(pending)
+                    pending = []
+                    try:
+                        payload()
+                    except Exception:
+                        log.exception("replica sync step of %r failed", self.name)
+                else:
+                    resp, event = self.engine.stage_update(self, payload)
+                    pending.append((resp, event, respond))
+                try:
+                    item = self.updates.get_nowait()
+                except queue.Empty:
+                    break
+            self._acknowledge(pending)
             if item is None:
                 return
-            payload, respond = item
-            if callable(payload):  # a replica sync step
-                try:
-                    payload()
-                except Exception:
-                    log.exception("replica sync step of %r failed", self.name)
-                continue
-            resp = self.engine.apply_update(self, payload)
+
+    def _acknowledge(self, pending: list[tuple[Response, bytes | None, Callable[[Response], None] | None]]) -> None:
+        """Install the newest staged version (when its factor is ready, or when the wait
+        for it passes ``ack_wait_ms``), then announce and acknowledge ``pending`` in order."""
+        self._publish_batch()
+        if not pending:
+            return
+        with self.cond:
+            target = self.staged_version
+            if self.version < target:
+                deadline = time.monotonic() + self.engine.ack_wait_ms / 1e3
+                while (self.version < target and self.failed_version < target and not self._stop
+                       and (remaining := deadline - time.monotonic()) > 0):
+                    self.cond.wait(remaining)
+            late = self.version < target
+            grid = self.staged_grid
+        if late:  # not factorized in time (or it failed): plans that need it wait for it
+            self.install(grid, target)
+            with self.cond:
+                self.installed_unfactorized += 1
+        for resp, event, respond in pending:
+            self.engine.announce(self, resp, event)
             if respond is not None:
                 try:
                     respond(resp)
@@ -286,8 +346,39 @@ class MapSlot:
                     reason = ""
                 log.warning("published update to %r rejected: %s: %s", self.name, resp.outcome, reason)
 
-    def install(self, grid: Any, version: int) -> None:
-        """Make ``grid`` the newest version (applier thread), noting which cells it blocks."""
+    def stage(self, grid: Any, version: int) -> None:
+        """Make ``grid`` the newest persisted version (applier thread): the refactorer
+        factorizes it once the applier's batch is staged (:meth:`_publish_batch`: the
+        batch is one refactorization), and :meth:`_acknowledge` installs it."""
+        self._batch = (grid, version)
+        with self.cond:
+            self.updates_applied += 1
+        if self.engine.ack_wait_ms <= 0:  # installed at once: acknowledged once persisted
+            self._publish_batch()
+            self.install(grid, version)
+            with self.cond:
+                self.installed_unfactorized += 1
+
+    def _publish_batch(self) -> None:
+        """The applier's staged batch becomes the newest staged version (the refactorer's)."""
+        if self._batch is None:
+            return
+        with self.cond:
+            self.staged_grid, self.staged_version = self._batch
+            self._batch = None
+            self.cond.notify_all()
+
+    def install(self, grid: Any, version: int, planner: Any = None) -> None:
+        """Make ``grid`` the newest version, noting which cells it blocks since the
+        installed one (a version absorbed on the way is never installed: those cells are
+        blocked "since" ``version``); with ``planner`` (``version``'s factor), both at
+        once.  Not older than the installed version; a version not staged before (a
+        replica's) is staged too."""
+        with self._install_lock:
+            if version > self.version:
+                self._install(grid, version, planner)
+
+    def _install(self, grid: Any, version: int, planner: Any) -> None:
         occ = np.asarray(grid.occupied, dtype=bool)
         old = self.grid.occupied
         if occ.shape == old.shape:
@@ -306,10 +397,16 @@ class MapSlot:
                 self.cost_raised_since[raised] = version
         now = time.monotonic()
         with self.cond:
+            previous = self.version
             self.grid = grid
             self.version = version
-            self.updates_applied += 1
-            self.installed_at[version] = now
+            if version > self.staged_version:
+                self.staged_grid, self.staged_version = grid, version
+                self.updates_applied += 1
+            if planner is not None:
+                self.planner, self.ready_version = planner, version
+            for v in range(max(previous + 1, version - INSTALL_HISTORY), version + 1):
+                self.installed_at[v] = now  # the versions absorbed on the way became visible now too
             if len(self.installed_at) > INSTALL_HISTORY:
                 for v in [v for v in self.installed_at if v < version - INSTALL_HISTORY]:
                     del self.installed_at[v]
@@ -322,8 +419,8 @@ class MapSlot:
         self.refactorer_id = threading.get_native_id()
         while True:
             with self.cond:
-                while not self._stop and (self.ready_version >= self.version
-                                          or self.failed_version == self.version):
+                while not self._stop and (self.ready_version >= self.staged_version
+                                          or self.failed_version == self.staged_version):
                     self.cond.wait()
                 if self._stop:
                     return
@@ -331,7 +428,7 @@ class MapSlot:
                 with self.cond:  # the newest version once the lock is ours: a burst is one refactorization
                     if self._stop:
                         return
-                    grid, version = self.grid, self.version
+                    grid, version = self.staged_grid, self.staged_version
                     previous, before = self.planner, self.ready_version
                     if before >= version:
                         continue
@@ -352,7 +449,12 @@ class MapSlot:
                     log.exception("refactorization of %r version %d failed", self.name, version)
                     with self.cond:
                         self.failed_version = version
+                        self.cond.notify_all()  # the applier installs it without its factor
                     continue
+                if version > self.version:
+                    # installed with its factor: its plans never wait (the applier
+                    # acknowledges it now)
+                    self.install(grid, version, planner)
                 with self.cond:
                     self.planner = planner
                     self.ready_version = version

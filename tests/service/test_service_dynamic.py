@@ -3,7 +3,10 @@
 A plan may climb the field of an older map version, but its path must be free in the
 version its reply states, and that version is the newest one when the reply is built.
 The tests hold the refactorer back with ``MapSlot.refactor_lock`` (never with sleeps)
-where they need a version whose factor is not ready yet.
+where they need a version whose factor is not ready yet; their engines then install and
+acknowledge each version once it is persisted (``ack_wait_ms=0``), so that a plan can
+meet a version whose factor is not ready.  ``test_service_ack`` covers the default, an
+acknowledgement that waits for the factorization.
 """
 
 from __future__ import annotations
@@ -46,7 +49,7 @@ def status(engine):
 @pytest.fixture
 def engine(cave, cave_planner):
     # no background refresh: which field a plan climbs is then up to the test
-    e = Engine(cache_mb=16, refresh_cpu=0.0)
+    e = Engine(cache_mb=16, refresh_cpu=0.0, ack_wait_ms=0.0)
     e.add_map("cave", cave, planner=cave_planner)
     yield e
     e.close()
@@ -248,7 +251,7 @@ def test_a_goal_freed_in_a_version_not_factorized_yet_waits_for_it(radius):
     occ[:, 14] = True
     occ[10:13, 14] = False  # two rooms and a door
     room = GridMap(occ, resolution=0.1)
-    e = Engine(cache_mb=16, refresh_cpu=0.0)
+    e = Engine(cache_mb=16, refresh_cpu=0.0, ack_wait_ms=0.0)
     try:
         e.add_map("cave", room)
         a, g = (12, 3), (5, 24)
@@ -328,7 +331,7 @@ def test_coalescing_queued_updates_into_one_refactorization(engine, cave, cave_p
 
 @pytest.mark.parametrize("bounds", [{"max_stale_versions": 2}, {"max_stale_ms": 0.0}])
 def test_staleness_bounds_hold_under_a_burst_of_updates(cave, cave_planner, bounds):
-    e = Engine(cache_mb=16, refresh_cpu=0.0, **bounds)
+    e = Engine(cache_mb=16, refresh_cpu=0.0, ack_wait_ms=0.0, **bounds)
     try:
         e.add_map("cave", cave, planner=cave_planner)
         pairs = reachable_pairs(cave, cave_planner, 6, seed=31, min_steps=10)

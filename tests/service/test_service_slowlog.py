@@ -28,7 +28,7 @@ def slow_records(caplog):
 
 @pytest.fixture
 def engine(cave, cave_planner):
-    e = Engine(cache_mb=16, refresh_cpu=0.0, slow_plan_ms=1e-3)
+    e = Engine(cache_mb=16, refresh_cpu=0.0, slow_plan_ms=1e-3, ack_wait_ms=0.0)
     e.add_map("cave", cave, planner=cave_planner)
     yield e
     e.close()
