@@ -303,13 +303,16 @@ class Engine:
 
     # --------------------------------------------------------------- entry
     def handle(self, kind: str, map_name: str | None, payload: bytes | None,
-               arrived: float | None = None, *, cached_only: bool = False) -> Response | None:
+               arrived: float | None = None, *, cached_only: bool = False,
+               staged: bool = False) -> Response | None:
         """Answer one query (plan, info, field, status, update); never raises.
 
         With ``cached_only`` (plans only), returns None instead of doing anything
         that could take long: when the goal's field is not cached or the map's
         newest version is not factorized yet.  The server uses it to answer
-        cached plans straight from Zenoh's callback thread.
+        cached plans straight from Zenoh's callback thread.  With ``staged`` (info and
+        grid only: a replica's signed query), the newest persisted version instead of the
+        newest installed one.
         """
         arrived = time.monotonic() if arrived is None else arrived
         if kind == "update":
@@ -325,7 +328,7 @@ class Engine:
         try:
             if cached_only:
                 self._cached_only.flag = True
-            data = self._dispatch(kind, map_name, payload or b"", arrived)
+            data = self._dispatch(kind, map_name, payload or b"", arrived, staged)
             resp = Response(True, data, "OK")
         except _NotCached:
             return None
@@ -395,7 +398,8 @@ class Engine:
                                f"{sorted(self.maps)}", {"maps": sorted(self.maps)})
         return slot
 
-    def _dispatch(self, kind: str, map_name: str | None, payload: bytes, arrived: float) -> bytes:
+    def _dispatch(self, kind: str, map_name: str | None, payload: bytes, arrived: float,
+                  staged: bool = False) -> bytes:
         try:
             if kind == "status":
                 decode(StatusRequest, payload, allow_empty=True)
@@ -405,7 +409,7 @@ class Engine:
                 return self._plan(slot, decode(PlanRequest, payload), arrived)
             if kind == "info":
                 decode(InfoRequest, payload, allow_empty=True)
-                return self._info(slot)
+                return self._info(slot, staged)
             if kind == "field":
                 return self._field(slot, decode(FieldRequest, payload), arrived)
             if kind == "validate":
@@ -416,7 +420,7 @@ class Engine:
                 return validate_reply(self, slot, req, arrived)
             if kind == "grid":
                 decode(GridRequest, payload, allow_empty=True)
-                return self.grid_bytes(slot)
+                return self.grid_bytes(slot, staged)
         except DecodeError as exc:
             raise ServiceError(exc.code, exc.message, exc.details) from None
         raise ServiceError(ErrorCode.INVALID_REQUEST, f"unknown request kind {kind!r}")
@@ -449,7 +453,8 @@ class Engine:
                                f"payload names map {req.map!r} but the key names {slot.name!r}")
         if time.monotonic() > deadline:
             raise ServiceError(ErrorCode.TIMEOUT, "the deadline passed while the request was queued")
-        grid, version = slot.snapshot()
+        with slot.lock:  # one view: the factor is never newer than the grid checked against
+            grid, version, planner, rv = slot.grid, slot.version, slot.planner, slot.ready_version
         if getattr(req, "min_version", None) is not None and version < req.min_version:
             raise ServiceError(ErrorCode.STALE_VERSION,
                                f"map {slot.name!r} is at version {version}, older than the required "
@@ -471,8 +476,6 @@ class Engine:
             check_cells(slot.name, grid, version, start, goals, req.coords, given)
         fast = getattr(self._cached_only, "flag", False)
         now = time.monotonic()
-        with slot.lock:
-            planner, rv = slot.planner, slot.ready_version
         if need is not None and rv < need:  # wait for the factor of the version needed
             if fast:
                 raise _NotCached()
@@ -714,9 +717,11 @@ class Engine:
                         "total_ms": (time.monotonic() - arrived) * 1e3},
         })
 
-    def _info(self, slot: MapSlot) -> bytes:
+    def _info(self, slot: MapSlot, staged: bool = False) -> bytes:
         with slot.lock:
             grid, version, ready = slot.grid, slot.version, slot.ready_version
+            if staged:  # a replica's view: persisted versions are never rolled back
+                grid, version = slot.staged_grid, slot.staged_version
         h, w = grid.shape
         return packb({
             "protocol": PROTOCOL_VERSION, "name": slot.name, "width": int(w), "height": int(h),
@@ -727,10 +732,11 @@ class Engine:
             "corners": slot.corners, "cost_weight": float(slot.cost_weight), "cost_hash": grid.cost_hash(),
         })
 
-    def grid_bytes(self, slot: MapSlot) -> bytes:
-        """The MapGrid of the newest version (also the replicas' catch-up payload)."""
+    def grid_bytes(self, slot: MapSlot, staged: bool = False) -> bytes:
+        """The MapGrid of the newest version (with ``staged``, the newest persisted one:
+        the replicas' catch-up payload)."""
         with slot.lock:
-            grid, version = slot.grid, slot.version
+            grid, version = (slot.staged_grid, slot.staged_version) if staged else (slot.grid, slot.version)
         occ = np.ascontiguousarray(grid.occupied, dtype=bool)
         h, w = occ.shape
         return packb({

@@ -85,8 +85,8 @@ def plan_fast(engine: "Engine", map_name: str | None, payload: bytes | None, arr
         return None
     key, cf = got
     fv = key[1]  # type: ignore[index]
-    if not engine.bounds.ok(slot, fv, version, now):
-        return None
+    if fv > version or not engine.bounds.ok(slot, fv, version, now):
+        return None  # (a field newer than the grid read: installed meanwhile; a worker answers)
     field = cf.field
     if not math.isfinite(field.log_mu[sr, sc]):
         return None

@@ -581,7 +581,9 @@ class ReplicaManager:
             nonce = doc.get("n") if isinstance(doc, dict) else None
             if isinstance(nonce, bytes) and self.key is not None:
                 # a signed query (a replica's proof or catch-up): answered here, at once
-                resp = engine.handle(kind, name, payload, arrived)
+                # (the newest persisted version: one staged while its factorization is
+                # awaited is acknowledged soon, and never rolled back)
+                resp = engine.handle(kind, name, payload, arrived, staged=True)
                 attachment = self.key.reply_attachment(self.me, own_key, nonce, resp.payload) if resp.ok else None
                 server._send(query, own_key, resp, attachment=attachment)
                 return

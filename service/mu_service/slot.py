@@ -39,6 +39,11 @@ log = logging.getLogger("mu_service")
 class MapSlot:
     """One served map: its newest grid and version, its ready factor, its threads."""
 
+    #: the most updates, and seconds of staging, one batch of the applier takes before
+    #: its newest version is factorized and the batch acknowledged
+    BATCH_MAX = 64
+    BATCH_MAX_S = 0.1
+
     def __init__(self, engine: "Engine", name: str, grid: Any, version: int, planner: Any,
                  update_capacity: int = 256) -> None:
         self.engine = engine
@@ -84,6 +89,9 @@ class MapSlot:
         #: (version, occupancy, obstacle distance) of the newest version whose distance
         #: is known (the metrics of a reply use its version's)
         self._dist: tuple[int, np.ndarray, np.ndarray] | None = None
+        #: the distance ``_dist`` replaced (metric_distance() while _dist's version is
+        #: not installed yet)
+        self._dist_before: np.ndarray | None = None
         self._dist_lock = threading.Lock()
         #: cell -> the version that blocked it, for the cells blocked by updates since
         #: the start (and still blocked): which field knows a blocked path cell
@@ -243,6 +251,8 @@ class MapSlot:
                 dist = obstacle_distance_updated(d[2], occ, rows, cols) if rows.size else d[2]
             if d is None or version > d[0]:
                 self._dist = (version, occ, dist)
+                if d is not None:
+                    self._dist_before = d[2]
             return dist
 
     def blocked_since(self, cells: np.ndarray, grid: Any) -> int:
@@ -276,7 +286,11 @@ class MapSlot:
         factorized version (the refactorer computes it before it publishes the factor),
         or None before the first one (the first plan after start computes it)."""
         d = self._dist
-        return None if d is None else d[2]
+        if d is None:
+            return None
+        # the refactorer computes a version's distance just before installing it: never
+        # give out one of a version newer than the installed one
+        return d[2] if d[0] <= self.version else self._dist_before
 
     # -------------------------------------------------------------- updates
     def submit(self, payload: bytes | Callable[[], None], respond: Callable[[Response], None] | None) -> bool:
@@ -293,6 +307,10 @@ class MapSlot:
         while True:
             item = self.updates.get()
             pending: list[tuple[Response, bytes | None, Callable[[Response], None] | None]] = []
+            # a batch ends when the queue is empty, or after BATCH_MAX updates or
+            # BATCH_MAX_S (a writer that never lets the queue empty still gets its
+            # versions installed); with no wait each update is acknowledged at once
+            ends = time.monotonic() + self.BATCH_MAX_S
             while item is not None:
                 payload, respond = item
                 if callable(payload):  # a replica sync step, after the updates before it
@@ -305,6 +323,9 @@ class MapSlot:
                 else:
                     resp, event = self.engine.stage_update(self, payload)
                     pending.append((resp, event, respond))
+                    if (self.engine.ack_wait_ms <= 0 or len(pending) >= self.BATCH_MAX
+                            or time.monotonic() >= ends):
+                        break
                 try:
                     item = self.updates.get_nowait()
                 except queue.Empty:
@@ -328,9 +349,8 @@ class MapSlot:
                     self.cond.wait(remaining)
             late = self.version < target
             grid = self.staged_grid
-        if late:  # not factorized in time (or it failed): plans that need it wait for it
-            self.install(grid, target)
-            with self.cond:
+        if late and self.install(grid, target):  # not factorized in time (or it failed):
+            with self.cond:                      # plans that need it wait for it
                 self.installed_unfactorized += 1
         for resp, event, respond in pending:
             self.engine.announce(self, resp, event)
@@ -355,9 +375,9 @@ class MapSlot:
             self.updates_applied += 1
         if self.engine.ack_wait_ms <= 0:  # installed at once: acknowledged once persisted
             self._publish_batch()
-            self.install(grid, version)
-            with self.cond:
-                self.installed_unfactorized += 1
+            if self.install(grid, version):
+                with self.cond:
+                    self.installed_unfactorized += 1
 
     def _publish_batch(self) -> None:
         """The applier's staged batch becomes the newest staged version (the refactorer's)."""
@@ -368,15 +388,17 @@ class MapSlot:
             self._batch = None
             self.cond.notify_all()
 
-    def install(self, grid: Any, version: int, planner: Any = None) -> None:
+    def install(self, grid: Any, version: int, planner: Any = None) -> bool:
         """Make ``grid`` the newest version, noting which cells it blocks since the
         installed one (a version absorbed on the way is never installed: those cells are
         blocked "since" ``version``); with ``planner`` (``version``'s factor), both at
         once.  Not older than the installed version; a version not staged before (a
-        replica's) is staged too."""
+        replica's) is staged too.  False when a version as new was installed already."""
         with self._install_lock:
-            if version > self.version:
-                self._install(grid, version, planner)
+            if version <= self.version:
+                return False
+            self._install(grid, version, planner)
+            return True
 
     def _install(self, grid: Any, version: int, planner: Any) -> None:
         occ = np.asarray(grid.occupied, dtype=bool)
@@ -443,18 +465,19 @@ class MapSlot:
                                                 log_guard=self.engine.budget.map_guard(self.name)))
                     self.engine.budget.factorized(self.name, planner)
                     # the metrics' obstacle distance, once per refactorization, published
-                    # with the factor (off the request path)
+                    # with the factor (off the request path; metric_distance() gives it
+                    # out once its version is installed)
                     self.distance(version, grid)
+                    if version > self.version:
+                        # installed with its factor: its plans never wait (the applier
+                        # acknowledges it now)
+                        self.install(grid, version, planner)
                 except Exception:
                     log.exception("refactorization of %r version %d failed", self.name, version)
                     with self.cond:
                         self.failed_version = version
                         self.cond.notify_all()  # the applier installs it without its factor
                     continue
-                if version > self.version:
-                    # installed with its factor: its plans never wait (the applier
-                    # acknowledges it now)
-                    self.install(grid, version, planner)
                 with self.cond:
                     self.planner = planner
                     self.ready_version = version

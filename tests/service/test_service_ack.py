@@ -231,3 +231,51 @@ def test_cli_ack_wait_defaults_to_the_engine_default():
 
     assert parse_args(["--map", "maps/cave.png"]).ack_wait_ms == DEFAULT_ACK_WAIT_MS
     assert parse_args(["--map", "maps/cave.png", "--ack-wait-ms", "0"]).ack_wait_ms == 0.0
+
+
+def test_a_batch_is_capped_so_a_writer_that_never_pauses_still_gets_versions_installed(
+        engine, cave, cave_planner):
+    slot = engine.maps["cave"]
+    slot.BATCH_MAX = 2  # this slot only
+    free = [tuple(int(v) for v in c) for c in zip(*(~cave.occupied).nonzero())][::7][:5]
+    before = (slot.refactorizations, slot.versions_absorbed)
+    acks = Acks(engine)
+    with slot.refactor_lock:
+        acks.submit(set_occupied=[list(free[0])])
+        wait_staged(slot, 1)
+        for c in free[1:]:
+            acks.submit(set_occupied=[list(c)])
+    got = acks.wait(5)
+    assert [x.version for x in got] == [1, 2, 3, 4, 5]
+    # version 1, then [2, 3] and [4, 5]: two updates a batch, one refactorization each
+    assert (slot.refactorizations - before[0], slot.versions_absorbed - before[1]) == (3, 5)
+
+
+def test_a_replica_is_told_the_newest_persisted_version(engine, cave):
+    """Replicas compare and adopt persisted versions (a signed info or grid query):
+    one staged while its factorization is awaited counts, as it is never rolled back."""
+    slot = engine.maps["cave"]
+    free = [tuple(int(v) for v in c) for c in zip(*(~cave.occupied).nonzero())]
+    acks = Acks(engine)
+    with slot.refactor_lock:
+        acks.submit(set_occupied=[list(free[0])])
+        wait_staged(slot, 1)
+        assert ok(engine.handle("info", "cave", b""), s.MapInfo).version == 0
+        assert ok(engine.handle("info", "cave", b"", staged=True), s.MapInfo).version == 1
+        mine = ok(engine.handle("grid", "cave", b""), s.MapGrid)
+        theirs = ok(engine.handle("grid", "cave", b"", staged=True), s.MapGrid)
+        assert (mine.version, theirs.version) == (0, 1)
+        assert theirs.free_space_hash == cave.with_cells(occupied=[free[0]]).free_space_hash()
+    acks.wait(1)
+
+
+def test_the_metrics_never_use_the_distance_of_a_version_not_installed(engine, cave):
+    slot = engine.maps["cave"]
+    base = slot.distance(0, cave)
+    free = [tuple(int(v) for v in c) for c in zip(*(~cave.occupied).nonzero())]
+    newer = cave.with_cells(occupied=[free[len(free) // 2]])
+    ahead = slot.distance(1, newer)  # as the refactorer does, just before installing version 1
+    assert slot.version == 0 and not (ahead == base).all()
+    assert slot.metric_distance() is base
+    slot.install(newer, 1)
+    assert slot.metric_distance() is ahead
