@@ -85,9 +85,11 @@ def model(obj):
 
 
 def same(a, b):
-    """Equal values of the same types (1 != 1.0 != True here)."""
+    """Equal values of the same types (1 != 1.0 != True here; a NaN is the same as a NaN)."""
     if isinstance(a, (tuple, list)):
         return type(a) is type(b) and len(a) == len(b) and all(same(x, y) for x, y in zip(a, b))
+    if isinstance(a, float) and type(b) is float and math.isnan(a) and math.isnan(b):
+        return True
     return type(a) is type(b) and a == b
 
 
@@ -315,3 +317,9 @@ def test_packed_is_sent_only_when_true():
     assert s.unpackb(s.encode(s.PlanRequest(start=(1, 2), goal=(3, 4), packed=True)))["packed"] is True
     assert simple_plan_request({"start": [1, 2], "goal": [3, 4], "packed": True}).packed is True
     assert simple_plan_request({"start": [1, 2], "goal": [3, 4], "packed": 1}) is None
+
+
+def test_a_reply_with_a_nan_is_compared_as_the_model_reads_it():
+    """Hypothesis found this draw on a fresh clone: both paths accept a NaN coordinate
+    (pydantic floats allow it) and must give the same fields; NaN != NaN is no mismatch."""
+    assert check_reply(reply_obj(world=[[0.0, math.nan]], field_version=0)) is not None
