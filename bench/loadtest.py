@@ -21,7 +21,7 @@ is skipped when its file is absent.  Writes a markdown table to ``--out``.
 **Dynamic maps** (issue 16), the update-rate dimension:
 
     python bench/loadtest.py --dynamic [--rates 0,1,4,16] [--sizes 512,1024] [--duration 20]
-                             [--label after] [--service-args "..."]
+                             [--label after] [--service-args "..."] [--update-pipeline N]
 
 For each map size (``--big`` itself, and the same map with every cell split into k x k
 for the larger sizes) and each update rate, a fresh ``mu-service`` and ``mu-loadtest
@@ -85,7 +85,7 @@ def start_service(name: str, path: Path, log: Path, extra: list[str] | None = No
 
 
 def run_one(ep: str, name: str, robots: int, duration: float, update_rate: float, out: Path,
-            rate: float = 0.0, goals: int = 8, grid_file: Path | None = None) -> dict[str, Any]:
+            rate: float = 0.0, goals: int = 8, grid_file: Path | None = None, pipeline: int = 1) -> dict[str, Any]:
     args = [sys.executable, "-m", "mu_client.loadtest", "--map", name, "--robots", str(robots),
             "--duration", str(duration), "--goals", str(goals), "--json", str(out), "--connect", ep, "--quiet",
             "--timeout", "10"]
@@ -95,6 +95,8 @@ def run_one(ep: str, name: str, robots: int, duration: float, update_rate: float
         args += ["--rate", str(rate)]
     if update_rate > 0:
         args += ["--update-rate", str(update_rate)]
+        if pipeline > 1:
+            args += ["--update-pipeline", str(pipeline)]
     r = subprocess.run(args, cwd=ROOT, capture_output=True, text=True, timeout=duration + 300)
     if not out.exists():
         raise SystemExit(f"loadtest failed ({r.returncode}):\n{r.stdout}\n{r.stderr}")
@@ -265,7 +267,8 @@ def dynamic(args: argparse.Namespace) -> int:
                 print(f"== {name} at {upd:g} updates/s on {ep} (load average {load0:.2f})", flush=True)
                 svc0, gen0, t0 = _proc_cpu_s(proc.pid), _children_cpu_s(), time.monotonic()
                 rep = run_one(ep, name, args.dyn_robots, args.duration, upd, tmp / f"{name}-{upd:g}.json",
-                              rate=args.dyn_rate, goals=args.dyn_goals, grid_file=path)
+                              rate=args.dyn_rate, goals=args.dyn_goals, grid_file=path,
+                              pipeline=args.update_pipeline)
                 wall, svc1 = time.monotonic() - t0, _proc_cpu_s(proc.pid)
                 cores = (None if svc0 is None or svc1 is None else (svc1 - svc0) / wall,
                          (_children_cpu_s() - gen0) / wall)
@@ -339,6 +342,9 @@ def main() -> int:
     p.add_argument("--duration", type=float, default=15.0)
     p.add_argument("--robots", default="1,10,100")
     p.add_argument("--update-rate", type=float, default=2.0)
+    p.add_argument("--update-pipeline", type=int, default=1, metavar="N",
+                   help="--dynamic: mu-loadtest's updates in flight at once (default 1: each acknowledged "
+                        "before the next; see mu-loadtest --update-pipeline)")
     p.add_argument("--paced-rate", type=float, default=30.0,
                    help="also run the largest fleet at this rate per robot (default 30 Hz: 3,000 plans/s offered)")
     p.add_argument("--big-update-rate", type=float, default=0.5,

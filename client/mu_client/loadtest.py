@@ -140,6 +140,11 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     p.add_argument("--goals", type=int, default=8, metavar="K", help="goal stations (default 8)")
     p.add_argument("--update-rate", type=float, default=0.0, metavar="HZ",
                    help="acknowledged map updates per second (default 0: none)")
+    p.add_argument("--update-pipeline", type=int, default=1, metavar="N",
+                   help="updates in flight at once (default 1: each waits for its acknowledgement before the "
+                        "next). N > 1: a sensor that keeps its rate while acknowledgements wait for the "
+                        "service's factorization; each is still compare-and-set, on the version the ones "
+                        "before it make, sent in order")
     p.add_argument("--obstacle-size", type=int, default=3, help="largest obstacle side in cells (default 3)")
     p.add_argument("--max-obstacles", type=int, default=4, help="obstacles present at once at most (default 4)")
     p.add_argument("--cut-fraction", type=float, default=0.25, metavar="F",
@@ -167,8 +172,8 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
         p.error("--zenoh-threads must be >= 0")
     if args.robots < 1 or args.duration <= 0 or args.goals < 1 or args.rate < 0 or args.update_rate < 0:
         p.error("--robots and --goals must be >= 1, --duration > 0, rates >= 0")
-    if args.processes < 0 or args.obstacle_size < 1 or args.max_obstacles < 1:
-        p.error("--processes >= 0, --obstacle-size and --max-obstacles >= 1")
+    if args.processes < 0 or args.obstacle_size < 1 or args.max_obstacles < 1 or args.update_pipeline < 1:
+        p.error("--processes >= 0, --obstacle-size, --max-obstacles and --update-pipeline >= 1")
     if not 0.0 <= args.cut_fraction <= 1.0:
         p.error("--cut-fraction must be within [0, 1]")
     return args
@@ -415,8 +420,14 @@ class Updater:
 
     def __init__(self, client: PlannerClient, map: str, history: VersionHistory, rate: float,
                  stations: Sequence[tuple[int, int]], size: int, max_obstacles: int, seed: int,
-                 inboxes: Sequence[Any], cut_fraction: float = 0.25) -> None:
+                 inboxes: Sequence[Any], cut_fraction: float = 0.25, pipeline: int = 1) -> None:
         self.client = client
+        #: updates in flight at once (1: each acknowledged before the next is sent)
+        self.pipeline = max(1, int(pipeline))
+        #: the grid and version once every update sent so far applies (pipelined: ahead
+        #: of the history, which holds the acknowledged ones)
+        self.expected = history.current().copy()
+        self.expected_version = history.latest
         #: recent robots' paths (the workers send one each per progress tick): obstacles
         #: appear next to them, as a robot's sensor would see them, and a share
         #: ``cut_fraction`` on them (cutting a path in use)
@@ -453,6 +464,9 @@ class Updater:
             self._thread.join()
 
     def _run(self) -> None:
+        if self.pipeline > 1:
+            asyncio.run(self._run_pipelined())
+            return
         period = 1.0 / self.rate
         next_at = time.monotonic()
         while not self._stop.is_set() and self.lost is None:
@@ -471,6 +485,87 @@ class Updater:
                 if self.apply([], cells):
                     self.outstanding.pop(0)
 
+    def _grid(self) -> np.ndarray:
+        """The grid new obstacles are placed on: once every update sent applies."""
+        return self.expected if self.pipeline > 1 else self.history.current()
+
+    async def _run_pipelined(self) -> None:
+        """As :meth:`_run`, with up to ``pipeline`` updates in flight: each is sent at its
+        tick, compare-and-set on the version the updates before it make (one session, one
+        sender: they arrive in order), and recorded in order as they are acknowledged."""
+        from ._async import AsyncPlannerClient
+
+        aclient = AsyncPlannerClient(session=self.client._session, timeout=self.client.timeout)
+        inflight: collections.deque[tuple[Any, int, list[tuple[int, int]], list[tuple[int, int]], str, str]] = \
+            collections.deque()
+        period = 1.0 / self.rate
+        next_at = time.monotonic()
+        try:
+            while not self._stop.is_set() and self.lost is None:
+                next_at += period
+                await asyncio.sleep(max(0.0, next_at - time.monotonic()))
+                await self._harvest(inflight, wait=len(inflight) >= self.pipeline)
+                if self._stop.is_set() or self.lost is not None:
+                    break
+                add = (not self.outstanding) or (len(self.outstanding) < self.max_obstacles and self.rng.random() < 0.5)
+                if add:
+                    cells = self._new_obstacle()
+                    if not cells:
+                        continue
+                    self.outstanding.append(cells)
+                    await self._send(aclient, inflight, cells, [], self._kind)
+                else:
+                    await self._send(aclient, inflight, [], self.outstanding.pop(0), "")
+            while inflight and self.lost is None:
+                await self._harvest(inflight, wait=True)
+        finally:
+            for item in inflight:  # after a failure: let the rest end (their outcome is moot)
+                try:
+                    await item[0]
+                except Exception:
+                    pass
+            aclient.close()
+
+    async def _send(self, aclient: Any, inflight: Any, occupy: list[tuple[int, int]], free: list[tuple[int, int]],
+                    kind: str) -> None:
+        base = self.expected_version
+        for rc in occupy:
+            self.expected[rc] = True
+        for rc in free:
+            self.expected[rc] = False
+        self.expected_version += 1
+        task = asyncio.ensure_future(aclient.update_map(self.map, set_occupied=occupy, set_free=free,
+                                                        base_version=base))
+        inflight.append((task, base, occupy, free, free_space_hash(self.expected), kind))
+        await asyncio.sleep(0)  # the task sends now: updates leave in the order they were made
+
+    async def _harvest(self, inflight: Any, wait: bool) -> None:
+        """Record the acknowledged updates at the head, in order (waiting for the first
+        one with ``wait``); a failed one ends the run's tracking (those after it were
+        based on it)."""
+        while inflight and (wait or inflight[0][0].done()):
+            wait = False
+            task, base, occupy, free, expected_hash, kind = inflight[0]
+            try:
+                ack = await task
+            except StaleVersion as exc:
+                self.lost = f"another writer changed the map (at version {exc.version}, expected {base})"
+                return
+            except MuError as exc:
+                self._count(error_name(exc))
+                self.lost = (f"a pipelined update failed ({error_name(exc)}): the {len(inflight) - 1} sent "
+                             "after it were based on it")
+                return
+            inflight.popleft()
+            if ack.version != base + 1:
+                self.lost = f"ack of version {ack.version} on top of {base}"
+                return
+            if ack.free_space_hash != expected_hash:
+                self.hash_mismatches += 1
+            if kind:
+                self.placed[kind] += 1
+            self._record(ack.version, occupy, free)
+
     def cleanup(self) -> None:
         while self.outstanding and self.lost is None:
             if not self.apply([], self.outstanding[0]):
@@ -488,7 +583,7 @@ class Updater:
     def _sensed_obstacle(self, path: Sequence[tuple[int, int]]) -> list[tuple[int, int]]:
         """A rectangle on ``path`` (a share ``cut_fraction`` of the time) or 1-3 cells beside
         it, on cells free now and not on a station; [] when none fits after a few tries."""
-        cur = self.history.current()
+        cur = self._grid()
         h, w = cur.shape
         rng = self.rng
         on_path = set(path)
@@ -518,7 +613,7 @@ class Updater:
         return []
 
     def _random_obstacle(self) -> list[tuple[int, int]]:
-        cur = self.history.current()
+        cur = self._grid()
         h, w = cur.shape
         free = np.argwhere(~cur & ~self.protect)
         if len(free) == 0:
@@ -736,7 +831,7 @@ def run(args: argparse.Namespace) -> tuple[dict[str, Any], int]:
         updater = None
         if args.update_rate > 0:
             updater = Updater(client, args.map, history, args.update_rate, stations, args.obstacle_size,
-                              args.max_obstacles, args.seed, inboxes, args.cut_fraction)
+                              args.max_obstacles, args.seed, inboxes, args.cut_fraction, args.update_pipeline)
         status0 = _map_status(client, args.map)
         t0 = time.time() + 0.2
         for box in inboxes:
@@ -849,7 +944,7 @@ def run(args: argparse.Namespace) -> tuple[dict[str, Any], int]:
         "versions": {"first": v0, "last_checked": history.latest, "final": final_info.version},
         "updates": None if updater is None else {
             "applied": updater.applied, "failed": updater.failed, "hash_mismatches": updater.hash_mismatches,
-            "tracking_lost": updater.lost, "placed": dict(updater.placed)},
+            "tracking_lost": updater.lost, "placed": dict(updater.placed), "pipeline": updater.pipeline},
         "worker_failures": fatal + ([f"{missing} worker(s) sent no result"] if missing else []),
     }
     failed = (invalid > 0 or unexpected > 0 or unverified > 0 or bool(report["worker_failures"])
