@@ -74,6 +74,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
+from ._async import AsyncPlannerClient
 from ._base import Plan
 from ._sync import PlannerClient
 from .cli import add_connection_args, client_from_args, error_name
@@ -493,9 +494,7 @@ class Updater:
         """As :meth:`_run`, with up to ``pipeline`` updates in flight: each is sent at its
         tick, compare-and-set on the version the updates before it make (one session, one
         sender: they arrive in order), and recorded in order as they are acknowledged."""
-        from ._async import AsyncPlannerClient
-
-        aclient = AsyncPlannerClient(session=self.client._session, timeout=self.client.timeout)
+        aclient = AsyncPlannerClient(session=self.client.session, timeout=self.client.timeout)
         inflight: collections.deque[tuple[Any, int, list[tuple[int, int]], list[tuple[int, int]], str, str]] = \
             collections.deque()
         period = 1.0 / self.rate
