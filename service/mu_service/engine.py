@@ -791,7 +791,7 @@ class Engine:
         self.stats.record("update", resp.outcome)
         return resp, event
 
-    def announce(self, slot: MapSlot, resp: Response, event: bytes | None) -> None:
+    def announce(self, slot: MapSlot, event: bytes | None) -> None:
         """Publish an installed version's event (the applier, before its acknowledgement)."""
         if event is not None and self.on_event is not None:
             try:

@@ -353,7 +353,7 @@ class MapSlot:
             with self.cond:                      # plans that need it wait for it
                 self.installed_unfactorized += 1
         for resp, event, respond in pending:
-            self.engine.announce(self, resp, event)
+            self.engine.announce(self, event)
             if respond is not None:
                 try:
                     respond(resp)
