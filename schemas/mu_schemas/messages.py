@@ -693,6 +693,9 @@ class MapStatus(BaseModel):
     #: Versions installed before their factorization was ready (``--ack-wait-ms``
     #: passed, or is 0): plans that needed one waited for its factor.
     installed_unfactorized: int = 0
+    #: This map's staleness time bound in milliseconds (``freshness``); None from
+    #: services that predate per-map bounds.
+    max_stale_ms: float | None = None
 
 
 class CacheStatus(BaseModel):
@@ -765,8 +768,13 @@ class FreshnessStatus(BaseModel):
     model_config = ConfigDict(extra="forbid")
     #: The bounds: a field at most this many versions behind the map's newest, and
     #: superseded at most this long ago, may be climbed (else a newer one is solved).
+    #: With ``max_stale_ms_by_size``, each map's time bound is by its size
+    #: (``maps[].max_stale_ms``: 5 s per 200,000 free cells, 5-60 s) and
+    #: ``max_stale_ms`` is the largest of them; else ``--max-stale-ms``, every map's.
     max_stale_versions: int
     max_stale_ms: float
+    #: False from services that predate bounds by size.
+    max_stale_ms_by_size: bool = False
     #: How long an update's acknowledgement waits for its version's factorization
     #: (``--ack-wait-ms``; 0: none; None from services that predate it).
     ack_wait_ms: float | None = None

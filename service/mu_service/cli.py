@@ -110,8 +110,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--max-stale-versions", type=int, default=64, metavar="N",
                    help="a plan may climb the field of a map version at most N versions behind the newest "
                         "(its path is always free in the newest; default 64, 0: newest only)")
-    p.add_argument("--max-stale-ms", type=float, default=5000.0, metavar="MS",
-                   help="... and superseded at most MS milliseconds ago (default 5000)")
+    p.add_argument("--max-stale-ms", type=float, default=None, metavar="MS",
+                   help="... and superseded at most MS milliseconds ago, on every map (default: by each map's size, "
+                        "5 s per 200,000 free cells, 5-60 s: 5 s at 512x512, 19.7 s at 1024x1024)")
     p.add_argument("--refresh-cpu", type=float, default=0.75, metavar="SHARE",
                    help="share of one core the background refresh of cached fields may use "
                         "(default 0.75; 0: fields are only re-solved when a plan needs them)")
@@ -160,7 +161,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 
     if not 0 <= args.max_stale_versions <= INSTALL_HISTORY:
         p.error(f"--max-stale-versions must be within 0..{INSTALL_HISTORY}, got {args.max_stale_versions}")
-    if not (args.max_stale_ms >= 0 and args.max_stale_ms < float("inf")):
+    if args.max_stale_ms is not None and not (args.max_stale_ms >= 0 and args.max_stale_ms < float("inf")):
         p.error(f"--max-stale-ms must be a finite number >= 0, got {args.max_stale_ms}")
     if not 0 <= args.background_nice <= 19:
         p.error(f"--background-nice must be within 0..19, got {args.background_nice}")

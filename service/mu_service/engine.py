@@ -77,7 +77,7 @@ from mu_service.budget import Budget, baseline_now, build_planner
 from mu_service.cache import CacheTimeout, FieldCache, LazyFields
 from mu_service.checks import check_cells, footprint_goals, to_cell
 from mu_service.fastplan import plan_fast
-from mu_service.refresh import CachedField, Refresher, StalenessBounds, StaleWindow, family_of
+from mu_service.refresh import DEFAULT_STALE_MS, CachedField, Refresher, StalenessBounds, StaleWindow, family_of
 from mu_service.responses import Response, ServiceError, error_bytes, field_png
 from mu_service.slot import MapSlot
 from mu_service.stats import Stats
@@ -139,7 +139,7 @@ class Engine:
                  update_capacity: int = 256, robots: dict[str, float] | None = None,
                  memory_mb: float | None = None, workers: int = 1, baseline_bytes: int | None = None,
                  corners: str | None = None, cost_weight: float | None = None,
-                 set_aside_bad_state: bool = False, max_stale_versions: int = 64, max_stale_ms: float = 5000.0,
+                 set_aside_bad_state: bool = False, max_stale_versions: int = 64, max_stale_ms: float | None = None,
                  refresh_cpu: float = 0.75, slow_plan_ms: float = 0.0, background_nice: int = 0,
                  ack_wait_ms: float = DEFAULT_ACK_WAIT_MS) -> None:
         #: an unusable state file is renamed aside (never deleted) instead of stopping add_map
@@ -165,7 +165,7 @@ class Engine:
         #: one field per map, goal set, radius and stencil: the newest version's
         self.cache = FieldCache(self.budget.cache_bytes, family=family_of)
         #: how far behind the newest version a climbed field may be
-        self.bounds = StalenessBounds(int(max_stale_versions), float(max_stale_ms))
+        self.bounds = StalenessBounds(int(max_stale_versions), None if max_stale_ms is None else float(max_stale_ms))
         #: how far behind the fields of recent plans were
         self.staleness = StaleWindow()
         #: how long an update's acknowledgement (and its version's install) may wait for
@@ -766,7 +766,7 @@ class Engine:
                          "updates_applied": applied, "memory": self.budget.map_report(slot.name),
                          "refactorizations": refactorizations, "versions_absorbed": absorbed,
                          "absorbed_max": absorbed_max, "staged_version": staged,
-                         "installed_unfactorized": unfactorized})
+                         "installed_unfactorized": unfactorized, "max_stale_ms": self.bounds.ms_for(slot)})
         return packb({
             "protocol": PROTOCOL_VERSION, "instance": self.instance,
             "uptime_s": time.monotonic() - self.started, "maps": maps,
@@ -776,7 +776,10 @@ class Engine:
             "queue": {"depth": depth, "capacity": capacity, "workers": workers, "busy": busy},
             "requests": self.stats.counts(), "latency_ms": self.stats.latency(),
             "memory": self.budget.report(),
-            "freshness": {"max_stale_versions": self.bounds.max_versions, "max_stale_ms": self.bounds.max_ms,
+            "freshness": {"max_stale_versions": self.bounds.max_versions,
+                          "max_stale_ms": self.bounds.max_ms if self.bounds.max_ms is not None else
+                          max([m["max_stale_ms"] for m in maps], default=DEFAULT_STALE_MS),
+                          "max_stale_ms_by_size": self.bounds.max_ms is None,
                           "ack_wait_ms": self.ack_wait_ms,
                           **self.refresher.status(), **self.staleness.summary(), "lazy_plans": self.lazy_fields.plans},
         })

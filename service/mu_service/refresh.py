@@ -7,7 +7,11 @@ module decides which older fields may still be used and keeps them fresh:
 * :class:`StalenessBounds`: a field may be used while its version is at most
   ``max_versions`` versions behind the map's newest and was superseded (the next
   version installed) at most ``max_ms`` milliseconds ago.  Beyond either bound it is
-  never used: the plan computes a newer one first.
+  never used: the plan computes a newer one first.  Without a ``max_ms``, each map's
+  time bound is by its size (:func:`default_stale_ms`): a field's solve takes time in
+  proportion to the map's free cells, and so does the refresh of a fleet's fields, so
+  that a fixed bound which a 512² map keeps with a fraction of a core is out of reach
+  of a 1024² one on the same cores (``bench/results/loadtest.md``).
 * :class:`Refresher`: one background thread for every map of an engine.  It re-solves
   cached fields on their map's newest factorized version: first those whose ascent
   just crossed a newly blocked cell, then those past half a bound (oldest first), then
@@ -38,12 +42,16 @@ if TYPE_CHECKING:
     from mu_service.engine import Engine
     from mu_service.slot import MapSlot
 
-__all__ = ["CachedField", "StalenessBounds", "StaleWindow", "Refresher", "family_of"]
+__all__ = ["CachedField", "StalenessBounds", "StaleWindow", "Refresher", "default_stale_ms", "family_of"]
 
 log = logging.getLogger("mu_service")
 
 #: install times kept per map (versions further behind count as beyond any bound)
 INSTALL_HISTORY = 1024
+#: the default time bound (:func:`default_stale_ms`): 5 s per 200,000 free cells, 5-60 s
+DEFAULT_STALE_MS = 5000.0
+STALE_MS_FREE_CELLS = 200_000
+MAX_DEFAULT_STALE_MS = 60_000.0
 #: the most fields one refresh batch solves, and the most memory its work arrays take
 MAX_BATCH = 16
 BATCH_BYTES = 256 << 20
@@ -75,18 +83,35 @@ class CachedField:
         return int(self.field.nbytes)
 
 
+def default_stale_ms(n_free: int) -> float:
+    """The default time bound of a map of ``n_free`` free cells: 5 s up to 200,000 free
+    cells (a 512² map), growing in proportion to them beyond (19.7 s at 1024²:
+    786,659), at most 60 s."""
+    return float(round(min(MAX_DEFAULT_STALE_MS,
+                           DEFAULT_STALE_MS * max(1.0, int(n_free) / STALE_MS_FREE_CELLS))))
+
+
 @dataclass(frozen=True)
 class StalenessBounds:
-    """How far behind the map's newest version a field may be and still be climbed."""
+    """How far behind the map's newest version a field may be and still be climbed.
+
+    ``max_ms`` None: each map's time bound is :func:`default_stale_ms` of its free
+    cells (:meth:`ms_for`)."""
 
     max_versions: int = 64
-    max_ms: float = 5000.0
+    max_ms: float | None = None
 
     def __post_init__(self) -> None:
         if not (0 <= self.max_versions <= INSTALL_HISTORY):
             raise ValueError(f"max_versions must be within 0..{INSTALL_HISTORY}, got {self.max_versions}")
-        if not (self.max_ms >= 0 and np.isfinite(self.max_ms)):
+        if self.max_ms is not None and not (self.max_ms >= 0 and np.isfinite(self.max_ms)):
             raise ValueError(f"max_ms must be a finite number >= 0, got {self.max_ms}")
+
+    def ms_for(self, slot: "MapSlot") -> float:
+        """The time bound of ``slot``'s map, in milliseconds."""
+        if self.max_ms is not None:
+            return self.max_ms
+        return default_stale_ms(getattr(slot.planner, "n_free", 0))
 
     def behind(self, slot: "MapSlot", field_version: int, version: int, now: float) -> tuple[int, float]:
         """(versions, milliseconds) the field of ``field_version`` is behind ``version``:
@@ -100,14 +125,14 @@ class StalenessBounds:
         if field_version >= version:
             return True
         v, ms = self.behind(slot, field_version, version, now)
-        return v <= self.max_versions and ms <= self.max_ms
+        return v <= self.max_versions and ms <= self.ms_for(slot)
 
     def used(self, slot: "MapSlot", field_version: int, version: int, now: float) -> float:
         """The larger share of either bound the field has used (0 = fresh, 1 = at a bound)."""
         v, ms = self.behind(slot, field_version, version, now)
         if v == 0:
             return 0.0
-        return max(v / max(self.max_versions, 1e-9), ms / max(self.max_ms, 1e-9))
+        return max(v / max(self.max_versions, 1e-9), ms / max(self.ms_for(slot), 1e-9))
 
 
 class StaleWindow:
