@@ -18,7 +18,7 @@ from mu_service.engine import Engine
 from mu_service.planner import GridMap, Planner
 from mu_service.refresh import StalenessBounds, default_stale_ms
 
-#: an open square map of 700 x 700 map, its border blocked: 487,204 free cells
+#: an open 700 x 700 map, its border blocked: 487,204 free cells
 BIG = 700
 
 
