@@ -287,8 +287,11 @@ class Refresher:
         """(slot, family, key of its cached entry) of the most pressing refreshes: the
         most pressing one, and with it (when its field can be solved in a batch: one
         goal cell, no footprint, the uniform stencil) the next most pressing ones of
-        the same map that can, up to :func:`batch_size`; urgent ones are batched with
-        urgent ones only (they come out first).  Empty when there is nothing to do."""
+        the same map that can, up to :func:`batch_size`: urgent ones first, and the rest
+        of the batch filled with the next most pressing (one backward pass serves them
+        all, for a fraction of a pass per field, and the urgent ones' fields come out
+        first; a cut plan does not wait for them meanwhile, it climbs a lazy field).
+        Empty when there is nothing to do."""
         now = time.monotonic()
         self._decay(now)
         bounds = self.engine.bounds
@@ -316,12 +319,11 @@ class Refresher:
         if not ranked:
             return []
         ranked.sort(key=lambda t: t[0], reverse=True)
-        top_score, top = ranked[0]
+        top = ranked[0][1]
         if not _batchable(top[1]):
             return [top]
         n = batch_size(int(getattr(top[0].planner, "n_free", 0)))
-        return [job for score, job in ranked if job[0] is top[0] and _batchable(job[1])
-                and score[0] == top_score[0]][:n]
+        return [job for _score, job in ranked if job[0] is top[0] and _batchable(job[1])][:n]
 
     def _run(self) -> None:
         self.engine.lower_priority()

@@ -402,8 +402,8 @@ def test_background_refresh_brings_requested_fields_to_the_newest_version(cave, 
 
 def test_refresh_order_invalid_fields_at_once_then_the_most_requested(cave, cave_planner):
     """The refresher's choice (its thread off, so the test takes each step): a field whose
-    path crossed a newly blocked cell first, then by requests; each refresh solves the
-    field on the newest factor."""
+    path crossed a newly blocked cell first, then by requests, in one batch; each
+    refresh solves the field on the newest factor."""
     e = Engine(cache_mb=16, refresh_cpu=0.0, max_stale_ms=1e9)
     try:
         e.add_map("cave", cave, planner=cave_planner)
@@ -430,9 +430,9 @@ def test_refresh_order_invalid_fields_at_once_then_the_most_requested(cave, cave
         while jobs := r._next():
             order.append([job[1] for job in jobs])
             r.refresh(jobs)
-        # the invalid one alone (urgent ones are batched with urgent ones only), then
-        # the other two in one batch, the most requested first
-        assert order == [[fam[g3]], [fam[g1], fam[g2]]]
+        # one batch: the invalid one first, then the other two, the most requested
+        # first (one backward pass for all three)
+        assert order == [[fam[g3], fam[g1], fam[g2]]]
         assert (r.refreshed, r.urgent_refreshed, r.pending()) == (3, 1, 0)
         new = cave.with_cells(occupied=[cut])
         rep = ok(plan(e, a3, g3))
