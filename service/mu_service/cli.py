@@ -396,15 +396,23 @@ def warm_update_kernels() -> float:
     fresh plan; ``bench/results/first_start.md``), longer than a plan's default deadline.
     Returns the seconds taken.  :func:`warm_update_kernels_in_background` runs it after
     the service is ready, so that it does not delay the start."""
+    import numpy as np
+
     from mu_schemas import packb
     from mu_service.engine import Engine
     from mu_service.planner import GridMap, Planner
+    from mu_service.planner.metrics import obstacle_distance, obstacle_distance_updated
 
     t0 = time.perf_counter()
     grid = GridMap.from_ascii(_WARM_GRID)
     planner = Planner(grid)
     updated = planner.updated(grid.with_cells(occupied=[(0, 5)]))
     updated.fields([(4, 5), (0, 0)])
+    # the obstacle distance's update around a change (a map larger than the window)
+    open_map = np.zeros((64, 64), dtype=bool)
+    closed = open_map.copy()
+    closed[32, 32] = True
+    obstacle_distance_updated(obstacle_distance(open_map), closed, np.array([32]), np.array([32]))
     lazy = updated.lazy_field((4, 5))  # what a plan whose path an update cut climbs
     if lazy is not None:  # as the engine: the start's value first, then the ascent
         lazy.reach((0, 0))
