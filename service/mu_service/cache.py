@@ -341,6 +341,28 @@ class LazyFields:
             self.shared += int(kept is not value)
             return kept
 
+    def newest(self, family: Hashable, min_version: int,
+               ok: Callable[[int], bool] = lambda version: True) -> tuple[Hashable, Any] | None:
+        """``(key, lazy field)`` of ``family``'s lazy field when its version is at least
+        ``min_version`` and ``ok(version)`` (counted as a plan that got one, shared),
+        else None.  A plan
+        may climb it while a newer version is the newest: its path is checked against
+        the newest version as any older field's is (the valid-now rule), and its top
+        fronts, the dearest part of a lazy field, are solved once for the family
+        rather than once per version (at 4 updates a second, most cut plans would
+        otherwise each solve them again)."""
+        if self._family is None:
+            return None
+        with self._lock:
+            for key in reversed(self._items):  # the most recently used first
+                fam, version = self._family(key)
+                if fam == family and version >= min_version and ok(version):
+                    self._items.move_to_end(key)
+                    self.plans += 1
+                    self.shared += 1
+                    return key, self._items[key]
+        return None
+
     def __len__(self) -> int:
         with self._lock:
             return len(self._items)

@@ -538,15 +538,25 @@ class Engine:
                 # refresher re-solves the whole field first (urgent, in the background),
                 # for the cache and its certificate.  (Not for a field merely beyond the
                 # bounds: every plan of the goal needs the whole field then, one for all.)
-                try:
-                    lf = self.lazy_fields.get(key, lambda: planner.lazy_field(goals[0]))
-                except PlannerError as exc:
-                    raise ServiceError(ErrorCode.from_name(exc.code), str(exc), version=rv) from None
+                # A lazy field of the family at least as new as the plan needs is climbed
+                # as it is (its version may be older than the newest: the path is then
+                # checked against the newest version as any older field's is), else
+                # one is made on the newest factor.
+                entry = self.lazy_fields.newest(family, need, lambda v: self.bounds.ok(slot, v, version, now))
+                if entry is not None:
+                    (lkey, (lf, lplanner)) = entry
+                    lfv = lkey[1]  # type: ignore[index]
+                else:
+                    try:
+                        made = self.lazy_fields.get(key, lambda: _lazy_entry(planner, goals[0]))
+                    except PlannerError as exc:
+                        raise ServiceError(ErrorCode.from_name(exc.code), str(exc), version=rv) from None
+                    (lf, lplanner), lfv = (made if made is not None else (None, planner)), fv
                 if lf is not None:
                     self.refresher.invalid(family)
                     if (trace := plantrace.active()) is not None:
                         trace.field((time.perf_counter() - t_field) * 1e3, solved=True, lazy=True)
-                    return _Solved(grid, version, planner, lf, fv, planner.free, planner.moves, False, start,
+                    return _Solved(grid, version, lplanner, lf, lfv, lplanner.free, lplanner.moves, False, start,
                                    (time.perf_counter() - t0) * 1e3, family)
             try:
                 cf, hit = self.cache.get_or_compute(key, lambda: CachedField.solve(planner, goals), deadline,
@@ -801,6 +811,13 @@ class Engine:
                 self.on_event(slot.name, event)
             except Exception:
                 log.exception("failed to publish the event of %r", slot.name)
+
+
+def _lazy_entry(planner: Any, goal: tuple[int, int]) -> "tuple[Any, Any] | None":
+    """``(lazy field of goal, its planner)`` for :class:`~mu_service.cache.LazyFields`
+    (the planner's moves are the ascent's), or None when the factor cannot give one."""
+    lf = planner.lazy_field(goal)
+    return None if lf is None else (lf, planner)
 
 
 def _world_points(grid: Any, cells: Sequence[tuple[int, int]] | np.ndarray) -> list[tuple[float, float]]:

@@ -400,6 +400,53 @@ def test_background_refresh_brings_requested_fields_to_the_newest_version(cave, 
         e.close()
 
 
+def test_a_lazy_field_serves_the_newer_versions_its_path_is_free_in(cave, cave_planner):
+    """A cut family's lazy field (version 1) serves its plans after a later update
+    elsewhere (version 2): reply version 2, field version 1, the version-1 field's path,
+    free in version 2, and its top fronts not solved again.  A cut of that path
+    (version 3) makes a new one.  The refresh thread is stopped after the first plan
+    (the engine still takes refresh as on, so cut plans climb lazy fields) so that no
+    whole field of the cut family is solved meanwhile."""
+    e = Engine(cache_mb=16, refresh_cpu=1.0, max_stale_ms=1e9)
+    try:
+        e.add_map("cave", cave, planner=cave_planner)
+        (a, g), = reachable_pairs(cave, cave_planner, 1, seed=21, min_steps=25)
+        first = ok(plan(e, a, g))
+        cut = first.cells[len(first.cells) // 2]
+        v1 = cave.with_cells(occupied=[cut])
+        assert e.refresher.wait_idle()
+        e.refresher.stop()
+        assert e.refresher.running
+        if True:
+            wait_factor(e, update(e, set_occupied=[list(cut)], base_version=0).version)
+            rep1 = ok(plan(e, a, g))
+            assert (rep1.version, rep1.field_version) == (1, 1) and status(e).freshness.lazy_plans == 1
+            lazy_path = Planner(v1).plan(a, g).cells
+            assert rep1.cells == lazy_path
+            far = off_paths(cave, [first.cells, lazy_path], random.Random(3))
+            v2 = v1.with_cells(occupied=[far])
+            wait_factor(e, update(e, set_occupied=[list(far)], base_version=1).version)
+            b = first.cells[2]  # another start whose version-0 path crosses the cut
+            rep2 = ok(plan(e, b, g))
+            assert (rep2.version, rep2.field_version) == (2, 1)
+            assert rep2.cells == Planner(v1).plan(b, g).cells
+            assert not any(v2.occupied[r, c] for r, c in rep2.cells) and not squeezes(v2.occupied, rep2.cells)
+            assert status(e).freshness.lazy_plans == 2 and e.lazy_fields.shared == 1
+            # a cut of the lazy field's own path: a new lazy field, of that version
+            cut3 = next(c for c in lazy_path[3:-3] if c not in first.cells)
+            v3 = v2.with_cells(occupied=[cut3])
+            wait_factor(e, update(e, set_occupied=[list(cut3)], base_version=2).version)
+            rep3 = ok(plan(e, a, g))
+            assert (rep3.version, rep3.field_version) == (3, 3) and cut3 not in rep3.cells
+            assert rep3.cells == Planner(v3).plan(a, g).cells
+            # (its first attempt climbed the version-1 lazy field, whose path the cut crossed)
+            assert status(e).freshness.lazy_plans == 4 and e.lazy_fields.shared == 2
+            fam = ("cave", (tuple(g),), 0.0, "uniform")
+            assert e.lazy_fields.newest(fam, 3)[0][1] == 3 and len(e.lazy_fields) == 1
+    finally:
+        e.close()
+
+
 def test_refresh_order_invalid_fields_at_once_then_the_most_requested(cave, cave_planner):
     """The refresher's choice (its thread off, so the test takes each step): a field whose
     path crossed a newly blocked cell first, then by requests, in one batch; each

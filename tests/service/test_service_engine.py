@@ -436,3 +436,24 @@ def test_lazy_fields_are_shared_bounded_and_replaced_by_newer_versions():
     lz.get(key(3, (8, 8)), make("g"))
     assert len(lz) == 3 and lz.get(key(1, (1, 1)), make("h")) is not None and made[-1] == "h"
     assert (lz.plans, lz.shared) == (8, 1)
+
+
+def test_a_family_s_lazy_field_serves_newer_versions_while_new_enough():
+    """LazyFields.newest: a family's lazy field of version v serves a plan that needs v
+    or older (and passes ``ok``), not one that needs a newer version; a newer version's
+    replaces it.  Each use counts as a shared plan."""
+    from mu_service.cache import LazyFields
+    from mu_service.refresh import family_of
+
+    lz = LazyFields(capacity=4, family=family_of)
+    fam = ("m", ((0, 0),), 0.0, "uniform")
+    key = lambda v: ("m", v, ((0, 0),), 0.0, "uniform")  # noqa: E731
+    assert lz.newest(fam, 0) is None  # none yet
+    first = lz.get(key(3), lambda: "v3")
+    assert lz.newest(fam, 3) == (key(3), first) and lz.newest(fam, 1) == (key(3), first)
+    assert lz.newest(fam, 4) is None  # needs a newer version than it is
+    assert lz.newest(fam, 2, ok=lambda v: v >= 5) is None  # e.g. beyond the staleness bounds
+    assert lz.newest(("m", ((9, 9),), 0.0, "uniform"), 0) is None  # another goal's family
+    assert (lz.plans, lz.shared) == (3, 2)
+    lz.get(key(5), lambda: "v5")
+    assert lz.newest(fam, 4) == (key(5), "v5") and len(lz) == 1
