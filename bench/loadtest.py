@@ -191,6 +191,7 @@ def dyn_row(rep: dict[str, Any], load: tuple[float, float],
         "cache_hits": rep["cache_hit_rate"],
         "behind": rep.get("field_versions_behind"), "staleness_ms": svc.get("staleness_ms"),
         "fields_per_s": svc.get("fields_per_s"), "lazy_plans": svc.get("lazy_plans"), "refactor": svc.get("refactor"),
+        "urgent": svc.get("urgent_refreshed"),
         "updates": rep["updates"]["applied"] if rep["updates"] else 0,
         "placed": rep["updates"]["placed"] if rep["updates"] else None,
         "errors": rep["errors"], "invalid": rep["invalid_plans"], "ok": rep["exit_status"] == 0,
@@ -220,16 +221,19 @@ def dyn_table(rows: list[dict[str, Any]]) -> str:
         hits = "–" if r.get("cache_hits") is None else f"{r['cache_hits']:.0%}"
         out.append(f"| {r['map']} | {r['update_hz']:g} ({r['updates']}) | {served} | {r['p50']:.2f} | "
                    f"{r['p99']:.2f} | {r['max']:.0f} | {svc} | {hits} | {behind} | {stale} | {_fmt(r['fields_per_s'], '.1f')}"
-                   f"{_lazy(r.get('lazy_plans'))} | "
+                   f"{_lazy(r.get('lazy_plans'), r.get('urgent'))} | "
                    f"{refac} | {errs} | {r['invalid']}{'' if r['ok'] else ' (FAILED)'} | "
                    f"{r['load'][0]:.1f} → {r['load'][1]:.1f} | {_cores(r.get('cores'))} |")
     return "\n".join(out)
 
 
-def _lazy(n: int | None) -> str:
+def _lazy(n: int | None, urgent: int | None = None) -> str:
     """Plans that climbed a field solved only along their path, beside the fields
-    computed (services before 2026-12-17 have none)."""
-    return f" (+{n:,} lazy plans)" if n else ""
+    computed (services before 2026-12-17 have none), and how many of the fields
+    computed were urgent (a plan's path on them was cut; rows before 2026-12-25 have
+    no count)."""
+    parts = ([f"+{n:,} lazy plans"] if n else []) + ([f"{urgent:,} urgent"] if urgent else [])
+    return f" ({'; '.join(parts)})" if parts else ""
 
 
 def _cores(c: list[float | None] | None) -> str:

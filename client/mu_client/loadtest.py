@@ -739,6 +739,8 @@ def _service_report(s0: dict[str, Any] | None, s1: dict[str, Any] | None, elapse
         out["refreshed"] = f1["refreshed"] - f0["refreshed"]
         out["stale_plans"] = f1["stale_plans"] - f0["stale_plans"]
         out["lazy_plans"] = f1.get("lazy_plans", 0) - f0.get("lazy_plans", 0)
+        out["urgent_refreshed"] = f1["urgent_refreshed"] - f0["urgent_refreshed"]
+        out["refresh_cpu_s"] = f1["cpu_seconds"] - f0["cpu_seconds"]
     return out
 
 
