@@ -30,7 +30,7 @@ from typing import Any, Callable, Iterator, Sequence
 import numpy as np
 from numba import njit
 
-from ._solves import _P2N, _SAFE, _ZE, _add_aligned, _backward_node_ext, _output_pos, _put
+from ._solves import _HI, _LO, _P2N, _SAFE, _ZE, _add_aligned, _backward_node_ext, _output_pos
 
 __all__ = ["solve_many_into"]
 
@@ -84,6 +84,73 @@ def _give_column(m1P, e1P, XM, XE, p0, k, r):
     for t in range(k):
         XM[p0 + t, r] = m1P[t]
         XE[p0 + t, r] = e1P[t]
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _dots(Lx, base, c, k, b, yP, yR, s, R):
+    """``s[r] = sum_i L[i, c] yP[i, r] + sum_t L[k + t, c] yR[t, r]`` for the R columns
+    (i over c+1..k-1, t over the b ring entries), each column's sum in the same order
+    as a plain loop (so bit for bit the same), 8 and then 4 columns at a time with
+    their sums in registers: one read of L's column per 8 right-hand sides, and no
+    load and store of the sums at every term (the plain loop's; about 2x slower)."""
+    r0 = 0
+    while r0 + 8 <= R:
+        a0 = a1 = a2 = a3 = a4 = a5 = a6 = a7 = 0.0
+        for i in range(c + 1, k):
+            lv = Lx[base + i]
+            a0 += lv * yP[i, r0]
+            a1 += lv * yP[i, r0 + 1]
+            a2 += lv * yP[i, r0 + 2]
+            a3 += lv * yP[i, r0 + 3]
+            a4 += lv * yP[i, r0 + 4]
+            a5 += lv * yP[i, r0 + 5]
+            a6 += lv * yP[i, r0 + 6]
+            a7 += lv * yP[i, r0 + 7]
+        for t in range(b):
+            lv = Lx[base + k + t]
+            a0 += lv * yR[t, r0]
+            a1 += lv * yR[t, r0 + 1]
+            a2 += lv * yR[t, r0 + 2]
+            a3 += lv * yR[t, r0 + 3]
+            a4 += lv * yR[t, r0 + 4]
+            a5 += lv * yR[t, r0 + 5]
+            a6 += lv * yR[t, r0 + 6]
+            a7 += lv * yR[t, r0 + 7]
+        s[r0] = a0
+        s[r0 + 1] = a1
+        s[r0 + 2] = a2
+        s[r0 + 3] = a3
+        s[r0 + 4] = a4
+        s[r0 + 5] = a5
+        s[r0 + 6] = a6
+        s[r0 + 7] = a7
+        r0 += 8
+    while r0 + 4 <= R:
+        a0 = a1 = a2 = a3 = 0.0
+        for i in range(c + 1, k):
+            lv = Lx[base + i]
+            a0 += lv * yP[i, r0]
+            a1 += lv * yP[i, r0 + 1]
+            a2 += lv * yP[i, r0 + 2]
+            a3 += lv * yP[i, r0 + 3]
+        for t in range(b):
+            lv = Lx[base + k + t]
+            a0 += lv * yR[t, r0]
+            a1 += lv * yR[t, r0 + 1]
+            a2 += lv * yR[t, r0 + 2]
+            a3 += lv * yR[t, r0 + 3]
+        s[r0] = a0
+        s[r0 + 1] = a1
+        s[r0 + 2] = a2
+        s[r0 + 3] = a3
+        r0 += 4
+    for r in range(r0, R):
+        a = 0.0
+        for i in range(c + 1, k):
+            a += Lx[base + i] * yP[i, r]
+        for t in range(b):
+            a += Lx[base + k + t] * yR[t, r]
+        s[r] = a
 
 
 @njit(cache=True, nogil=True)
@@ -161,16 +228,7 @@ def _backward_multi(node_ptr, ring_ptr, rpos, Lb, XM, XE, tl, xc, mx):
             ok[r] = E[r] != _ZE
         for c in range(k - 1, -1, -1):
             base = c * m
-            for r in range(R):
-                s[r] = 0.0
-            for i in range(c + 1, k):
-                lv = Lx[base + i]
-                for r in range(R):
-                    s[r] += lv * yP[i, r]
-            for t in range(b):
-                lv = Lx[base + k + t]
-                for r in range(R):
-                    s[r] += lv * yR[t, r]
+            _dots(Lx, base, c, k, b, yP, yR, s, R)
             dg = Lx[base + c]
             for r in range(R):
                 v = (yP[c, r] - s[r]) / dg
@@ -184,17 +242,31 @@ def _backward_multi(node_ptr, ring_ptr, rpos, Lb, XM, XE, tl, xc, mx):
                             ok[r] = False
                             break
         for r in range(R):
-            if E[r] == _ZE:
-                continue
-            if ok[r]:
-                for t in range(k):
-                    _put(XM[:, r], XE[:, r], p0 + t, yP[t, r], E[r])
+            if E[r] == _ZE or ok[r]:
                 continue
             # exact redo with per-entry exponents, this column only
             redone += 1
             _take_column(mP, eP, mR, eR, r, k, b, m1P, e1P, m1R, e1R)
             _redo_exact(Lx, k, m, m1P, e1P, m1R, e1R)
             _give_column(m1P, e1P, XM, XE, p0, k, r)
+        # the accepted columns' outputs, row by row (XM's rows are contiguous): as
+        # _put, each mantissa kept within [2^-64, 2^64]
+        for t in range(k):
+            q = p0 + t
+            for r in range(R):
+                if E[r] == _ZE or not ok[r]:
+                    continue
+                v = yP[t, r]
+                if v == 0.0:
+                    XM[q, r] = 0.0
+                    XE[q, r] = _ZE
+                elif v > _HI or v < _LO:
+                    mm, e2 = math.frexp(v)
+                    XM[q, r] = mm
+                    XE[q, r] = E[r] + e2
+                else:
+                    XM[q, r] = v
+                    XE[q, r] = E[r]
     return redone
 
 
