@@ -328,6 +328,11 @@ class LazyFields:
         if value is None:
             return None
         with self._lock:
+            if self._family is not None:  # a newer version's made meanwhile: this one serves this plan only
+                fam, version = self._family(key)
+                if any(f == fam and v > version for f, v in map(self._family, self._items)):
+                    self.plans += 1
+                    return value
             kept = self._items.setdefault(key, value)  # another plan's, if it was first
             self._items.move_to_end(key)
             if self._family is not None and kept is value:
@@ -354,14 +359,18 @@ class LazyFields:
         if self._family is None:
             return None
         with self._lock:
-            for key in reversed(self._items):  # the most recently used first
+            best: tuple[int, Hashable] | None = None
+            for key in self._items:  # the family's newest version (two may be kept: see get)
                 fam, version = self._family(key)
-                if fam == family and version >= min_version and ok(version):
-                    self._items.move_to_end(key)
-                    self.plans += 1
-                    self.shared += 1
-                    return key, self._items[key]
-        return None
+                if fam == family and version >= min_version and (best is None or version > best[0]):
+                    best = (version, key)
+            if best is None or not ok(best[0]):
+                return None
+            key = best[1]
+            self._items.move_to_end(key)
+            self.plans += 1
+            self.shared += 1
+            return key, self._items[key]
 
     def __len__(self) -> int:
         with self._lock:

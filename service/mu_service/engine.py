@@ -544,19 +544,20 @@ class Engine:
                 # one is made on the newest factor.
                 entry = self.lazy_fields.newest(family, need, lambda v: self.bounds.ok(slot, v, version, now))
                 if entry is not None:
-                    (lkey, (lf, lplanner)) = entry
+                    lkey, (lf, lfree, lmoves) = entry
                     lfv = lkey[1]  # type: ignore[index]
                 else:
                     try:
                         made = self.lazy_fields.get(key, lambda: _lazy_entry(planner, goals[0]))
                     except PlannerError as exc:
                         raise ServiceError(ErrorCode.from_name(exc.code), str(exc), version=rv) from None
-                    (lf, lplanner), lfv = (made if made is not None else (None, planner)), fv
+                    lf, lfree, lmoves = made if made is not None else (None, None, None)
+                    lfv = fv
                 if lf is not None:
                     self.refresher.invalid(family)
                     if (trace := plantrace.active()) is not None:
                         trace.field((time.perf_counter() - t_field) * 1e3, solved=True, lazy=True)
-                    return _Solved(grid, version, lplanner, lf, lfv, lplanner.free, lplanner.moves, False, start,
+                    return _Solved(grid, version, planner, lf, lfv, lfree, lmoves, False, start,
                                    (time.perf_counter() - t0) * 1e3, family)
             try:
                 cf, hit = self.cache.get_or_compute(key, lambda: CachedField.solve(planner, goals), deadline,
@@ -813,11 +814,12 @@ class Engine:
                 log.exception("failed to publish the event of %r", slot.name)
 
 
-def _lazy_entry(planner: Any, goal: tuple[int, int]) -> "tuple[Any, Any] | None":
-    """``(lazy field of goal, its planner)`` for :class:`~mu_service.cache.LazyFields`
-    (the planner's moves are the ascent's), or None when the factor cannot give one."""
+def _lazy_entry(planner: Any, goal: tuple[int, int]) -> "tuple[Any, np.ndarray, np.ndarray] | None":
+    """``(lazy field of goal, free mask, move mask)`` of ``planner``'s version for
+    :class:`~mu_service.cache.LazyFields` (the ascent walks on that version's masks;
+    the planner itself is not kept), or None when the factor cannot give one."""
     lf = planner.lazy_field(goal)
-    return None if lf is None else (lf, planner)
+    return None if lf is None else (lf, planner.free, planner.moves)
 
 
 def _world_points(grid: Any, cells: Sequence[tuple[int, int]] | np.ndarray) -> list[tuple[float, float]]:

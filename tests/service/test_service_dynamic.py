@@ -414,35 +414,38 @@ def test_a_lazy_field_serves_the_newer_versions_its_path_is_free_in(cave, cave_p
         first = ok(plan(e, a, g))
         cut = first.cells[len(first.cells) // 2]
         v1 = cave.with_cells(occupied=[cut])
+        b = first.cells[2]  # another start whose version-0 path crosses the cut
+        lazy_path, b_path = Planner(v1).plan(a, g).cells, Planner(v1).plan(b, g).cells
+        far = off_paths(cave, [first.cells, lazy_path, b_path], random.Random(3))
+        v2 = v1.with_cells(occupied=[far])
+        # a cell of a's version-1 path that is neither on its version-0 path nor a corner
+        # cell of one of that path's diagonal steps (either would stop the reuse)
+        corners = {(q[0], p[1]) for p, q in zip(first.cells, first.cells[1:])} | \
+                  {(p[0], q[1]) for p, q in zip(first.cells, first.cells[1:])}
+        cut3 = next((c for c in lazy_path[3:-3] if c not in first.cells and c not in corners), None)
+        assert cut3 is not None
+        v3 = v2.with_cells(occupied=[cut3])
         assert e.refresher.wait_idle()
         e.refresher.stop()
         assert e.refresher.running
-        if True:
-            wait_factor(e, update(e, set_occupied=[list(cut)], base_version=0).version)
-            rep1 = ok(plan(e, a, g))
-            assert (rep1.version, rep1.field_version) == (1, 1) and status(e).freshness.lazy_plans == 1
-            lazy_path = Planner(v1).plan(a, g).cells
-            assert rep1.cells == lazy_path
-            far = off_paths(cave, [first.cells, lazy_path], random.Random(3))
-            v2 = v1.with_cells(occupied=[far])
-            wait_factor(e, update(e, set_occupied=[list(far)], base_version=1).version)
-            b = first.cells[2]  # another start whose version-0 path crosses the cut
-            rep2 = ok(plan(e, b, g))
-            assert (rep2.version, rep2.field_version) == (2, 1)
-            assert rep2.cells == Planner(v1).plan(b, g).cells
-            assert not any(v2.occupied[r, c] for r, c in rep2.cells) and not squeezes(v2.occupied, rep2.cells)
-            assert status(e).freshness.lazy_plans == 2 and e.lazy_fields.shared == 1
-            # a cut of the lazy field's own path: a new lazy field, of that version
-            cut3 = next(c for c in lazy_path[3:-3] if c not in first.cells)
-            v3 = v2.with_cells(occupied=[cut3])
-            wait_factor(e, update(e, set_occupied=[list(cut3)], base_version=2).version)
-            rep3 = ok(plan(e, a, g))
-            assert (rep3.version, rep3.field_version) == (3, 3) and cut3 not in rep3.cells
-            assert rep3.cells == Planner(v3).plan(a, g).cells
-            # (its first attempt climbed the version-1 lazy field, whose path the cut crossed)
-            assert status(e).freshness.lazy_plans == 4 and e.lazy_fields.shared == 2
-            fam = ("cave", (tuple(g),), 0.0, "uniform")
-            assert e.lazy_fields.newest(fam, 3)[0][1] == 3 and len(e.lazy_fields) == 1
+        wait_factor(e, update(e, set_occupied=[list(cut)], base_version=0).version)
+        rep1 = ok(plan(e, a, g))
+        assert (rep1.version, rep1.field_version) == (1, 1) and status(e).freshness.lazy_plans == 1
+        assert rep1.cells == lazy_path
+        wait_factor(e, update(e, set_occupied=[list(far)], base_version=1).version)
+        rep2 = ok(plan(e, b, g))
+        assert (rep2.version, rep2.field_version) == (2, 1) and rep2.cells == b_path
+        assert not any(v2.occupied[r, c] for r, c in rep2.cells) and not squeezes(v2.occupied, rep2.cells)
+        assert status(e).freshness.lazy_plans == 2 and e.lazy_fields.shared == 1
+        # a cut of the lazy field's own path: a new lazy field, of that version
+        wait_factor(e, update(e, set_occupied=[list(cut3)], base_version=2).version)
+        rep3 = ok(plan(e, a, g))
+        assert (rep3.version, rep3.field_version) == (3, 3) and cut3 not in rep3.cells
+        assert rep3.cells == Planner(v3).plan(a, g).cells
+        # (its first attempt climbed the version-1 lazy field, whose path the cut crossed)
+        assert status(e).freshness.lazy_plans == 4 and e.lazy_fields.shared == 2
+        fam = ("cave", (tuple(g),), 0.0, "uniform")
+        assert e.lazy_fields.newest(fam, 3)[0][1] == 3 and len(e.lazy_fields) == 1
     finally:
         e.close()
 

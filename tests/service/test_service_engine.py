@@ -457,3 +457,7 @@ def test_a_family_s_lazy_field_serves_newer_versions_while_new_enough():
     assert (lz.plans, lz.shared) == (3, 2)
     lz.get(key(5), lambda: "v5")
     assert lz.newest(fam, 4) == (key(5), "v5") and len(lz) == 1
+    # a lazy field of an older version made meanwhile serves its own plan only: the
+    # family's newest stays the one handed out
+    assert lz.get(key(4), lambda: "v4") == "v4" and len(lz) == 1
+    assert lz.newest(fam, 0) == (key(5), "v5")
