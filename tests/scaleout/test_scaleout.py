@@ -51,8 +51,12 @@ def _infos(client, zids):
     return out
 
 
-def _converged(client, zids, version, timeout=10.0):
-    """Poll both replicas until they report ``version`` with one hash (or timeout)."""
+def _converged(client, zids, version, timeout=60.0):
+    """Poll both replicas until they report ``version`` with one hash (or timeout).  The
+    bound is generous: on a first run (a fresh checkout, as CI's) a replica's first
+    update may wait for its update kernels' compilation, and convergence, not its speed,
+    is what is tested (one of two fresh-clone runs at stop 26 saw version 1 still after
+    10 s)."""
     deadline = time.monotonic() + timeout
     while True:
         infos = _infos(client, zids)
