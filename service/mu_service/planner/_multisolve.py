@@ -30,7 +30,7 @@ from typing import Any, Callable, Iterator, Sequence
 import numpy as np
 from numba import njit
 
-from ._solves import _HI, _LO, _P2N, _SAFE, _ZE, _add_aligned, _backward_node_ext, _output_pos
+from ._solves import _P2N, _SAFE, _ZE, _add_aligned, _backward_node_ext, _output_pos, _put
 
 __all__ = ["solve_many_into"]
 
@@ -249,24 +249,12 @@ def _backward_multi(node_ptr, ring_ptr, rpos, Lb, XM, XE, tl, xc, mx):
             _take_column(mP, eP, mR, eR, r, k, b, m1P, e1P, m1R, e1R)
             _redo_exact(Lx, k, m, m1P, e1P, m1R, e1R)
             _give_column(m1P, e1P, XM, XE, p0, k, r)
-        # the accepted columns' outputs, row by row (XM's rows are contiguous): as
-        # _put, each mantissa kept within [2^-64, 2^64]
+        # the accepted columns' outputs, row by row (XM's rows are contiguous)
         for t in range(k):
-            q = p0 + t
+            row_m, row_e = XM[p0 + t], XE[p0 + t]
             for r in range(R):
-                if E[r] == _ZE or not ok[r]:
-                    continue
-                v = yP[t, r]
-                if v == 0.0:
-                    XM[q, r] = 0.0
-                    XE[q, r] = _ZE
-                elif v > _HI or v < _LO:
-                    mm, e2 = math.frexp(v)
-                    XM[q, r] = mm
-                    XE[q, r] = E[r] + e2
-                else:
-                    XM[q, r] = v
-                    XE[q, r] = E[r]
+                if E[r] != _ZE and ok[r]:
+                    _put(row_m, row_e, r, yP[t, r], E[r])
     return redone
 
 
