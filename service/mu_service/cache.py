@@ -350,8 +350,7 @@ class LazyFields:
                ok: Callable[[int], bool] = lambda version: True) -> tuple[Hashable, Any] | None:
         """``(key, lazy field)`` of ``family``'s lazy field when its version is at least
         ``min_version`` and ``ok(version)`` (counted as a plan that got one, shared),
-        else None.  A plan
-        may climb it while a newer version is the newest: its path is checked against
+        else None.  A plan may climb it while a newer version is the newest: its path is checked against
         the newest version as any older field's is (the valid-now rule), and its top
         fronts, the dearest part of a lazy field, are solved once for the family
         rather than once per version (at 4 updates a second, most cut plans would
