@@ -4,8 +4,11 @@ Conventions:
 
 * Every message has ``protocol`` (an int, :data:`PROTOCOL_VERSION`).  A request with
   another protocol version is rejected with ``INVALID_REQUEST``.
-* Unknown fields are rejected (``extra="forbid"``), so a typo is an error, not a
-  silently ignored option.
+* Unknown fields of requests are rejected (``extra="forbid"``), so a typo is an error,
+  not a silently ignored option.  Replies (:class:`Reply`: what the service sends) may
+  gain fields within a protocol version, and a reader ignores the ones it does not know
+  (``extra="ignore"``): a client keeps decoding the status, plans and events of a newer
+  service (a fleet upgraded one process at a time).
 * Cells are ``[row, col]`` pairs of integers, row 0 being the top row of the map
   image.  World points are ``[x, y]`` in metres in the map frame (ROS map_server
   convention: ``origin`` is the world pose of the bottom-left corner of the image).
@@ -58,6 +61,7 @@ __all__ = [
     "CornerRule",
     "RequestId",
     "Message",
+    "Reply",
     "PlanRequest",
     "Timings",
     "PlanReply",
@@ -139,6 +143,13 @@ class Message(BaseModel):
                 f"unsupported protocol version {self.protocol}; this side speaks {PROTOCOL_VERSION}"
             )
         return self
+
+
+class Reply(Message):
+    """Base of every message the service sends (replies, status, events, errors): fields
+    a newer service added are ignored, not refused (see the module's conventions)."""
+
+    model_config = ConfigDict(extra="ignore", frozen=False)
 
 
 def _check_coord_mode(coords: str, name: str, value: tuple[Any, Any]) -> None:
@@ -225,7 +236,7 @@ class PlanRequest(_GoalsMixin):
 class Timings(BaseModel):
     """Where a request's time went, in milliseconds, measured by the service."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="ignore")  # in replies: see Reply
     #: From arrival at the service to a worker picking it up.
     queued_ms: float
     #: Field solve (0 on a cache hit) plus path extraction.
@@ -251,7 +262,7 @@ def _packed_count(name: str, value: Any, fmt: struct.Struct) -> int | None:
     return len(value) // fmt.size
 
 
-class PlanReply(Message):
+class PlanReply(Reply):
     """The answer to a PlanRequest.
 
     With the request's ``packed``, the path fields are binaries instead of arrays:
@@ -388,7 +399,7 @@ class ValidateRequest(Message):
         return self
 
 
-class ValidateReply(Message):
+class ValidateReply(Reply):
     """The answer to a ValidateRequest."""
 
     map: str
@@ -418,7 +429,7 @@ class InfoRequest(Message):
 class MapMemory(BaseModel):
     """What the service keeps of one map within its memory budget (``--memory-mb``)."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="ignore")  # in replies: see Reply
     #: Bytes resident for the map now: grid, factor, index arrays, kept update matrices.
     resident_bytes: int
     #: Of which kept update matrices (they make partial refactorization fast).
@@ -436,7 +447,7 @@ class MapMemory(BaseModel):
     variant_bytes: int
 
 
-class MapInfo(Message):
+class MapInfo(Reply):
     """The answer to an info query."""
 
     name: str
@@ -476,7 +487,7 @@ class FieldRequest(_GoalsMixin):
     deadline_ms: Annotated[float, Field(gt=0, le=MAX_DEADLINE_MS, allow_inf_nan=False)] | None = None
 
 
-class FieldReply(Message):
+class FieldReply(Reply):
     map: str
     id: RequestId | None = None
     version: int
@@ -496,7 +507,7 @@ class GridRequest(Message):
     """Optional payload of a ``mu/maps/{map}/grid`` query (an empty payload is fine)."""
 
 
-class MapGrid(Message):
+class MapGrid(Reply):
     """The answer to a grid query: the map's occupancy grid at its newest version."""
 
     map: str
@@ -622,7 +633,7 @@ class MapUpdate(Message):
         return self
 
 
-class UpdateAck(Message):
+class UpdateAck(Reply):
     """The answer to an acknowledged update, sent once it is applied and persisted."""
 
     map: str
@@ -641,7 +652,7 @@ class UpdateAck(Message):
     cost_hash: str = ""
 
 
-class MapEvent(Message):
+class MapEvent(Reply):
     """Published on ``mu/maps/{map}/events`` for each applied version."""
 
     map: str
@@ -671,7 +682,7 @@ class StatusRequest(Message):
 
 
 class MapStatus(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="ignore")  # in replies: see Reply
     name: str
     version: int
     ready_version: int
@@ -699,7 +710,7 @@ class MapStatus(BaseModel):
 
 
 class CacheStatus(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="ignore")  # in replies: see Reply
     entries: int
     bytes: int
     capacity_bytes: int
@@ -714,7 +725,7 @@ class CacheStatus(BaseModel):
 
 
 class QueueStatus(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="ignore")  # in replies: see Reply
     depth: int
     capacity: int
     workers: int
@@ -724,7 +735,7 @@ class QueueStatus(BaseModel):
 class LatencyStatus(BaseModel):
     """Service-side latency (arrival to reply) over the most recent requests, ms."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="ignore")  # in replies: see Reply
     count: int
     p50: float
     p90: float
@@ -735,7 +746,7 @@ class LatencyStatus(BaseModel):
 class MemoryStatus(BaseModel):
     """The service's memory budget and what it holds (``--memory-mb``)."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="ignore")  # in replies: see Reply
     #: The budget; None: unlimited (nothing is refused; the accounting still runs).
     limit_bytes: int | None
     #: The process itself when the service started (Python, libraries, Zenoh reserve).
@@ -756,7 +767,7 @@ class MemoryStatus(BaseModel):
 class StalenessStatus(BaseModel):
     """p50 / p99 / max over the most recent plans."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="ignore")  # in replies: see Reply
     p50: float
     p99: float
     max: float
@@ -765,7 +776,7 @@ class StalenessStatus(BaseModel):
 class FreshnessStatus(BaseModel):
     """How old the fields that plans climb may be and are (valid-now consistency)."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="ignore")  # in replies: see Reply
     #: The bounds: a field at most this many versions behind the map's newest, and
     #: superseded at most this long ago, may be climbed (else a newer one is solved).
     #: With ``max_stale_ms_by_size``, each map's time bound is by its size
@@ -801,7 +812,7 @@ class FreshnessStatus(BaseModel):
     lazy_plans: int = 0
 
 
-class Status(Message):
+class Status(Reply):
     """The answer to a ``mu/status`` query."""
 
     instance: str
@@ -817,7 +828,7 @@ class Status(Message):
     freshness: FreshnessStatus | None = None
 
 
-class ErrorReply(Message):
+class ErrorReply(Reply):
     """Every failure, sent as a Zenoh error reply (``reply.err``) with msgpack payload."""
 
     code: ErrorCode
