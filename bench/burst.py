@@ -23,14 +23,14 @@ the refresh running beside a burst costs its plans.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
 import statistics
-import subprocess
 import sys
 import time
 from pathlib import Path
+
+from _checkouts import git_head, run_child
 
 ROOT = Path(__file__).resolve().parents[1]
 SHARED = next((d for d in (ROOT.parent / "shared", Path("/work/shared")) if d.exists()), ROOT.parent / "shared")
@@ -108,22 +108,8 @@ os._exit(0)
 
 
 def measure(root: Path, seed: int, path: Path, refresh: bool) -> dict[str, float]:
-    env = dict(os.environ)
-    env["PYTHONPATH"] = os.pathsep.join(str(root / d) for d in ("service", "schemas", "client"))
-    out = subprocess.run([sys.executable, "-c", _CHILD, str(seed), str(path), "1" if refresh else "0"], env=env,
-                         cwd=root, capture_output=True, text=True, check=True, timeout=600)
-    return json.loads(out.stdout.strip().splitlines()[-1])
-
-
-def git_head(root: Path) -> str:
-    try:
-        head = subprocess.run(["git", "-C", str(root), "rev-parse", "--short", "HEAD"], capture_output=True,
-                              text=True, check=True).stdout.strip()
-        dirty = subprocess.run(["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
-                               capture_output=True, text=True, check=True).stdout.strip()
-        return head + (" + changes" if dirty else "")
-    except (OSError, subprocess.CalledProcessError):
-        return "?"
+    result: dict[str, float] = run_child(root, _CHILD, str(seed), str(path), "1" if refresh else "0", timeout=600)
+    return result
 
 
 def seeds_of(text: str) -> list[int]:

@@ -21,13 +21,13 @@ size.  Run it under ``flock -x /tmp/quiet.lock`` for figures that are committed.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
-import subprocess
 import sys
 import time
 from pathlib import Path
+
+from _checkouts import git_head, run_child
 
 ROOT = Path(__file__).resolve().parents[1]
 SHARED = next((d for d in (ROOT.parent / "shared", Path("/work/shared")) if d.exists()), ROOT.parent / "shared")
@@ -85,22 +85,8 @@ CASES = ("same size", "sizes alternate", "after updates", "singles")
 
 
 def measure(root: Path, n: int, path: Path) -> dict[str, float]:
-    env = dict(os.environ)
-    env["PYTHONPATH"] = os.pathsep.join(str(root / d) for d in ("service", "schemas", "client"))
-    out = subprocess.run([sys.executable, "-c", _CHILD, str(n), str(path)], env=env, cwd=root,
-                         capture_output=True, text=True, check=True)
-    return json.loads(out.stdout.strip().splitlines()[-1])
-
-
-def git_head(root: Path) -> str:
-    try:
-        head = subprocess.run(["git", "-C", str(root), "rev-parse", "--short", "HEAD"], capture_output=True,
-                              text=True, check=True).stdout.strip()
-        dirty = subprocess.run(["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
-                               capture_output=True, text=True, check=True).stdout.strip()
-        return head + (" + changes" if dirty else "")
-    except (OSError, subprocess.CalledProcessError):
-        return "?"
+    result: dict[str, float] = run_child(root, _CHILD, str(n), str(path))
+    return result
 
 
 def main() -> int:

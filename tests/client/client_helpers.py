@@ -34,6 +34,22 @@ def free_port() -> int:
         return int(s.getsockname()[1])
 
 
+def listening_peer() -> tuple[Any, str]:
+    """A Zenoh peer session listening on a free loopback port (multicast scouting off),
+    for a test's own queryables (a stand-in for an older or newer service), and its
+    endpoint."""
+    import json
+
+    import zenoh
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    c = zenoh.Config()
+    c.insert_json5("mode", json.dumps("peer"))
+    c.insert_json5("scouting/multicast/enabled", "false")
+    c.insert_json5("listen/endpoints", json.dumps([endpoint]))
+    return zenoh.open(c), endpoint
+
+
 class Service:
     """``python -m mu_service`` on ``tcp/127.0.0.1:{port}``; restartable on the same port."""
 

@@ -8,7 +8,6 @@ engine builds, with fields added at the top and inside nested parts."""
 from __future__ import annotations
 
 import asyncio
-import json
 
 import pytest
 import zenoh
@@ -17,7 +16,7 @@ import mu_schemas as s
 from mu_client import AsyncPlannerClient, PlannerClient, StartOccupied
 from mu_service.engine import Engine
 
-from client_helpers import free_port
+from client_helpers import listening_peer
 
 
 def _with_new_fields(payload: bytes, nested: tuple[str, ...] = ()) -> bytes:
@@ -35,12 +34,7 @@ class NewerService:
     def __init__(self, cave, cave_planner) -> None:
         self.engine = Engine(cache_mb=16, refresh_cpu=0.0)
         self.engine.add_map("cave", cave, planner=cave_planner)
-        self.endpoint = f"tcp/127.0.0.1:{free_port()}"
-        c = zenoh.Config()
-        c.insert_json5("mode", json.dumps("peer"))
-        c.insert_json5("scouting/multicast/enabled", "false")
-        c.insert_json5("listen/endpoints", json.dumps([self.endpoint]))
-        self.session = zenoh.open(c)
+        self.session, self.endpoint = listening_peer()
         self.qabls = [self.session.declare_queryable(s.STATUS_KEY, self.on_status),
                       self.session.declare_queryable(s.plan_key("cave"), self.on_plan)]
 

@@ -8,7 +8,6 @@ does: the error bytes the service builds for an unknown field, or the array repl
 from __future__ import annotations
 
 import asyncio
-import json
 import threading
 
 import pytest
@@ -19,7 +18,7 @@ from mu_client import AsyncPlannerClient, InvalidRequest, PlannerClient
 from mu_schemas import ErrorCode
 from mu_service.responses import error_bytes
 
-from client_helpers import free_port
+from client_helpers import listening_peer
 
 REFUSAL = "invalid PlanRequest: packed: Extra inputs are not permitted"
 
@@ -40,12 +39,7 @@ class OlderService:
     """``mu/maps/old/plan`` as a service before ``packed``: refuses it, else answers arrays."""
 
     def __init__(self) -> None:
-        self.endpoint = f"tcp/127.0.0.1:{free_port()}"
-        c = zenoh.Config()
-        c.insert_json5("mode", json.dumps("peer"))
-        c.insert_json5("scouting/multicast/enabled", "false")
-        c.insert_json5("listen/endpoints", json.dumps([self.endpoint]))
-        self.session = zenoh.open(c)
+        self.session, self.endpoint = listening_peer()
         self.refused = 0
         self.answered = 0
         self.lock = threading.Lock()

@@ -1,0 +1,34 @@
+"""For benches that measure another checkout beside this one (``--against ROOT``): a
+child process on a checkout's packages, and a checkout's label."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+from typing import Any
+
+
+def run_child(root: Path, code: str, *args: str, timeout: float | None = None) -> Any:
+    """``python -c code args`` with ``root``'s packages first on ``PYTHONPATH`` (in
+    ``root``); the JSON of its last line of output."""
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join(str(root / d) for d in ("service", "schemas", "client"))
+    out = subprocess.run([sys.executable, "-c", code, *args], env=env, cwd=root, capture_output=True, text=True,
+                         check=True, timeout=timeout)
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def git_head(root: Path) -> str:
+    """``root``'s commit, ``+ changes`` when its tracked files differ from it; ``?``
+    outside git."""
+    try:
+        head = subprocess.run(["git", "-C", str(root), "rev-parse", "--short", "HEAD"], capture_output=True,
+                              text=True, check=True).stdout.strip()
+        dirty = subprocess.run(["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
+                               capture_output=True, text=True, check=True).stdout.strip()
+        return head + (" + changes" if dirty else "")
+    except (OSError, subprocess.CalledProcessError):
+        return "?"
