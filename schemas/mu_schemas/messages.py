@@ -152,6 +152,13 @@ class Reply(Message):
     model_config = ConfigDict(extra="ignore", frozen=False)
 
 
+class _ReplyPart(BaseModel):
+    """Base of the nested parts of replies (timings, memory, status sections): their
+    unknown fields are ignored as a :class:`Reply`'s are."""
+
+    model_config = ConfigDict(extra="ignore")
+
+
 def _check_coord_mode(coords: str, name: str, value: tuple[Any, Any]) -> None:
     if coords == "cell" and not all(isinstance(v, int) for v in value):
         raise ValueError(f"{name}: cells must be [row, col] integers when coords='cell'")
@@ -233,10 +240,9 @@ class PlanRequest(_GoalsMixin):
         return out
 
 
-class Timings(BaseModel):
+class Timings(_ReplyPart):
     """Where a request's time went, in milliseconds, measured by the service."""
 
-    model_config = ConfigDict(extra="ignore")  # in replies: see Reply
     #: From arrival at the service to a worker picking it up.
     queued_ms: float
     #: Field solve (0 on a cache hit) plus path extraction.
@@ -426,10 +432,9 @@ class InfoRequest(Message):
     """Optional payload of a ``mu/maps/{map}/info`` query (an empty payload is fine)."""
 
 
-class MapMemory(BaseModel):
+class MapMemory(_ReplyPart):
     """What the service keeps of one map within its memory budget (``--memory-mb``)."""
 
-    model_config = ConfigDict(extra="ignore")  # in replies: see Reply
     #: Bytes resident for the map now: grid, factor, index arrays, kept update matrices.
     resident_bytes: int
     #: Of which kept update matrices (they make partial refactorization fast).
@@ -681,8 +686,7 @@ class StatusRequest(Message):
     """Optional payload of a ``mu/status`` query."""
 
 
-class MapStatus(BaseModel):
-    model_config = ConfigDict(extra="ignore")  # in replies: see Reply
+class MapStatus(_ReplyPart):
     name: str
     version: int
     ready_version: int
@@ -709,8 +713,7 @@ class MapStatus(BaseModel):
     max_stale_ms: float | None = None
 
 
-class CacheStatus(BaseModel):
-    model_config = ConfigDict(extra="ignore")  # in replies: see Reply
+class CacheStatus(_ReplyPart):
     entries: int
     bytes: int
     capacity_bytes: int
@@ -724,18 +727,16 @@ class CacheStatus(BaseModel):
     hit_rate: float
 
 
-class QueueStatus(BaseModel):
-    model_config = ConfigDict(extra="ignore")  # in replies: see Reply
+class QueueStatus(_ReplyPart):
     depth: int
     capacity: int
     workers: int
     busy: int
 
 
-class LatencyStatus(BaseModel):
+class LatencyStatus(_ReplyPart):
     """Service-side latency (arrival to reply) over the most recent requests, ms."""
 
-    model_config = ConfigDict(extra="ignore")  # in replies: see Reply
     count: int
     p50: float
     p90: float
@@ -743,10 +744,9 @@ class LatencyStatus(BaseModel):
     max: float
 
 
-class MemoryStatus(BaseModel):
+class MemoryStatus(_ReplyPart):
     """The service's memory budget and what it holds (``--memory-mb``)."""
 
-    model_config = ConfigDict(extra="ignore")  # in replies: see Reply
     #: The budget; None: unlimited (nothing is refused; the accounting still runs).
     limit_bytes: int | None
     #: The process itself when the service started (Python, libraries, Zenoh reserve).
@@ -764,19 +764,17 @@ class MemoryStatus(BaseModel):
     peak_rss_bytes: int
     #: Maps and variants refused with MEMORY_BUDGET_EXCEEDED so far.
     refused: int
-class StalenessStatus(BaseModel):
+class StalenessStatus(_ReplyPart):
     """p50 / p99 / max over the most recent plans."""
 
-    model_config = ConfigDict(extra="ignore")  # in replies: see Reply
     p50: float
     p99: float
     max: float
 
 
-class FreshnessStatus(BaseModel):
+class FreshnessStatus(_ReplyPart):
     """How old the fields that plans climb may be and are (valid-now consistency)."""
 
-    model_config = ConfigDict(extra="ignore")  # in replies: see Reply
     #: The bounds: a field at most this many versions behind the map's newest, and
     #: superseded at most this long ago, may be climbed (else a newer one is solved).
     #: With ``max_stale_ms_by_size``, each map's time bound is by its size
