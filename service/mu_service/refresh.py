@@ -322,7 +322,9 @@ class Refresher:
         top = ranked[0][1]
         if not _batchable(top[1]):
             return [top]
-        n = batch_size(int(getattr(top[0].planner, "n_free", 0)))
+        planner = top[0].planner
+        cells = int(getattr(getattr(planner, "free", None), "size", 0))
+        n = batch_size(int(getattr(planner, "n_free", 0)), cells or None)
         return [job for _score, job in ranked if job[0] is top[0] and _batchable(job[1])][:n]
 
     def _run(self) -> None:
@@ -427,8 +429,10 @@ def _batchable(fam: Hashable) -> bool:
     return len(goals) == 1 and radius == 0 and stencil == "uniform"
 
 
-def batch_size(n_free: int) -> int:
-    """Fields re-solved in one batch on a map of ``n_free`` free cells: 16, fewer on
-    large maps (the batch's work arrays take 32 bytes per free cell and field; at most
-    :data:`BATCH_BYTES`)."""
-    return max(1, min(MAX_BATCH, BATCH_BYTES // max(32 * n_free, 1)))
+def batch_size(n_free: int, cells: int | None = None) -> int:
+    """Fields re-solved in one batch on a map of ``n_free`` free cells among ``cells``
+    grid cells (``n_free`` when not given): :data:`MAX_BATCH`, fewer on large maps (the batch's work
+    arrays take 16 bytes per free cell and field for the solve, and 16 per grid cell
+    and field for the outputs; at most :data:`BATCH_BYTES`)."""
+    per_field = 16 * max(int(n_free), 0) + 16 * max(int(cells if cells is not None else n_free), 0)
+    return max(1, min(MAX_BATCH, BATCH_BYTES // max(per_field, 1)))

@@ -121,3 +121,48 @@ def test_batches_of_other_sizes_and_after_updates_reuse_the_work_arrays_and_stay
     assert r.factor.n == p.factor.n - 5
     check(r, goals[4:8])
     assert len(seen) == 5 and len(set(seen)) == 1, "a batch reallocated the work arrays"
+
+
+@pytest.mark.parametrize("case", ["plain", "two_rooms", "maze"])
+def test_certificates_of_a_batch_equal_the_single_kernel_on_the_same_outputs(case):
+    """The batch's certificates (four right-hand sides per pass, planner._multisolve) are
+    those :func:`_kernels.residual_padded` gives each column's own outputs, bit for bit:
+    plain fields, exact zeros in another component in some lanes only (two_rooms: goals
+    on both sides of a wall), and fields far below double range (a maze: cells near
+    underflow, taken in extended range by the single kernel); batches of 1 to 9 (the
+    last group of four part empty) and a goal twice."""
+    from mu_service.planner import _kernels as K
+    from mu_service.planner import _multisolve
+
+    occ = {"plain": random_obstacles(50, 60, 0.2, seed=4), "two_rooms": two_rooms(60),
+           "maze": maze(40, 1, seed=5)}[case]
+    p = Planner(occ, mode="double") if case == "maze" else Planner(occ)
+    h, w = p.shape
+    free = p.free
+    grid = (p.shape, np.flatnonzero(~free).astype(np.int64), np.flatnonzero(~np.pad(free, 1)).astype(np.int64),
+            p.moves, p.level, p.dlut, p._free_rows, p._free_cols)
+    goals = goals_of(occ, 9, seed=7)
+    for batch in (goals[:1], goals[:3], goals[:4] + goals[1:2], goals):
+        src = [p._free_index(*g) for g in batch]
+        out = list(_multisolve.solve_many(p.factor, src, p._pos, p._pos_pad, grid, p.weights))
+        n, R = p.factor.n, len(batch)
+        wk = _multisolve._local.work
+        XM, XE, UP = wk[3][:n * R].reshape(n, R), wk[4][:n * R].reshape(n, R), wk[8]
+        for r, (g, (log_mu, residual)) in enumerate(zip(batch, out)):
+            gmask = np.zeros(p.shape, dtype=bool)
+            gmask[g] = True
+            ref = K.residual_padded(log_mu, np.ascontiguousarray(UP[r // 4, :, r % 4]).reshape(h + 2, w + 2), p.moves,
+                                    p.level, p.dlut, gmask, p._pos_pad, np.ascontiguousarray(XM[:, r]),
+                                    np.ascontiguousarray(XE[:, r]), p._free_rows, p._free_cols, *p.weights)
+            assert residual == ref, (case, R, r)
+            assert residual < 1e-9
+            assert_same_field(Field_of(log_mu, g), p.field(g))
+
+
+def Field_of(log_mu, g):
+    """The parts of a Field that assert_same_field compares."""
+    from types import SimpleNamespace
+
+    gmask = np.zeros(log_mu.shape, dtype=bool)
+    gmask[g] = True
+    return SimpleNamespace(log_mu=log_mu, goals=(g,), goal_mask=gmask)

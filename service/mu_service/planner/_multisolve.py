@@ -4,7 +4,7 @@ A single goal's solve (:meth:`.supernodal.SupernodalFactor.solve_into`) is a spa
 forward pass from the goal's node to the root, then a full backward pass
 ``L^T x = z`` over every front.  The backward pass reads the whole factor for one
 right-hand side, so it is bound by memory bandwidth (about 25 ms for the 77 MB factor
-of a 512² map).  :func:`solve_many_into` runs the backward pass for ``R`` goals at
+of a 512² map).  :func:`solve_many` runs the backward pass for ``R`` goals at
 once: each front's block is read once and applied to ``R`` columns (the inner loop
 runs over the right-hand sides, contiguous in memory).  Most of the factor's entries
 are in small fronts (a 512² map: 58% in fronts of fewer than 1024 entries), so the
@@ -19,6 +19,17 @@ term by term per right-hand side with the single solve's kernel.  Only the order
 the additions in a front's dot products differs (the single solve's vectorized
 ``_dot`` reassociates), so the fields agree to rounding and carry their own residual
 certificates.
+
+The outputs and the certificates are batched too (:func:`_output_many`,
+:func:`_residual_many`): one pass over the positions writes every column's log μ and
+u, the u of four columns interleaved, and one pass over the free cells per four
+columns forms each cell's ratio s/u in all four, with their extremes in registers.
+Each value is the one the single kernels give each column alone
+(:func:`._solves._output_pos`, :func:`._kernels.residual_padded`), bit for bit (tested):
+the same expressions, and where a column has a cell near or below underflow, that
+column's certificate is the single kernel's, in extended range.  A 512² batch of 16:
+2.4 ms a field for the transpose and the outputs before, and 1.8-2.1 for the
+certificates; now 2.3 and 1.25 (the log of every cell is most of the outputs).
 """
 
 from __future__ import annotations
@@ -30,9 +41,10 @@ from typing import Any, Callable, Iterator, Sequence
 import numpy as np
 from numba import njit
 
-from ._solves import _P2N, _SAFE, _ZE, _add_aligned, _backward_node_ext, _output_pos, _put
+from ._kernels import _log_residual_at, residual_padded
+from ._solves import _P2N, _SAFE, _ZE, _add_aligned, _backward_node_ext, _logmu_of, _put
 
-__all__ = ["solve_many_into"]
+__all__ = ["solve_many"]
 
 
 @njit(cache=True, nogil=True)
@@ -261,40 +273,34 @@ def _backward_multi(node_ptr, ring_ptr, rpos, Lb, XM, XE, tl, xc, mx):
 _local = threading.local()
 
 
-def _scratch(n: int, R: int) -> tuple[np.ndarray, ...]:
+def _scratch(n: int, R: int, h: int, w: int) -> tuple[np.ndarray, ...]:
     """Per-thread work arrays (reused: their pages are touched once, not per batch):
-    (XM, XE) position-major (n, R), zero; their transposes (R, n); one (xm, xe) zero.
+    (XM, XE) position-major (n, R), zero; one (xm, xe) zero; the outputs' log μ
+    (R, h, w) and u on the padded grid, four right-hand sides interleaved
+    (ceil(R / 4), (h + 2) (w + 2), 4).
 
-    They are C-contiguous views of flat buffers with room for a few more unknowns and
-    for the largest batch seen, so that batches of another size, and the same map after
+    XM and XE are C-contiguous views of flat buffers with room for a few more unknowns
+    and right-hand sides than asked: batches of another size, and the same map after
     an update (a few unknowns more or fewer), reuse them: new buffers of this size cost
     first-touch page faults (1024² batches of 8 after each update: 87-93 ms a field with
     new buffers, 72-78 ms reused; bench/refresh_batches.py).  A map of less than half the
-    room gets new, smaller ones."""
-    w = getattr(_local, "work", None)
-    if w is None or n > w[0] or R > w[1] or n < w[0] // 2:
+    room, or of another shape, gets new ones."""
+    wk = getattr(_local, "work", None)
+    if wk is None or n > wk[0] or R > wk[1] or n < wk[0] // 2 or (h, w) != wk[2]:
         n_cap = n + max(1024, n >> 8)
-        r_cap = max(R, w[1] if w is not None else 0)
+        r_cap = max(R, wk[1] if wk is not None else 0)
         _local.work = None  # the old ones go first
         size = n_cap * r_cap
-        w = (n_cap, r_cap, np.empty(size), np.empty(size, dtype=np.int64), np.empty(size),
-             np.empty(size, dtype=np.int64), np.zeros(n_cap), np.full(n_cap, _ZE, dtype=np.int64))
-        _local.work = w
-    _n_cap, _r_cap, bm, be, bmt, bet, xm, xe = w
+        wk = (n_cap, r_cap, (h, w), np.empty(size), np.empty(size, dtype=np.int64), np.zeros(n_cap),
+              np.full(n_cap, _ZE, dtype=np.int64), np.empty((r_cap, h, w)),
+              np.empty(((r_cap + 3) // 4, (h + 2) * (w + 2), 4)))
+        _local.work = wk
+    _n_cap, r_cap, _hw, bm, be, xm, xe, logmu, up = wk
     XM, XE = bm[:n * R].reshape(n, R), be[:n * R].reshape(n, R)
     XM.fill(0.0)
     XE.fill(_ZE)
     # xm, xe: zero everywhere between batches (the forward passes' entries are moved out)
-    return XM, XE, bmt[:n * R].reshape(R, n), bet[:n * R].reshape(R, n), xm[:n], xe[:n]
-
-
-@njit(cache=True, nogil=True)
-def _transpose(XM, XE, XMt, XEt):
-    n, R = XM.shape
-    for p in range(n):
-        for r in range(R):
-            XMt[r, p] = XM[p, r]
-            XEt[r, p] = XE[p, r]
+    return XM, XE, xm[:n], xe[:n], logmu, up
 
 
 @njit(cache=True, nogil=True)
@@ -310,15 +316,183 @@ def _move_path(path, npath, node_ptr, xm, xe, XM, XE, r):
             xe[p] = _ZE
 
 
-def solve_many_into(factor: Any, sources: Sequence[int], pos: np.ndarray, posu: np.ndarray,
-                    u: np.ndarray) -> Iterator[Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]]:
+@njit(cache=True, nogil=True)
+def _output_many(XM, XE, ps, pos, posu, blocked, blocked_pad, LOGMU, UP, under):
+    """Every column's log μ (``LOGMU[r]``, the grid flat) and u (``UP[r // 4, :, r % 4]``,
+    the padded grid flat, four columns interleaved) in one pass over the positions,
+    each value the single solve's (:func:`._solves._output_pos` of that column, goal
+    included: log μ 0, u 1).  ``blocked``/``blocked_pad``: the grid's blocked cells and
+    the padded grid's blocked cells and padding (log μ -inf, u 0: the buffers are
+    reused).  The lanes of the last group beyond the R columns are set to 1 (their
+    certificates are not used).  ``under[r]``: column r has a cell whose u underflows
+    to 0 though its log μ is finite (else u = 0 exactly where log μ = -inf)."""
+    n, R = XM.shape
+    LM = LOGMU.reshape(LOGMU.shape[0], -1)
+    mg = np.empty(R)
+    eg = np.empty(R, dtype=np.int64)
+    lmg = np.empty(R)
+    for r in range(R):
+        mg[r] = XM[ps[r], r]
+        eg[r] = XE[ps[r], r]
+        lmg[r] = math.log(mg[r])
+        under[r] = False
+    for r in range(R, 4 * ((R + 3) // 4)):
+        UP[r >> 2, :, r & 3] = 1.0
+    for t in range(len(blocked)):
+        for r in range(R):
+            LM[r, blocked[t]] = -np.inf
+    for t in range(len(blocked_pad)):
+        for r in range(R):
+            UP[r >> 2, blocked_pad[t], r & 3] = 0.0
+    for k in range(n):
+        pk = pos[k]
+        qk = posu[k]
+        for r in range(R):
+            m = XM[k, r]
+            LM[r, pk] = _logmu_of(m, XE[k, r], eg[r], lmg[r])
+            if m == 0.0:
+                UP[r >> 2, qk, r & 3] = 0.0
+                continue
+            e = XE[k, r] - eg[r]
+            if e >= 0:
+                UP[r >> 2, qk, r & 3] = math.ldexp(m / mg[r], e)
+            elif e > -1100:
+                UP[r >> 2, qk, r & 3] = (m / mg[r]) * _P2N[-e]
+            else:
+                UP[r >> 2, qk, r & 3] = 0.0
+                under[r] = True
+    for r in range(R):
+        LM[r, pos[ps[r]]] = 0.0
+        UP[r >> 2, posu[ps[r]], r & 3] = 1.0
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _sums(U, i, W2, ln, b0, b1, b2, b3, b4, b5, b6, b7, dl, ws, wd):
+    """(sum_j w_j u_j, d_i u_i) of lane ``ln`` at padded index i, as
+    :func:`._kernels.residual_padded` forms them."""
+    ui = U[i, ln] * dl
+    s = (ws * (b0 * U[i - W2, ln] + b1 * U[i + 1, ln] + b2 * U[i + W2, ln] + b3 * U[i - 1, ln])
+         + wd * (b4 * U[i - W2 + 1, ln] + b5 * U[i + W2 + 1, ln] + b6 * U[i + W2 - 1, ln] + b7 * U[i - W2 - 1, ln]))
+    return s, ui
+
+
+@njit(cache=True, nogil=True, inline="always", error_model="numpy")
+def _lane_ratio(s, ui, counted, zeros_exact):
+    """(ratio, taken) of one lane at one cell, branch-free: s/u where both are above
+    1e-290 (as :func:`._kernels.residual_padded`); 1 (leaves both extremes) where not
+    ``counted`` (the lane's goal, a lane beyond R), and at u = 0 with a neighbour sum
+    of 0 where ``zeros_exact`` (the exact rule's 0 there); else 1 and not taken (the
+    lane-by-lane pass takes it)."""
+    plain = (ui > 1e-290) & (s > 1e-290) & counted
+    zero = (ui == 0.0) & (s == 0.0) & zeros_exact
+    num = s if plain else 1.0
+    den = ui if plain else 1.0
+    return num / den, plain | zero | (not counted)
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _residual_many(UP, LOGMU, R, gpad, under, moves, level, dlut, row_ptr, cols, ws, wd, res, full):
+    """The residual certificates of the first ``R`` columns of :func:`_output_many`'s
+    outputs, four columns per pass over the free cells (their extremes in registers,
+    one test for the four where all are plain), each the value
+    :func:`._kernels.residual_padded` gives that column alone (the same ratio s/u of
+    each cell, the same extremes), or ``full[r]`` set where that column has a cell near
+    or below underflow: its certificate is then :func:`~._kernels.residual_padded`'s
+    (which takes those cells in extended range; the caller runs it).  ``gpad[r]``: the
+    padded index of column r's goal (skipped, as the goal mask; -1 beyond R).
+    ``under``: :func:`_output_many`'s; in a group of four columns without it, a cell
+    at u = 0 with every neighbour at 0 in all four (another component) is taken at
+    once: the exact rule's 0 (its log μ and its neighbours' are -inf)."""
+    h, w = LOGMU.shape[1], LOGMU.shape[2]
+    W2 = w + 2
+    for r in range(R):
+        full[r] = False
+        res[r] = 0.0
+    x = np.ones(4)
+    mn = np.ones(4)
+    for g in range((R + 3) // 4):
+        U = UP[g]
+        g0, g1, g2, g3 = gpad[4 * g], gpad[4 * g + 1], gpad[4 * g + 2], gpad[4 * g + 3]
+        z0, z1, z2, z3 = (not under[4 * g], not under[4 * g + 1], not under[4 * g + 2], not under[4 * g + 3])
+        # the lanes beyond R (the last group's) are left out
+        a1, a2, a3 = 4 * g + 1 < R, 4 * g + 2 < R, 4 * g + 3 < R
+        nslow = 0
+        x0 = x1 = x2 = x3 = 1.0
+        n0 = n1 = n2 = n3 = 1.0
+        for rr in range(h):
+            for t in range(row_ptr[rr], row_ptr[rr + 1]):
+                c = cols[t]
+                mv = moves[rr, c]
+                dl = dlut[level[rr, c]]
+                i = (rr + 1) * W2 + c + 1
+                b0 = float(mv & 1)
+                b1 = float((mv >> 1) & 1)
+                b2 = float((mv >> 2) & 1)
+                b3 = float((mv >> 3) & 1)
+                b4 = float((mv >> 4) & 1)
+                b5 = float((mv >> 5) & 1)
+                b6 = float((mv >> 6) & 1)
+                b7 = float((mv >> 7) & 1)
+                s0, u0 = _sums(U, i, W2, 0, b0, b1, b2, b3, b4, b5, b6, b7, dl, ws, wd)
+                s1, u1 = _sums(U, i, W2, 1, b0, b1, b2, b3, b4, b5, b6, b7, dl, ws, wd)
+                s2, u2 = _sums(U, i, W2, 2, b0, b1, b2, b3, b4, b5, b6, b7, dl, ws, wd)
+                s3, u3 = _sums(U, i, W2, 3, b0, b1, b2, b3, b4, b5, b6, b7, dl, ws, wd)
+                q0, k0 = _lane_ratio(s0, u0, i != g0, z0)
+                q1, k1 = _lane_ratio(s1, u1, (i != g1) & a1, z1)
+                q2, k2 = _lane_ratio(s2, u2, (i != g2) & a2, z2)
+                q3, k3 = _lane_ratio(s3, u3, (i != g3) & a3, z3)
+                x0 = max(x0, q0)
+                x1 = max(x1, q1)
+                x2 = max(x2, q2)
+                x3 = max(x3, q3)
+                n0 = min(n0, q0)
+                n1 = min(n1, q1)
+                n2 = min(n2, q2)
+                n3 = min(n3, q3)
+                nslow += 4 - (k0 + k1 + k2 + k3)  # counted only: a store here slows the pass 3x
+        x[0], x[1], x[2], x[3] = x0, x1, x2, x3
+        mn[0], mn[1], mn[2], mn[3] = n0, n1, n2, n3
+        if nslow:  # cells at u = 0 or near underflow in some lane: again, lane by lane
+            zs = (z0, z1, z2, z3)
+            for rr in range(h):
+                for t in range(row_ptr[rr], row_ptr[rr + 1]):
+                    c = cols[t]
+                    i = (rr + 1) * W2 + c + 1
+                    mv = moves[rr, c]
+                    dl = dlut[level[rr, c]]
+                    for ln in range(4):
+                        r = 4 * g + ln
+                        if r >= R or i == gpad[r] or full[r]:
+                            continue
+                        s, ui = _sums(U, i, W2, ln, float(mv & 1), float((mv >> 1) & 1), float((mv >> 2) & 1),
+                                      float((mv >> 3) & 1), float((mv >> 4) & 1), float((mv >> 5) & 1),
+                                      float((mv >> 6) & 1), float((mv >> 7) & 1), dl, ws, wd)
+                        if (ui > 1e-290 and s > 1e-290) or (zs[ln] and ui == 0.0 and s == 0.0):
+                            continue  # taken by the pass
+                        if LOGMU[r, rr, c] == -np.inf:  # u = 0: fine only if every neighbour is 0 too
+                            res[r] = max(res[r], _log_residual_at(LOGMU[r], moves, rr, c, ws, wd, dl))
+                        else:
+                            full[r] = True
+        for ln in range(4):
+            r = 4 * g + ln
+            if r < R:
+                if mn[ln] == 0.0 or x[ln] == np.inf:
+                    res[r] = np.inf
+                else:
+                    res[r] = max(res[r], math.log(x[ln]), -math.log(mn[ln]))
+
+
+def solve_many(factor: Any, sources: Sequence[int], pos: np.ndarray, posu: np.ndarray, grid: Any,
+               weights: tuple[float, float]) -> Iterator[tuple[np.ndarray, float]]:
     """The single-cell goals ``sources`` (free-cell indices) of a supernodal ``factor``,
-    solved together.  Yields, per source in order, a function that writes that
-    column's ``log mu`` to the given flat array and ``u`` to ``u`` (through ``pos``
-    and ``posu``, as :meth:`~.supernodal.SupernodalFactor.solve_into` of that one
-    source does) and returns its position-indexed mantissas and exponents
-    ``(xm, xe)`` for the residual certificate (valid until the next one is called:
-    ``u`` and the work arrays are reused)."""
+    solved together: yields, per source in order, its ``log mu`` (a new (h, w) array)
+    and its residual certificate, each the single solve's
+    (:meth:`~.supernodal.SupernodalFactor.solve_into` of that one source, and
+    :func:`~._kernels.residual_padded`) to rounding.  ``pos``/``posu``: each position's
+    flat index in the grid and in the one-cell padded grid; ``grid``: the planner's
+    (shape, blocked cells, blocked padded cells, moves, level, dlut, free
+    rows' pointers, free columns) for the outputs and certificates."""
+    shape, blocked, blocked_pad, moves, level, dlut, row_ptr, cols = grid
     src = np.asarray(sources, dtype=np.int64)
     if src.ndim != 1 or src.size == 0:
         raise ValueError("at least one source is required")
@@ -326,8 +500,9 @@ def solve_many_into(factor: Any, sources: Sequence[int], pos: np.ndarray, posu: 
         raise ValueError(f"source index out of range 0..{factor.n - 1}")
     R = int(src.size)
     n = int(factor.n)
+    h, w = shape
     ps = factor.iperm[src]
-    XM, XE, XMt, XEt, xm, xe = _scratch(n, R)
+    XM, XE, xm, xe, LOGMU, UP = _scratch(n, R, h, w)
     for r in range(R):
         # the sparse forward pass of each goal, as the single solve's, one column at a time
         path, npath = factor._forward(int(ps[r]), xm, xe)
@@ -335,11 +510,22 @@ def solve_many_into(factor: Any, sources: Sequence[int], pos: np.ndarray, posu: 
     mx = int(max(np.diff(factor.node_ptr).max(initial=1), np.diff(factor.ring_ptr).max(initial=1)))
     factor.redone = _backward_multi(factor.node_ptr, factor.ring_ptr, factor.rpos, factor.Lb, XM, XE,
                                     factor._tl(), factor._xc(), mx)
-    _transpose(XM, XE, XMt, XEt)
+    under = np.zeros(4 * ((R + 3) // 4), dtype=np.bool_)
+    _output_many(XM, XE, ps, pos, posu, blocked, blocked_pad, LOGMU, UP, under)
+    gpad = np.full(4 * ((R + 3) // 4), -1, dtype=np.int64)
+    gpad[:R] = posu[ps]
+    res = np.empty(R)
+    full = np.zeros(R, dtype=np.bool_)
+    _residual_many(UP, LOGMU, R, gpad, under, moves, level, dlut, row_ptr, cols, weights[0], weights[1], res, full)
     for r in range(R):
-        def write(logmu: np.ndarray, r: int = r) -> tuple[np.ndarray, np.ndarray]:
-            g = int(ps[r])
-            xm_r, xe_r = XMt[r], XEt[r]
-            _output_pos(xm_r, xe_r, float(xm_r[g]), int(xe_r[g]), pos, logmu, posu, u)
-            return xm_r, xe_r
-        yield write
+        log_mu = np.empty(shape)
+        np.copyto(log_mu, LOGMU[r])
+        residual = float(res[r])
+        if full[r]:  # cells near or below underflow: the single solve's certificate, in extended range
+            gmask = np.zeros(shape, dtype=np.bool_)
+            gmask.reshape(-1)[pos[ps[r]]] = True
+            u = np.ascontiguousarray(UP[r // 4, :, r % 4]).reshape(h + 2, w + 2)
+            residual = float(residual_padded(log_mu, u, moves, level, dlut, gmask, posu,
+                                             np.ascontiguousarray(XM[:, r]), np.ascontiguousarray(XE[:, r]),
+                                             row_ptr, cols, *weights))
+        yield log_mu, residual

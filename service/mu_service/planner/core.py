@@ -534,31 +534,26 @@ class Planner:
             for g in cells:
                 yield self.field(g)
             return
-        from ._multisolve import solve_many_into
+        from ._multisolve import solve_many
 
         t0 = time.perf_counter()
-        h, w = self.shape
-        # u on the padded grid, from _field's pool (each solve writes every free cell)
-        with self._upads_lock:
-            scratch = self._upads.pop() if self._upads else None
-        if scratch is None:
-            scratch = [np.zeros((h + 2, w + 2)), None, None]
-        upad = scratch[0]
-        try:
-            for g, solved in zip(cells, solve_many_into(factor, [self._free_index(*g) for g in cells], self._pos,
-                                                        self._pos_pad, upad.reshape(-1))):
-                log_mu = np.full(self.shape, -np.inf)
-                xm, xe = solved(log_mu.reshape(-1))  # writes log mu and u
-                gmask = np.zeros(self.shape, dtype=bool)
-                gmask[g] = True
-                f = self._certify([g], gmask, log_mu, upad, xm, xe, "extended", factor, t0)
-                if factor.kind == "double" and not (f.residual <= 1e-9
-                                                    or f.residual <= residual_tolerance(f.log_mu)):
-                    f = self.field(g)
-                yield f
-        finally:
-            with self._upads_lock:
-                self._upads.append(scratch)
+        free = self.free
+        # the blocked cells of the grid and of the padded grid (padding included): the
+        # batch's reused output buffers are set there
+        grid = (self.shape, np.flatnonzero(~free).astype(np.int64),
+                np.flatnonzero(~np.pad(free, 1)).astype(np.int64), self.moves, self.level, self.dlut,
+                self._free_rows, self._free_cols)
+        for g, (log_mu, residual) in zip(cells, solve_many(factor, [self._free_index(*g) for g in cells], self._pos,
+                                                           self._pos_pad, grid, self.weights)):
+            gmask = np.zeros(self.shape, dtype=bool)
+            gmask[g] = True
+            log_mu.setflags(write=False)
+            gmask.setflags(write=False)
+            f = Field(log_mu=log_mu, goals=(g,), residual=residual, seconds=time.perf_counter() - t0,
+                      method=f"{factor.kind}-factor/extended-substitution", goal_mask=gmask)
+            if factor.kind == "double" and not (f.residual <= 1e-9 or f.residual <= residual_tolerance(f.log_mu)):
+                f = self.field(g)
+            yield f
 
     def _field(self, goals: list[Cell], factor: Factorization, t0: float) -> Field:
         h, w = self.shape
