@@ -52,8 +52,12 @@ INSTALL_HISTORY = 1024
 DEFAULT_STALE_MS = 5000.0
 STALE_MS_FREE_CELLS = 200_000
 MAX_DEFAULT_STALE_MS = 60_000.0
-#: the most fields one refresh batch solves, and the most memory its work arrays take
-MAX_BATCH = 16
+#: the most fields one refresh batch solves, and the most memory its work arrays take.
+#: A batch's fields come out together at its end, so a field is as stale as the time
+#: between its batches plus its batch's own time: batches of 8 instead of 16 cost 5-8%
+#: more per field and halve the second term (512², 4 Hz: field staleness p50 230-340 ms
+#: against 320-360, p99 670-970 against 660-970; bench/results/loadtest.md)
+MAX_BATCH = 8
 BATCH_BYTES = 256 << 20
 
 
