@@ -71,13 +71,13 @@ from mu_schemas import (
     packb,
 )
 from mu_schemas import limits
-from mu_service import _hot, plantrace
+from mu_service import _hot, plantrace, reports
 from mu_service.applier import apply_one, budget_details
 from mu_service.budget import Budget, baseline_now, build_planner
 from mu_service.cache import CacheTimeout, FieldCache, LazyFields
 from mu_service.checks import check_cells, footprint_goals, to_cell
 from mu_service.fastplan import plan_fast
-from mu_service.refresh import DEFAULT_STALE_MS, CachedField, Refresher, StalenessBounds, StaleWindow, family_of
+from mu_service.refresh import CachedField, Refresher, StalenessBounds, StaleWindow, family_of
 from mu_service.responses import Response, ServiceError, error_bytes, field_png
 from mu_service.slot import MapSlot
 from mu_service.stats import Stats
@@ -403,13 +403,13 @@ class Engine:
         try:
             if kind == "status":
                 decode(StatusRequest, payload, allow_empty=True)
-                return self._status()
+                return reports.status(self)
             slot = self._slot(map_name)
             if kind == "plan":
                 return self._plan(slot, decode(PlanRequest, payload), arrived)
             if kind == "info":
                 decode(InfoRequest, payload, allow_empty=True)
-                return self._info(slot, staged)
+                return reports.map_info(self, slot, staged)
             if kind == "field":
                 return self._field(slot, decode(FieldRequest, payload), arrived)
             if kind == "validate":
@@ -420,7 +420,7 @@ class Engine:
                 return validate_reply(self, slot, req, arrived)
             if kind == "grid":
                 decode(GridRequest, payload, allow_empty=True)
-                return self.grid_bytes(slot, staged)
+                return reports.grid_bytes(slot, staged)
         except DecodeError as exc:
             raise ServiceError(exc.code, exc.message, exc.details) from None
         raise ServiceError(ErrorCode.INVALID_REQUEST, f"unknown request kind {kind!r}")
@@ -726,73 +726,6 @@ class Engine:
             "data": data, "residual": float(field.residual), "cache_hit": bool(hit),
             "timings": {"queued_ms": (started - arrived) * 1e3, "solve_ms": solve_ms,
                         "total_ms": (time.monotonic() - arrived) * 1e3},
-        })
-
-    def _info(self, slot: MapSlot, staged: bool = False) -> bytes:
-        with slot.lock:
-            grid, version, ready = slot.grid, slot.version, slot.ready_version
-            if staged:  # a replica's view: persisted versions are never rolled back
-                grid, version = slot.staged_grid, slot.staged_version
-        h, w = grid.shape
-        return packb({
-            "protocol": PROTOCOL_VERSION, "name": slot.name, "width": int(w), "height": int(h),
-            "resolution": float(grid.resolution), "origin": [float(v) for v in grid.origin],
-            "version": version, "ready_version": ready, "n_free": int(grid.n_free),
-            "free_space_hash": grid.free_space_hash(), "source": str(grid.source or ""),
-            "memory": self.budget.map_report(slot.name),
-            "corners": slot.corners, "cost_weight": float(slot.cost_weight), "cost_hash": grid.cost_hash(),
-        })
-
-    def grid_bytes(self, slot: MapSlot, staged: bool = False) -> bytes:
-        """The MapGrid of the newest version (with ``staged``, the newest persisted one:
-        the replicas' catch-up payload)."""
-        with slot.lock:
-            grid, version = (slot.staged_grid, slot.staged_version) if staged else (slot.grid, slot.version)
-        occ = np.ascontiguousarray(grid.occupied, dtype=bool)
-        h, w = occ.shape
-        return packb({
-            "protocol": PROTOCOL_VERSION, "map": slot.name, "version": version, "height": int(h),
-            "width": int(w), "resolution": float(grid.resolution), "origin": [float(v) for v in grid.origin],
-            "occupied": np.packbits(occ.reshape(-1)).tobytes(), "free_space_hash": grid.free_space_hash(),
-            "cost": None if grid.cost is None else np.ascontiguousarray(grid.cost, dtype=np.uint8).tobytes(),
-            "cost_hash": grid.cost_hash(),
-        })
-
-    def _status(self) -> bytes:
-        cs = self.cache.stats()
-        depth, capacity, workers, busy = self.queue_info()
-        maps = []
-        for slot in self.maps.values():
-            with slot.lock:
-                grid, version, ready, planner, applied = (slot.grid, slot.version, slot.ready_version,
-                                                          slot.planner, slot.updates_applied)
-                refactorizations, absorbed, absorbed_max = (slot.refactorizations, slot.versions_absorbed,
-                                                            slot.absorbed_max)
-                staged, unfactorized = slot.staged_version, slot.installed_unfactorized
-            h, w = grid.shape
-            maps.append({"name": slot.name, "version": version, "ready_version": ready,
-                         "height": int(h), "width": int(w), "n_free": int(grid.n_free),
-                         "factor_seconds": float(getattr(planner, "factor_seconds", 0.0)),
-                         "factor_bytes": int(getattr(planner, "nbytes", 0)),
-                         "updates_applied": applied, "memory": self.budget.map_report(slot.name),
-                         "refactorizations": refactorizations, "versions_absorbed": absorbed,
-                         "absorbed_max": absorbed_max, "staged_version": staged,
-                         "installed_unfactorized": unfactorized, "max_stale_ms": self.bounds.ms_for(slot)})
-        return packb({
-            "protocol": PROTOCOL_VERSION, "instance": self.instance,
-            "uptime_s": time.monotonic() - self.started, "maps": maps,
-            "cache": {"entries": cs.entries, "bytes": cs.bytes, "capacity_bytes": cs.capacity_bytes,
-                      "hits": cs.hits, "misses": cs.misses, "coalesced": cs.coalesced,
-                      "computed": cs.computed, "evictions": cs.evictions, "hit_rate": cs.hit_rate},
-            "queue": {"depth": depth, "capacity": capacity, "workers": workers, "busy": busy},
-            "requests": self.stats.counts(), "latency_ms": self.stats.latency(),
-            "memory": self.budget.report(),
-            "freshness": {"max_stale_versions": self.bounds.max_versions,
-                          "max_stale_ms": self.bounds.max_ms if self.bounds.max_ms is not None else
-                          max([m["max_stale_ms"] for m in maps], default=DEFAULT_STALE_MS),
-                          "max_stale_ms_by_size": self.bounds.max_ms is None,
-                          "ack_wait_ms": self.ack_wait_ms,
-                          **self.refresher.status(), **self.staleness.summary(), "lazy_plans": self.lazy_fields.plans},
         })
 
     # ------------------------------------------------------------- updates

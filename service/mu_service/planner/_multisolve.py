@@ -36,7 +36,7 @@ from __future__ import annotations
 
 import math
 import threading
-from typing import Any, Callable, Iterator, Sequence
+from typing import Any, Iterator, Sequence
 
 import numpy as np
 from numba import njit
