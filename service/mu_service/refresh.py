@@ -54,7 +54,7 @@ STALE_MS_FREE_CELLS = 200_000
 MAX_DEFAULT_STALE_MS = 60_000.0
 #: the most fields one refresh batch solves, and the most memory its work arrays take.
 #: A batch's fields come out together at its end, so a field is as stale as the time
-#: between its batches plus its batch's own time: batches of 8 instead of 16 cost 5-8%
+#: between its batches plus its batch's own time: batches of 8 instead of 16 cost 5-12 %
 #: more per field and halve the second term (512², 4 Hz: field staleness p50 230-340 ms
 #: against 320-360, p99 670-970 against 660-970; bench/results/loadtest.md)
 MAX_BATCH = 8
@@ -435,8 +435,8 @@ def _batchable(fam: Hashable) -> bool:
 
 def batch_size(n_free: int, cells: int | None = None) -> int:
     """Fields re-solved in one batch on a map of ``n_free`` free cells among ``cells``
-    grid cells (``n_free`` when not given): :data:`MAX_BATCH`, fewer on large maps (the batch's work
-    arrays take 16 bytes per free cell and field for the solve, and 16 per grid cell
-    and field for the outputs; at most :data:`BATCH_BYTES`)."""
+    grid cells (``n_free`` when not given): :data:`MAX_BATCH`, fewer on large maps
+    (the batch's work arrays take 16 bytes per free cell and field for the solve, and
+    16 per grid cell and field for the outputs; at most :data:`BATCH_BYTES`)."""
     per_field = 16 * max(int(n_free), 0) + 16 * max(int(cells if cells is not None else n_free), 0)
     return max(1, min(MAX_BATCH, BATCH_BYTES // max(per_field, 1)))

@@ -166,3 +166,49 @@ def Field_of(log_mu, g):
     gmask = np.zeros(log_mu.shape, dtype=bool)
     gmask[g] = True
     return SimpleNamespace(log_mu=log_mu, goals=(g,), goal_mask=gmask)
+
+
+def test_the_batch_certificate_fails_a_broken_field_as_the_single_kernel_does():
+    """A certificate must be able to fail: in one column of a batch's outputs, a cell
+    set to u = 0 (log μ -inf) beside cells above 0, or a cell's u scaled by 1.5, gives
+    that column the certificate :func:`_kernels.residual_padded` gives the same broken
+    outputs (inf; about log 1.5), and leaves the other columns' as they were."""
+    from mu_service.planner import _kernels as K
+    from mu_service.planner import _multisolve
+
+    occ = random_obstacles(40, 50, 0.2, seed=8)
+    p = Planner(occ)
+    h, w = p.shape
+    free = p.free
+    grid = (p.shape, np.flatnonzero(~free).astype(np.int64), np.flatnonzero(~np.pad(free, 1)).astype(np.int64),
+            p.moves, p.level, p.dlut, p._free_rows, p._free_cols)
+    goals = goals_of(occ, 6, seed=9)
+    src = [p._free_index(*g) for g in goals]
+    clean = [res for _lm, res in _multisolve.solve_many(p.factor, src, p._pos, p._pos_pad, grid, p.weights)]
+    n, R = p.factor.n, len(goals)
+    wk = _multisolve._local.work
+    XM, XE, LOGMU, UP = wk[3][:n * R].reshape(n, R), wk[4][:n * R].reshape(n, R), wk[7], wk[8]
+    gpad = np.full(8, -1, dtype=np.int64)
+    gpad[:R] = p._pos_pad[p.factor.iperm[src]]
+    # a free cell with a free neighbour, not a goal, reached by the fields
+    cell = next(tuple(map(int, c)) for c in np.argwhere(free) if tuple(c) not in goals and p.moves[tuple(c)]
+                and all(np.isfinite(LOGMU[r][tuple(c)]) for r in range(R)))
+    i = (cell[0] + 1) * (w + 2) + cell[1] + 1
+    for r, (u_new, lm_new) in ((2, (0.0, -np.inf)), (4, (None, None))):
+        saved = UP[r // 4, i, r % 4], LOGMU[r][cell]
+        if u_new is None:
+            u_new, lm_new = saved[0] * 1.5, saved[1] + np.log(1.5)
+        UP[r // 4, i, r % 4], LOGMU[r][cell] = u_new, lm_new
+        res, full = np.empty(R), np.zeros(R, dtype=bool)
+        _multisolve._residual_many(UP, LOGMU, R, gpad, p.moves, p.level, p.dlut, p._free_rows, p._free_cols,
+                                   *p.weights, res, full)
+        gmask = np.zeros(p.shape, dtype=bool)
+        gmask[goals[r]] = True
+        ref = K.residual_padded(np.ascontiguousarray(LOGMU[r]),
+                                np.ascontiguousarray(UP[r // 4, :, r % 4]).reshape(h + 2, w + 2), p.moves, p.level,
+                                p.dlut, gmask, p._pos_pad, np.ascontiguousarray(XM[:, r]),
+                                np.ascontiguousarray(XE[:, r]), p._free_rows, p._free_cols, *p.weights)
+        assert not full.any()
+        assert res[r] == ref and res[r] > 0.3, (r, res[r], ref)
+        assert all(res[k] == clean[k] for k in range(R) if k != r)
+        UP[r // 4, i, r % 4], LOGMU[r][cell] = saved

@@ -317,15 +317,14 @@ def _move_path(path, npath, node_ptr, xm, xe, XM, XE, r):
 
 
 @njit(cache=True, nogil=True)
-def _output_many(XM, XE, ps, pos, posu, blocked, blocked_pad, LOGMU, UP, under):
+def _output_many(XM, XE, ps, pos, posu, blocked, blocked_pad, LOGMU, UP):
     """Every column's log μ (``LOGMU[r]``, the grid flat) and u (``UP[r // 4, :, r % 4]``,
     the padded grid flat, four columns interleaved) in one pass over the positions,
     each value the single solve's (:func:`._solves._output_pos` of that column, goal
     included: log μ 0, u 1).  ``blocked``/``blocked_pad``: the grid's blocked cells and
     the padded grid's blocked cells and padding (log μ -inf, u 0: the buffers are
     reused).  The lanes of the last group beyond the R columns are set to 1 (their
-    certificates are not used).  ``under[r]``: column r has a cell whose u underflows
-    to 0 though its log μ is finite (else u = 0 exactly where log μ = -inf)."""
+    certificates are not used)."""
     n, R = XM.shape
     LM = LOGMU.reshape(LOGMU.shape[0], -1)
     mg = np.empty(R)
@@ -335,7 +334,6 @@ def _output_many(XM, XE, ps, pos, posu, blocked, blocked_pad, LOGMU, UP, under):
         mg[r] = XM[ps[r], r]
         eg[r] = XE[ps[r], r]
         lmg[r] = math.log(mg[r])
-        under[r] = False
     for r in range(R, 4 * ((R + 3) // 4)):
         UP[r >> 2, :, r & 3] = 1.0
     for t in range(len(blocked)):
@@ -360,7 +358,6 @@ def _output_many(XM, XE, ps, pos, posu, blocked, blocked_pad, LOGMU, UP, under):
                 UP[r >> 2, qk, r & 3] = (m / mg[r]) * _P2N[-e]
             else:
                 UP[r >> 2, qk, r & 3] = 0.0
-                under[r] = True
     for r in range(R):
         LM[r, pos[ps[r]]] = 0.0
         UP[r >> 2, posu[ps[r]], r & 3] = 1.0
@@ -377,21 +374,21 @@ def _sums(U, i, W2, ln, b0, b1, b2, b3, b4, b5, b6, b7, dl, ws, wd):
 
 
 @njit(cache=True, nogil=True, inline="always", error_model="numpy")
-def _lane_ratio(s, ui, counted, zeros_exact):
+def _lane_ratio(s, ui, counted):
     """(ratio, taken) of one lane at one cell, branch-free: s/u where both are above
     1e-290 (as :func:`._kernels.residual_padded`); 1 (leaves both extremes) where not
     ``counted`` (the lane's goal, a lane beyond R), and at u = 0 with a neighbour sum
-    of 0 where ``zeros_exact`` (the exact rule's 0 there); else 1 and not taken (the
-    lane-by-lane pass takes it)."""
+    of 0 (see :func:`_residual_many`); else 1 and not taken (the lane-by-lane pass
+    takes it)."""
     plain = (ui > 1e-290) & (s > 1e-290) & counted
-    zero = (ui == 0.0) & (s == 0.0) & zeros_exact
+    zero = (ui == 0.0) & (s == 0.0)
     num = s if plain else 1.0
     den = ui if plain else 1.0
     return num / den, plain | zero | (not counted)
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def _residual_many(UP, LOGMU, R, gpad, under, moves, level, dlut, row_ptr, cols, ws, wd, res, full):
+def _residual_many(UP, LOGMU, R, gpad, moves, level, dlut, row_ptr, cols, ws, wd, res, full):
     """The residual certificates of the first ``R`` columns of :func:`_output_many`'s
     outputs, four columns per pass over the free cells (their extremes in registers,
     one test for the four where all are plain), each the value
@@ -400,9 +397,12 @@ def _residual_many(UP, LOGMU, R, gpad, under, moves, level, dlut, row_ptr, cols,
     or below underflow: its certificate is then :func:`~._kernels.residual_padded`'s
     (which takes those cells in extended range; the caller runs it).  ``gpad[r]``: the
     padded index of column r's goal (skipped, as the goal mask; -1 beyond R).
-    ``under``: :func:`_output_many`'s; in a group of four columns without it, a cell
-    at u = 0 with every neighbour at 0 in all four (another component) is taken at
-    once: the exact rule's 0 (its log μ and its neighbours' are -inf)."""
+
+    A cell at u = 0 whose neighbour sum is 0 too (another component) is taken at once:
+    the exact rule's 0, where its log μ and its neighbours' are -inf.  Where u only
+    underflowed to 0 (log μ finite), that column's component also has a cell at u = 0
+    next to one above it (on the way to the goal, at u = 1): a cell neither plain nor
+    zero, so the column's certificate is ``full``, and this shortcut never reaches it."""
     h, w = LOGMU.shape[1], LOGMU.shape[2]
     W2 = w + 2
     for r in range(R):
@@ -413,7 +413,6 @@ def _residual_many(UP, LOGMU, R, gpad, under, moves, level, dlut, row_ptr, cols,
     for g in range((R + 3) // 4):
         U = UP[g]
         g0, g1, g2, g3 = gpad[4 * g], gpad[4 * g + 1], gpad[4 * g + 2], gpad[4 * g + 3]
-        z0, z1, z2, z3 = (not under[4 * g], not under[4 * g + 1], not under[4 * g + 2], not under[4 * g + 3])
         # the lanes beyond R (the last group's) are left out
         a1, a2, a3 = 4 * g + 1 < R, 4 * g + 2 < R, 4 * g + 3 < R
         nslow = 0
@@ -437,10 +436,10 @@ def _residual_many(UP, LOGMU, R, gpad, under, moves, level, dlut, row_ptr, cols,
                 s1, u1 = _sums(U, i, W2, 1, b0, b1, b2, b3, b4, b5, b6, b7, dl, ws, wd)
                 s2, u2 = _sums(U, i, W2, 2, b0, b1, b2, b3, b4, b5, b6, b7, dl, ws, wd)
                 s3, u3 = _sums(U, i, W2, 3, b0, b1, b2, b3, b4, b5, b6, b7, dl, ws, wd)
-                q0, k0 = _lane_ratio(s0, u0, i != g0, z0)
-                q1, k1 = _lane_ratio(s1, u1, (i != g1) & a1, z1)
-                q2, k2 = _lane_ratio(s2, u2, (i != g2) & a2, z2)
-                q3, k3 = _lane_ratio(s3, u3, (i != g3) & a3, z3)
+                q0, k0 = _lane_ratio(s0, u0, i != g0)
+                q1, k1 = _lane_ratio(s1, u1, (i != g1) & a1)
+                q2, k2 = _lane_ratio(s2, u2, (i != g2) & a2)
+                q3, k3 = _lane_ratio(s3, u3, (i != g3) & a3)
                 x0 = max(x0, q0)
                 x1 = max(x1, q1)
                 x2 = max(x2, q2)
@@ -453,7 +452,6 @@ def _residual_many(UP, LOGMU, R, gpad, under, moves, level, dlut, row_ptr, cols,
         x[0], x[1], x[2], x[3] = x0, x1, x2, x3
         mn[0], mn[1], mn[2], mn[3] = n0, n1, n2, n3
         if nslow:  # cells at u = 0 or near underflow in some lane: again, lane by lane
-            zs = (z0, z1, z2, z3)
             for rr in range(h):
                 for t in range(row_ptr[rr], row_ptr[rr + 1]):
                     c = cols[t]
@@ -467,7 +465,7 @@ def _residual_many(UP, LOGMU, R, gpad, under, moves, level, dlut, row_ptr, cols,
                         s, ui = _sums(U, i, W2, ln, float(mv & 1), float((mv >> 1) & 1), float((mv >> 2) & 1),
                                       float((mv >> 3) & 1), float((mv >> 4) & 1), float((mv >> 5) & 1),
                                       float((mv >> 6) & 1), float((mv >> 7) & 1), dl, ws, wd)
-                        if (ui > 1e-290 and s > 1e-290) or (zs[ln] and ui == 0.0 and s == 0.0):
+                        if (ui > 1e-290 and s > 1e-290) or (ui == 0.0 and s == 0.0):
                             continue  # taken by the pass
                         if LOGMU[r, rr, c] == -np.inf:  # u = 0: fine only if every neighbour is 0 too
                             res[r] = max(res[r], _log_residual_at(LOGMU[r], moves, rr, c, ws, wd, dl))
@@ -510,13 +508,12 @@ def solve_many(factor: Any, sources: Sequence[int], pos: np.ndarray, posu: np.nd
     mx = int(max(np.diff(factor.node_ptr).max(initial=1), np.diff(factor.ring_ptr).max(initial=1)))
     factor.redone = _backward_multi(factor.node_ptr, factor.ring_ptr, factor.rpos, factor.Lb, XM, XE,
                                     factor._tl(), factor._xc(), mx)
-    under = np.zeros(4 * ((R + 3) // 4), dtype=np.bool_)
-    _output_many(XM, XE, ps, pos, posu, blocked, blocked_pad, LOGMU, UP, under)
+    _output_many(XM, XE, ps, pos, posu, blocked, blocked_pad, LOGMU, UP)
     gpad = np.full(4 * ((R + 3) // 4), -1, dtype=np.int64)
     gpad[:R] = posu[ps]
     res = np.empty(R)
     full = np.zeros(R, dtype=np.bool_)
-    _residual_many(UP, LOGMU, R, gpad, under, moves, level, dlut, row_ptr, cols, weights[0], weights[1], res, full)
+    _residual_many(UP, LOGMU, R, gpad, moves, level, dlut, row_ptr, cols, weights[0], weights[1], res, full)
     for r in range(R):
         log_mu = np.empty(shape)
         np.copyto(log_mu, LOGMU[r])

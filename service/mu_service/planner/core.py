@@ -547,10 +547,7 @@ class Planner:
                                                            self._pos_pad, grid, self.weights)):
             gmask = np.zeros(self.shape, dtype=bool)
             gmask[g] = True
-            log_mu.setflags(write=False)
-            gmask.setflags(write=False)
-            f = Field(log_mu=log_mu, goals=(g,), residual=residual, seconds=time.perf_counter() - t0,
-                      method=f"{factor.kind}-factor/extended-substitution", goal_mask=gmask)
+            f = _sealed_field([g], gmask, log_mu, residual, "extended", factor, t0)
             if factor.kind == "double" and not (f.residual <= 1e-9 or f.residual <= residual_tolerance(f.log_mu)):
                 f = self.field(g)
             yield f
@@ -608,16 +605,7 @@ class Planner:
             upad[r + 1, c + 1] = 1.0
         residual = float(K.residual_padded(log_mu, upad, self.moves, self.level, self.dlut, gmask, self._pos_pad,
                                             xm, xe, self._free_rows, self._free_cols, *self.weights))
-        log_mu.setflags(write=False)
-        gmask.setflags(write=False)
-        return Field(
-            log_mu=log_mu,
-            goals=tuple(goals),
-            residual=residual,
-            seconds=time.perf_counter() - t0,
-            method=f"{factor.kind}-factor/{how}-substitution",
-            goal_mask=gmask,
-        )
+        return _sealed_field(goals, gmask, log_mu, residual, how, factor, t0)
 
     def field_double(self, goal: Cell) -> np.ndarray:
         """Plain double-precision μ-normalised field ``u`` (for comparison only)."""
@@ -657,6 +645,15 @@ class Planner:
     def _goal_text(field: Field) -> str:
         g = field.goals
         return str(g[0]) if len(g) == 1 else f"set of {len(g)} cells"
+
+
+def _sealed_field(goals: Sequence[Cell], gmask: np.ndarray, log_mu: np.ndarray, residual: float, how: str,
+                  factor: Any, t0: float) -> Field:
+    """The Field of a solve's outputs and certificate, its arrays made read-only."""
+    log_mu.setflags(write=False)
+    gmask.setflags(write=False)
+    return Field(log_mu=log_mu, goals=tuple(goals), residual=residual, seconds=time.perf_counter() - t0,
+                 method=f"{factor.kind}-factor/{how}-substitution", goal_mask=gmask)
 
 
 __all__ = ["Planner", "Cell"]
