@@ -1,14 +1,33 @@
-"""For benches that measure another checkout beside this one (``--against ROOT``): a
-child process on a checkout's packages, and a checkout's label."""
+"""For benches that measure another checkout beside this one (``--against ROOT``): their
+common arguments, a child process on a checkout's packages, and a checkout's label."""
 
 from __future__ import annotations
 
+import argparse
 import json
 import os
 import subprocess
 import sys
 from pathlib import Path
 from typing import Any
+
+
+def side_by_side_parser(doc: str, default_map: Path) -> argparse.ArgumentParser:
+    """A bench's parser with the side-by-side arguments: ``--against ROOT``, ``--map``
+    (default ``default_map``) and ``--out FILE``; the bench adds its own."""
+    ap = argparse.ArgumentParser(description=doc.splitlines()[0])
+    ap.add_argument("--against", type=Path, help="another checkout, measured beside this one")
+    ap.add_argument("--map", type=Path, default=default_map)
+    ap.add_argument("--out", type=Path, help="append the table to this markdown file")
+    return ap
+
+
+def map_missing(path: Path) -> bool:
+    """True (and says so on stderr) when the bench's map is not there."""
+    if path.exists():
+        return False
+    print(f"{path} not found (the Moving AI maps of ../shared)", file=sys.stderr)
+    return True
 
 
 def run_child(root: Path, code: str, *args: str, timeout: float | None = None) -> Any:

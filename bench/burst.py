@@ -22,15 +22,13 @@ the refresh running beside a burst costs its plans.
 
 from __future__ import annotations
 
-import argparse
 import os
 import platform
 import statistics
-import sys
 import time
 from pathlib import Path
 
-from _checkouts import git_head, run_child
+from _checkouts import git_head, map_missing, run_child, side_by_side_parser
 
 ROOT = Path(__file__).resolve().parents[1]
 SHARED = next((d for d in (ROOT.parent / "shared", Path("/work/shared")) if d.exists()), ROOT.parent / "shared")
@@ -118,22 +116,18 @@ def seeds_of(text: str) -> list[int]:
 
 
 def main() -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--against", type=Path, help="another checkout, measured beside this one")
+    ap = side_by_side_parser(__doc__, MAPS / "Berlin_0_512.map")
     ap.add_argument("--seeds", default="1-8", help="seeds, as A-B (default 1-8)")
     ap.add_argument("--rounds", type=int, default=2, help="runs of every seed and case (default 2)")
     ap.add_argument("--no-bound", action="store_true", help="leave out the case without refresh")
-    ap.add_argument("--map", type=Path, default=MAPS / "Berlin_0_512.map")
-    ap.add_argument("--out", type=Path, help="append the table to this markdown file")
     args = ap.parse_args()
-    if not args.map.exists():
-        print(f"{args.map} not found (the Moving AI maps of ../shared)", file=sys.stderr)
+    if map_missing(args.map):
         return 2
     cases = [(f"this ({git_head(ROOT)})", ROOT, True)]
     if args.against:
         cases.append((f"against ({git_head(args.against.resolve())})", args.against.resolve(), True))
     if not args.no_bound:
-        cases.append((f"this, without refresh", ROOT, False))
+        cases.append(("this, without refresh", ROOT, False))
     seeds = seeds_of(args.seeds)
     load0 = os.getloadavg()[0]
     got: dict[str, list[dict[str, float]]] = {label: [] for label, _r, _f in cases}

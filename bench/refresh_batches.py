@@ -20,14 +20,12 @@ size.  Run it under ``flock -x /tmp/quiet.lock`` for figures that are committed.
 
 from __future__ import annotations
 
-import argparse
 import os
 import platform
-import sys
 import time
 from pathlib import Path
 
-from _checkouts import git_head, run_child
+from _checkouts import git_head, map_missing, run_child, side_by_side_parser
 
 ROOT = Path(__file__).resolve().parents[1]
 SHARED = next((d for d in (ROOT.parent / "shared", Path("/work/shared")) if d.exists()), ROOT.parent / "shared")
@@ -90,14 +88,10 @@ def measure(root: Path, n: int, path: Path) -> dict[str, float]:
 
 
 def main() -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--against", type=Path, help="another checkout, measured beside this one")
+    ap = side_by_side_parser(__doc__, MAPS / "Berlin_0_512.map")
     ap.add_argument("--sizes", default="512,1024")
-    ap.add_argument("--map", type=Path, default=MAPS / "Berlin_0_512.map")
-    ap.add_argument("--out", type=Path, help="append the table to this markdown file")
     args = ap.parse_args()
-    if not args.map.exists():
-        print(f"{args.map} not found (the Moving AI maps of ../shared)", file=sys.stderr)
+    if map_missing(args.map):
         return 2
     roots = [("this", ROOT)] + ([("against", args.against.resolve())] if args.against else [])
     names = {label: f"{label} ({git_head(r)})" for label, r in roots}
