@@ -42,7 +42,7 @@ import numpy as np
 from numba import njit
 
 from ._kernels import _log_residual_at, residual_padded
-from ._solves import _P2N, _SAFE, _ZE, _add_aligned, _backward_node_ext, _logmu_of, _put
+from ._solves import _P2N, _SAFE, _ZE, _add_aligned, _backward_node_ext, _logmu_of, _put, _u_of
 
 __all__ = ["solve_many"]
 
@@ -348,19 +348,17 @@ def _output_many(XM, XE, ps, pos, posu, blocked, blocked_pad, LOGMU, UP):
         for r in range(R):
             m = XM[k, r]
             LM[r, pk] = _logmu_of(m, XE[k, r], eg[r], lmg[r])
-            if m == 0.0:
-                UP[r >> 2, qk, r & 3] = 0.0
-                continue
-            e = XE[k, r] - eg[r]
-            if e >= 0:
-                UP[r >> 2, qk, r & 3] = math.ldexp(m / mg[r], e)
-            elif e > -1100:
-                UP[r >> 2, qk, r & 3] = (m / mg[r]) * _P2N[-e]
-            else:
-                UP[r >> 2, qk, r & 3] = 0.0
+            UP[r >> 2, qk, r & 3] = _u_of(m, XE[k, r], mg[r], eg[r])
     for r in range(R):
         LM[r, pos[ps[r]]] = 0.0
         UP[r >> 2, posu[ps[r]], r & 3] = 1.0
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _move_bits(mv):
+    """The eight moves of a move mask (:func:`.operator.move_mask`) as 0.0 / 1.0."""
+    return (float(mv & 1), float((mv >> 1) & 1), float((mv >> 2) & 1), float((mv >> 3) & 1),
+            float((mv >> 4) & 1), float((mv >> 5) & 1), float((mv >> 6) & 1), float((mv >> 7) & 1))
 
 
 @njit(cache=True, nogil=True, inline="always")
@@ -424,14 +422,7 @@ def _residual_many(UP, LOGMU, R, gpad, moves, level, dlut, row_ptr, cols, ws, wd
                 mv = moves[rr, c]
                 dl = dlut[level[rr, c]]
                 i = (rr + 1) * W2 + c + 1
-                b0 = float(mv & 1)
-                b1 = float((mv >> 1) & 1)
-                b2 = float((mv >> 2) & 1)
-                b3 = float((mv >> 3) & 1)
-                b4 = float((mv >> 4) & 1)
-                b5 = float((mv >> 5) & 1)
-                b6 = float((mv >> 6) & 1)
-                b7 = float((mv >> 7) & 1)
+                b0, b1, b2, b3, b4, b5, b6, b7 = _move_bits(mv)
                 s0, u0 = _sums(U, i, W2, 0, b0, b1, b2, b3, b4, b5, b6, b7, dl, ws, wd)
                 s1, u1 = _sums(U, i, W2, 1, b0, b1, b2, b3, b4, b5, b6, b7, dl, ws, wd)
                 s2, u2 = _sums(U, i, W2, 2, b0, b1, b2, b3, b4, b5, b6, b7, dl, ws, wd)
@@ -456,15 +447,13 @@ def _residual_many(UP, LOGMU, R, gpad, moves, level, dlut, row_ptr, cols, ws, wd
                 for t in range(row_ptr[rr], row_ptr[rr + 1]):
                     c = cols[t]
                     i = (rr + 1) * W2 + c + 1
-                    mv = moves[rr, c]
+                    b0, b1, b2, b3, b4, b5, b6, b7 = _move_bits(moves[rr, c])
                     dl = dlut[level[rr, c]]
                     for ln in range(4):
                         r = 4 * g + ln
                         if r >= R or i == gpad[r] or full[r]:
                             continue
-                        s, ui = _sums(U, i, W2, ln, float(mv & 1), float((mv >> 1) & 1), float((mv >> 2) & 1),
-                                      float((mv >> 3) & 1), float((mv >> 4) & 1), float((mv >> 5) & 1),
-                                      float((mv >> 6) & 1), float((mv >> 7) & 1), dl, ws, wd)
+                        s, ui = _sums(U, i, W2, ln, b0, b1, b2, b3, b4, b5, b6, b7, dl, ws, wd)
                         if (ui > 1e-290 and s > 1e-290) or (ui == 0.0 and s == 0.0):
                             continue  # taken by the pass
                         if LOGMU[r, rr, c] == -np.inf:  # u = 0: fine only if every neighbour is 0 too

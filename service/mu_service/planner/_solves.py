@@ -478,22 +478,28 @@ def _logmu_of(m, xe, eg, lmg):
     return math.log(m) - lmg + (xe - eg) * _LN2
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _u_of(m, xe, mg, eg):
+    """u (μ normalised to the goal's) of an unknown with mantissa m and exponent xe,
+    the goal's being ``mg * 2**eg``; 0 below double range (the one expression of the
+    single and the batched outputs)."""
+    if m == 0.0:
+        return 0.0
+    e = xe - eg
+    if e >= 0:
+        return math.ldexp(m / mg, e)
+    if e > -1100:
+        return (m / mg) * _P2N[-e]
+    return 0.0
+
+
 @njit(cache=True, nogil=True)
 def _output_pos(Xm, Xe, mg, eg, pos, logmu_flat, posu, u_flat):
     lmg = math.log(mg)
     for k in range(len(Xm)):
         m = Xm[k]
         logmu_flat[pos[k]] = _logmu_of(m, Xe[k], eg, lmg)
-        if m == 0.0:
-            u_flat[posu[k]] = 0.0
-            continue
-        e = Xe[k] - eg
-        if e >= 0:
-            u_flat[posu[k]] = math.ldexp(m / mg, e)
-        elif e > -1100:
-            u_flat[posu[k]] = (m / mg) * _P2N[-e]
-        else:
-            u_flat[posu[k]] = 0.0
+        u_flat[posu[k]] = _u_of(m, Xe[k], mg, eg)
 
 
 @njit(cache=True, nogil=True)
