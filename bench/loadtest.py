@@ -85,7 +85,8 @@ def start_service(name: str, path: Path, log: Path, extra: list[str] | None = No
 
 
 def run_one(ep: str, name: str, robots: int, duration: float, update_rate: float, out: Path,
-            rate: float = 0.0, goals: int = 8, grid_file: Path | None = None, pipeline: int = 1) -> dict[str, Any]:
+            rate: float = 0.0, goals: int = 8, grid_file: Path | None = None, pipeline: int = 1,
+            obstacles: str = "sensed") -> dict[str, Any]:
     args = [sys.executable, "-m", "mu_client.loadtest", "--map", name, "--robots", str(robots),
             "--duration", str(duration), "--goals", str(goals), "--json", str(out), "--connect", ep, "--quiet",
             "--timeout", "10"]
@@ -97,6 +98,8 @@ def run_one(ep: str, name: str, robots: int, duration: float, update_rate: float
         args += ["--update-rate", str(update_rate)]
         if pipeline > 1:
             args += ["--update-pipeline", str(pipeline)]
+        if obstacles != "sensed":
+            args += ["--obstacles", obstacles]
     r = subprocess.run(args, cwd=ROOT, capture_output=True, text=True, timeout=duration + 300)
     if not out.exists():
         raise SystemExit(f"loadtest failed ({r.returncode}):\n{r.stdout}\n{r.stderr}")
@@ -194,6 +197,7 @@ def dyn_row(rep: dict[str, Any], load: tuple[float, float],
         "urgent": svc.get("urgent_refreshed"),
         "updates": rep["updates"]["applied"] if rep["updates"] else 0,
         "placed": rep["updates"]["placed"] if rep["updates"] else None,
+        "obstacles": (rep["updates"] or {}).get("obstacles", "sensed"),
         "errors": rep["errors"], "invalid": rep["invalid_plans"], "ok": rep["exit_status"] == 0,
         "load": list(load), "cores": list(cores),
     }
@@ -272,7 +276,7 @@ def dynamic(args: argparse.Namespace) -> int:
                 svc0, gen0, t0 = _proc_cpu_s(proc.pid), _children_cpu_s(), time.monotonic()
                 rep = run_one(ep, name, args.dyn_robots, args.duration, upd, tmp / f"{name}-{upd:g}.json",
                               rate=args.dyn_rate, goals=args.dyn_goals, grid_file=path,
-                              pipeline=args.update_pipeline)
+                              pipeline=args.update_pipeline, obstacles=args.obstacles)
                 wall, svc1 = time.monotonic() - t0, _proc_cpu_s(proc.pid)
                 cores = (None if svc0 is None or svc1 is None else (svc1 - svc0) / wall,
                          (_children_cpu_s() - gen0) / wall)
@@ -349,6 +353,9 @@ def main() -> int:
     p.add_argument("--update-pipeline", type=int, default=1, metavar="N",
                    help="--dynamic: mu-loadtest's updates in flight at once (default 1: each acknowledged "
                         "before the next; see mu-loadtest --update-pipeline)")
+    p.add_argument("--obstacles", choices=("sensed", "routes"), default="sensed",
+                   help="--dynamic: where mu-loadtest places obstacles (see mu-loadtest --obstacles; "
+                        "'routes': the same obstacles in every run, for comparing two checkouts)")
     p.add_argument("--paced-rate", type=float, default=30.0,
                    help="also run the largest fleet at this rate per robot (default 30 Hz: 3,000 plans/s offered)")
     p.add_argument("--big-update-rate", type=float, default=0.5,

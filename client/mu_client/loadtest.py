@@ -151,6 +151,12 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     p.add_argument("--cut-fraction", type=float, default=0.25, metavar="F",
                    help="share of obstacles placed on a robot's recent path (the others appear 1-3 cells "
                         "beside one; default 0.25)")
+    p.add_argument("--obstacles", choices=("sensed", "routes"), default="sensed",
+                   help="where obstacles appear: 'sensed' (default): on and beside the paths robots "
+                        "received lately, as a robot's sensor would see them (which paths, so which "
+                        "obstacles, depends on timing); 'routes': on and beside a fixed set of routes "
+                        "robots drive (plans to the stations on the initial map, chosen by --seed), "
+                        "so that two runs with one seed place the same obstacles")
     p.add_argument("--processes", type=int, default=0,
                    help="worker processes (default: half the CPU count, at least 2)")
     p.add_argument("--grid-file", help="start from this map file's grid instead of the service's (default: "
@@ -421,7 +427,8 @@ class Updater:
 
     def __init__(self, client: PlannerClient, map: str, history: VersionHistory, rate: float,
                  stations: Sequence[tuple[int, int]], size: int, max_obstacles: int, seed: int,
-                 inboxes: Sequence[Any], cut_fraction: float = 0.25, pipeline: int = 1) -> None:
+                 inboxes: Sequence[Any], cut_fraction: float = 0.25, pipeline: int = 1,
+                 routes: Sequence[Sequence[tuple[int, int]]] | None = None) -> None:
         self.client = client
         #: updates in flight at once (1: each acknowledged before the next is sent)
         self.pipeline = max(1, int(pipeline))
@@ -433,9 +440,14 @@ class Updater:
         #: appear next to them, as a robot's sensor would see them, and a share
         #: ``cut_fraction`` on them (cutting a path in use)
         self.paths: collections.deque[Sequence[tuple[int, int]]] = collections.deque(maxlen=32)
+        #: fixed routes (``--obstacles routes``): obstacles go on and beside these instead
+        #: of the robots' recent paths, the same ones in every run of a seed
+        self.routes = [list(r) for r in routes] if routes is not None else None
         self.cut_fraction = cut_fraction
         #: obstacles placed on a recent path / beside one / anywhere (before any path came)
         self.placed = {"cut": 0, "near": 0, "random": 0}
+        #: the first obstacles placed (their cells), in order, for the report
+        self.first_placed: list[list[tuple[int, int]]] = []
         self._kind = "random"
         self.map = map
         self.history = history
@@ -480,7 +492,7 @@ class Updater:
                 if cells:
                     if self.apply(cells, []):
                         self.outstanding.append(cells)
-                        self.placed[self._kind] += 1
+                        self._placed(self._kind, cells)
             else:
                 cells = self.outstanding[0]
                 if self.apply([], cells):
@@ -562,7 +574,7 @@ class Updater:
             if ack.free_space_hash != expected_hash:
                 self.hash_mismatches += 1
             if kind:
-                self.placed[kind] += 1
+                self._placed(kind, occupy)
             self._record(ack.version, occupy, free)
 
     def cleanup(self) -> None:
@@ -572,7 +584,7 @@ class Updater:
             self.outstanding.pop(0)
 
     def _new_obstacle(self) -> list[tuple[int, int]]:
-        paths = list(self.paths)
+        paths = self.routes if self.routes is not None else list(self.paths)
         if paths:
             cells = self._sensed_obstacle(self.rng.choice(paths))
             if cells:
@@ -682,8 +694,40 @@ class Updater:
     def _count(self, name: str) -> None:
         self.failed[name] = self.failed.get(name, 0) + 1
 
+    def _placed(self, kind: str, cells: list[tuple[int, int]]) -> None:
+        self.placed[kind] += 1
+        if len(self.first_placed) < FIRST_PLACED:
+            self.first_placed.append(list(cells))
+
 
 # -------------------------------------------------------------------- main
+#: fixed routes of ``--obstacles routes``
+ROUTES = 64
+#: obstacles the report lists (their cells, in the order they were placed)
+FIRST_PLACED = 16
+
+
+def _routes(client: PlannerClient, map: str, region: np.ndarray, stations: Sequence[tuple[int, int]],
+            seed: int) -> list[list[tuple[int, int]]]:
+    """:data:`ROUTES` paths robots drive, for ``--obstacles routes``: plans on the current
+    map from cells of ``region`` (half of them stations) to stations, the pairs chosen by
+    ``seed`` alone, so that two runs of one seed get the same routes (plans are
+    deterministic) and so the same obstacles."""
+    rng = random.Random(seed ^ 0x2075)
+    pairs = []
+    for _ in range(ROUTES):
+        goal = stations[rng.randrange(len(stations))]
+        start = (stations[rng.randrange(len(stations))] if rng.random() < 0.5
+                 else tuple(int(v) for v in region[rng.randrange(len(region))]))
+        if start != goal:
+            pairs.append((map, start, goal))
+    plans = client.plan_many(pairs, return_exceptions=True)
+    routes = [list(p.cells) for p in plans if not isinstance(p, BaseException) and len(p.cells) >= 3]
+    if not routes:
+        raise SystemExit(f"mu-loadtest: none of {len(pairs)} route plans on map {map!r} succeeded")
+    return routes
+
+
 def _largest_region(occupied: np.ndarray) -> np.ndarray:
     from scipy import ndimage  # type: ignore[import-untyped, unused-ignore]
 
@@ -831,8 +875,10 @@ def run(args: argparse.Namespace) -> tuple[dict[str, Any], int]:
                 raise SystemExit(f"mu-loadtest: worker {msg[1].wid} failed: {msg[1].fatal}")
         updater = None
         if args.update_rate > 0:
+            routes = _routes(client, args.map, region, stations, args.seed) if args.obstacles == "routes" else None
             updater = Updater(client, args.map, history, args.update_rate, stations, args.obstacle_size,
-                              args.max_obstacles, args.seed, inboxes, args.cut_fraction, args.update_pipeline)
+                              args.max_obstacles, args.seed, inboxes, args.cut_fraction, args.update_pipeline,
+                              routes)
         status0 = _map_status(client, args.map)
         t0 = time.time() + 0.2
         for box in inboxes:
@@ -945,7 +991,9 @@ def run(args: argparse.Namespace) -> tuple[dict[str, Any], int]:
         "versions": {"first": v0, "last_checked": history.latest, "final": final_info.version},
         "updates": None if updater is None else {
             "applied": updater.applied, "failed": updater.failed, "hash_mismatches": updater.hash_mismatches,
-            "tracking_lost": updater.lost, "placed": dict(updater.placed), "pipeline": updater.pipeline},
+            "tracking_lost": updater.lost, "placed": dict(updater.placed), "pipeline": updater.pipeline,
+            "obstacles": "sensed" if updater.routes is None else "routes",
+            "first_placed": [[list(rc) for rc in cells] for cells in updater.first_placed]},
         "worker_failures": fatal + ([f"{missing} worker(s) sent no result"] if missing else []),
     }
     failed = (invalid > 0 or unexpected > 0 or unverified > 0 or bool(report["worker_failures"])
