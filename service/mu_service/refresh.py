@@ -15,8 +15,10 @@ module decides which older fields may still be used and keeps them fresh:
 * :class:`Refresher`: one background thread for every map of an engine.  It re-solves
   cached fields on their map's newest factorized version: first those whose ascent
   just crossed a newly blocked cell, then those past half a bound (oldest first), then
-  by requests (counts with a half-life) times time behind: the most requested first,
-  and none starves.  It spends at most
+  by time behind times a weight of requests (counts with a half-life) that saturates
+  (:func:`demand_weight`): among the fields a fleet keeps asking for, the oldest first
+  (which bounds the time between two refreshes of each: the staleness its plans see),
+  and a field asked for only now and then after them; none starves.  It spends at most
   ``cpu_share`` of one core (it sleeps in proportion to the CPU time each solve took),
   so that the rest is left to plans.  Fields nobody asked for lately are left to age
   out of the cache.
@@ -42,7 +44,8 @@ if TYPE_CHECKING:
     from mu_service.engine import Engine
     from mu_service.slot import MapSlot
 
-__all__ = ["CachedField", "StalenessBounds", "StaleWindow", "Refresher", "default_stale_ms", "family_of"]
+__all__ = ["CachedField", "StalenessBounds", "StaleWindow", "Refresher", "default_stale_ms", "demand_weight",
+           "family_of"]
 
 log = logging.getLogger("mu_service")
 
@@ -59,6 +62,10 @@ MAX_DEFAULT_STALE_MS = 60_000.0
 #: against 320-360, p99 670-970 against 660-970; bench/results/loadtest.md)
 MAX_BATCH = 8
 BATCH_BYTES = 256 << 20
+#: requests (counts with a half-life) at which a field's refresh priority is half that
+#: of a field asked for all the time (:func:`demand_weight`): one request every 4 s
+#: or so, with the default half-life of 10 s, counts about 4
+DEMAND_HALF = 4.0
 
 
 def family_of(key: Hashable) -> tuple[Hashable, int]:
@@ -85,6 +92,20 @@ class CachedField:
     @property
     def nbytes(self) -> int:
         return int(self.field.nbytes)
+
+
+def demand_weight(demand: float) -> float:
+    """The weight of a field's requests (a count with a half-life) in its refresh
+    priority, which is this times its time behind: ``demand / (demand + DEMAND_HALF)``.
+    It saturates: fields asked for often (a fleet's goal stations, hundreds of requests
+    per half-life) weigh nearly the same, so they are refreshed oldest first, each at
+    about the same interval, and the staleness of their plans stays bounded by that
+    interval.  Weighing by the raw count instead refreshed a goal asked for 10 % less
+    about 10 % less often: at 512², 4 Hz, the intervals spread from 0.54 s (median) to
+    1.2 s (p99), and the field staleness of plans with them (bench/results/loadtest.md).
+    A field asked for now and then weighs less and waits longer."""
+    d = max(0.0, float(demand))
+    return d / (d + DEMAND_HALF)
 
 
 def default_stale_ms(n_free: int) -> float:
@@ -315,10 +336,10 @@ class Refresher:
                 continue  # nobody asks for it: let it age out of the cache
             used = bounds.used(slot, v, slot.version, now)
             _vb, ms = bounds.behind(slot, v, slot.version, now)
-            # past half a bound: oldest first; else requests x time behind (the most
-            # requested first, and none starves)
+            # past half a bound: oldest first; else time behind, weighted by requests
+            # (saturating: among often requested fields the oldest first; none starves)
             due = used >= 0.5
-            score = (int(urgent), int(due), -float(v) if due else demand * (1.0 + min(ms, 1e12)))
+            score = (int(urgent), int(due), -float(v) if due else demand_weight(demand) * (1.0 + min(ms, 1e12)))
             ranked.append((score, (slot, fam, key)))
         if not ranked:
             return []

@@ -492,6 +492,47 @@ def test_refresh_order_invalid_fields_at_once_then_the_most_requested(cave, cave
         e.close()
 
 
+def test_often_requested_fields_are_refreshed_oldest_first(cave, cave_planner):
+    """Among fields a fleet keeps asking for, the one behind for longer goes first, even
+    when another is asked for a thousand times more (its weight saturates,
+    ``demand_weight``): so each goal of a fleet is refreshed at about the same interval,
+    which bounds the staleness of its plans."""
+    import time
+
+    from mu_service.refresh import DEMAND_HALF, demand_weight
+
+    assert demand_weight(0.0) == 0.0 and demand_weight(DEMAND_HALF) == 0.5
+    assert demand_weight(1.0) < demand_weight(30.0) < demand_weight(30_000.0) < 1.0
+    assert demand_weight(30_000.0) / demand_weight(300.0) < 1.02
+    e = Engine(cache_mb=16, refresh_cpu=0.0, max_stale_ms=1e9)
+    try:
+        e.add_map("cave", cave, planner=cave_planner)
+        pairs: list = []
+        for a, g in reachable_pairs(cave, cave_planner, 12, seed=72, min_steps=15):
+            if all(g != h for _b, h in pairs):
+                pairs.append((a, g))
+        (a1, g1), (a2, g2) = pairs[:2]
+        paths = [ok(plan(e, a, g)).cells for a, g in pairs[:1]]
+        fam = {g: ("cave", (g,), 0.0, "uniform") for g in (g1, g2)}
+        ack = update(e, set_occupied=[list(off_paths(cave, paths, random.Random(6)))])
+        wait_factor(e, ack.version)
+        assert ok(plan(e, a2, g2)).field_version == 1  # g2's first field: version 1's
+        paths.append(ok(plan(e, a1, g1)).cells)
+        time.sleep(0.3)
+        ack = update(e, set_occupied=[list(off_paths(cave, paths, random.Random(7)))])
+        wait_factor(e, ack.version)
+        time.sleep(0.05)
+        r = e.refresher
+        for _ in range(30_000):
+            r.demand(fam[g2])
+        for _ in range(30):
+            r.demand(fam[g1])
+        # g1's field (version 0) was superseded 0.3 s before g2's (version 1)
+        assert [job[1] for job in r._next()] == [fam[g1], fam[g2]]
+    finally:
+        e.close()
+
+
 # ------------------------------------------------------------- over Zenoh
 @pytest.mark.parametrize("refresh", ["0.5", "0"])
 def test_racing_plans_and_acknowledged_updates(fresh_hub, cave, cave_planner, refresh):
