@@ -185,6 +185,13 @@ def _backward_multi(node_ptr, ring_ptr, rpos, Lb, XM, XE, tl, xc, mx):
     e1R = np.empty(mx, dtype=np.int64)
     nn = len(node_ptr) - 1
     redone = 0
+    # each front's block is first copied here, in one forward sweep: its columns are
+    # solved last first, which the hardware prefetcher follows worse than the copy
+    # (a 512² batch of 8: 55.6 against 60.7 ms for the whole pass, the same bits)
+    big = 0
+    for j in range(nn):
+        big = max(big, len(Lb[j]))
+    Lbuf = np.empty(big)
     for j in range(nn - 1, -1, -1):
         p0 = node_ptr[j]
         k = node_ptr[j + 1] - p0
@@ -193,7 +200,6 @@ def _backward_multi(node_ptr, ring_ptr, rpos, Lb, XM, XE, tl, xc, mx):
         q0 = ring_ptr[j]
         b = ring_ptr[j + 1] - q0
         m = k + b
-        Lx = Lb[j]
         for r in range(R):
             E[r] = _ZE
         for t in range(b):
@@ -228,6 +234,9 @@ def _backward_multi(node_ptr, ring_ptr, rpos, Lb, XM, XE, tl, xc, mx):
                 _backward_node_ext(j, node_ptr, ring_ptr, Lb, m1P, e1P, m1R, e1R, tl, xc)
                 _give_column(m1P, e1P, XM, XE, p0, k, r)
             continue
+        Lsrc = Lb[j]
+        Lx = Lbuf[:len(Lsrc)]
+        Lx[:] = Lsrc
         for t in range(b):
             for r in range(R):
                 d = E[r] - eR[t, r]
