@@ -24,7 +24,11 @@ station) and removes them again, keeping at most ``--max-obstacles`` at a time. 
 appear where a robot's sensor would see them: each worker sends the path of a recent
 plan twice a second, and each obstacle lands on one of those paths (a share
 ``--cut-fraction``, default a quarter: it cuts a path in use) or 1-3 cells beside it
-(random free cells only until the first path comes).  Each update is *acknowledged* and
+(random free cells only until the first path comes).  With ``--obstacles routes`` they
+land on and beside 64 fixed routes instead (plans to the stations on the initial map,
+chosen by ``--seed``): the same obstacles in the same order in every run of a seed, as
+two builds' comparison needs (the robots' paths, and so the default's obstacles, depend
+on timing).  Each update is *acknowledged* and
 sent with ``base_version`` = the version it was computed on, so the grid of every
 version is known exactly; the free-space hash of each ack is checked against the
 reconstruction.  Outstanding obstacles are removed at the end.
