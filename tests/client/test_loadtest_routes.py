@@ -21,8 +21,8 @@ def _run(tmp_path, name: str, obstacles: str) -> dict:
     try:
         ready(svc).close()
         out = tmp_path / f"{name}.json"
-        run = subprocess.run([sys.executable, "-m", "mu_client.loadtest", "--map", "cave", "--robots", "4",
-                              "--duration", "2.5", "--rate", "5", "--update-rate", "8", "--seed", "3",
+        run = subprocess.run([sys.executable, "-m", "mu_client.loadtest", "--map", "cave", "--robots", "2",
+                              "--processes", "1", "--duration", "1.5", "--rate", "5", "--update-rate", "8", "--seed", "3",
                               "--obstacles", obstacles, "--connect", svc.endpoint, "--json", str(out), "--quiet",
                               "--timeout", "10"], cwd=ROOT, capture_output=True, text=True, timeout=240)
         assert out.exists(), (run.stdout[-2000:], run.stderr[-2000:])

@@ -450,6 +450,16 @@ def test_a_lazy_field_serves_the_newer_versions_its_path_is_free_in(cave, cave_p
         e.close()
 
 
+def _distinct_goal_pairs(cave, planner, seed: int) -> list:
+    """(start, goal) pairs of :func:`reachable_pairs` (12 tried, 15 steps at least), no
+    two with the same goal."""
+    pairs: list = []
+    for a, g in reachable_pairs(cave, planner, 12, seed=seed, min_steps=15):
+        if all(g != h for _b, h in pairs):
+            pairs.append((a, g))
+    return pairs
+
+
 def test_refresh_order_invalid_fields_at_once_then_the_most_requested(cave, cave_planner):
     """The refresher's choice (its thread off, so the test takes each step): a field whose
     path crossed a newly blocked cell first, then by requests, in one batch; each
@@ -457,10 +467,7 @@ def test_refresh_order_invalid_fields_at_once_then_the_most_requested(cave, cave
     e = Engine(cache_mb=16, refresh_cpu=0.0, max_stale_ms=1e9)
     try:
         e.add_map("cave", cave, planner=cave_planner)
-        pairs: list = []
-        for a, g in reachable_pairs(cave, cave_planner, 12, seed=71, min_steps=15):
-            if all(g != h for _b, h in pairs):
-                pairs.append((a, g))
+        pairs = _distinct_goal_pairs(cave, cave_planner, seed=71)
         (a1, g1), (a2, g2), (a3, g3) = pairs[:3]
         paths = [ok(plan(e, a, g)).cells for a, g in pairs[:3]]
         fam = {g: ("cave", (g,), 0.0, "uniform") for g in (g1, g2, g3)}
@@ -497,8 +504,6 @@ def test_often_requested_fields_are_refreshed_oldest_first(cave, cave_planner):
     when another is asked for a thousand times more (its weight saturates,
     ``demand_weight``): so each goal of a fleet is refreshed at about the same interval,
     which bounds the staleness of its plans."""
-    import time
-
     from mu_service.refresh import DEMAND_HALF, demand_weight
 
     assert demand_weight(0.0) == 0.0 and demand_weight(DEMAND_HALF) == 0.5
@@ -507,10 +512,7 @@ def test_often_requested_fields_are_refreshed_oldest_first(cave, cave_planner):
     e = Engine(cache_mb=16, refresh_cpu=0.0, max_stale_ms=1e9)
     try:
         e.add_map("cave", cave, planner=cave_planner)
-        pairs: list = []
-        for a, g in reachable_pairs(cave, cave_planner, 12, seed=72, min_steps=15):
-            if all(g != h for _b, h in pairs):
-                pairs.append((a, g))
+        pairs = _distinct_goal_pairs(cave, cave_planner, seed=72)
         (a1, g1), (a2, g2) = pairs[:2]
         paths = [ok(plan(e, a, g)).cells for a, g in pairs[:1]]
         fam = {g: ("cave", (g,), 0.0, "uniform") for g in (g1, g2)}

@@ -187,7 +187,8 @@ def _backward_multi(node_ptr, ring_ptr, rpos, Lb, XM, XE, tl, xc, mx):
     redone = 0
     # each front's block is first copied here, in one forward sweep: its columns are
     # solved last first, which the hardware prefetcher follows worse than the copy
-    # (a 512² batch of 8: 55.6 against 60.7 ms for the whole pass, the same bits)
+    # (a 512² batch of 8: 57-60 against 61-63 ms for the whole pass in alternating
+    # runs, the same bits)
     big = 0
     for j in range(nn):
         big = max(big, len(Lb[j]))
