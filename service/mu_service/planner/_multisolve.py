@@ -313,6 +313,21 @@ def _scratch(n: int, R: int, h: int, w: int) -> tuple[np.ndarray, ...]:
     return XM, XE, xm[:n], xe[:n], logmu, up
 
 
+def blocked_cells(free: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The blocked cells of the grid ``free`` and of its one-cell padded grid (padding
+    included), flat: where :func:`_output_many` sets the reused output buffers.  Kept
+    with this thread's batch scratch for the last grid asked: every refresh batch of a
+    map version asks for the same (``np.flatnonzero`` of 2 x 262,144 cells at 512² was
+    1.5 % of the service's CPU at 4 Hz), and work memory of the batch, not of every
+    planner, is what holds them."""
+    kept = getattr(_local, "blocked", None)
+    if kept is not None and kept[0] is free:
+        return kept[1]
+    cells = (np.flatnonzero(~free).astype(np.int64), np.flatnonzero(~np.pad(free, 1)).astype(np.int64))
+    _local.blocked = (free, cells)
+    return cells
+
+
 @njit(cache=True, nogil=True)
 def _move_path(path, npath, node_ptr, xm, xe, XM, XE, r):
     """Column r of (XM, XE) = the forward pass's (xm, xe) on its path nodes; those

@@ -244,17 +244,6 @@ class Planner:
         self._upads: list[list[Any]] = []
         self._upads_lock = threading.Lock()
 
-    def _blocked_cells(self) -> tuple[np.ndarray, np.ndarray]:
-        """The blocked cells of the grid and of the one-cell padded grid (padding
-        included), flat: the batched solves' reused output buffers are set there.  Once
-        per planner (every refresh batch of a version asks; 2 x 262,144 cells at 512²)."""
-        cells = getattr(self, "_blocked", None)
-        if cells is None:
-            free = self.free
-            cells = (np.flatnonzero(~free).astype(np.int64), np.flatnonzero(~np.pad(free, 1)).astype(np.int64))
-            self._blocked = cells
-        return cells
-
     def _free_index(self, r: int, c: int) -> int:
         """Unknown index of the free cell (r, c) (row-major), without :attr:`index`."""
         lo, hi = int(self._free_rows[r]), int(self._free_rows[r + 1])
@@ -545,10 +534,10 @@ class Planner:
             for g in cells:
                 yield self.field(g)
             return
-        from ._multisolve import solve_many
+        from ._multisolve import blocked_cells, solve_many
 
         t0 = time.perf_counter()
-        grid = (self.shape, *self._blocked_cells(), self.moves, self.level, self.dlut,
+        grid = (self.shape, *blocked_cells(self.free), self.moves, self.level, self.dlut,
                 self._free_rows, self._free_cols)
         for g, (log_mu, residual) in zip(cells, solve_many(factor, [self._free_index(*g) for g in cells], self._pos,
                                                            self._pos_pad, grid, self.weights)):
