@@ -20,6 +20,14 @@ the additions in a front's dot products differs (the single solve's vectorized
 ``_dot`` reassociates), so the fields agree to rounding and carry their own residual
 certificates.
 
+The work per front is mostly per right-hand side: gathering each ring and pivot row
+with its exponents, scaling it to the front's exponent, the dot products, the
+division and acceptance test, and the stores.  For each eight right-hand sides it
+runs in 4-wide vectors (:mod:`._simd`: numba leaves LLVM's SLP vectorizer off), the
+same operations lane for lane, so the same bits; the rest of a batch (fewer than
+eight) runs in the scalar loops.  A 512² batch of 8: 59 ms for the pass before,
+34 ms with the vector kernels (in-process alternation; batches of 16: 95 and 57 ms).
+
 The outputs and the certificates are batched too (:func:`_output_many`,
 :func:`_residual_many`): one pass over the positions writes every column's log μ and
 u, the u of four columns interleaved, and one pass over the free cells per four
@@ -42,7 +50,19 @@ import numpy as np
 from numba import njit
 
 from ._kernels import _log_residual_at, residual_padded
-from ._solves import _P2N, _SAFE, _ZE, _add_aligned, _backward_node_ext, _logmu_of, _put, _u_of
+from ._simd import gather8, gather8_rows, put8, scale8, solve_col8
+from ._solves import (
+    _HI,
+    _LO,
+    _P2N,
+    _SAFE,
+    _ZE,
+    _add_aligned,
+    _backward_node_ext,
+    _logmu_of,
+    _put,
+    _u_of,
+)
 
 __all__ = ["solve_many"]
 
@@ -99,44 +119,12 @@ def _give_column(m1P, e1P, XM, XE, p0, k, r):
 
 
 @njit(cache=True, nogil=True, inline="always")
-def _dots(Lx, base, c, k, b, yP, yR, s, R):
-    """``s[r] = sum_i L[i, c] yP[i, r] + sum_t L[k + t, c] yR[t, r]`` for the R columns
-    (i over c+1..k-1, t over the b ring entries), each column's sum in the same order
-    as a plain loop (so bit for bit the same), 8 and then 4 columns at a time with
-    their sums in registers: one read of L's column per 8 right-hand sides, and no
-    load and store of the sums at every term (the plain loop's; about 2x slower)."""
-    r0 = 0
-    while r0 + 8 <= R:
-        a0 = a1 = a2 = a3 = a4 = a5 = a6 = a7 = 0.0
-        for i in range(c + 1, k):
-            lv = Lx[base + i]
-            a0 += lv * yP[i, r0]
-            a1 += lv * yP[i, r0 + 1]
-            a2 += lv * yP[i, r0 + 2]
-            a3 += lv * yP[i, r0 + 3]
-            a4 += lv * yP[i, r0 + 4]
-            a5 += lv * yP[i, r0 + 5]
-            a6 += lv * yP[i, r0 + 6]
-            a7 += lv * yP[i, r0 + 7]
-        for t in range(b):
-            lv = Lx[base + k + t]
-            a0 += lv * yR[t, r0]
-            a1 += lv * yR[t, r0 + 1]
-            a2 += lv * yR[t, r0 + 2]
-            a3 += lv * yR[t, r0 + 3]
-            a4 += lv * yR[t, r0 + 4]
-            a5 += lv * yR[t, r0 + 5]
-            a6 += lv * yR[t, r0 + 6]
-            a7 += lv * yR[t, r0 + 7]
-        s[r0] = a0
-        s[r0 + 1] = a1
-        s[r0 + 2] = a2
-        s[r0 + 3] = a3
-        s[r0 + 4] = a4
-        s[r0 + 5] = a5
-        s[r0 + 6] = a6
-        s[r0 + 7] = a7
-        r0 += 8
+def _dots(Lx, base, c, k, b, yP, yR, s, R, r0):
+    """``s[r] = sum_i L[i, c] yP[i, r] + sum_t L[k + t, c] yR[t, r]`` for the columns
+    r0..R-1 (i over c+1..k-1, t over the b ring entries), each column's sum in the
+    same order as a plain loop (so bit for bit the same), 4 columns at a time with
+    their sums in registers, then one by one.  The batch's first multiple of eight
+    columns go through :func:`._simd.solve_col8` instead (the same sums, in vectors)."""
     while r0 + 4 <= R:
         a0 = a1 = a2 = a3 = 0.0
         for i in range(c + 1, k):
@@ -165,6 +153,18 @@ def _dots(Lx, base, c, k, b, yP, yR, s, R):
         s[r] = a
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _accepts(Lx, base, c, k, m, yP, mP, mR, r, v):
+    """Whether column r's new pivot value v (not >= _SAFE) still passes the acceptance
+    test: an exact zero from an exact-zero input whose every term has a zero factor."""
+    if v != 0.0 or mP[c, r] != 0.0:
+        return False
+    for i in range(c + 1, m):
+        if Lx[base + i] != 0.0 and (yP[i, r] if i < k else mR[i - k, r]) != 0.0:
+            return False
+    return True
+
+
 @njit(cache=True, nogil=True)
 def _backward_multi(node_ptr, ring_ptr, rpos, Lb, XM, XE, tl, xc, mx):
     """In place ``L^T X = Z`` for the R columns of (XM, XE) (position-major: XM[p, r]).
@@ -179,6 +179,11 @@ def _backward_multi(node_ptr, ring_ptr, rpos, Lb, XM, XE, tl, xc, mx):
     E = np.empty(R, dtype=np.int64)
     ok = np.empty(R, dtype=np.bool_)
     s = np.empty(R)
+    # the right-hand sides 0..R8-1, eight at a time, by the vector kernels of ._simd;
+    # the rest (fewer than eight) by the scalar loops
+    R8 = R - R % 8
+    allok = np.empty(R8 // 8 + 1, dtype=np.bool_)
+    XMf, XEf = XM.reshape(-1), XE.reshape(-1)  # flat views for _put (no view per row)
     m1P = np.empty(mx)
     e1P = np.empty(mx, dtype=np.int64)
     m1R = np.empty(mx)
@@ -188,7 +193,8 @@ def _backward_multi(node_ptr, ring_ptr, rpos, Lb, XM, XE, tl, xc, mx):
     # each front's block is first copied here, in one forward sweep: its columns are
     # solved last first, which the hardware prefetcher follows worse than the copy
     # (a 512² batch of 8: 57-60 against 61-63 ms for the whole pass in alternating
-    # runs, the same bits)
+    # runs, the same bits); by a loop, not a slice assignment, which numba compiles
+    # with an overlap check (57.2 against 51.9 ms, in-process alternation)
     big = 0
     for j in range(nn):
         big = max(big, len(Lb[j]))
@@ -203,23 +209,27 @@ def _backward_multi(node_ptr, ring_ptr, rpos, Lb, XM, XE, tl, xc, mx):
         m = k + b
         for r in range(R):
             E[r] = _ZE
-        for t in range(b):
-            q = rpos[q0 + t]
-            for r in range(R):
-                mm = XM[q, r]
-                ee = XE[q, r]
-                mR[t, r] = mm
-                eR[t, r] = ee
-                if mm != 0.0 and ee > E[r]:
-                    E[r] = ee
-        for t in range(k):
-            for r in range(R):
-                mm = XM[p0 + t, r]
-                ee = XE[p0 + t, r]
-                mP[t, r] = mm
-                eP[t, r] = ee
-                if mm != 0.0 and ee > E[r]:
-                    E[r] = ee
+        for g in range(0, R8, 8):
+            gather8(XM, XE, rpos, q0, b, R, g, mR, eR, 0, E, g)
+            gather8_rows(XM, XE, rpos, p0, k, R, g, mP, eP, 0, E, g)
+        if R8 < R:
+            for t in range(b):
+                q = rpos[q0 + t]
+                for r in range(R8, R):
+                    mm = XM[q, r]
+                    ee = XE[q, r]
+                    mR[t, r] = mm
+                    eR[t, r] = ee
+                    if mm != 0.0 and ee > E[r]:
+                        E[r] = ee
+            for t in range(k):
+                for r in range(R8, R):
+                    mm = XM[p0 + t, r]
+                    ee = XE[p0 + t, r]
+                    mP[t, r] = mm
+                    eP[t, r] = ee
+                    if mm != 0.0 and ee > E[r]:
+                        E[r] = ee
         active = 0
         for r in range(R):
             if E[r] != _ZE:
@@ -237,32 +247,38 @@ def _backward_multi(node_ptr, ring_ptr, rpos, Lb, XM, XE, tl, xc, mx):
             continue
         Lsrc = Lb[j]
         Lx = Lbuf[:len(Lsrc)]
-        Lx[:] = Lsrc
-        for t in range(b):
-            for r in range(R):
-                d = E[r] - eR[t, r]
-                yR[t, r] = mR[t, r] * _P2N[d] if d <= 1100 else 0.0
-        for t in range(k):
-            for r in range(R):
-                d = E[r] - eP[t, r]
-                yP[t, r] = mP[t, r] * _P2N[d] if d <= 1100 else 0.0
+        for i in range(len(Lsrc)):
+            Lx[i] = Lsrc[i]
+        for g in range(0, R8, 8):
+            scale8(mR, eR, b, R, g, E, g, yR)
+            scale8(mP, eP, k, R, g, E, g, yP)
+        if R8 < R:
+            for t in range(b):
+                for r in range(R8, R):
+                    d = E[r] - eR[t, r]
+                    yR[t, r] = mR[t, r] * _P2N[d] if d <= 1100 else 0.0
+            for t in range(k):
+                for r in range(R8, R):
+                    d = E[r] - eP[t, r]
+                    yP[t, r] = mP[t, r] * _P2N[d] if d <= 1100 else 0.0
         for r in range(R):
             ok[r] = E[r] != _ZE
         for c in range(k - 1, -1, -1):
             base = c * m
-            _dots(Lx, base, c, k, b, yP, yR, s, R)
-            dg = Lx[base + c]
-            for r in range(R):
-                v = (yP[c, r] - s[r]) / dg
-                yP[c, r] = v
-                if ok[r] and not v >= _SAFE:
-                    if v != 0.0 or mP[c, r] != 0.0:
-                        ok[r] = False
-                        continue
-                    for i in range(c + 1, m):  # an exact zero only if every term has a zero factor
-                        if Lx[base + i] != 0.0 and (yP[i, r] if i < k else mR[i - k, r]) != 0.0:
-                            ok[r] = False
-                            break
+            for g in range(0, R8, 8):
+                bad = solve_col8(Lx, base, c, k, b, yP, yR, R, g, _SAFE)
+                if bad:
+                    for r in range(g, g + 8):
+                        if ok[r] and (bad >> (r - g)) & 1:
+                            ok[r] = _accepts(Lx, base, c, k, m, yP, mP, mR, r, yP[c, r])
+            if R8 < R:
+                _dots(Lx, base, c, k, b, yP, yR, s, R, R8)
+                dg = Lx[base + c]
+                for r in range(R8, R):
+                    v = (yP[c, r] - s[r]) / dg
+                    yP[c, r] = v
+                    if ok[r] and not v >= _SAFE:
+                        ok[r] = _accepts(Lx, base, c, k, m, yP, mP, mR, r, v)
         for r in range(R):
             if E[r] == _ZE or ok[r]:
                 continue
@@ -271,12 +287,24 @@ def _backward_multi(node_ptr, ring_ptr, rpos, Lb, XM, XE, tl, xc, mx):
             _take_column(mP, eP, mR, eR, r, k, b, m1P, e1P, m1R, e1R)
             _redo_exact(Lx, k, m, m1P, e1P, m1R, e1R)
             _give_column(m1P, e1P, XM, XE, p0, k, r)
-        # the accepted columns' outputs, row by row (XM's rows are contiguous)
+        # the accepted columns' outputs, row by row (XM's rows are contiguous), eight
+        # columns at a time where all eight are accepted and in the mantissa's range
+        for g in range(0, R8, 8):
+            allok[g >> 3] = True
+            for r in range(g, g + 8):
+                if E[r] == _ZE or not ok[r]:
+                    allok[g >> 3] = False
         for t in range(k):
-            row_m, row_e = XM[p0 + t], XE[p0 + t]
-            for r in range(R):
+            q = p0 + t
+            for g in range(0, R8, 8):
+                if allok[g >> 3] and put8(XM, XE, q, R, g, yP, t, E, _LO, _HI):
+                    continue
+                for r in range(g, g + 8):
+                    if E[r] != _ZE and ok[r]:
+                        _put(XMf, XEf, q * R + r, yP[t, r], E[r])
+            for r in range(R8, R):
                 if E[r] != _ZE and ok[r]:
-                    _put(row_m, row_e, r, yP[t, r], E[r])
+                    _put(XMf, XEf, q * R + r, yP[t, r], E[r])
     return redone
 
 
