@@ -1,7 +1,8 @@
-"""The vector kernels of the batched backward pass (planner._simd) against the scalar
-code they replace, bit for bit: the exponents' whole range (normal, subnormal, zero
-and past the table), zeros of both signs, NaN, values out of the mantissa's range,
-and batches wider than eight (the second group of eight)."""
+"""The vector kernels of the batched fields (planner._simd: the backward pass, the
+outputs' u, the certificates' ratios) against the scalar code they replace, bit for
+bit: the exponents' whole range (normal, subnormal, zero and past the table), zeros
+of both signs, NaN, values out of the mantissa's range, goal and inactive lanes, and
+batches wider than eight (the second group of eight)."""
 
 from __future__ import annotations
 
@@ -11,8 +12,8 @@ import numpy as np
 import pytest
 from numba import njit
 
-from mu_service.planner._simd import gather8, gather8_rows, put8, scale8, solve_col8
-from mu_service.planner._solves import _HI, _LO, _P2N, _SAFE, _ZE
+from mu_service.planner._simd import gather8, gather8_rows, put8, ratio4, scale8, solve_col8, u8
+from mu_service.planner._solves import _HI, _LO, _P2N, _SAFE, _ZE, _u_of
 
 
 def bits(a: np.ndarray) -> np.ndarray:
@@ -191,3 +192,89 @@ def test_a_wrong_dtype_is_refused_when_compiled():
 
     with pytest.raises(TypingError):
         f(np.zeros((1, 8)), np.zeros((1, 8), dtype=np.int64), np.zeros((1, 8), dtype=np.float32))
+
+
+@njit
+def _u_vec(XM, XE, R, mg, eg, UP, P, qs):
+    fell = 0
+    for k in range(XM.shape[0]):
+        if not u8(XM, XE, k, R, 0, mg, eg, UP, P, qs[k]):
+            fell += 1
+    return fell
+
+
+@njit
+def _u_ref(XM, XE, R, mg, eg, UP, P, qs):
+    for k in range(XM.shape[0]):
+        for r in range(8):
+            UP[r >> 2, qs[k], r & 3] = _u_of(XM[k, r], XE[k, r], mg[r], eg[r])
+
+
+def test_u8_is_the_scalar_u_over_the_whole_exponent_range_and_falls_back_above_it():
+    rng = np.random.default_rng(8)
+    es = np.arange(-1210, 1030)  # zero below -1099, subnormal, normal, and above 1023 (the fallback)
+    n, R = len(es), 8
+    XM = rng.uniform(2.0 ** -64, 2.0 ** 64, (n, R))
+    XM[::7] = 0.0
+    mg = rng.uniform(0.5, 1.0, R)
+    eg = rng.integers(-500, 500, R).astype(np.int64)
+    XE = (eg[None, :] + np.roll(es, 3)[:, None] + np.arange(R)[None, :]).astype(np.int64)
+    P = n + 5
+    qs = rng.permutation(P)[:n].astype(np.int64)
+    UP, UPref = np.full((2, P, 4), 7.0), np.full((2, P, 4), 7.0)
+    fell = _u_vec(XM, XE, R, mg, eg, UP, P, qs)
+    high = ((XE - eg[None, :]) > 1023).any(axis=1)
+    assert fell == int(high.sum()) > 0
+    _u_ref(XM, XE, R, mg, eg, UPref, P, qs)
+    rows = qs[~high]  # where it did not fall back, every lane is the scalar value
+    assert np.array_equal(bits(UP[:, rows]), bits(UPref[:, rows]))
+    assert (UP[:, np.setdiff1d(np.arange(P), qs)] == 7.0).all()  # nothing else written
+
+
+@njit
+def _ratio_vec(U, W2, cells, moves, dls, ws, wd, gp, nact, acc):
+    taken = 0
+    for j in range(len(cells)):
+        taken += ratio4(U, cells[j], W2, moves[j], dls[j], ws, wd, gp, 0, nact, acc)
+    return taken
+
+
+@njit
+def _ratio_ref(U, W2, cells, moves, dls, ws, wd, gp, nact, acc):
+    taken = 0
+    for j in range(len(cells)):
+        i = cells[j]
+        mv = moves[j]
+        for ln in range(4):
+            b = [float((mv >> t) & 1) for t in range(8)]
+            ui = U[i, ln] * dls[j]
+            s = (ws * (b[0] * U[i - W2, ln] + b[1] * U[i + 1, ln] + b[2] * U[i + W2, ln] + b[3] * U[i - 1, ln])
+                 + wd * (b[4] * U[i - W2 + 1, ln] + b[5] * U[i + W2 + 1, ln] + b[6] * U[i + W2 - 1, ln]
+                         + b[7] * U[i - W2 - 1, ln]))
+            counted = ln < nact and i != gp[ln]
+            plain = ui > 1e-290 and s > 1e-290 and counted
+            zero = ui == 0.0 and s == 0.0
+            q = (s if plain else 1.0) / (ui if plain else 1.0)
+            acc[ln] = max(acc[ln], q)
+            acc[4 + ln] = min(acc[4 + ln], q)
+            taken += plain or zero or not counted
+    return taken
+
+
+@pytest.mark.parametrize("nact", [4, 3, 1])
+def test_ratio4_is_the_lane_by_lane_ratio_and_extremes(nact):
+    rng = np.random.default_rng(nact)
+    W2 = 40
+    U = rng.uniform(0.0, 1.0, (W2 * 30, 4))
+    U[rng.random(U.shape) < 0.1] = 0.0
+    U[rng.random(U.shape) < 0.05] = 1e-300  # near underflow: not taken
+    cells = rng.integers(W2 + 1, W2 * 29 - 1, 3000).astype(np.int64)
+    moves = rng.integers(0, 256, len(cells)).astype(np.uint8)
+    dls = rng.uniform(0.5, 1.5, len(cells))
+    gp = np.array([cells[10], cells[20], -1, cells[30]], dtype=np.int64)
+    accs = [np.ones(8), np.ones(8)]
+    t_vec = _ratio_vec(U, W2, cells, moves, dls, 0.2, 0.05, gp, nact, accs[0])
+    t_ref = _ratio_ref(U, W2, cells, moves, dls, 0.2, 0.05, gp, nact, accs[1])
+    assert t_vec == t_ref < 4 * len(cells)
+    assert np.array_equal(bits(accs[0]), bits(accs[1]))
+    assert accs[0][0] > 1.0 and accs[0][4] < 1.0

@@ -50,7 +50,7 @@ import numpy as np
 from numba import njit
 
 from ._kernels import _log_residual_at, residual_padded
-from ._simd import gather8, gather8_rows, put8, scale8, solve_col8
+from ._simd import gather8, gather8_rows, put8, ratio4, scale8, solve_col8, u8
 from ._solves import (
     _HI,
     _LO,
@@ -395,13 +395,19 @@ def _output_many(XM, XE, ps, pos, posu, blocked, blocked_pad, LOGMU, UP):
     for t in range(len(blocked_pad)):
         for r in range(R):
             UP[r >> 2, blocked_pad[t], r & 3] = 0.0
+    P = UP.shape[1]
+    R8 = R - R % 8  # u eight columns at a time in vectors (._simd.u8), the rest scalar
     for k in range(n):
         pk = pos[k]
         qk = posu[k]
+        for g in range(0, R8, 8):
+            if not u8(XM, XE, k, R, g, mg, eg, UP, P, qk):
+                for r in range(g, g + 8):
+                    UP[r >> 2, qk, r & 3] = _u_of(XM[k, r], XE[k, r], mg[r], eg[r])
+        for r in range(R8, R):
+            UP[r >> 2, qk, r & 3] = _u_of(XM[k, r], XE[k, r], mg[r], eg[r])
         for r in range(R):
-            m = XM[k, r]
-            LM[r, pk] = _logmu_of(m, XE[k, r], eg[r], lmg[r])
-            UP[r >> 2, qk, r & 3] = _u_of(m, XE[k, r], mg[r], eg[r])
+            LM[r, pk] = _logmu_of(XM[k, r], XE[k, r], eg[r], lmg[r])
     for r in range(R):
         LM[r, pos[ps[r]]] = 0.0
         UP[r >> 2, posu[ps[r]], r & 3] = 1.0
@@ -422,20 +428,6 @@ def _sums(U, i, W2, ln, b0, b1, b2, b3, b4, b5, b6, b7, dl, ws, wd):
     s = (ws * (b0 * U[i - W2, ln] + b1 * U[i + 1, ln] + b2 * U[i + W2, ln] + b3 * U[i - 1, ln])
          + wd * (b4 * U[i - W2 + 1, ln] + b5 * U[i + W2 + 1, ln] + b6 * U[i + W2 - 1, ln] + b7 * U[i - W2 - 1, ln]))
     return s, ui
-
-
-@njit(cache=True, nogil=True, inline="always", error_model="numpy")
-def _lane_ratio(s, ui, counted):
-    """(ratio, taken) of one lane at one cell, branch-free: s/u where both are above
-    1e-290 (as :func:`._kernels.residual_padded`); 1 (leaves both extremes) where not
-    ``counted`` (the lane's goal, a lane beyond R), and at u = 0 with a neighbour sum
-    of 0 (see :func:`_residual_many`); else 1 and not taken (the lane-by-lane pass
-    takes it)."""
-    plain = (ui > 1e-290) & (s > 1e-290) & counted
-    zero = (ui == 0.0) & (s == 0.0)
-    num = s if plain else 1.0
-    den = ui if plain else 1.0
-    return num / den, plain | zero | (not counted)
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
@@ -461,40 +453,20 @@ def _residual_many(UP, LOGMU, R, gpad, moves, level, dlut, row_ptr, cols, ws, wd
         res[r] = 0.0
     x = np.ones(4)
     mn = np.ones(4)
+    acc = np.empty(8)  # the four lanes' maxima, then their minima (._simd.ratio4)
     for g in range((R + 3) // 4):
         U = UP[g]
-        g0, g1, g2, g3 = gpad[4 * g], gpad[4 * g + 1], gpad[4 * g + 2], gpad[4 * g + 3]
-        # the lanes beyond R (the last group's) are left out
-        a1, a2, a3 = 4 * g + 1 < R, 4 * g + 2 < R, 4 * g + 3 < R
+        nact = min(4, R - 4 * g)  # the lanes beyond R (the last group's) are left out
         nslow = 0
-        x0 = x1 = x2 = x3 = 1.0
-        n0 = n1 = n2 = n3 = 1.0
+        acc[:] = 1.0
         for rr in range(h):
             for t in range(row_ptr[rr], row_ptr[rr + 1]):
                 c = cols[t]
-                mv = moves[rr, c]
-                dl = dlut[level[rr, c]]
                 i = (rr + 1) * W2 + c + 1
-                b0, b1, b2, b3, b4, b5, b6, b7 = _move_bits(mv)
-                s0, u0 = _sums(U, i, W2, 0, b0, b1, b2, b3, b4, b5, b6, b7, dl, ws, wd)
-                s1, u1 = _sums(U, i, W2, 1, b0, b1, b2, b3, b4, b5, b6, b7, dl, ws, wd)
-                s2, u2 = _sums(U, i, W2, 2, b0, b1, b2, b3, b4, b5, b6, b7, dl, ws, wd)
-                s3, u3 = _sums(U, i, W2, 3, b0, b1, b2, b3, b4, b5, b6, b7, dl, ws, wd)
-                q0, k0 = _lane_ratio(s0, u0, i != g0)
-                q1, k1 = _lane_ratio(s1, u1, (i != g1) & a1)
-                q2, k2 = _lane_ratio(s2, u2, (i != g2) & a2)
-                q3, k3 = _lane_ratio(s3, u3, (i != g3) & a3)
-                x0 = max(x0, q0)
-                x1 = max(x1, q1)
-                x2 = max(x2, q2)
-                x3 = max(x3, q3)
-                n0 = min(n0, q0)
-                n1 = min(n1, q1)
-                n2 = min(n2, q2)
-                n3 = min(n3, q3)
-                nslow += 4 - (k0 + k1 + k2 + k3)  # counted only: a store here slows the pass 3x
-        x[0], x[1], x[2], x[3] = x0, x1, x2, x3
-        mn[0], mn[1], mn[2], mn[3] = n0, n1, n2, n3
+                # counted only: a store here slows the pass 3x
+                nslow += 4 - ratio4(U, i, W2, moves[rr, c], dlut[level[rr, c]], ws, wd, gpad, 4 * g, nact, acc)
+        x[0], x[1], x[2], x[3] = acc[0], acc[1], acc[2], acc[3]
+        mn[0], mn[1], mn[2], mn[3] = acc[4], acc[5], acc[6], acc[7]
         if nslow:  # cells at u = 0 or near underflow in some lane: again, lane by lane
             for rr in range(h):
                 for t in range(row_ptr[rr], row_ptr[rr + 1]):

@@ -26,7 +26,7 @@ from numba import types
 from numba.core import cgutils
 from numba.extending import intrinsic
 
-__all__ = ["gather8", "gather8_rows", "put8", "scale8", "solve_col8"]
+__all__ = ["gather8", "gather8_rows", "put8", "ratio4", "scale8", "solve_col8", "u8"]
 
 _I64 = ir.IntType(64)
 _VD = ir.VectorType(ir.DoubleType(), 4)
@@ -248,5 +248,131 @@ def put8(typingctx, XM, XE, q, R, g, yP, t, E, lo, hi):  # noqa: ARG001
                 ev = builder.load(_vptr(builder, Ep, builder.add(g, _I64(4 * h)), _VI), align=8)
                 builder.store(ev, _vptr(builder, XEp, builder.add(dst, _I64(4 * h)), _VI), align=8)
         return builder.zext(allin, _I64)
+
+    return sig, codegen
+
+
+def _pow2(builder, e):
+    """``2.0**e`` of a <4 x i64> e in [-1100, 1023], from its bits: normal from -1022,
+    subnormal to -1074, 0.0 below (the ``_P2N`` table's values); poison-free lanes only
+    where e is in range (the callers select the others away)."""
+    def const(v):
+        return ir.Constant(_VI, [v] * 4)
+
+    normal = builder.shl(builder.add(const(1023), e), const(52))
+    subnormal = builder.shl(const(1), builder.add(const(1074), e))
+    bits = builder.select(builder.icmp_signed(">=", e, const(-1022)), normal,
+                          builder.select(builder.icmp_signed(">=", e, const(-1074)), subnormal, const(0)))
+    return builder.bitcast(bits, _VD)
+
+
+@intrinsic
+def u8(typingctx, XM, XE, k, R, g, mg, eg, UP, P, qk):  # noqa: ARG001
+    """The outputs' u of right-hand sides r = g..g+7 at position k (g a multiple of 8):
+    ``UP.flat[((r >> 2) * P + qk) * 4 + (r & 3)] = _u_of(XM[k, r], XE[k, r], mg[r], eg[r])``,
+    that is ``(m / mg) * 2**(xe - eg)`` (0 where m is 0 or the exponent below -1099),
+    the power of two exact, so the same one rounding as ``ldexp`` and the table.
+    Returns 0 (after storing) if some lane's exponent is above 1023, where the caller
+    must use the scalar code (1 otherwise)."""
+    if not (_is(XM, types.float64) and _is(XE, types.int64) and _is(mg, types.float64) and _is(eg, types.int64)
+            and _is(UP, types.float64) and all(_is_int(x) for x in (k, R, g, P, qk))):
+        return None
+    sig = types.int64(XM, XE, k, R, g, mg, eg, UP, P, qk)
+
+    def codegen(context, builder, signature, args):
+        at = signature.args
+        XMp, XEp = _data(context, builder, at[0], args[0]), _data(context, builder, at[1], args[1])
+        mgp, egp = _data(context, builder, at[5], args[5]), _data(context, builder, at[6], args[6])
+        UPp = _data(context, builder, at[7], args[7])
+        k, R, g, P, qk = (_i64(context, builder, args[i], at[i]) for i in (2, 3, 4, 8, 9))
+        zero = ir.Constant(_VD, [0.0] * 4)
+        ok = ir.Constant(ir.IntType(1), 1)
+        for h in range(2):
+            src = builder.add(builder.add(builder.mul(k, R), g), _I64(4 * h))
+            m = builder.load(_vptr(builder, XMp, src), align=8)
+            xe = builder.load(_vptr(builder, XEp, src, _VI), align=8)
+            gi = builder.add(g, _I64(4 * h))
+            e = builder.sub(xe, builder.load(_vptr(builder, egp, gi, _VI), align=8))
+            x = builder.fdiv(m, builder.load(_vptr(builder, mgp, gi), align=8))
+            u = builder.fmul(x, _pow2(builder, e))
+            drop = builder.or_(builder.fcmp_ordered("==", m, zero),
+                               builder.icmp_signed("<=", e, ir.Constant(_VI, [-1100] * 4)))
+            u = builder.select(drop, zero, u)
+            high = builder.icmp_signed(">", e, ir.Constant(_VI, [1023] * 4))
+            for lane in range(4):
+                ok = builder.and_(ok, builder.not_(_lane(builder, high, lane)))
+            grp = builder.add(builder.ashr(g, _I64(2)), _I64(h))
+            dst = builder.mul(builder.add(builder.mul(grp, P), qk), _I64(4))
+            builder.store(u, _vptr(builder, UPp, dst), align=8)
+        return builder.zext(ok, _I64)
+
+    return sig, codegen
+
+
+@intrinsic
+def ratio4(typingctx, U, i, W2, mv, dl, ws, wd, gp, goff, nact, acc):  # noqa: ARG001
+    """One free cell of the batched certificates for four interleaved columns
+    (``U[i, 0..3]``, the padded grid flat with row length W2): each lane's neighbour sum
+    ``s = ws (b0 U[i-W2] + b1 U[i+1] + b2 U[i+W2] + b3 U[i-1]) + wd (b4 U[i-W2+1] +
+    b5 U[i+W2+1] + b6 U[i+W2-1] + b7 U[i-W2-1])`` (b the move bits of mv) and
+    ``u = U[i] * dl``, in that order, then the lane's ratio, branch-free: s / u where
+    both are above 1e-290 and the lane is counted (lane < nact, i not its goal
+    ``gp[goff + lane]``), else 1 (which leaves both extremes); ``acc[0..3]`` raised and
+    ``acc[4..7]`` lowered to it as numba's max and min do.  Returns how many lanes were
+    taken: plain, or u and s both 0 (another component), or not counted; the others
+    are the caller's lane-by-lane pass (:func:`._multisolve._residual_many`)."""
+    if not (_is(U, types.float64) and _is(gp, types.int64) and _is(acc, types.float64)
+            and all(_is_int(x) for x in (i, W2, mv, goff, nact))
+            and all(isinstance(x, types.Float) for x in (dl, ws, wd))):
+        return None
+    sig = types.int64(U, i, W2, mv, dl, ws, wd, gp, goff, nact, acc)
+
+    def codegen(context, builder, signature, args):
+        at = signature.args
+        Up, gpp, accp = (_data(context, builder, at[j], args[j]) for j in (0, 7, 10))
+        i, W2, mv, goff, nact = (_i64(context, builder, args[j], at[j]) for j in (1, 2, 3, 8, 9))
+        dl, ws, wd = (_splat(builder, context.cast(builder, args[j], at[j], types.float64)) for j in (4, 5, 6))
+
+        def cell(off):
+            return builder.load(_vptr(builder, Up, builder.mul(builder.add(i, off), _I64(4))), align=8)
+
+        def bit(j):
+            b = builder.and_(builder.lshr(mv, _I64(j)), _I64(1))
+            return _splat(builder, builder.sitofp(b, ir.DoubleType()))
+
+        one = _I64(1)
+        nW2 = builder.neg(W2)
+        f = builder.fmul
+        a = builder.fadd
+        s1 = a(a(a(f(bit(0), cell(nW2)), f(bit(1), cell(one))), f(bit(2), cell(W2))), f(bit(3), cell(builder.neg(one))))
+        s2 = a(a(a(f(bit(4), cell(builder.add(nW2, one))), f(bit(5), cell(builder.add(W2, one)))),
+                 f(bit(6), cell(builder.sub(W2, one)))), f(bit(7), cell(builder.sub(nW2, one))))
+        s = a(f(ws, s1), f(wd, s2))
+        ui = f(cell(_I64(0)), dl)
+        lanes = ir.Constant(_VI, [0, 1, 2, 3])
+        nactv = builder.insert_element(ir.Constant(_VI, ir.Undefined), nact, ir.Constant(ir.IntType(32), 0))
+        nactv = builder.shuffle_vector(nactv, ir.Constant(_VI, ir.Undefined),
+                                       ir.Constant(ir.VectorType(ir.IntType(32), 4), [0, 0, 0, 0]))
+        iv = builder.insert_element(ir.Constant(_VI, ir.Undefined), i, ir.Constant(ir.IntType(32), 0))
+        iv = builder.shuffle_vector(iv, ir.Constant(_VI, ir.Undefined),
+                                    ir.Constant(ir.VectorType(ir.IntType(32), 4), [0, 0, 0, 0]))
+        gv = builder.load(_vptr(builder, gpp, goff, _VI), align=8)
+        counted = builder.and_(builder.icmp_signed("<", lanes, nactv), builder.icmp_signed("!=", iv, gv))
+        tiny = _splat(builder, ir.Constant(ir.DoubleType(), 1e-290))
+        zero = ir.Constant(_VD, [0.0] * 4)
+        onev = ir.Constant(_VD, [1.0] * 4)
+        plain = builder.and_(builder.and_(builder.fcmp_ordered(">", ui, tiny), builder.fcmp_ordered(">", s, tiny)),
+                             counted)
+        both0 = builder.and_(builder.fcmp_ordered("==", ui, zero), builder.fcmp_ordered("==", s, zero))
+        q = builder.fdiv(builder.select(plain, s, onev), builder.select(plain, ui, onev))
+        xp, np_ = _vptr(builder, accp, _I64(0)), _vptr(builder, accp, _I64(4))
+        x, n = builder.load(xp, align=8), builder.load(np_, align=8)
+        builder.store(builder.select(builder.fcmp_ordered(">", q, x), q, x), xp, align=8)
+        builder.store(builder.select(builder.fcmp_ordered("<", q, n), q, n), np_, align=8)
+        taken = builder.or_(builder.or_(plain, both0), builder.not_(counted))
+        cnt = _I64(0)
+        for lane in range(4):
+            cnt = builder.add(cnt, builder.zext(_lane(builder, taken, lane), _I64))
+        return cnt
 
     return sig, codegen
