@@ -147,7 +147,9 @@ def test_certificates_of_a_batch_equal_the_single_kernel_on_the_same_outputs(cas
         out = list(_multisolve.solve_many(p.factor, src, p._pos, p._pos_pad, grid, p.weights))
         n, R = p.factor.n, len(batch)
         wk = _multisolve._local.work
-        XM, XE, UP = wk[3][:n * R].reshape(n, R), wk[4][:n * R].reshape(n, R), wk[8]
+        RS = _multisolve.padded(R, n, h * w)  # zero columns up to a multiple of 8
+        assert RS % 8 == 0
+        XM, XE, UP = wk[3][:n * RS].reshape(n, RS), wk[4][:n * RS].reshape(n, RS), wk[8]
         for r, (g, (log_mu, residual)) in enumerate(zip(batch, out)):
             gmask = np.zeros(p.shape, dtype=bool)
             gmask[g] = True
@@ -212,3 +214,25 @@ def test_the_batch_certificate_fails_a_broken_field_as_the_single_kernel_does():
         assert res[r] == ref and res[r] > 0.3, (r, res[r], ref)
         assert all(res[k] == clean[k] for k in range(R) if k != r)
         UP[r // 4, i, r % 4], LOGMU[r][cell] = saved
+
+
+@pytest.mark.parametrize("size", [3, 7, 12])
+def test_zero_columns_padding_a_batch_change_no_bit(size, monkeypatch):
+    """A batch of another size than a multiple of 8 runs padded with zero columns (the
+    vector kernels' eight lanes); unpadded (PAD_BYTES 0), its last columns run in the
+    scalar loops.  Both give the same fields and certificates, bit for bit, on plain
+    fronts and on extended ones (a maze of 1-cell corridors)."""
+    from mu_service.planner import _multisolve
+
+    for occ, mode in ((two_rooms(), "auto"), (maze(40, 1, seed=5), "double")):
+        p = Planner(occ, mode=mode)
+        goals = goals_of(occ, size, seed=size)
+        assert _multisolve.padded(size, p.factor.n, occ.size) % 8 == 0
+        padded = p.fields(goals)
+        monkeypatch.setattr(_multisolve, "PAD_BYTES", 0)
+        assert _multisolve.padded(size, p.factor.n, occ.size) == size
+        plain = p.fields(goals)
+        monkeypatch.undo()
+        for a, b in zip(padded, plain):
+            assert np.array_equal(a.log_mu.view(np.int64), b.log_mu.view(np.int64))
+            assert a.residual == b.residual

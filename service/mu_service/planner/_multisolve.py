@@ -24,9 +24,11 @@ The work per front is mostly per right-hand side: gathering each ring and pivot 
 with its exponents, scaling it to the front's exponent, the dot products, the
 division and acceptance test, and the stores.  For each eight right-hand sides it
 runs in 4-wide vectors (:mod:`._simd`: numba leaves LLVM's SLP vectorizer off), the
-same operations lane for lane, so the same bits; the rest of a batch (fewer than
-eight) runs in the scalar loops.  A 512² batch of 8: 59 ms for the pass before,
-34 ms with the vector kernels (in-process alternation; batches of 16: 95 and 57 ms).
+same operations lane for lane, so the same bits.  A batch of another size is padded
+with zero columns to a multiple of eight where its work arrays allow
+(:data:`PAD_BYTES`); otherwise its last columns (fewer than eight) run in the scalar
+loops.  A 512² batch of 8: 59 ms for the pass before, 34 ms with the vector kernels
+(in-process alternation; batches of 16: 95 and 57 ms).
 
 The outputs and the certificates are batched too (:func:`_output_many`,
 :func:`_residual_many`): one pass over the positions writes every column's log μ and
@@ -310,6 +312,21 @@ def _backward_multi(node_ptr, ring_ptr, rpos, Lb, XM, XE, tl, xc, mx):
 
 _local = threading.local()
 
+#: the most a batch's work arrays may take with their zero columns (16 bytes per
+#: unknown and column, 16 per grid cell and field): the background refresh's own
+#: bound on a batch (``mu_service.refresh.BATCH_BYTES``) is the same figure
+PAD_BYTES = 256 << 20
+
+
+def padded(R: int, n: int, cells: int) -> int:
+    """The columns of a batch of ``R`` fields' solve (``n`` unknowns, ``cells`` grid
+    cells): the backward pass runs eight at a time in vectors, so a batch of another
+    size gets zero columns up to a multiple of eight where its work arrays stay within
+    :data:`PAD_BYTES` (a zero column costs its share of the vector work: less than a
+    column of the scalar loops); else ``R``."""
+    Rp = -(-R // 8) * 8
+    return Rp if (Rp * n + R * cells) * 16 <= PAD_BYTES else R
+
 
 def _scratch(n: int, R: int, h: int, w: int) -> tuple[np.ndarray, ...]:
     """Per-thread work arrays (reused: their pages are touched once, not per batch):
@@ -378,7 +395,8 @@ def _output_many(XM, XE, ps, pos, posu, blocked, blocked_pad, LOGMU, UP):
     the padded grid's blocked cells and padding (log μ -inf, u 0: the buffers are
     reused).  The lanes of the last group beyond the R columns are set to 1 (their
     certificates are not used)."""
-    n, R = XM.shape
+    n, RS = XM.shape  # RS >= R: the batch may be padded with zero columns (solve_many)
+    R = len(ps)
     LM = LOGMU.reshape(LOGMU.shape[0], -1)
     mg = np.empty(R)
     eg = np.empty(R, dtype=np.int64)
@@ -401,7 +419,7 @@ def _output_many(XM, XE, ps, pos, posu, blocked, blocked_pad, LOGMU, UP):
         pk = pos[k]
         qk = posu[k]
         for g in range(0, R8, 8):
-            if not u8(XM, XE, k, R, g, mg, eg, UP, P, qk):
+            if not u8(XM, XE, k, RS, g, mg, eg, UP, P, qk):
                 for r in range(g, g + 8):
                     UP[r >> 2, qk, r & 3] = _u_of(XM[k, r], XE[k, r], mg[r], eg[r])
         for r in range(R8, R):
@@ -514,7 +532,7 @@ def solve_many(factor: Any, sources: Sequence[int], pos: np.ndarray, posu: np.nd
     n = int(factor.n)
     h, w = shape
     ps = factor.iperm[src]
-    XM, XE, xm, xe, LOGMU, UP = _scratch(n, R, h, w)
+    XM, XE, xm, xe, LOGMU, UP = _scratch(n, padded(R, n, h * w), h, w)
     for r in range(R):
         # the sparse forward pass of each goal, as the single solve's, one column at a time
         path, npath = factor._forward(int(ps[r]), xm, xe)
