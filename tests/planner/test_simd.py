@@ -10,10 +10,18 @@ import math
 
 import numpy as np
 import pytest
+from mu_service.planner._multisolve import _gather_rows, _scale_rows
+from mu_service.planner._simd import (
+    gather8,
+    gather8_rows,
+    put8,
+    ratio4,
+    scale8,
+    solve_col8,
+    u8,
+)
+from mu_service.planner._solves import _HI, _LO, _SAFE, _ZE, _u_of
 from numba import njit
-
-from mu_service.planner._simd import gather8, gather8_rows, put8, ratio4, scale8, solve_col8, u8
-from mu_service.planner._solves import _HI, _LO, _P2N, _SAFE, _ZE, _u_of
 
 
 def bits(a: np.ndarray) -> np.ndarray:
@@ -27,10 +35,7 @@ def _scale_vec(M, E, n, R, g, Emax, Y):
 
 @njit
 def _scale_ref(M, E, n, R, g, Emax, Y):
-    for t in range(n):
-        for r in range(g, g + 8):
-            d = Emax[r] - E[t, r]
-            Y[t, r] = M[t, r] * _P2N[d] if d <= 1100 else 0.0
+    _scale_rows(M, E, n, g, g + 8, Emax, Y)  # the scalar code of the columns past a multiple of 8
 
 
 @pytest.mark.parametrize("R, g", [(8, 0), (12, 0), (16, 8)])
@@ -63,23 +68,8 @@ def _gather_vec(XM, XE, idx, q0, b, p0, k, R, g, mR, eR, mP, eP, E):
 
 @njit
 def _gather_ref(XM, XE, idx, q0, b, p0, k, R, g, mR, eR, mP, eP, E):
-    for t in range(b):
-        q = idx[q0 + t]
-        for r in range(g, g + 8):
-            mm = XM[q, r]
-            ee = XE[q, r]
-            mR[t, r] = mm
-            eR[t, r] = ee
-            if mm != 0.0 and ee > E[r]:
-                E[r] = ee
-    for t in range(k):
-        for r in range(g, g + 8):
-            mm = XM[p0 + t, r]
-            ee = XE[p0 + t, r]
-            mP[t, r] = mm
-            eP[t, r] = ee
-            if mm != 0.0 and ee > E[r]:
-                E[r] = ee
+    _gather_rows(XM, XE, idx, q0, b, True, g, g + 8, mR, eR, E)  # the scalar code, as above
+    _gather_rows(XM, XE, idx, p0, k, False, g, g + 8, mP, eP, E)
 
 
 @pytest.mark.parametrize("R, g, dtype", [(8, 0, np.int64), (16, 8, np.int64), (12, 0, np.int32)])

@@ -156,6 +156,33 @@ def _dots(Lx, base, c, k, b, yP, yR, s, R, r0):
 
 
 @njit(cache=True, nogil=True, inline="always")
+def _gather_rows(XM, XE, idx, i0, n, indexed, r0, R, M, Ee, E):
+    """Rows ``q = idx[i0 + t]`` (``indexed``, a front's ring) or ``q = i0 + t`` (its
+    pivots), t < n, of the columns r0..R-1 of (XM, XE) into row t of (M, Ee), with
+    ``E[r]`` raised to each nonzero entry's exponent (:func:`._simd.gather8`'s scalar
+    form, for the columns past the last multiple of eight)."""
+    for t in range(n):
+        q = idx[i0 + t] if indexed else i0 + t
+        for r in range(r0, R):
+            mm = XM[q, r]
+            ee = XE[q, r]
+            M[t, r] = mm
+            Ee[t, r] = ee
+            if mm != 0.0 and ee > E[r]:
+                E[r] = ee
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _scale_rows(M, Ee, n, r0, R, E, Y):
+    """``Y[t, r] = M[t, r] * 2**-(E[r] - Ee[t, r])`` (0.0 past 1100) for t < n and the
+    columns r0..R-1 (:func:`._simd.scale8`'s scalar form)."""
+    for t in range(n):
+        for r in range(r0, R):
+            d = E[r] - Ee[t, r]
+            Y[t, r] = M[t, r] * _P2N[d] if d <= 1100 else 0.0
+
+
+@njit(cache=True, nogil=True, inline="always")
 def _accepts(Lx, base, c, k, m, yP, mP, mR, r, v):
     """Whether column r's new pivot value v (not >= _SAFE) still passes the acceptance
     test: an exact zero from an exact-zero input whose every term has a zero factor."""
@@ -215,23 +242,8 @@ def _backward_multi(node_ptr, ring_ptr, rpos, Lb, XM, XE, tl, xc, mx):
             gather8(XM, XE, rpos, q0, b, R, g, mR, eR, 0, E, g)
             gather8_rows(XM, XE, rpos, p0, k, R, g, mP, eP, 0, E, g)
         if R8 < R:
-            for t in range(b):
-                q = rpos[q0 + t]
-                for r in range(R8, R):
-                    mm = XM[q, r]
-                    ee = XE[q, r]
-                    mR[t, r] = mm
-                    eR[t, r] = ee
-                    if mm != 0.0 and ee > E[r]:
-                        E[r] = ee
-            for t in range(k):
-                for r in range(R8, R):
-                    mm = XM[p0 + t, r]
-                    ee = XE[p0 + t, r]
-                    mP[t, r] = mm
-                    eP[t, r] = ee
-                    if mm != 0.0 and ee > E[r]:
-                        E[r] = ee
+            _gather_rows(XM, XE, rpos, q0, b, True, R8, R, mR, eR, E)
+            _gather_rows(XM, XE, rpos, p0, k, False, R8, R, mP, eP, E)
         active = 0
         for r in range(R):
             if E[r] != _ZE:
@@ -255,14 +267,8 @@ def _backward_multi(node_ptr, ring_ptr, rpos, Lb, XM, XE, tl, xc, mx):
             scale8(mR, eR, b, R, g, E, g, yR)
             scale8(mP, eP, k, R, g, E, g, yP)
         if R8 < R:
-            for t in range(b):
-                for r in range(R8, R):
-                    d = E[r] - eR[t, r]
-                    yR[t, r] = mR[t, r] * _P2N[d] if d <= 1100 else 0.0
-            for t in range(k):
-                for r in range(R8, R):
-                    d = E[r] - eP[t, r]
-                    yP[t, r] = mP[t, r] * _P2N[d] if d <= 1100 else 0.0
+            _scale_rows(mR, eR, b, R8, R, E, yR)
+            _scale_rows(mP, eP, k, R8, R, E, yP)
         for r in range(R):
             ok[r] = E[r] != _ZE
         for c in range(k - 1, -1, -1):
