@@ -223,7 +223,8 @@ def _backward_multi(node_ptr, ring_ptr, rpos, Lb, XM, XE, tl, xc, mx):
     # solved last first, which the hardware prefetcher follows worse than the copy
     # (a 512² batch of 8: 57-60 against 61-63 ms for the whole pass in alternating
     # runs, the same bits); by a loop, not a slice assignment, which numba compiles
-    # with an overlap check (57.2 against 51.9 ms, in-process alternation)
+    # with an overlap check (the pass with the loop 51.9 ms, with the slice 57.2, in
+    # in-process alternation)
     big = 0
     for j in range(nn):
         big = max(big, len(Lb[j]))
@@ -475,8 +476,6 @@ def _residual_many(UP, LOGMU, R, gpad, moves, level, dlut, row_ptr, cols, ws, wd
     for r in range(R):
         full[r] = False
         res[r] = 0.0
-    x = np.ones(4)
-    mn = np.ones(4)
     acc = np.empty(8)  # the four lanes' maxima, then their minima (._simd.ratio4)
     for g in range((R + 3) // 4):
         U = UP[g]
@@ -487,10 +486,8 @@ def _residual_many(UP, LOGMU, R, gpad, moves, level, dlut, row_ptr, cols, ws, wd
             for t in range(row_ptr[rr], row_ptr[rr + 1]):
                 c = cols[t]
                 i = (rr + 1) * W2 + c + 1
-                # counted only: a store here slows the pass 3x
+                # the lanes not taken are only counted: the lane-by-lane pass below finds them
                 nslow += 4 - ratio4(U, i, W2, moves[rr, c], dlut[level[rr, c]], ws, wd, gpad, 4 * g, nact, acc)
-        x[0], x[1], x[2], x[3] = acc[0], acc[1], acc[2], acc[3]
-        mn[0], mn[1], mn[2], mn[3] = acc[4], acc[5], acc[6], acc[7]
         if nslow:  # cells at u = 0 or near underflow in some lane: again, lane by lane
             for rr in range(h):
                 for t in range(row_ptr[rr], row_ptr[rr + 1]):
@@ -512,10 +509,10 @@ def _residual_many(UP, LOGMU, R, gpad, moves, level, dlut, row_ptr, cols, ws, wd
         for ln in range(4):
             r = 4 * g + ln
             if r < R:
-                if mn[ln] == 0.0 or x[ln] == np.inf:
+                if acc[4 + ln] == 0.0 or acc[ln] == np.inf:
                     res[r] = np.inf
                 else:
-                    res[r] = max(res[r], math.log(x[ln]), -math.log(mn[ln]))
+                    res[r] = max(res[r], math.log(acc[ln]), -math.log(acc[4 + ln]))
 
 
 def solve_many(factor: Any, sources: Sequence[int], pos: np.ndarray, posu: np.ndarray, grid: Any,
