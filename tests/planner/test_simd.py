@@ -10,18 +10,11 @@ import math
 
 import numpy as np
 import pytest
-from mu_service.planner._multisolve import _gather_rows, _scale_rows
-from mu_service.planner._simd import (
-    gather8,
-    gather8_rows,
-    put8,
-    ratio4,
-    scale8,
-    solve_col8,
-    u8,
-)
-from mu_service.planner._solves import _HI, _LO, _SAFE, _ZE, _u_of
 from numba import njit
+
+from mu_service.planner._multisolve import _gather_rows, _scale_rows
+from mu_service.planner._simd import gather8, gather8_rows, put8, ratio4, scale8, solve_col8, u8
+from mu_service.planner._solves import _HI, _LO, _SAFE, _ZE, _u_of
 
 
 def bits(a: np.ndarray) -> np.ndarray:
