@@ -54,9 +54,10 @@ def _vptr(builder, p, off, vt=_VD):
     return builder.bitcast(builder.gep(p, [off]), vt.as_pointer())
 
 
-def _splat(builder, x):
-    v = builder.insert_element(ir.Constant(_VD, ir.Undefined), x, ir.Constant(ir.IntType(32), 0))
-    return builder.shuffle_vector(v, ir.Constant(_VD, ir.Undefined),
+def _splat(builder, x, vt=_VD):
+    """``x`` in all four lanes of a vector of type ``vt`` (doubles, or ``_VI``)."""
+    v = builder.insert_element(ir.Constant(vt, ir.Undefined), x, ir.Constant(ir.IntType(32), 0))
+    return builder.shuffle_vector(v, ir.Constant(vt, ir.Undefined),
                                   ir.Constant(ir.VectorType(ir.IntType(32), 4), [0, 0, 0, 0]))
 
 
@@ -350,12 +351,7 @@ def ratio4(typingctx, U, i, W2, mv, dl, ws, wd, gp, goff, nact, acc):  # noqa: A
         s = a(f(ws, s1), f(wd, s2))
         ui = f(cell(_I64(0)), dl)
         lanes = ir.Constant(_VI, [0, 1, 2, 3])
-        nactv = builder.insert_element(ir.Constant(_VI, ir.Undefined), nact, ir.Constant(ir.IntType(32), 0))
-        nactv = builder.shuffle_vector(nactv, ir.Constant(_VI, ir.Undefined),
-                                       ir.Constant(ir.VectorType(ir.IntType(32), 4), [0, 0, 0, 0]))
-        iv = builder.insert_element(ir.Constant(_VI, ir.Undefined), i, ir.Constant(ir.IntType(32), 0))
-        iv = builder.shuffle_vector(iv, ir.Constant(_VI, ir.Undefined),
-                                    ir.Constant(ir.VectorType(ir.IntType(32), 4), [0, 0, 0, 0]))
+        nactv, iv = _splat(builder, nact, _VI), _splat(builder, i, _VI)
         gv = builder.load(_vptr(builder, gpp, goff, _VI), align=8)
         counted = builder.and_(builder.icmp_signed("<", lanes, nactv), builder.icmp_signed("!=", iv, gv))
         tiny = _splat(builder, ir.Constant(ir.DoubleType(), 1e-290))
