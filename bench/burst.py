@@ -37,12 +37,12 @@ MAPS = SHARED / "benchmarks" / "movingai"
 _CHILD = r"""
 import json, os, random, sys, threading, time
 import numpy as np
+from mu_client._loadupdates import largest_region
 import mu_schemas as s
 from mu_service.cli import warm_update_kernels
 from mu_service.dispatch import Dispatcher, Job
 from mu_service.engine import Engine
 from mu_service.planner.mapfiles import load_file
-from mu_client.loadtest import _largest_region
 
 seed, path, refresh = int(sys.argv[1]), sys.argv[2], sys.argv[3] == "1"
 warm_update_kernels()
@@ -50,7 +50,7 @@ grid = load_file(path)
 e = Engine(cache_mb=256, ack_wait_ms=0.0, background_nice=10)
 e.add_map("b", grid)
 rng = random.Random(seed)
-cells = [tuple(map(int, c)) for c in _largest_region(np.asarray(grid.occupied))]
+cells = [tuple(map(int, c)) for c in largest_region(np.asarray(grid.occupied))]
 stations = rng.sample(cells, 32)
 robots = [(rng.choice(cells), rng.choice(stations)) for _ in range(100)]
 disp = Dispatcher(e, 2, 1024, name="burst")

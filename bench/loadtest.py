@@ -191,6 +191,7 @@ def dyn_row(rep: dict[str, Any], load: tuple[float, float],
         "offered": rep["offered_per_s"], "plans_per_s": rep["throughput"], "served": rep["served_fraction"],
         "p50": rep["latency_ms"]["p50"], "p99": rep["latency_ms"]["p99"], "max": rep["latency_ms"]["max"],
         "service_p50": rep["service_latency_ms"]["p50"], "service_p99": rep["service_latency_ms"]["p99"],
+        "wire_p50": (rep.get("wire_latency_ms") or {}).get("p50"), "wire_p99": (rep.get("wire_latency_ms") or {}).get("p99"),
         "cache_hits": rep["cache_hit_rate"],
         "behind": rep.get("field_versions_behind"), "staleness_ms": svc.get("staleness_ms"),
         "fields_per_s": svc.get("fields_per_s"), "lazy_plans": svc.get("lazy_plans"), "refactor": svc.get("refactor"),
@@ -208,11 +209,11 @@ def _fmt(v: Any, spec: str = "g", none: str = "–") -> str:
 
 
 def dyn_table(rows: list[dict[str, Any]]) -> str:
-    head = ("| map | updates/s (applied) | plans/s of offered | p50 ms | p99 ms | max ms | service p50 / p99 ms | "
+    head = ("| map | updates/s (applied) | plans/s of offered | p50 ms | p99 ms | max ms | at the reply callback p50 / p99 ms | service p50 / p99 ms | "
             "cache hits | field versions behind p50 / p99 / max | field staleness ms p50 / p99 / max | "
             "fields computed/s | refactorizations (versions absorbed: mean / max) | errors | invalid | load avg | "
             "cores: service / load |\n"
-            "|---|---|---|---:|---:|---:|---|---:|---|---|---:|---|---|---:|---|---|")
+            "|---|---|---|---:|---:|---:|---|---|---:|---|---|---:|---|---|---:|---|---|")
     out = [head]
     for r in rows:
         b, st, rf = r["behind"], r["staleness_ms"], r["refactor"]
@@ -222,9 +223,10 @@ def dyn_table(rows: list[dict[str, Any]]) -> str:
         errs = ", ".join(f"{k} {v}" for k, v in r["errors"].items()) or "0"
         served = f"{r['plans_per_s']:,.0f} of {r['offered']:,.0f} ({r['served']:.1%})"
         svc = "–" if r.get("service_p50") is None else f"{r['service_p50']:.2f} / {r['service_p99']:.2f}"
+        wire = "–" if r.get("wire_p50") is None else f"{r['wire_p50']:.2f} / {r['wire_p99']:.2f}"
         hits = "–" if r.get("cache_hits") is None else f"{r['cache_hits']:.0%}"
         out.append(f"| {r['map']} | {r['update_hz']:g} ({r['updates']}) | {served} | {r['p50']:.2f} | "
-                   f"{r['p99']:.2f} | {r['max']:.0f} | {svc} | {hits} | {behind} | {stale} | {_fmt(r['fields_per_s'], '.1f')}"
+                   f"{r['p99']:.2f} | {r['max']:.0f} | {wire} | {svc} | {hits} | {behind} | {stale} | {_fmt(r['fields_per_s'], '.1f')}"
                    f"{_lazy(r.get('lazy_plans'), r.get('urgent'))} | "
                    f"{refac} | {errs} | {r['invalid']}{'' if r['ok'] else ' (FAILED)'} | "
                    f"{r['load'][0]:.1f} → {r['load'][1]:.1f} | {_cores(r.get('cores'))} |")
@@ -308,7 +310,9 @@ def dynamic(args: argparse.Namespace) -> int:
                "`--obstacles routes`, the tables that say so: on and beside 64 fixed routes instead, the same "
                "obstacles in every run).  "
                "*plans/s of offered*: successful plans per second against robots x rate; *p50, p99, max*: "
-               "the client's round trip; *service*: the service's own time, arrival to reply (the rest is "
+               "the client's round trip as the robot's coroutine sees it; *at the reply callback*: the same round trip "
+               "as the client's Zenoh reply callback saw it (recorded since stop 31: the difference is the load "
+               "generator's own event loop: a worker process's robots' replies and path checks on one loop); *service*: the service's own time, arrival to reply (the rest is "
                "Zenoh and the load generator, which shares the 2 cores); *field versions "
                "behind*: per plan, its version minus the version of the field it climbed; *field "
                "staleness*: the service's own measure of how long the climbed field had been superseded; "

@@ -47,7 +47,9 @@ file's grid the current version with an acknowledged whole-grid update).
 
 **Report.**  A live progress line, then a table: requests, plans, throughput (and,
 with ``--rate``, the share of the offered robots x rate served), p50 / p95 / p99 / max
-round-trip latency, errors by code, invalid plans, how many versions each plan's field
+round-trip latency (as each robot's coroutine sees it: with its process's event-loop delays,
+the replies and path checks of all the process's robots on one loop; beside it the same round
+trip as the client's Zenoh reply callback saw it, and the service's own time), errors by code, invalid plans, how many versions each plan's field
 was behind the version the plan is valid in (when the service reports ``field_version``)
 and the fields the service computed meanwhile (from ``mu/status`` before and after).
 ``--json`` writes the same as JSON (``throughput``, ``latency_ms``, ``errors``,
@@ -63,7 +65,6 @@ from __future__ import annotations
 
 import argparse
 import asyncio
-import collections
 import json
 import multiprocessing as mp
 import os
@@ -78,11 +79,12 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from ._async import AsyncPlannerClient
 from ._base import Plan
+from ._loadreport import format_table, map_status, percentiles, service_report
+from ._loadupdates import Updater, fixed_routes, largest_region
 from ._sync import PlannerClient
 from .cli import add_connection_args, client_from_args, error_name
-from .errors import MuError, StaleVersion, TransportError
+from .errors import MuError
 from .grids import VersionHistory, free_space_hash, grid_array, load_grid
 
 __all__ = ["main", "parse_args", "run", "LoadConfig"]
@@ -124,6 +126,7 @@ class WorkerResult:
     errors: dict[str, int] = field(default_factory=dict)
     latency_ms: bytes = b""
     service_ms: bytes = b""
+    wire_ms: bytes = b""
     invalid_examples: list[dict[str, Any]] = field(default_factory=list)
     #: per plan: its version minus the version of the field it climbed (uint16; empty
     #: when the service does not report ``field_version``)
@@ -265,6 +268,10 @@ async def _worker(cfg: LoadConfig, inbox: Any, outbox: Any) -> None:
     res = WorkerResult(cfg.wid)
     latencies: list[float] = []
     service_ms: list[float] = []
+    #: the round trip as the client's Zenoh reply callback saw it (Plan.latency_ms): the
+    #: latencies above also hold this process's own event-loop delays (all its robots'
+    #: replies and their path checks on one loop)
+    wire_ms: list[float] = []
     pending: list[tuple[int, tuple[tuple[int, int], ...]]] = []
     behind: list[int] = []
     #: the cells of a recent plan, sent with the progress (the updater's sensor model)
@@ -367,6 +374,7 @@ async def _worker(cfg: LoadConfig, inbox: Any, outbox: Any) -> None:
                     continue
                 latencies.append((time.perf_counter() - t) * 1e3)
                 service_ms.append(plan.timings.total_ms)
+                wire_ms.append(plan.latency_ms)
                 res.plans += 1
                 res.cache_hits += plan.cache_hit
                 if plan.field_version is not None:
@@ -420,376 +428,9 @@ async def _worker(cfg: LoadConfig, inbox: Any, outbox: Any) -> None:
         client.close()
     res.latency_ms = np.asarray(latencies, dtype=np.float32).tobytes()
     res.service_ms = np.asarray(service_ms, dtype=np.float32).tobytes()
+    res.wire_ms = np.asarray(wire_ms, dtype=np.float32).tobytes()
     res.behind = np.clip(np.asarray(behind, dtype=np.int64), 0, 65535).astype(np.uint16).tobytes()
     outbox.put(("result", res))
-
-
-# ----------------------------------------------------------------- updates
-class Updater:
-    """Adds and removes small obstacles with acknowledged, compare-and-set updates,
-    keeping the exact grid of each version; broadcasts each version's changes."""
-
-    def __init__(self, client: PlannerClient, map: str, history: VersionHistory, rate: float,
-                 stations: Sequence[tuple[int, int]], size: int, max_obstacles: int, seed: int,
-                 inboxes: Sequence[Any], cut_fraction: float = 0.25, pipeline: int = 1,
-                 routes: Sequence[Sequence[tuple[int, int]]] | None = None) -> None:
-        self.client = client
-        #: updates in flight at once (1: each acknowledged before the next is sent)
-        self.pipeline = max(1, int(pipeline))
-        #: the grid and version once every update sent so far applies (pipelined: ahead
-        #: of the history, which holds the acknowledged ones)
-        self.expected = history.current().copy()
-        self.expected_version = history.latest
-        #: recent robots' paths (the workers send one each per progress tick): obstacles
-        #: appear next to them, as a robot's sensor would see them, and a share
-        #: ``cut_fraction`` on them (cutting a path in use)
-        self.paths: collections.deque[Sequence[tuple[int, int]]] = collections.deque(maxlen=32)
-        #: fixed routes (``--obstacles routes``): obstacles go on and beside these instead
-        #: of the robots' recent paths, the same ones in every run of a seed
-        self.routes = [list(r) for r in routes] if routes is not None else None
-        self.cut_fraction = cut_fraction
-        #: obstacles placed on a recent path / beside one / anywhere (before any path came)
-        self.placed = {"cut": 0, "near": 0, "random": 0}
-        #: the first obstacles placed (their cells), in order, for the report
-        self.first_placed: list[list[tuple[int, int]]] = []
-        self._kind = "random"
-        self.map = map
-        self.history = history
-        self.rate = rate
-        self.protect = np.zeros(history.shape, dtype=bool)
-        for r, c in stations:
-            self.protect[r, c] = True
-        self.size = size
-        self.max_obstacles = max_obstacles
-        self.rng = random.Random(seed ^ 0x5EED)
-        self.inboxes = list(inboxes)
-        self.outstanding: list[list[tuple[int, int]]] = []
-        self.applied = 0
-        self.failed: dict[str, int] = {}
-        self.lost: str | None = None
-        self.hash_mismatches = 0
-        self._stop = threading.Event()
-        self._thread: threading.Thread | None = None
-
-    def start(self) -> None:
-        self._thread = threading.Thread(target=self._run, name="mu-loadtest-updater", daemon=True)
-        self._thread.start()
-
-    def stop(self) -> None:
-        self._stop.set()
-        if self._thread is not None:
-            self._thread.join()
-
-    def _run(self) -> None:
-        if self.pipeline > 1:
-            asyncio.run(self._run_pipelined())
-            return
-        period = 1.0 / self.rate
-        next_at = time.monotonic()
-        while not self._stop.is_set() and self.lost is None:
-            next_at += period
-            if self._stop.wait(max(0.0, next_at - time.monotonic())):
-                return
-            add = (not self.outstanding) or (len(self.outstanding) < self.max_obstacles and self.rng.random() < 0.5)
-            if add:
-                cells = self._new_obstacle()
-                if cells:
-                    if self.apply(cells, []):
-                        self.outstanding.append(cells)
-                        self._placed(self._kind, cells)
-            else:
-                cells = self.outstanding[0]
-                if self.apply([], cells):
-                    self.outstanding.pop(0)
-
-    def _grid(self) -> np.ndarray:
-        """The grid new obstacles are placed on: once every update sent applies."""
-        return self.expected if self.pipeline > 1 else self.history.current()
-
-    async def _run_pipelined(self) -> None:
-        """As :meth:`_run`, with up to ``pipeline`` updates in flight: each is sent at its
-        tick, compare-and-set on the version the updates before it make (one session, one
-        sender: they arrive in order), and recorded in order as they are acknowledged."""
-        aclient = AsyncPlannerClient(session=self.client.session, timeout=self.client.timeout)
-        inflight: collections.deque[tuple[Any, int, list[tuple[int, int]], list[tuple[int, int]], str, str]] = \
-            collections.deque()
-        period = 1.0 / self.rate
-        next_at = time.monotonic()
-        try:
-            while not self._stop.is_set() and self.lost is None:
-                next_at += period
-                await asyncio.sleep(max(0.0, next_at - time.monotonic()))
-                await self._harvest(inflight, wait=len(inflight) >= self.pipeline)
-                if self._stop.is_set() or self.lost is not None:
-                    break
-                add = (not self.outstanding) or (len(self.outstanding) < self.max_obstacles and self.rng.random() < 0.5)
-                if add:
-                    cells = self._new_obstacle()
-                    if not cells:
-                        continue
-                    self.outstanding.append(cells)
-                    await self._send(aclient, inflight, cells, [], self._kind)
-                else:
-                    await self._send(aclient, inflight, [], self.outstanding.pop(0), "")
-            while inflight and self.lost is None:
-                await self._harvest(inflight, wait=True)
-        finally:
-            for item in inflight:  # after a failure: let the rest end (their outcome is moot)
-                try:
-                    await item[0]
-                except Exception:
-                    pass
-            aclient.close()
-
-    async def _send(self, aclient: Any, inflight: Any, occupy: list[tuple[int, int]], free: list[tuple[int, int]],
-                    kind: str) -> None:
-        base = self.expected_version
-        for rc in occupy:
-            self.expected[rc] = True
-        for rc in free:
-            self.expected[rc] = False
-        self.expected_version += 1
-        task = asyncio.ensure_future(aclient.update_map(self.map, set_occupied=occupy, set_free=free,
-                                                        base_version=base))
-        inflight.append((task, base, occupy, free, free_space_hash(self.expected), kind))
-        await asyncio.sleep(0)  # the task sends now: updates leave in the order they were made
-
-    async def _harvest(self, inflight: Any, wait: bool) -> None:
-        """Record the acknowledged updates at the head, in order (waiting for the first
-        one with ``wait``); a failed one ends the run's tracking (those after it were
-        based on it)."""
-        while inflight and (wait or inflight[0][0].done()):
-            wait = False
-            task, base, occupy, free, expected_hash, kind = inflight[0]
-            try:
-                ack = await task
-            except StaleVersion as exc:
-                self.lost = f"another writer changed the map (at version {exc.version}, expected {base})"
-                return
-            except MuError as exc:
-                self._count(error_name(exc))
-                self.lost = (f"a pipelined update failed ({error_name(exc)}): the {len(inflight) - 1} sent "
-                             "after it were based on it")
-                return
-            inflight.popleft()
-            if ack.version != base + 1:
-                self.lost = f"ack of version {ack.version} on top of {base}"
-                return
-            if ack.free_space_hash != expected_hash:
-                self.hash_mismatches += 1
-            if kind:
-                self._placed(kind, occupy)
-            self._record(ack.version, occupy, free)
-
-    def cleanup(self) -> None:
-        while self.outstanding and self.lost is None:
-            if not self.apply([], self.outstanding[0]):
-                return
-            self.outstanding.pop(0)
-
-    def _new_obstacle(self) -> list[tuple[int, int]]:
-        paths = self.routes if self.routes is not None else list(self.paths)
-        if paths:
-            cells = self._sensed_obstacle(self.rng.choice(paths))
-            if cells:
-                return cells
-        return self._random_obstacle()
-
-    def _sensed_obstacle(self, path: Sequence[tuple[int, int]]) -> list[tuple[int, int]]:
-        """A rectangle on ``path`` (a share ``cut_fraction`` of the time) or 1-3 cells beside
-        it, on cells free now and not on a station; [] when none fits after a few tries."""
-        cur = self._grid()
-        h, w = cur.shape
-        rng = self.rng
-        on_path = set(path)
-        for _ in range(16):
-            if len(path) < 3:
-                return []
-            r, c = path[rng.randrange(1, len(path) - 1)]  # not the path's start or goal
-            dr, dc = rng.randint(1, self.size), rng.randint(1, self.size)
-            cut = rng.random() < self.cut_fraction
-            if cut:  # the rectangle covers the path cell
-                r0, c0 = r - rng.randrange(dr), c - rng.randrange(dc)
-            else:  # its nearest side 1-3 cells from the path cell
-                gap = rng.randint(1, 3)
-                side = rng.randrange(4)
-                r0 = (r - gap - dr + 1 if side == 0 else r + gap if side == 1 else r - rng.randrange(dr))
-                c0 = (c - gap - dc + 1 if side == 2 else c + gap if side == 3 else c - rng.randrange(dc))
-            cells = [(rr, cc) for rr in range(max(0, r0), min(h, r0 + dr)) for cc in range(max(0, c0), min(w, c0 + dc))
-                     if not cur[rr, cc] and not self.protect[rr, cc]]
-            if not cells:
-                continue
-            if cut and (r, c) not in cells:
-                continue
-            if not cut and on_path.intersection(cells):
-                continue
-            self._kind = "cut" if cut else "near"
-            return cells
-        return []
-
-    def _random_obstacle(self) -> list[tuple[int, int]]:
-        cur = self._grid()
-        h, w = cur.shape
-        free = np.argwhere(~cur & ~self.protect)
-        if len(free) == 0:
-            return []
-        r0, c0 = (int(v) for v in free[self.rng.randrange(len(free))])
-        dr, dc = self.rng.randint(1, self.size), self.rng.randint(1, self.size)
-        cells = [(r, c) for r in range(r0, min(h, r0 + dr)) for c in range(c0, min(w, c0 + dc))
-                 if not cur[r, c] and not self.protect[r, c]]
-        self._kind = "random"
-        return cells
-
-    def apply(self, occupy: list[tuple[int, int]], free: list[tuple[int, int]]) -> bool:
-        """One acknowledged update on top of the latest known version; True if applied."""
-        base = self.history.latest
-        expected = self.history.current().copy()
-        for rc in occupy:
-            expected[rc] = True
-        for rc in free:
-            expected[rc] = False
-        expected_hash = free_space_hash(expected)
-        try:
-            ack = self.client.update_map(self.map, set_occupied=occupy, set_free=free, base_version=base)
-        except StaleVersion as exc:
-            self.lost = f"another writer changed the map (at version {exc.version}, expected {base})"
-            return False
-        except TransportError as exc:
-            if not exc.sent:
-                self._count(error_name(exc))
-                return False
-            return self._resolve(base, occupy, free, expected_hash, exc)
-        except MuError as exc:
-            self._count(error_name(exc))
-            return False
-        if ack.version != base + 1:
-            self.lost = f"ack of version {ack.version} on top of {base}"
-            return False
-        if ack.free_space_hash != expected_hash:
-            self.hash_mismatches += 1
-        self._record(ack.version, occupy, free)
-        return True
-
-    def _resolve(self, base: int, occupy: list[tuple[int, int]], free: list[tuple[int, int]],
-                 expected_hash: str, exc: MuError) -> bool:
-        """The ack was lost (e.g. the service died): read the map to learn the outcome."""
-        self._count(error_name(exc))
-        try:
-            self.client.wait_for_service(60.0, map=self.map)
-            info = self.client.map_info(self.map)
-        except MuError as exc2:
-            self.lost = f"lost an update's acknowledgement and cannot read the map: {exc2}"
-            return False
-        if info.version == base + 1 and info.free_space_hash == expected_hash:
-            self._record(info.version, occupy, free)
-            return True
-        if info.version == base and info.free_space_hash == free_space_hash(self.history.current()):
-            return False
-        self.lost = (f"lost an update's acknowledgement; the map is at version {info.version} "
-                     f"(expected {base} or {base + 1})")
-        return False
-
-    def _record(self, version: int, occupy: list[tuple[int, int]], free: list[tuple[int, int]]) -> None:
-        self.history.apply(version, occupy, free)
-        self.applied += 1
-        for box in self.inboxes:
-            box.put(("delta", version, occupy, free))
-
-    def _count(self, name: str) -> None:
-        self.failed[name] = self.failed.get(name, 0) + 1
-
-    def _placed(self, kind: str, cells: list[tuple[int, int]]) -> None:
-        self.placed[kind] += 1
-        if len(self.first_placed) < FIRST_PLACED:
-            self.first_placed.append(list(cells))
-
-
-# -------------------------------------------------------------------- main
-#: fixed routes of ``--obstacles routes``
-ROUTES = 64
-#: obstacles the report lists (their cells, in the order they were placed)
-FIRST_PLACED = 16
-
-
-def _routes(client: PlannerClient, map: str, region: np.ndarray, stations: Sequence[tuple[int, int]],
-            seed: int) -> list[list[tuple[int, int]]]:
-    """:data:`ROUTES` paths robots drive, for ``--obstacles routes``: plans on the current
-    map from cells of ``region`` (half of them stations) to stations, the pairs chosen by
-    ``seed`` alone, so that two runs of one seed get the same routes (plans are
-    deterministic) and so the same obstacles."""
-    rng = random.Random(seed ^ 0x2075)
-    pairs = []
-    for _ in range(ROUTES):
-        goal = stations[rng.randrange(len(stations))]
-        start = (stations[rng.randrange(len(stations))] if rng.random() < 0.5
-                 else tuple(int(v) for v in region[rng.randrange(len(region))]))
-        if start != goal:
-            pairs.append((map, start, goal))
-    plans = client.plan_many(pairs, return_exceptions=True)
-    routes = [list(p.cells) for p in plans if not isinstance(p, BaseException) and len(p.cells) >= 3]
-    if not routes:
-        raise SystemExit(f"mu-loadtest: none of {len(pairs)} route plans on map {map!r} succeeded")
-    return routes
-
-
-def _largest_region(occupied: np.ndarray) -> np.ndarray:
-    from scipy import ndimage  # type: ignore[import-untyped, unused-ignore]
-
-    labels, n = ndimage.label(~occupied)
-    if n == 0:
-        return np.zeros((0, 2), dtype=np.int64)
-    sizes = np.bincount(labels.ravel())
-    sizes[0] = 0
-    return np.argwhere(labels == int(np.argmax(sizes)))
-
-
-def _percentiles(values: np.ndarray) -> dict[str, float]:
-    if values.size == 0:
-        return {"p50": 0.0, "p95": 0.0, "p99": 0.0, "max": 0.0, "mean": 0.0}
-    p50, p95, p99 = np.percentile(values, [50, 95, 99])
-    return {"p50": float(p50), "p95": float(p95), "p99": float(p99), "max": float(values.max()),
-            "mean": float(values.mean())}
-
-
-def _map_status(client: PlannerClient, name: str) -> dict[str, Any] | None:
-    """The service's status (as plain data) with ``map`` = the entry of map ``name``;
-    None when the status cannot be read (e.g. forbidden by the deployment's ACL)."""
-    try:
-        st = client.status()
-    except MuError:
-        return None
-    doc = st.model_dump(mode="python")
-    doc["map"] = next((m for m in doc["maps"] if m["name"] == name), {})
-    return doc
-
-
-def _service_report(s0: dict[str, Any] | None, s1: dict[str, Any] | None, elapsed: float) -> dict[str, Any] | None:
-    """What the service did during the run, from its status before and after."""
-    if s0 is None or s1 is None or elapsed <= 0:
-        return None
-    computed = s1["cache"]["computed"] - s0["cache"]["computed"]
-    m0, m1 = s0["map"], s1["map"]
-    out: dict[str, Any] = {
-        "fields_computed": computed, "fields_per_s": computed / elapsed,
-        "updates_applied": m1.get("updates_applied", 0) - m0.get("updates_applied", 0),
-        "refactor": None, "staleness_ms": None, "refreshed": None,
-    }
-    f0, f1 = s0.get("freshness"), s1.get("freshness")
-    # (a service without ``freshness`` predates these counts: its zeros are defaults)
-    if f1 is not None and "refactorizations" in m1 and m0.get("refactorizations") is not None:
-        n = m1["refactorizations"] - m0["refactorizations"]
-        absorbed = m1["versions_absorbed"] - m0["versions_absorbed"]
-        out["refactor"] = {"count": n, "versions": absorbed, "absorbed_mean": absorbed / n if n else 0.0,
-                           "absorbed_max": m1["absorbed_max"]}
-    if f0 is not None and f1 is not None:
-        # the service's window of its most recent 8192 plans (most of a run at 500/s)
-        out["staleness_ms"] = dict(f1["ms_behind"])
-        out["refreshed"] = f1["refreshed"] - f0["refreshed"]
-        out["stale_plans"] = f1["stale_plans"] - f0["stale_plans"]
-        out["lazy_plans"] = f1.get("lazy_plans", 0) - f0.get("lazy_plans", 0)
-        out["urgent_refreshed"] = f1["urgent_refreshed"] - f0["urgent_refreshed"]
-        out["refresh_cpu_s"] = f1["cpu_seconds"] - f0["cpu_seconds"]
-    return out
 
 
 def _initial_grid(client: PlannerClient, args: argparse.Namespace, say: Any) -> tuple[np.ndarray, int]:
@@ -839,7 +480,7 @@ def run(args: argparse.Namespace) -> tuple[dict[str, Any], int]:
         grid, v0 = _initial_grid(client, args, say)
         corners = client.map_info(args.map).corners  # the map's rule for diagonal steps
         history = VersionHistory(grid, v0)
-        region = _largest_region(grid)
+        region = largest_region(grid)
         if len(region) < 2:
             raise SystemExit(f"mu-loadtest: map {args.map!r} has fewer than two connected free cells")
         rng = np.random.default_rng(args.seed)
@@ -879,11 +520,11 @@ def run(args: argparse.Namespace) -> tuple[dict[str, Any], int]:
                 raise SystemExit(f"mu-loadtest: worker {msg[1].wid} failed: {msg[1].fatal}")
         updater = None
         if args.update_rate > 0:
-            routes = _routes(client, args.map, region, stations, args.seed) if args.obstacles == "routes" else None
+            routes = fixed_routes(client, args.map, region, stations, args.seed) if args.obstacles == "routes" else None
             updater = Updater(client, args.map, history, args.update_rate, stations, args.obstacle_size,
                               args.max_obstacles, args.seed, inboxes, args.cut_fraction, args.update_pipeline,
                               routes)
-        status0 = _map_status(client, args.map)
+        status0 = map_status(client, args.map)
         t0 = time.time() + 0.2
         for box in inboxes:
             box.put(("start", t0))
@@ -927,7 +568,7 @@ def run(args: argparse.Namespace) -> tuple[dict[str, Any], int]:
                       f"errors {errs:<6,} invalid {inval:<4} v{ver}   ", end="", file=sys.stderr, flush=True)
                 last_line = now
         elapsed = time.monotonic() - started
-        status1 = _map_status(client, args.map)
+        status1 = map_status(client, args.map)
         if not args.quiet:
             print(file=sys.stderr)
         if updater is not None:
@@ -957,6 +598,8 @@ def run(args: argparse.Namespace) -> tuple[dict[str, Any], int]:
                          [np.zeros(0, np.float32)])
     svc = np.concatenate([np.frombuffer(r.service_ms, dtype=np.float32) for r in results.values()] or
                          [np.zeros(0, np.float32)])
+    wire = np.concatenate([np.frombuffer(r.wire_ms, dtype=np.float32) for r in results.values()] or
+                          [np.zeros(0, np.float32)])
     errors: dict[str, int] = {}
     for r in results.values():
         for name, n in r.errors.items():
@@ -979,7 +622,8 @@ def run(args: argparse.Namespace) -> tuple[dict[str, Any], int]:
         "throughput": plans / elapsed if elapsed > 0 else 0.0,
         "offered_per_s": None if offered is None else args.robots * args.rate,
         "served_fraction": None if not offered else plans / offered,
-        "latency_ms": _percentiles(lat), "service_latency_ms": _percentiles(svc),
+        "latency_ms": percentiles(lat), "service_latency_ms": percentiles(svc),
+        "wire_latency_ms": percentiles(wire),
         "cache_hit_rate": (sum(r.cache_hits for r in results.values()) / plans) if plans else 0.0,
         "errors": dict(sorted(errors.items())), "unexpected_errors": unexpected,
         "invalid_plans": invalid, "unverified_plans": unverified,
@@ -990,7 +634,7 @@ def run(args: argparse.Namespace) -> tuple[dict[str, Any], int]:
             "p50": float(np.percentile(behind, 50)), "p99": float(np.percentile(behind, 99)),
             "max": float(behind.max()), "mean": float(behind.mean()),
             "stale_share": float(np.count_nonzero(behind) / behind.size)},
-        "service": _service_report(status0, status1, elapsed),
+        "service": service_report(status0, status1, elapsed),
         "invalid_examples": [e for r in results.values() for e in r.invalid_examples][:5],
         "versions": {"first": v0, "last_checked": history.latest, "final": final_info.version},
         "updates": None if updater is None else {
@@ -1004,61 +648,6 @@ def run(args: argparse.Namespace) -> tuple[dict[str, Any], int]:
               or (updater is not None and (updater.lost is not None or updater.hash_mismatches > 0)))
     report["ok"] = not failed
     return report, (1 if failed else 0)
-
-
-def format_table(rep: dict[str, Any]) -> str:
-    lat, svc = rep["latency_ms"], rep["service_latency_ms"]
-    rows = [
-        ("map", f"{rep['map']} ({rep['map_shape'][0]}x{rep['map_shape'][1]})"),
-        ("robots / processes", f"{rep['robots']} / {rep['processes']}"),
-        ("rate per robot", f"{rep['rate_hz']:g} Hz" if rep["rate_hz"] else "as fast as possible"),
-        ("goal stations", str(rep["goals"])),
-        ("corner rule", str(rep["corners"])),
-        ("updates", f"{rep['update_rate_hz']:g} Hz, {rep['updates']['applied']} applied"
-         if rep["updates"] else "none"),
-        ("duration", f"{rep['duration_s']:.1f} s"),
-        ("requests", f"{rep['requests']:,}"),
-        ("plans", f"{rep['plans']:,} ({rep['cache_hit_rate']:.1%} cache hits)"),
-        ("throughput", f"{rep['throughput']:,.0f} plans/s" + (
-            f" of {rep['offered_per_s']:,.0f} offered ({rep['served_fraction']:.1%})" if rep["offered_per_s"] else "")),
-        ("latency p50 / p95 / p99 / max", f"{lat['p50']:.2f} / {lat['p95']:.2f} / {lat['p99']:.2f} / "
-                                          f"{lat['max']:.2f} ms"),
-        ("service time p50 / p99", f"{svc['p50']:.2f} / {svc['p99']:.2f} ms"),
-        ("errors", ", ".join(f"{k} {v}" for k, v in rep["errors"].items()) or "none"),
-        ("unexpected errors", str(rep["unexpected_errors"])),
-        ("invalid plans", str(rep["invalid_plans"]) + (
-            f" ({rep['older_than_acknowledged']} older than an acknowledged version)"
-            if rep["older_than_acknowledged"] else "")),
-        ("unverified plans", str(rep["unverified_plans"])),
-        ("versions", f"{rep['versions']['first']} .. {rep['versions']['last_checked']}"),
-    ]
-    if rep["updates"]:
-        pl = rep["updates"]["placed"]
-        rows.insert(5, ("obstacles placed", f"{pl['cut']} on a robot's path, {pl['near']} beside one, "
-                                            f"{pl['random']} at random"))
-    fb = rep["field_versions_behind"]
-    if fb is not None:
-        rows.append(("field versions behind p50 / p99 / max", f"{fb['p50']:g} / {fb['p99']:g} / {fb['max']:g} "
-                                                              f"({fb['stale_share']:.1%} of plans on an older field)"))
-    sv = rep["service"]
-    if sv is not None:
-        rows.append(("fields computed", f"{sv['fields_computed']:,} ({sv['fields_per_s']:.1f}/s)"
-                     + (f", {sv['refreshed']:,} in the background" if sv.get("refreshed") is not None else "")))
-        if sv.get("refactor"):
-            rf = sv["refactor"]
-            rows.append(("refactorizations", f"{rf['count']} for {rf['versions']} versions "
-                                             f"(mean {rf['absorbed_mean']:.1f}, max {rf['absorbed_max']} each)"))
-        if sv.get("staleness_ms"):
-            st = sv["staleness_ms"]
-            rows.append(("field staleness p50 / p99 / max", f"{st['p50']:.0f} / {st['p99']:.0f} / {st['max']:.0f} ms"))
-    if rep["updates"] and rep["updates"]["tracking_lost"]:
-        rows.append(("tracking lost", rep["updates"]["tracking_lost"]))
-    for f in rep["worker_failures"]:
-        rows.append(("worker failure", f))
-    width = max(len(k) for k, _ in rows)
-    lines = [f"  {k:<{width}}  {v}" for k, v in rows]
-    lines.append(f"  {'result':<{width}}  {'OK' if rep['ok'] else 'FAILED'}")
-    return "\n".join(lines)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

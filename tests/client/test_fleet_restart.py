@@ -170,11 +170,14 @@ def test_loadtest_10s_with_updates(service, tmp_path):
     assert set(rep["latency_ms"]) >= {"p50", "p95", "p99", "max"}
     lat = rep["latency_ms"]
     assert 0 < lat["p50"] <= lat["p95"] <= lat["p99"] <= lat["max"]
+    # the round trip at the reply callback is inside each robot's own one, plan by plan
+    wire = rep["wire_latency_ms"]
+    assert 0 < wire["p50"] <= lat["p50"] and wire["p99"] <= lat["p99"] and wire["max"] <= lat["max"]
     assert isinstance(rep["errors"], dict) and set(rep["errors"]) <= set(mc.ErrorCode.__members__)
     assert rep["updates"]["applied"] > 0 and rep["updates"]["hash_mismatches"] == 0
     assert rep["versions"]["last_checked"] > rep["versions"]["first"]
     assert rep["requests"] == rep["plans"] + sum(rep["errors"].values())
-    for label in ("throughput", "p50 / p95 / p99 / max", "errors", "invalid plans"):
+    for label in ("throughput", "p50 / p95 / p99 / max", "at the reply callback", "errors", "invalid plans"):
         assert label in r.stdout
     assert "requests" in r.stderr  # the live progress line
     # the obstacles were removed again: the map is back to its initial grid
