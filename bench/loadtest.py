@@ -196,6 +196,9 @@ def dyn_row(rep: dict[str, Any], load: tuple[float, float],
         "behind": rep.get("field_versions_behind"), "staleness_ms": svc.get("staleness_ms"),
         "fields_per_s": svc.get("fields_per_s"), "lazy_plans": svc.get("lazy_plans"), "refactor": svc.get("refactor"),
         "urgent": svc.get("urgent_refreshed"),
+        # the machine's speed in this row: the same fields cost more CPU in its slower hours
+        "refresh_ms": (svc["refresh_cpu_s"] * 1e3 / svc["refreshed"]) if svc.get("refreshed") and
+        svc.get("refresh_cpu_s") is not None else None,
         "updates": rep["updates"]["applied"] if rep["updates"] else 0,
         "placed": rep["updates"]["placed"] if rep["updates"] else None,
         "obstacles": (rep["updates"] or {}).get("obstacles", "sensed"),
@@ -211,9 +214,9 @@ def _fmt(v: Any, spec: str = "g", none: str = "–") -> str:
 def dyn_table(rows: list[dict[str, Any]]) -> str:
     head = ("| map | updates/s (applied) | plans/s of offered | p50 ms | p99 ms | max ms | at the reply callback p50 / p99 ms | service p50 / p99 ms | "
             "cache hits | field versions behind p50 / p99 / max | field staleness ms p50 / p99 / max | "
-            "fields computed/s | refactorizations (versions absorbed: mean / max) | errors | invalid | load avg | "
+            "fields computed/s | refresh CPU ms a field | refactorizations (versions absorbed: mean / max) | errors | invalid | load avg | "
             "cores: service / load |\n"
-            "|---|---|---|---:|---:|---:|---|---|---:|---|---|---:|---|---|---:|---|---|")
+            "|---|---|---|---:|---:|---:|---|---|---:|---|---|---:|---:|---|---|---:|---|---|")
     out = [head]
     for r in rows:
         b, st, rf = r["behind"], r["staleness_ms"], r["refactor"]
@@ -227,7 +230,7 @@ def dyn_table(rows: list[dict[str, Any]]) -> str:
         hits = "–" if r.get("cache_hits") is None else f"{r['cache_hits']:.0%}"
         out.append(f"| {r['map']} | {r['update_hz']:g} ({r['updates']}) | {served} | {r['p50']:.2f} | "
                    f"{r['p99']:.2f} | {r['max']:.0f} | {wire} | {svc} | {hits} | {behind} | {stale} | {_fmt(r['fields_per_s'], '.1f')}"
-                   f"{_lazy(r.get('lazy_plans'), r.get('urgent'))} | "
+                   f"{_lazy(r.get('lazy_plans'), r.get('urgent'))} | {_fmt(r.get('refresh_ms'), '.1f')} | "
                    f"{refac} | {errs} | {r['invalid']}{'' if r['ok'] else ' (FAILED)'} | "
                    f"{r['load'][0]:.1f} → {r['load'][1]:.1f} | {_cores(r.get('cores'))} |")
     return "\n".join(out)
@@ -318,6 +321,8 @@ def dynamic(args: argparse.Namespace) -> int:
                "staleness*: the service's own measure of how long the climbed field had been superseded; "
                "*fields computed/s*: whole field solves of the service (on demand and in the background), "
                "and the plans that climbed a newer field solved only along their path instead (*lazy plans*); "
+               "*refresh CPU ms a field*: the background refresh's CPU time over the fields it solved (the same "
+               "fields of the same code: the machine's speed in that row; recorded since stop 31); "
                "*invalid*: paths blocked in the version they state (a cell, or a diagonal step the map's "
                "corner rule forbids there), or older than a version acknowledged before the request was sent.  *load avg*: the 1-minute load average before and after the "
                "run (2 cores; service and load generator share them).  *cores*: the CPU time the service "

@@ -101,7 +101,9 @@ def format_table(rep: dict[str, Any]) -> str:
     sv = rep["service"]
     if sv is not None:
         rows.append(("fields computed", f"{sv['fields_computed']:,} ({sv['fields_per_s']:.1f}/s)"
-                     + (f", {sv['refreshed']:,} in the background" if sv.get("refreshed") is not None else "")))
+                     + (f", {sv['refreshed']:,} in the background" if sv.get("refreshed") is not None else "")
+                     + (f" ({sv['refresh_cpu_s'] * 1e3 / sv['refreshed']:.1f} ms of CPU each)"
+                        if sv.get("refreshed") and sv.get("refresh_cpu_s") is not None else "")))
         if sv.get("refactor"):
             rf = sv["refactor"]
             rows.append(("refactorizations", f"{rf['count']} for {rf['versions']} versions "
