@@ -725,6 +725,14 @@ class CacheStatus(_ReplyPart):
     computed: int
     evictions: int
     hit_rate: float
+    #: The lazy fields kept for the plans that climb them (a goal's field solved only
+    #: along its paths), their memory and its bound, and those dropped to keep it.
+    #: Whole fields (``bytes`` within ``capacity_bytes``) and lazy fields together
+    #: stay within the budget's ``memory.cache_bytes``.  0 from services that predate them.
+    lazy_entries: int = 0
+    lazy_bytes: int = 0
+    lazy_capacity_bytes: int = 0
+    lazy_evictions: int = 0
 
 
 class QueueStatus(_ReplyPart):
@@ -755,7 +763,8 @@ class MemoryStatus(_ReplyPart):
     committed_bytes: int
     #: ``limit_bytes - committed_bytes`` (None when unlimited).
     available_bytes: int | None
-    #: The field cache's capacity within the budget.
+    #: The fields' memory within the budget: the cached whole fields
+    #: (``cache.capacity_bytes``) and the lazy fields (``cache.lazy_capacity_bytes``).
     cache_bytes: int
     #: Reserved for the largest factorization or update (they run one at a time).
     transient_bytes: int

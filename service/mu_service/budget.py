@@ -21,7 +21,9 @@ service fills the budget in this order:
    (``MEMORY_BUDGET_EXCEEDED``);
 4. **the field cache** (when ``--cache-mb`` is not given): room for
    :data:`CACHE_DEFAULT_FIELDS` fields of the largest map, at least 256 MiB and at
-   most 1 GiB, or what is left if less, but never below its floor.
+   most 1 GiB, or what is left if less, but never below its floor.  These are the
+   fields' memory: three quarters for the cached whole fields, a quarter for the lazy
+   fields plans climb (:func:`mu_service.cache.split_capacity`).
 
 Without a budget (``memory_mb=None``) nothing is refused and the choices are the
 defaults (``keep_cells`` 6000, the requested cache), but the estimates and the

@@ -21,7 +21,7 @@ from collections import OrderedDict
 from dataclasses import dataclass
 from typing import Any, Callable, Hashable, Iterator
 
-__all__ = ["FieldCache", "CacheTimeout", "CacheStats", "LazyFields"]
+__all__ = ["FieldCache", "CacheTimeout", "CacheStats", "LazyFields", "LAZY_SHARE", "split_capacity"]
 
 
 class CacheTimeout(TimeoutError):
@@ -292,27 +292,66 @@ class FieldCache:
             return len(self._items)
 
 
+#: the share of the fields' memory (the budget's ``cache_bytes``) that lazy fields may
+#: hold; whole fields get the rest (:func:`split_capacity`)
+LAZY_SHARE = 0.25
+
+
+def split_capacity(cache_bytes: int) -> tuple[int, int]:
+    """``(whole fields, lazy fields)`` capacity in bytes of the fields' memory
+    ``cache_bytes``: a quarter for the lazy fields (8 of Berlin 512² within the
+    default 256 MiB, none of a 6,711 x 2,394 map within 1 GiB: each of those serves
+    only the plan that made it), the rest for the cached whole fields."""
+    lazy = int(cache_bytes * LAZY_SHARE)
+    return int(cache_bytes) - lazy, lazy
+
+
 class LazyFields:
     """The partly solved fields (:class:`~mu_service.planner.LazyField`) that plans are
     climbing, shared by key: a second plan on the same key solves only the fronts the
     first did not (the top fronts, the dearest, are everyone's), so the plans of a goal
     whose whole field is not cached yet cost together at most about one whole solve.
 
-    At most ``capacity`` of them, least recently used out first: each holds a
-    mantissa and an exponent per free cell and a log μ grid (24 bytes per cell), and
-    is of use only until the whole field of its key is cached.  With ``family`` (key
-    -> (family, version), as :class:`FieldCache`'s), a new version's lazy field
+    At most ``capacity`` of them and ``capacity_bytes`` of their memory (None: no
+    byte bound), least recently used out first: each holds a mantissa and an exponent
+    per free cell and a log μ grid (up to 24 bytes per cell: 385 MB at 6,711 x 2,394),
+    and is of use only until the whole field of its key is cached.  One larger than
+    ``capacity_bytes`` serves the plan that made it and is not kept.  With ``family``
+    (key -> (family, version), as :class:`FieldCache`'s), a new version's lazy field
     replaces its family's older ones, which no plan climbs any more.
     """
 
     def __init__(self, capacity: int = 8,
-                 family: Callable[[Hashable], tuple[Hashable, int]] | None = None) -> None:
+                 family: Callable[[Hashable], tuple[Hashable, int]] | None = None,
+                 capacity_bytes: int | None = None) -> None:
+        if capacity_bytes is not None and capacity_bytes < 0:
+            raise ValueError(f"lazy field capacity must be >= 0 bytes, got {capacity_bytes}")
         self.capacity = int(capacity)
+        self.capacity_bytes = None if capacity_bytes is None else int(capacity_bytes)
         self._family = family
         self._lock = threading.Lock()
         self._items: OrderedDict[Hashable, Any] = OrderedDict()
+        self._sizes: dict[Hashable, int] = {}
+        self._bytes = 0
         #: plans that got one, and how many of those shared one made before
         self.plans = self.shared = 0
+        #: lazy fields dropped to keep the bounds (not those a newer version replaced)
+        self.evictions = 0
+
+    @staticmethod
+    def _sizeof(value: Any) -> int:
+        lf = value[0] if isinstance(value, tuple) else value  # the engine's (field, free, moves)
+        return int(getattr(lf, "nbytes", 0) or 0)
+
+    def _drop(self, key: Hashable) -> None:
+        del self._items[key]
+        self._bytes -= self._sizes.pop(key, 0)
+
+    def _trim(self) -> None:
+        cap = self.capacity_bytes
+        while self._items and (len(self._items) > self.capacity or (cap is not None and self._bytes > cap)):
+            self._drop(next(iter(self._items)))
+            self.evictions += 1
 
     def get(self, key: Hashable, make: Callable[[], Any]) -> Any | None:
         """The key's lazy field, made by ``make`` (outside the lock) when there is none;
@@ -327,24 +366,43 @@ class LazyFields:
         value = make()
         if value is None:
             return None
+        size = self._sizeof(value)
         with self._lock:
+            self.plans += 1
             if self._family is not None:  # a newer version's made meanwhile: this one serves this plan only
                 fam, version = self._family(key)
                 if any(f == fam and v > version for f, v in map(self._family, self._items)):
-                    self.plans += 1
                     return value
-            kept = self._items.setdefault(key, value)  # another plan's, if it was first
-            self._items.move_to_end(key)
-            if self._family is not None and kept is value:
+            kept = self._items.get(key)
+            if kept is not None:  # another plan's, made first
+                self._items.move_to_end(key)
+                self.shared += 1
+                return kept
+            if self.capacity <= 0 or (self.capacity_bytes is not None and size > self.capacity_bytes):
+                return value  # too large to keep: this plan's only
+            if self._family is not None:
                 fam, version = self._family(key)
                 for old in [k for k, (f, v) in ((k, self._family(k)) for k in self._items)
                             if f == fam and v < version]:
-                    del self._items[old]
-            while len(self._items) > self.capacity:
-                self._items.popitem(last=False)
-            self.plans += 1
-            self.shared += int(kept is not value)
-            return kept
+                    self._drop(old)
+            self._items[key] = value
+            self._sizes[key] = size
+            self._bytes += size
+            self._trim()
+            return value
+
+    def resize(self, capacity_bytes: int | None) -> None:
+        """Set the byte bound; the least recently used go until it holds."""
+        if capacity_bytes is not None and capacity_bytes < 0:
+            raise ValueError(f"lazy field capacity must be >= 0 bytes, got {capacity_bytes}")
+        with self._lock:
+            self.capacity_bytes = None if capacity_bytes is None else int(capacity_bytes)
+            self._trim()
+
+    def stats(self) -> tuple[int, int]:
+        """``(entries, bytes)`` kept now."""
+        with self._lock:
+            return len(self._items), self._bytes
 
     def newest(self, family: Hashable, min_version: int,
                ok: Callable[[int], bool] = lambda version: True) -> tuple[Hashable, Any] | None:

@@ -74,7 +74,7 @@ from mu_schemas import limits
 from mu_service import _hot, plantrace, reports
 from mu_service.applier import apply_one, budget_details
 from mu_service.budget import Budget, baseline_now, build_planner
-from mu_service.cache import CacheTimeout, FieldCache, LazyFields
+from mu_service.cache import CacheTimeout, FieldCache, LazyFields, split_capacity
 from mu_service.checks import check_cells, footprint_goals, to_cell
 from mu_service.fastplan import plan_fast
 from mu_service.refresh import CachedField, Refresher, StalenessBounds, StaleWindow, family_of
@@ -163,7 +163,8 @@ class Engine:
                              workers=workers + 1,  # the workers and one more (the refactorer's caller)
                              cache_bytes=None if cache_mb is None else int(cache_mb * (1 << 20)))
         #: one field per map, goal set, radius and stencil: the newest version's
-        self.cache = FieldCache(self.budget.cache_bytes, family=family_of)
+        whole, lazy = split_capacity(self.budget.cache_bytes)
+        self.cache = FieldCache(whole, family=family_of)
         #: how far behind the newest version a climbed field may be
         self.bounds = StalenessBounds(int(max_stale_versions), None if max_stale_ms is None else float(max_stale_ms))
         #: how far behind the fields of recent plans were
@@ -173,8 +174,9 @@ class Engine:
         if not (ack_wait_ms >= 0 and math.isfinite(ack_wait_ms)):
             raise ValueError(f"ack_wait_ms must be a finite number >= 0, got {ack_wait_ms!r}")
         self.ack_wait_ms = float(ack_wait_ms)
-        #: the lazily solved fields plans climb (see _solve)
-        self.lazy_fields = LazyFields(family=family_of)
+        #: the lazily solved fields plans climb (see _solve), within a share of the
+        #: fields' memory
+        self.lazy_fields = LazyFields(family=family_of, capacity_bytes=lazy)
         #: background re-solving of cached fields (refresh_cpu: share of one core; 0: off)
         self.refresher = Refresher(self, cpu_share=float(refresh_cpu))
         #: the OS priority (nice value, at least the process's own) of the background
@@ -209,8 +211,6 @@ class Engine:
         """Serve ``grid`` as ``name``, resuming its persisted version (and cost layer);
         factorizes it with the corner rule ``corners`` and ``cost_weight`` (default:
         the engine's)."""
-        from mu_service.planner import Planner
-
         if not is_valid_map_name(name):
             raise ValueError(f"invalid map name {name!r}")
         if name in self.maps:
@@ -256,11 +256,18 @@ class Engine:
             self.budget.factorized(name, planner)
         else:
             self.budget.adopt(name, planner)
-        self.cache.resize(self.budget.cache_bytes)  # the default cache grows with the largest map
+        self.resize_caches()  # the default cache grows with the largest map
         slot = MapSlot(self, name, grid, version, planner, self.update_capacity)
         self.maps[name] = slot
         slot.start()
         return slot
+
+    def resize_caches(self) -> None:
+        """The field cache and the lazy fields to the fields' memory the budget leaves
+        now (:func:`~mu_service.cache.split_capacity`)."""
+        whole, lazy = split_capacity(self.budget.cache_bytes)
+        self.cache.resize(whole)
+        self.lazy_fields.resize(lazy)
 
     def admit(self, maps: Sequence[tuple[str, Any]]) -> dict[str, int]:
         """Estimate and account maps in the memory budget before factorizing them.

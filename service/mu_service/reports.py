@@ -60,6 +60,7 @@ def status(engine: "Engine") -> bytes:
     """The Status reply: every map, the field cache, the queue, requests, memory and the
     fields' freshness."""
     cs = engine.cache.stats()
+    lazy_entries, lazy_bytes = engine.lazy_fields.stats()
     depth, capacity, workers, busy = engine.queue_info()
     maps = []
     for slot in engine.maps.values():
@@ -83,7 +84,10 @@ def status(engine: "Engine") -> bytes:
         "uptime_s": time.monotonic() - engine.started, "maps": maps,
         "cache": {"entries": cs.entries, "bytes": cs.bytes, "capacity_bytes": cs.capacity_bytes,
                   "hits": cs.hits, "misses": cs.misses, "coalesced": cs.coalesced,
-                  "computed": cs.computed, "evictions": cs.evictions, "hit_rate": cs.hit_rate},
+                  "computed": cs.computed, "evictions": cs.evictions, "hit_rate": cs.hit_rate,
+                  "lazy_entries": lazy_entries, "lazy_bytes": lazy_bytes,
+                  "lazy_capacity_bytes": engine.lazy_fields.capacity_bytes or 0,
+                  "lazy_evictions": engine.lazy_fields.evictions},
         "queue": {"depth": depth, "capacity": capacity, "workers": workers, "busy": busy},
         "requests": engine.stats.counts(), "latency_ms": engine.stats.latency(),
         "memory": engine.budget.report(),

@@ -204,7 +204,7 @@ class MapSlot:
                     budget.drop_variant(self.name, key)
                 raise
             finally:
-                self.engine.cache.resize(budget.cache_bytes)  # variants squeeze a default cache
+                self.engine.resize_caches()  # variants squeeze a default cache
             budget.variant_built(self.name, key, planner)
             labels = components(planner.free, planner.corners)
             self.variants[key] = (version, planner, labels)

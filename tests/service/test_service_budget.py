@@ -155,23 +155,26 @@ def test_the_default_cache_holds_a_fleets_goal_fields_of_the_largest_map():
     assert default_cache((4096, 4096)) == 1024 * MiB  # capped
     assert Budget(None, baseline_bytes=0, cache_bytes=8 * MiB).cache_bytes == 8 * MiB  # --cache-mb wins
     engine = Engine(baseline_bytes=0)
-    try:  # the engine's cache follows the maps it serves
-        assert status(engine).cache.capacity_bytes == 256 * MiB
+    try:  # the engine's cache follows the maps it serves: three quarters whole fields, a quarter lazy ones
+        st = status(engine)
+        assert (st.cache.capacity_bytes, st.cache.lazy_capacity_bytes) == (192 * MiB, 64 * MiB)
         engine.add_map("open", GridMap(np.zeros((700, 700), dtype=bool)))
         st = status(engine)
-        assert st.cache.capacity_bytes == st.memory.cache_bytes == 64 * 9 * 700 * 700
+        assert st.cache.capacity_bytes + st.cache.lazy_capacity_bytes == st.memory.cache_bytes == 64 * 9 * 700 * 700
+        assert st.cache.lazy_capacity_bytes == 16 * 9 * 700 * 700
     finally:
         engine.close()
 
 
 def test_field_cache_lives_inside_the_budget(berlin, est):
-    room = 6 * est.field_bytes  # above the floor of a default cache (4 fields)
+    room = 8 * est.field_bytes  # above the floor of a default cache (4 fields)
     engine = engine_for(need(est, 1000) + room)
     try:
         engine.add_map("berlin", berlin)
         st = status(engine)
-        # the default cache (256 MiB) shrank to what is left
-        assert st.cache.capacity_bytes == st.memory.cache_bytes == room
+        # the default cache (256 MiB) shrank to what is left: 6 whole fields, and lazy ones in the rest
+        assert st.memory.cache_bytes == room and st.cache.lazy_capacity_bytes == room // 4
+        assert st.cache.capacity_bytes == 6 * est.field_bytes
         assert st.memory.committed_bytes == st.memory.limit_bytes
         for g in free_cells(berlin, 8, seed=5):
             assert engine.handle("field", "berlin", s.packb({"goal": list(g), "downsample": 8})).ok
@@ -212,7 +215,8 @@ def test_footprint_variants_are_admitted_dropped_and_refused():
         assert st.maps[0].memory.variants == 1 and list(engine.maps["field"].variants) == [(0.1, "uniform")]
         assert st.memory.committed_bytes <= st.memory.limit_bytes
         # the default cache gave way to the variant, down to its floor at most
-        assert floor <= st.cache.capacity_bytes < st.memory.limit_bytes - need(est, 1000) - sizes[1] + 1
+        fields = st.cache.capacity_bytes + st.cache.lazy_capacity_bytes
+        assert fields == st.memory.cache_bytes and floor <= fields < st.memory.limit_bytes - need(est, 1000) - sizes[1] + 1
     finally:
         engine.close()
     # no room for any variant: a typed error naming the estimate and the budget

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import os
-import random
 import threading
 
 import numpy as np
@@ -436,6 +434,31 @@ def test_lazy_fields_are_shared_bounded_and_replaced_by_newer_versions():
     lz.get(key(3, (8, 8)), make("g"))
     assert len(lz) == 3 and lz.get(key(1, (1, 1)), make("h")) is not None and made[-1] == "h"
     assert (lz.plans, lz.shared) == (8, 1)
+
+
+def test_lazy_fields_keep_within_their_bytes_and_a_too_large_one_serves_its_plan_only(cave_planner):
+    """The byte bound of LazyFields: real lazy fields (Berlin's would be 5 MB each, the
+    cave's a few kB), least recently used out first once the bytes would pass it; one
+    larger than the bound is handed to its plan and not kept; a smaller bound drops
+    the oldest."""
+    from mu_service.cache import LazyFields
+    from mu_service.refresh import family_of
+
+    free = [tuple(map(int, c)) for c in np.argwhere(~cave_planner.occupied)]
+    size = cave_planner.lazy_field(free[0]).nbytes
+    h, w = cave_planner.shape
+    assert size >= 8 * h * w + 16 * int(cave_planner.factor.n)  # log μ grid, mantissas and exponents
+    lz = LazyFields(capacity=8, family=family_of, capacity_bytes=2 * size + size // 2)
+    key = lambda g: ("m", 1, (g,), 0.0, "uniform")  # noqa: E731
+    fields = [lz.get(key(g), lambda g=g: cave_planner.lazy_field(g)) for g in free[:3]]
+    assert lz.stats() == (2, 2 * size) and lz.evictions == 1  # the third pushed the first out
+    assert lz.get(key(free[1]), lambda: None) is fields[1]  # still kept
+    assert lz.get(key(free[0]), lambda: cave_planner.lazy_field(free[0])) is not fields[0]
+    lz.resize(size)  # one fits: the least recently used (free[2]) and then free[1] go
+    assert lz.stats() == (1, size) and lz.get(key(free[0]), lambda: None) is not None
+    small = LazyFields(capacity=8, family=family_of, capacity_bytes=size - 1)
+    one = small.get(key(free[0]), lambda: cave_planner.lazy_field(free[0]))
+    assert one is not None and small.stats() == (0, 0) and small.plans == 1  # its plan's, not kept
 
 
 def test_a_family_s_lazy_field_serves_newer_versions_while_new_enough():

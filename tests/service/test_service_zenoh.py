@@ -256,7 +256,8 @@ def test_status_reports_everything(zenoh_hub, svc):
     assert st_.queue.workers == 2 and st_.queue.capacity == 1024
     assert st_.requests["plan"]["OK"] > 0 and st_.latency_ms.count > 0
     assert st_.latency_ms.p50 <= st_.latency_ms.p99 <= st_.latency_ms.max
-    assert 0.0 <= st_.cache.hit_rate <= 1.0 and st_.cache.capacity_bytes == 256 * 1024 * 1024
+    assert 0.0 <= st_.cache.hit_rate <= 1.0 and st_.cache.capacity_bytes + st_.cache.lazy_capacity_bytes == 256 * 1024 * 1024
+    assert st_.cache.lazy_capacity_bytes == 64 * 1024 * 1024 and st_.cache.lazy_bytes >= 0
 
 
 def test_info_glob_lists_every_map(zenoh_hub, svc):

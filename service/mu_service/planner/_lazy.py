@@ -171,6 +171,14 @@ class LazyField:
         return tuple(self._f._work()[1:7])
 
     @property
+    def nbytes(self) -> int:
+        """The memory it holds beside its factor: a mantissa and an exponent per free
+        cell, a state and a chain entry per front, the log μ grid and the goal mask
+        (about 24 bytes per cell)."""
+        return int(self._Xm.nbytes + self._Xe.nbytes + self._solved.nbytes + self._chain.nbytes
+                   + self.log_mu.nbytes + self.goal_mask.nbytes)
+
+    @property
     def fronts(self) -> int:
         """Fronts of the factor (the whole solve's count)."""
         return len(self._solved)
