@@ -14,6 +14,7 @@ from typing import Any
 from pydantic import BaseModel
 
 from . import messages as m
+from . import status as st
 from .errors import ErrorCode
 
 __all__ = ["MESSAGES", "schema_of", "all_schemas", "export", "main"]
@@ -33,8 +34,8 @@ MESSAGES: dict[str, type[BaseModel]] = {
     "map_event": m.MapEvent,
     "validate_request": m.ValidateRequest,
     "validate_reply": m.ValidateReply,
-    "status_request": m.StatusRequest,
-    "status": m.Status,
+    "status_request": st.StatusRequest,
+    "status": st.Status,
     "error_reply": m.ErrorReply,
 }
 

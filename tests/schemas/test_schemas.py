@@ -242,5 +242,5 @@ def test_all_is_explicit_and_complete():
     for name in s.__all__:
         assert hasattr(s, name), name
     public = {n for n in dir(s) if not n.startswith("_") and n not in ("annotations",)}
-    submodules = {"codec", "errors", "keys", "limits", "messages", "jsonschema", "fastpath", "runtime"}
+    submodules = {"codec", "errors", "keys", "limits", "messages", "jsonschema", "fastpath", "runtime", "status"}
     assert public - set(s.__all__) <= submodules
