@@ -20,13 +20,16 @@ Per-map settings (:data:`MAP_OPTIONS`), from the weakest to the strongest: the
 ``cost_weight`` (Nav2 ignores them), then ``--map-option NAME:KEY=VALUE``.  The cost
 layer: the YAML's ``mode: scale``, ``costmap`` and ``inflation`` keys (see
 :class:`~mu_service.planner.grid.GridMap`), or ``--map-option NAME:costmap=PATH`` and
-``--map-option NAME:inflation=INSCRIBED,INFLATION[,SCALING]`` (metres).
+``--map-option NAME:inflation=INSCRIBED,INFLATION[,SCALING]`` (metres).  A map's own
+staleness time bound: ``--map-option NAME:max_stale_ms=MS``, which wins over
+``--max-stale-ms`` and the bound by size.
 """
 
 from __future__ import annotations
 
 import argparse
 import logging
+import math
 import os
 import signal
 import sys
@@ -35,10 +38,10 @@ import time
 from pathlib import Path
 from typing import Any
 
-__all__ = ["main", "parse_args", "resolve_map_spec", "map_settings", "MAP_OPTIONS"]
+__all__ = ["main", "parse_args", "resolve_map_spec", "map_settings", "map_time_bounds", "MAP_OPTIONS"]
 
 #: keys of ``--map-option NAME:KEY=VALUE``
-MAP_OPTIONS = ("corners", "cost_weight", "costmap", "inflation", "unknown_free")
+MAP_OPTIONS = ("corners", "cost_weight", "costmap", "inflation", "unknown_free", "max_stale_ms")
 
 log = logging.getLogger("mu_service")
 
@@ -112,7 +115,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                         "(its path is always free in the newest; default 64, 0: newest only)")
     p.add_argument("--max-stale-ms", type=float, default=None, metavar="MS",
                    help="... and superseded at most MS milliseconds ago, on every map (default: by each map's size, "
-                        "5 s per 200,000 free cells, 5-60 s: 5 s at 512x512, 19.7 s at 1024x1024)")
+                        "5 s per 200,000 free cells, 5-60 s: 5 s at 512x512, 19.7 s at 1024x1024; "
+                        "--map-option NAME:max_stale_ms=MS sets one map's)")
     p.add_argument("--refresh-cpu", type=float, default=0.75, metavar="SHARE",
                    help="share of one core the background refresh of cached fields may use "
                         "(default 0.75; 0: fields are only re-solved when a plan needs them)")
@@ -211,6 +215,24 @@ def map_settings(specs: list[str], names: list[str]) -> dict[str, dict[str, str]
         if key not in MAP_OPTIONS:
             raise ValueError(f"--map-option {spec!r}: unknown key {key!r}; expected one of {', '.join(MAP_OPTIONS)}")
         out[name][key] = value
+    return out
+
+
+def map_time_bounds(options: dict[str, dict[str, str]]) -> dict[str, float]:
+    """Each map's own staleness time bound (``--map-option NAME:max_stale_ms=MS``), by
+    name; ValueError naming a value that is not a finite number >= 0."""
+    out: dict[str, float] = {}
+    for name, opts in options.items():
+        if "max_stale_ms" not in opts:
+            continue
+        raw = opts["max_stale_ms"]
+        try:
+            ms = float(raw)
+        except ValueError:
+            ms = float("nan")
+        if not (ms >= 0 and math.isfinite(ms)):
+            raise ValueError(f"--map-option {name}:max_stale_ms must be a finite number >= 0, got {raw!r}")
+        out[name] = ms
     return out
 
 
@@ -562,6 +584,7 @@ def main(argv: list[str] | None = None) -> int:
         console.print(f"mu-service: kernels ready in {elapsed:.1f} s", markup=False)
     try:
         options = map_settings(args.map_option, names)
+        map_stale_ms = map_time_bounds(options)
     except ValueError as exc:
         console.print(f"mu-service: error: {exc}")
         return 2
@@ -571,7 +594,8 @@ def main(argv: list[str] | None = None) -> int:
                         cost_weight=args.cost_weight, set_aside_bad_state=args.set_aside_bad_state,
                         max_stale_versions=args.max_stale_versions, max_stale_ms=args.max_stale_ms,
                         refresh_cpu=args.refresh_cpu, slow_plan_ms=args.log_slow_ms,
-                        background_nice=args.background_nice, ack_wait_ms=args.ack_wait_ms)
+                        background_nice=args.background_nice, ack_wait_ms=args.ack_wait_ms,
+                        map_stale_ms=map_stale_ms)
     except MemoryBudgetExceeded as exc:
         console.print(f"mu-service: error: {exc}")
         return 2

@@ -52,7 +52,7 @@ import os
 import threading
 import time
 import traceback
-from typing import Any, Callable, NamedTuple, Sequence
+from typing import Any, Callable, Mapping, NamedTuple, Sequence
 
 import numpy as np
 
@@ -141,7 +141,7 @@ class Engine:
                  corners: str | None = None, cost_weight: float | None = None,
                  set_aside_bad_state: bool = False, max_stale_versions: int = 64, max_stale_ms: float | None = None,
                  refresh_cpu: float = 0.75, slow_plan_ms: float = 0.0, background_nice: int = 0,
-                 ack_wait_ms: float = DEFAULT_ACK_WAIT_MS) -> None:
+                 ack_wait_ms: float = DEFAULT_ACK_WAIT_MS, map_stale_ms: Mapping[str, float] | None = None) -> None:
         #: an unusable state file is renamed aside (never deleted) instead of stopping add_map
         self.set_aside_bad_state = set_aside_bad_state
         from mu_service.planner.core import DEFAULT_CORNERS
@@ -165,8 +165,10 @@ class Engine:
         #: one field per map, goal set, radius and stencil: the newest version's
         whole, lazy = split_capacity(self.budget.cache_bytes)
         self.cache = FieldCache(whole, family=family_of)
-        #: how far behind the newest version a climbed field may be
-        self.bounds = StalenessBounds(int(max_stale_versions), None if max_stale_ms is None else float(max_stale_ms))
+        #: how far behind the newest version a climbed field may be (``map_stale_ms``:
+        #: map name -> its own time bound, before ``max_stale_ms``)
+        self.bounds = StalenessBounds(int(max_stale_versions), None if max_stale_ms is None else float(max_stale_ms),
+                                      dict(map_stale_ms or {}))
         #: how far behind the fields of recent plans were
         self.staleness = StaleWindow()
         #: how long an update's acknowledgement (and its version's install) may wait for

@@ -35,8 +35,9 @@ from __future__ import annotations
 import logging
 import threading
 import time
+import dataclasses
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any, Hashable, Iterator
+from typing import TYPE_CHECKING, Any, Hashable, Iterator, Mapping
 
 import numpy as np
 
@@ -120,20 +121,29 @@ def default_stale_ms(n_free: int) -> float:
 class StalenessBounds:
     """How far behind the map's newest version a field may be and still be climbed.
 
-    ``max_ms`` None: each map's time bound is :func:`default_stale_ms` of its free
-    cells (:meth:`ms_for`)."""
+    A map's time bound (:meth:`ms_for`) is its own in ``per_map`` (map name ->
+    milliseconds: ``--map-option NAME:max_stale_ms=MS``), else ``max_ms``, else (None)
+    :func:`default_stale_ms` of its free cells."""
 
     max_versions: int = 64
     max_ms: float | None = None
+    per_map: Mapping[str, float] = dataclasses.field(default_factory=dict)
 
     def __post_init__(self) -> None:
         if not (0 <= self.max_versions <= INSTALL_HISTORY):
             raise ValueError(f"max_versions must be within 0..{INSTALL_HISTORY}, got {self.max_versions}")
         if self.max_ms is not None and not (self.max_ms >= 0 and np.isfinite(self.max_ms)):
             raise ValueError(f"max_ms must be a finite number >= 0, got {self.max_ms}")
+        for name, ms in self.per_map.items():
+            if not (isinstance(ms, (int, float)) and ms >= 0 and np.isfinite(ms)):
+                raise ValueError(f"the time bound of map {name!r} must be a finite number >= 0, got {ms!r}")
+        object.__setattr__(self, "per_map", {str(k): float(v) for k, v in self.per_map.items()})
 
     def ms_for(self, slot: "MapSlot") -> float:
         """The time bound of ``slot``'s map, in milliseconds."""
+        own = self.per_map.get(slot.name)
+        if own is not None:
+            return own
         if self.max_ms is not None:
             return self.max_ms
         return default_stale_ms(getattr(slot.planner, "n_free", 0))

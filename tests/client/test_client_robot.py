@@ -46,7 +46,8 @@ def service(tmp_path_factory: pytest.TempPathFactory, robot_maps: Path) -> Itera
     svc = Service(tmp, [str(CAVE_PNG), f"strict={CAVE_PNG}", f"band={robot_maps / 'band.yaml'}",
                         f"room={robot_maps / 'room.png'}"],
                   "--workers", "2", "--map-option", "strict:corners=forbid", "--map-option", "strict:cost_weight=2",
-                  "--map-option", "room:inflation=2,10", "--state-dir", str(tmp / "state"))
+                  "--map-option", "room:inflation=2,10", "--map-option", "strict:max_stale_ms=750",
+                  "--state-dir", str(tmp / "state"))
     c = ready(svc)
     c.close()
     yield svc
@@ -69,6 +70,8 @@ def test_map_info_reports_each_maps_rule_and_costs(client: PlannerClient, robot_
     assert info["band"].cost_hash == band.cost_hash() != ""
     room = GridMap.load(robot_maps / "room.png").with_inflation(2, 10)
     assert info["room"].cost_hash == room.cost_hash()
+    bounds = {m.name: m.max_stale_ms for m in client.status().maps}  # strict's own, the others' by size
+    assert bounds == {"cave": 5000.0, "strict": 750.0, "band": 5000.0, "room": 5000.0}
 
 
 def test_plans_follow_each_maps_corner_rule(client: PlannerClient) -> None:

@@ -97,3 +97,35 @@ def test_cli_time_bound_is_by_size_unless_given(capsys):
             parse_args(["--map", "maps/cave.png", "--max-stale-ms", bad])
         assert exc.value.code == 2
         assert f"--max-stale-ms must be a finite number >= 0, got {float(bad)}" in capsys.readouterr().err
+
+
+def test_a_map_s_own_time_bound_wins_over_the_global_one_and_the_bound_by_size(cave, cave_planner, big_planner):
+    """``--map-option NAME:max_stale_ms=MS``: the cave map's own 800 ms bound, over
+    ``--max-stale-ms 3000``, which the big map keeps; status reports each."""
+    big, bp = big_planner
+    e = Engine(cache_mb=16, refresh_cpu=0.0, ack_wait_ms=0.0, max_stale_ms=3000.0, map_stale_ms={"cave": 800.0})
+    try:
+        e.add_map("cave", cave, planner=cave_planner)
+        e.add_map("big", big, planner=bp)
+        for name, cell in (("cave", [int(v) for v in np.argwhere(~cave.occupied)[0]]), ("big", [300, 300])):
+            assert update(e, name, set_occupied=[cell]).version == 1
+        by_name = {m.name: m for m in status(e).maps}
+        assert (by_name["cave"].max_stale_ms, by_name["big"].max_stale_ms) == (800.0, 3000.0)
+        for name, ms in (("cave", 800.0), ("big", 3000.0)):
+            slot = e.maps[name]
+            t1 = slot.installed_at[1]
+            assert e.bounds.ok(slot, 0, 1, t1 + ms / 1e3 - 0.05) and not e.bounds.ok(slot, 0, 1, t1 + ms / 1e3 + 0.05)
+    finally:
+        e.close()
+    with pytest.raises(ValueError, match="'cave' must be a finite number >= 0, got -1"):
+        StalenessBounds(64, None, {"cave": -1})
+
+
+def test_cli_map_time_bound_is_checked_and_named():
+    from mu_service.cli import map_settings, map_time_bounds
+
+    opts = map_settings(["cave:max_stale_ms=750", "work:corners=forbid"], ["cave", "work"])
+    assert map_time_bounds(opts) == {"cave": 750.0}
+    for bad in ("-5", "inf", "nan", "soon"):
+        with pytest.raises(ValueError, match=f"cave:max_stale_ms must be a finite number >= 0, got '{bad}'"):
+            map_time_bounds(map_settings([f"cave:max_stale_ms={bad}"], ["cave"]))
