@@ -21,7 +21,7 @@ is skipped when its file is absent.  Writes a markdown table to ``--out``.
 **Dynamic maps** (issue 16), the update-rate dimension:
 
     python bench/loadtest.py --dynamic [--rates 0,1,4,16] [--sizes 512,1024] [--duration 20]
-                             [--label after] [--service-args "..."] [--update-pipeline N]
+                             [--label after] [--service-args "..."] [--loadtest-args "..."] [--update-pipeline N]
 
 For each map size (``--big`` itself, and the same map with every cell split into k x k
 for the larger sizes) and each update rate, a fresh ``mu-service`` and ``mu-loadtest
@@ -45,7 +45,7 @@ import sys
 import tempfile
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, Sequence
 
 ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_BIG = Path("/work/shared/benchmarks/movingai/Berlin_0_512.map")
@@ -86,7 +86,7 @@ def start_service(name: str, path: Path, log: Path, extra: list[str] | None = No
 
 def run_one(ep: str, name: str, robots: int, duration: float, update_rate: float, out: Path,
             rate: float = 0.0, goals: int = 8, grid_file: Path | None = None, pipeline: int = 1,
-            obstacles: str = "sensed") -> dict[str, Any]:
+            obstacles: str = "sensed", extra: Sequence[str] = ()) -> dict[str, Any]:
     args = [sys.executable, "-m", "mu_client.loadtest", "--map", name, "--robots", str(robots),
             "--duration", str(duration), "--goals", str(goals), "--json", str(out), "--connect", ep, "--quiet",
             "--timeout", "10"]
@@ -100,6 +100,7 @@ def run_one(ep: str, name: str, robots: int, duration: float, update_rate: float
             args += ["--update-pipeline", str(pipeline)]
         if obstacles != "sensed":
             args += ["--obstacles", obstacles]
+    args += list(extra)
     r = subprocess.run(args, cwd=ROOT, capture_output=True, text=True, timeout=duration + 300)
     if not out.exists():
         raise SystemExit(f"loadtest failed ({r.returncode}):\n{r.stdout}\n{r.stderr}")
@@ -204,6 +205,8 @@ def dyn_row(rep: dict[str, Any], load: tuple[float, float],
         "obstacles": (rep["updates"] or {}).get("obstacles", "sensed"),
         "errors": rep["errors"], "invalid": rep["invalid_plans"], "ok": rep["exit_status"] == 0,
         "load": list(load), "cores": list(cores),
+        # the load generator's GIL switch interval (ms; rows before stop 31: Python's 5 ms)
+        "switch_ms": (rep.get("switch_interval_ms") or [None])[0],
     }
 
 
@@ -215,8 +218,8 @@ def dyn_table(rows: list[dict[str, Any]]) -> str:
     head = ("| map | updates/s (applied) | plans/s of offered | p50 ms | p99 ms | max ms | at the reply callback p50 / p99 ms | service p50 / p99 ms | "
             "cache hits | field versions behind p50 / p99 / max | field staleness ms p50 / p99 / max | "
             "fields computed/s | refresh CPU ms a field | refactorizations (versions absorbed: mean / max) | errors | invalid | load avg | "
-            "cores: service / load |\n"
-            "|---|---|---|---:|---:|---:|---|---|---:|---|---|---:|---:|---|---|---:|---|---|")
+            "cores: service / load | load GIL switch ms |\n"
+            "|---|---|---|---:|---:|---:|---|---|---:|---|---|---:|---:|---|---|---:|---|---|---:|")
     out = [head]
     for r in rows:
         b, st, rf = r["behind"], r["staleness_ms"], r["refactor"]
@@ -232,7 +235,8 @@ def dyn_table(rows: list[dict[str, Any]]) -> str:
                    f"{r['p99']:.2f} | {r['max']:.0f} | {wire} | {svc} | {hits} | {behind} | {stale} | {_fmt(r['fields_per_s'], '.1f')}"
                    f"{_lazy(r.get('lazy_plans'), r.get('urgent'))} | {_fmt(r.get('refresh_ms'), '.1f')} | "
                    f"{refac} | {errs} | {r['invalid']}{'' if r['ok'] else ' (FAILED)'} | "
-                   f"{r['load'][0]:.1f} → {r['load'][1]:.1f} | {_cores(r.get('cores'))} |")
+                   f"{r['load'][0]:.1f} → {r['load'][1]:.1f} | {_cores(r.get('cores'))} | "
+                   f"{_fmt(r.get('switch_ms'), 'g', '5 (Python)')} |")
     return "\n".join(out)
 
 
@@ -281,7 +285,8 @@ def dynamic(args: argparse.Namespace) -> int:
                 svc0, gen0, t0 = _proc_cpu_s(proc.pid), _children_cpu_s(), time.monotonic()
                 rep = run_one(ep, name, args.dyn_robots, args.duration, upd, tmp / f"{name}-{upd:g}.json",
                               rate=args.dyn_rate, goals=args.dyn_goals, grid_file=path,
-                              pipeline=args.update_pipeline, obstacles=args.obstacles)
+                              pipeline=args.update_pipeline, obstacles=args.obstacles,
+                              extra=args.loadtest_args.split() if args.loadtest_args else ())
                 wall, svc1 = time.monotonic() - t0, _proc_cpu_s(proc.pid)
                 cores = (None if svc0 is None or svc1 is None else (svc1 - svc0) / wall,
                          (_children_cpu_s() - gen0) / wall)
@@ -350,6 +355,8 @@ def main() -> int:
     p.add_argument("--sizes", default="512,1024", help="--dynamic: map sizes (Berlin_0_512, scaled up)")
     p.add_argument("--label", default="after", help="--dynamic: the name of this set of rows")
     p.add_argument("--service-args", default="", help="--dynamic: extra mu-service options")
+    p.add_argument("--loadtest-args", default="", help="--dynamic: extra mu-loadtest options "
+                                                       "(e.g. \"--switch-interval-ms 5\", Python's default)")
     p.add_argument("--service-root", type=Path,
                    help="--dynamic: run the service of this checkout (e.g. a worktree of main before a "
                         "change); the load test is always this one's")

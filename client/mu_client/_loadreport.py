@@ -66,7 +66,8 @@ def format_table(rep: dict[str, Any]) -> str:
     lat, svc = rep["latency_ms"], rep["service_latency_ms"]
     rows = [
         ("map", f"{rep['map']} ({rep['map_shape'][0]}x{rep['map_shape'][1]})"),
-        ("robots / processes", f"{rep['robots']} / {rep['processes']}"),
+        ("robots / processes", f"{rep['robots']} / {rep['processes']} (GIL switch interval "
+                               f"{', '.join(f'{v:g}' for v in rep.get('switch_interval_ms', []))} ms)"),
         ("rate per robot", f"{rep['rate_hz']:g} Hz" if rep["rate_hz"] else "as fast as possible"),
         ("goal stations", str(rep["goals"])),
         ("corner rule", str(rep["corners"])),

@@ -9,7 +9,9 @@ asyncio task per robot), so the client's GIL is not the bottleneck.  The default
 half the CPUs but at least two (one process's GIL caps the load at about 3,000
 plans/s: the Zenoh calls, not the robots, take most of a worker's time), leaving the
 rest to a service on the same host;
-give more when the service runs elsewhere.  A robot drives
+give more when the service runs elsewhere.  Each worker runs with a GIL switch interval
+of ``--switch-interval-ms`` (0.5 ms; Python's is 5 ms), so that one robot's reply does
+not wait for the others' path checks as no single robot process would.  A robot drives
 from goal station to goal station: each request's goal is one of ``--goals`` K stations
 (free cells drawn once), its start is the robot's previous goal or, half of the time, a
 random free cell.  Stations and starts come from the largest 4-connected free region,
@@ -91,6 +93,13 @@ __all__ = ["main", "parse_args", "run", "LoadConfig"]
 
 EXPECTED_WITH_UPDATES = frozenset({"START_OCCUPIED", "GOAL_OCCUPIED", "NO_VALID_PATH"})
 _PROGRESS_S = 0.5
+#: the workers' GIL switch interval (ms).  A worker is many robots on one event loop:
+#: with Python's 5 ms, a reply's Zenoh callback waits for the GIL while the loop checks
+#: other robots' paths, and the robots' requests leave in clumps.  One robot process
+#: sees neither; at 0.5 ms the load test's 4 Hz p99 was 16.8-19.8 ms against 25.3-41.4
+#: with 5 ms, the service's own p99 7.7-9.0 against 11.5-16.3 (3 alternating pairs,
+#: bench/results/loadtest.md, stop 31)
+DEFAULT_SWITCH_INTERVAL_MS = 0.5
 
 
 # ------------------------------------------------------------------ config
@@ -113,6 +122,8 @@ class LoadConfig:
     base_version: int
     #: the map's corner rule (``MapInfo.corners``): a diagonal step it forbids is invalid
     corners: str = "no-squeeze"
+    #: the worker's GIL switch interval (``sys.setswitchinterval``), seconds
+    switch_interval: float = DEFAULT_SWITCH_INTERVAL_MS / 1e3
 
 
 @dataclass
@@ -134,6 +145,8 @@ class WorkerResult:
     #: plans whose version was older than one acknowledged before they were sent
     older_than_acked: int = 0
     versions: tuple[int, int] = (0, 0)
+    #: the GIL switch interval in effect in the worker (ms)
+    switch_interval_ms: float = 0.0
     fatal: str | None = None
 
 
@@ -180,8 +193,13 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
                    help="Zenoh thread pools of this process and its workers on one runtime of N threads "
                         "(default 1; 0: Zenoh's defaults; ZENOH_RUNTIME in the environment wins); see "
                         "mu_schemas.runtime")
+    p.add_argument("--switch-interval-ms", type=float, default=DEFAULT_SWITCH_INTERVAL_MS, metavar="MS",
+                   help="the worker processes' GIL switch interval (default 0.5: a worker runs many robots on one "
+                        "event loop, and at Python's 5 ms their replies wait for each other's path checks)")
     add_connection_args(p)
     args = p.parse_args(argv)
+    if not 0.01 <= args.switch_interval_ms <= 100.0:
+        p.error(f"--switch-interval-ms must be within 0.01..100, got {args.switch_interval_ms}")
     if args.zenoh_threads < 0:
         p.error("--zenoh-threads must be >= 0")
     if args.robots < 1 or args.duration <= 0 or args.goals < 1 or args.rate < 0 or args.update_rate < 0:
@@ -252,6 +270,7 @@ def _path_problem(history: VersionHistory, cells: Sequence[tuple[int, int]], ver
 
 # ------------------------------------------------------------------ worker
 def _worker_entry(cfg: LoadConfig, inbox: Any, outbox: Any) -> None:
+    sys.setswitchinterval(cfg.switch_interval)
     try:
         asyncio.run(_worker(cfg, inbox, outbox))
     except BaseException as exc:  # report, never hang the parent
@@ -265,7 +284,7 @@ async def _worker(cfg: LoadConfig, inbox: Any, outbox: Any) -> None:
     history = VersionHistory(cfg.base, cfg.base_version)
     start_fut: asyncio.Future[float] = loop.create_future()
     end_fut: asyncio.Future[int] = loop.create_future()
-    res = WorkerResult(cfg.wid)
+    res = WorkerResult(cfg.wid, switch_interval_ms=sys.getswitchinterval() * 1e3)
     latencies: list[float] = []
     service_ms: list[float] = []
     #: the round trip as the client's Zenoh reply callback saw it (Plan.latency_ms): the
@@ -500,7 +519,8 @@ def run(args: argparse.Namespace) -> tuple[dict[str, Any], int]:
         procs = []
         for w in range(nproc):
             cfg = LoadConfig(w, args.connect, args.zenoh_config, args.map, robots[w::nproc], args.duration,
-                             args.rate, args.timeout, args.seed, stations, region, grid, v0, corners)
+                             args.rate, args.timeout, args.seed, stations, region, grid, v0, corners,
+                             args.switch_interval_ms / 1e3)
             pr = ctx.Process(target=_worker_entry, args=(cfg, inboxes[w], outbox), name=f"mu-loadtest-{w}",
                              daemon=True)
             pr.start()
@@ -616,6 +636,7 @@ def run(args: argparse.Namespace) -> tuple[dict[str, Any], int]:
     missing = nproc - len(results)
     report: dict[str, Any] = {
         "map": args.map, "map_shape": list(grid.shape), "corners": corners, "robots": args.robots, "processes": nproc,
+        "switch_interval_ms": sorted({r.switch_interval_ms for r in results.values()}),
         "duration_s": elapsed, "rate_hz": args.rate or None, "goals": len(stations),
         "update_rate_hz": args.update_rate,
         "requests": requests, "plans": plans,

@@ -180,6 +180,7 @@ def test_loadtest_10s_with_updates(service, tmp_path):
     for label in ("throughput", "p50 / p95 / p99 / max", "at the reply callback", "errors", "invalid plans"):
         assert label in r.stdout
     assert "requests" in r.stderr  # the live progress line
+    assert rep["switch_interval_ms"] == [0.5]  # what each worker process ran with (Python's is 5 ms)
     sv = rep["service"]  # the background refresh kept the goals' fields fresh, at a CPU cost per field
     assert sv["refreshed"] > 0 and sv["refresh_cpu_s"] > 0 and "ms of CPU each" in r.stdout
     # the obstacles were removed again: the map is back to its initial grid

@@ -51,3 +51,14 @@ def test_the_pipeline_depth_is_validated():
     with pytest.raises(SystemExit):
         parse_args(["--map", "cave", "--update-pipeline", "0"])
     assert parse_args(["--map", "cave"]).update_pipeline == 1
+
+
+def test_the_workers_switch_interval_is_validated_and_named(capsys):
+    from mu_client.loadtest import parse_args
+
+    assert parse_args(["--map", "cave"]).switch_interval_ms == 0.5
+    assert parse_args(["--map", "cave", "--switch-interval-ms", "5"]).switch_interval_ms == 5.0
+    for bad in ("0", "-1", "1000", "nan"):
+        with pytest.raises(SystemExit):
+            parse_args(["--map", "cave", "--switch-interval-ms", bad])
+        assert "--switch-interval-ms must be within 0.01..100" in capsys.readouterr().err
