@@ -198,8 +198,7 @@ def dyn_row(rep: dict[str, Any], load: tuple[float, float],
         "fields_per_s": svc.get("fields_per_s"), "lazy_plans": svc.get("lazy_plans"), "refactor": svc.get("refactor"),
         "urgent": svc.get("urgent_refreshed"),
         # the machine's speed in this row: the same fields cost more CPU in its slower hours
-        "refresh_ms": (svc["refresh_cpu_s"] * 1e3 / svc["refreshed"]) if svc.get("refreshed") and
-        svc.get("refresh_cpu_s") is not None else None,
+        "refresh_ms": svc.get("refresh_ms_per_field"),
         "updates": rep["updates"]["applied"] if rep["updates"] else 0,
         "placed": rep["updates"]["placed"] if rep["updates"] else None,
         "obstacles": (rep["updates"] or {}).get("obstacles", "sensed"),

@@ -59,6 +59,8 @@ def service_report(s0: dict[str, Any] | None, s1: dict[str, Any] | None, elapsed
         out["lazy_plans"] = f1.get("lazy_plans", 0) - f0.get("lazy_plans", 0)
         out["urgent_refreshed"] = f1["urgent_refreshed"] - f0["urgent_refreshed"]
         out["refresh_cpu_s"] = f1["cpu_seconds"] - f0["cpu_seconds"]
+        # the same fields of the same code: a higher figure is a slower machine
+        out["refresh_ms_per_field"] = out["refresh_cpu_s"] * 1e3 / out["refreshed"] if out["refreshed"] else None
     return out
 
 
@@ -103,8 +105,8 @@ def format_table(rep: dict[str, Any]) -> str:
     if sv is not None:
         rows.append(("fields computed", f"{sv['fields_computed']:,} ({sv['fields_per_s']:.1f}/s)"
                      + (f", {sv['refreshed']:,} in the background" if sv.get("refreshed") is not None else "")
-                     + (f" ({sv['refresh_cpu_s'] * 1e3 / sv['refreshed']:.1f} ms of CPU each)"
-                        if sv.get("refreshed") and sv.get("refresh_cpu_s") is not None else "")))
+                     + (f" ({sv['refresh_ms_per_field']:.1f} ms of CPU each)"
+                        if sv.get("refresh_ms_per_field") is not None else "")))
         if sv.get("refactor"):
             rf = sv["refactor"]
             rows.append(("refactorizations", f"{rf['count']} for {rf['versions']} versions "

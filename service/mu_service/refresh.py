@@ -32,10 +32,10 @@ each family only.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import threading
 import time
-import dataclasses
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, Hashable, Iterator, Mapping
 
